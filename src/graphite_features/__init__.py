@@ -1,0 +1,45 @@
+"""graphite_features: learned Graphite keypoints and descriptors for point-cloud registration."""
+
+from .config import GraphiteConfig, ModelConfig, PatchConfig, RegistrationConfig
+from .errors import (
+    GraphiteError,
+    GraphiteWarning,
+    InputError,
+    InvalidArgumentError,
+    InvalidPointCloudError,
+    WeightsError,
+)
+from .extractor import GraphiteExtractor, GraphiteFeatures
+from .features import compute_graphite_feature
+from .matching import match
+from .registration import estimate_voxel_size, register
+from .io import read_point_cloud, to_open3d_feature
+from .model import GraphiteNet
+from .weights import load_weights, save_weights
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "GraphiteConfig",
+    "GraphiteError",
+    "GraphiteExtractor",
+    "GraphiteFeatures",
+    "GraphiteNet",
+    "GraphiteWarning",
+    "InputError",
+    "InvalidArgumentError",
+    "InvalidPointCloudError",
+    "ModelConfig",
+    "PatchConfig",
+    "RegistrationConfig",
+    "WeightsError",
+    "__version__",
+    "compute_graphite_feature",
+    "estimate_voxel_size",
+    "match",
+    "register",
+    "load_weights",
+    "read_point_cloud",
+    "save_weights",
+    "to_open3d_feature",
+]

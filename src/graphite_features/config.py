@@ -1,0 +1,130 @@
+"""Typed, frozen configuration sections. Change values with :func:`dataclasses.replace`."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from .errors import InvalidArgumentError, check_positive, check_positive_int
+
+
+@dataclass(frozen=True)
+class PatchConfig:
+    """How patches are cut around seeds.
+
+    Attributes:
+        radius: patch radius in the cloud's units (metres for scans). 3DMatch convention 0.15 m.
+        num_points: points per patch, n; the nearest ``num_points`` inside ``radius`` are kept.
+            Patches with fewer points are masked (never padded with outside points).
+        edge_factor: graph edges join points closer than ``edge_factor`` times the patch's
+            median nearest-neighbour spacing ("r follows the point resolution").
+    """
+
+    radius: float = 0.15
+    num_points: int = 225
+    edge_factor: float = 2.0
+
+    def __post_init__(self) -> None:
+        check_positive("PatchConfig.radius", self.radius)
+        check_positive_int("PatchConfig.num_points", self.num_points, minimum=2)
+        check_positive("PatchConfig.edge_factor", self.edge_factor)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of :class:`~graphite_features.model.GraphiteNet`; saved inside weights files.
+
+    Attributes:
+        in_features: node features (x, y, z, a, b, c) = 6.
+        trunk: (out_features, K) of TAG layers 1-3; the last width feeds the descriptor head.
+        keypoint: (out_features, K) of TAG layers 4-6; the last must have width 1.
+        score_layer: index in ``keypoint`` whose output feeds the score head (layer 5 -> 1).
+        descriptor_hidden: hidden width of the descriptor MLP.
+        descriptor_dim: descriptor length l (32).
+        negative_slope: slope of the LeakyReLU used after every hidden layer.
+    """
+
+    in_features: int = 6
+    trunk: tuple[tuple[int, int], ...] = ((8, 1), (16, 2), (32, 3))
+    keypoint: tuple[tuple[int, int], ...] = ((16, 3), (8, 2), (1, 1))
+    score_layer: int = 1
+    descriptor_hidden: int = 64
+    descriptor_dim: int = 32
+    negative_slope: float = 0.2
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "trunk", tuple(tuple(int(v) for v in t) for t in self.trunk))
+        object.__setattr__(self, "keypoint", tuple(tuple(int(v) for v in t) for t in self.keypoint))
+        for name, layers in (("trunk", self.trunk), ("keypoint", self.keypoint)):
+            if not layers or any(len(t) != 2 or t[0] < 1 or t[1] < 1 for t in layers):
+                raise InvalidArgumentError(f"ModelConfig.{name} must be non-empty (out_features>=1, K>=1) pairs, got {layers}")
+        if self.keypoint[-1][0] != 1:
+            raise InvalidArgumentError(f"ModelConfig.keypoint must end with width 1, got {self.keypoint}")
+        if not 0 <= self.score_layer < len(self.keypoint) - 1:
+            raise InvalidArgumentError(f"ModelConfig.score_layer must index a hidden keypoint layer, got {self.score_layer}")
+        check_positive_int("ModelConfig.in_features", self.in_features)
+        check_positive_int("ModelConfig.descriptor_hidden", self.descriptor_hidden)
+        check_positive_int("ModelConfig.descriptor_dim", self.descriptor_dim)
+
+    def to_dict(self) -> dict:
+        """Plain-Python form (lists and numbers) for saving in a weights file."""
+        d = dataclasses.asdict(self)
+        d["trunk"] = [list(t) for t in self.trunk]
+        d["keypoint"] = [list(t) for t in self.keypoint]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        """Inverse of :meth:`to_dict`; unknown keys raise InvalidArgumentError."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise InvalidArgumentError(f"unknown ModelConfig fields {sorted(unknown)}")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """Defaults of :func:`~graphite_features.registration.register`, as multiples of the voxel size.
+
+    Attributes:
+        normal_radius_factor / normal_max_nn: normal estimation (Open3D tutorial: 2 v, 30).
+        patch_radius_factor: Graphite patch radius = factor * voxel (3DMatch: 0.15 / 0.025 = 6).
+        fpfh_radius_factor / fpfh_max_nn: FPFH search (Open3D tutorial: 5 v, 100).
+        num_seeds: patches described per cloud (3DMatch convention: 5000).
+        ransac_distance_factor: RANSAC inlier distance = factor * voxel (tutorial: 1.5).
+        icp_distance_factor: ICP correspondence distance = factor * voxel.
+        max_iteration / confidence: RANSAC stopping criteria (Open3D defaults 100000, 0.999).
+        edge_length_similarity: CorrespondenceCheckerBasedOnEdgeLength threshold.
+    """
+
+    normal_radius_factor: float = 2.0
+    normal_max_nn: int = 30
+    patch_radius_factor: float = 6.0
+    fpfh_radius_factor: float = 5.0
+    fpfh_max_nn: int = 100
+    num_seeds: int = 5000
+    ransac_distance_factor: float = 1.5
+    icp_distance_factor: float = 1.0
+    max_iteration: int = 100_000
+    confidence: float = 0.999
+    edge_length_similarity: float = 0.9
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, int) and not isinstance(v, bool):
+                check_positive_int(f"RegistrationConfig.{f.name}", v)
+            else:
+                check_positive(f"RegistrationConfig.{f.name}", v)
+        if not 0 < self.confidence < 1 or not 0 < self.edge_length_similarity < 1:
+            raise InvalidArgumentError("RegistrationConfig.confidence and edge_length_similarity must lie in (0, 1)")
+
+
+@dataclass(frozen=True)
+class GraphiteConfig:
+    """All sections together; ``graphite dump-config`` prints the defaults."""
+
+    patch: PatchConfig = field(default_factory=PatchConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)

@@ -1,0 +1,52 @@
+"""Exceptions raised at the public boundary, and the small checks that raise them.
+
+Every error the library raises on bad input derives from :class:`GraphiteError`, and the
+input errors are also :class:`ValueError` so ``except ValueError`` keeps working.
+"""
+
+from __future__ import annotations
+
+import numbers
+
+
+class GraphiteError(Exception):
+    """Root of every error raised by graphite_features."""
+
+
+class InvalidPointCloudError(GraphiteError, ValueError):
+    """A point cloud (or its normals) is empty, too small, non-finite, of the wrong shape or dtype."""
+
+
+class InvalidArgumentError(GraphiteError, ValueError):
+    """An argument other than the cloud is out of range (radius, seeds, sizes, ...)."""
+
+
+class WeightsError(GraphiteError, RuntimeError):
+    """A weights file is missing, corrupt, truncated or incompatible with this version."""
+
+
+class GraphiteWarning(UserWarning):
+    """Soft problems: a registration that probably failed, a suspicious scale, a fallback taken."""
+
+
+#: Backwards-friendly alias: the brief calls input errors ``InputError``.
+InputError = InvalidPointCloudError
+
+
+def check_positive(name: str, value: object, *, allow_inf: bool = False) -> float:
+    """Return ``value`` as a float if it is a finite number > 0, else raise InvalidArgumentError."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise InvalidArgumentError(f"{name} must be a positive number, got {value!r}")
+    value = float(value)
+    if not value > 0 or (value == float("inf") and not allow_inf) or value != value:
+        raise InvalidArgumentError(f"{name} must be a finite number > 0, got {value!r}")
+    return value
+
+
+def check_positive_int(name: str, value: object, *, minimum: int = 1) -> int:
+    """Return ``value`` as an int if it is an integer >= ``minimum``, else raise InvalidArgumentError."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise InvalidArgumentError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if int(value) < minimum:
+        raise InvalidArgumentError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)

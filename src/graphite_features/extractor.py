@@ -1,0 +1,201 @@
+"""GraphiteExtractor: from a point cloud to keypoints, 32-number descriptors and saliency scores."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from .config import PatchConfig
+from .errors import InvalidArgumentError, check_positive, check_positive_int
+from .graph import build_patch_graph
+from .io.conversion import PointSet, as_point_set, estimate_normals
+from .model import GraphiteNet
+from .patches import Patches, canonical_node_features, gather_patches, select_seeds
+from .weights import load_weights
+
+#: Fewest points a cloud may have: fewer cannot form a patch graph worth describing.
+MIN_CLOUD_POINTS = 16
+#: Seeds whose neighbourhoods are gathered per KD-tree query (bounds memory on huge clouds).
+_GATHER_CHUNK = 8192
+
+
+@dataclass(frozen=True)
+class GraphiteFeatures:
+    """Result of :meth:`GraphiteExtractor.compute`; unpacks as ``keypoints, descriptors, scores``.
+
+    Attributes:
+        keypoints: (S, 3) float64 keypoint of every patch, in the caller's frame and units.
+        descriptors: (S, 32) float32 unit-norm descriptors.
+        scores: (S,) float32 saliency in [0, 1] (near 0: flat, non-salient patch).
+        seeds: (S,) int64 seed index of every patch into the input cloud.
+        keypoint_indices: (S,) int64 index of every keypoint into the input cloud.
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    scores: np.ndarray
+    seeds: np.ndarray
+    keypoint_indices: np.ndarray
+
+    def __iter__(self):
+        return iter((self.keypoints, self.descriptors, self.scores))
+
+    def __len__(self) -> int:
+        return len(self.seeds)
+
+
+def _resolve_device(device: str | torch.device) -> torch.device:
+    if str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise InvalidArgumentError(f"device must be 'cpu', 'cuda', 'cuda:N' or 'auto', got {device!r}") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InvalidArgumentError(f"device {device!r} was asked for but CUDA is not available; use device='cpu'")
+    return dev
+
+
+class GraphiteExtractor:
+    """Describe point-cloud patches with the Graphite network.
+
+    Args:
+        weights: None for the bundled weights, a path to a weights file, or a
+            :class:`~graphite_features.model.GraphiteNet` (used as given, switched to eval mode).
+        patch_radius: patch radius R in the cloud's units (3DMatch scans: 0.15 m). ``None`` makes
+            every patch the ``patch_size`` nearest neighbours, scaled by their farthest distance.
+        patch_size: points per patch n (3DMatch: 225). Smaller patches are masked.
+        device: "cpu" (default), "cuda", "cuda:N" or "auto".
+        batch_size: patches per forward pass; bounds memory (about 0.5 MB per patch at n = 225).
+        num_seeds: seeds when ``compute`` gets ``seeds=None`` (every point if the cloud is smaller).
+        seed_method: "fps" (farthest point) or "random".
+        seed: seeds the seed selection, so results are repeatable.
+        normal_max_nn: neighbours used to estimate normals when the cloud has none.
+
+    Example:
+        >>> import numpy as np, graphite_features as gf
+        >>> ext = gf.GraphiteExtractor(weights=gf.GraphiteNet(), patch_radius=0.3, num_seeds=50)
+        >>> pts = np.random.default_rng(0).random((500, 3))
+        >>> keypoints, descriptors, scores = ext.compute(pts)
+        >>> keypoints.shape, descriptors.shape, scores.shape
+        ((50, 3), (50, 32), (50,))
+    """
+
+    def __init__(
+        self,
+        weights: str | os.PathLike | GraphiteNet | None = None,
+        patch_radius: float | None = 0.15,
+        patch_size: int = 225,
+        device: str = "cpu",
+        batch_size: int = 512,
+        *,
+        num_seeds: int = 5000,
+        seed_method: str = "fps",
+        seed: int = 0,
+        normal_max_nn: int = 30,
+    ) -> None:
+        if isinstance(weights, GraphiteNet):
+            self.model, self.metadata = weights, {}
+        else:
+            self.model, self.metadata = load_weights(weights)
+        edge_factor = float(self.metadata.get("edge_factor", PatchConfig.edge_factor))
+        radius = None if patch_radius is None else check_positive("patch_radius", patch_radius)
+        self.patch = PatchConfig(radius=radius or 1.0, num_points=check_positive_int("patch_size", patch_size, minimum=2),
+                                 edge_factor=edge_factor)
+        self.patch_radius = radius
+        self.device = _resolve_device(device)
+        self.model = self.model.to(self.device).eval()
+        self.batch_size = check_positive_int("batch_size", batch_size)
+        self.num_seeds = check_positive_int("num_seeds", num_seeds)
+        if seed_method not in ("fps", "random"):
+            raise InvalidArgumentError(f"seed_method must be 'fps' or 'random', got {seed_method!r}")
+        self.seed_method = seed_method
+        self.seed = int(seed)
+        self.normal_max_nn = check_positive_int("normal_max_nn", normal_max_nn, minimum=3)
+        self._options = dict(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
+                             num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn)
+
+    def replace(self, **changes) -> "GraphiteExtractor":
+        """A new extractor sharing this one's network, with some constructor options changed."""
+        new = GraphiteExtractor(self.model, **{**self._options, **changes})
+        new.metadata = self.metadata
+        new.patch = PatchConfig(radius=new.patch.radius, num_points=new.patch.num_points, edge_factor=self.patch.edge_factor)
+        return new
+
+    def __repr__(self) -> str:
+        return (f"GraphiteExtractor(patch_radius={self.patch_radius}, patch_size={self.patch.num_points}, "
+                f"device='{self.device}', batch_size={self.batch_size}, num_seeds={self.num_seeds})")
+
+    def prepare(self, pcd) -> PointSet:
+        """Validate and copy ``pcd``, estimating normals if it has none (the input is untouched)."""
+        ps = as_point_set(pcd, min_points=MIN_CLOUD_POINTS)
+        if self.patch_radius is not None:
+            span = float(np.ptp(ps.points, axis=0).max())
+            if span == 0.0:
+                from .errors import InvalidPointCloudError
+                raise InvalidPointCloudError("pcd has all points identical; there is no geometry to describe")
+        if ps.normals is None:
+            ps = PointSet(ps.points, estimate_normals(ps.points, max_nn=self.normal_max_nn))
+        return ps
+
+    def compute(self, pcd, seeds=None) -> GraphiteFeatures:
+        """Describe the patches around ``seeds`` of ``pcd``.
+
+        Args:
+            pcd: any supported cloud (Open3D legacy or tensor cloud, (N, 3)/(N, 6) array, trimesh
+                object, file path). Not modified. Needs at least 16 points.
+            seeds: None (``num_seeds`` by ``seed_method``), an int count, ``"all"``, or indices.
+
+        Returns:
+            GraphiteFeatures (unpacks as ``keypoints, descriptors, scores``).
+
+        Raises:
+            InvalidPointCloudError: bad cloud. InvalidArgumentError: bad seeds.
+        """
+        ps = self.prepare(pcd)
+        seed_idx = select_seeds(ps.points, seeds, default_count=self.num_seeds, method=self.seed_method, rng_seed=self.seed)
+        return self.describe(ps, seed_idx)
+
+    def describe(self, ps: PointSet, seed_idx: np.ndarray) -> GraphiteFeatures:
+        """Describe a prepared cloud (from :meth:`prepare`) at the given seed indices (S,)."""
+        centre = ps.points.mean(axis=0)
+        points = ps.points - centre  # keeps float32 precision for far-from-origin scans
+        tree = cKDTree(points)
+        s = len(seed_idx)
+        desc = np.empty((s, self.model.config.descriptor_dim), dtype=np.float32)
+        scores = np.empty(s, dtype=np.float32)
+        kp_idx = np.empty(s, dtype=np.int64)
+        with torch.inference_mode():
+            for start in range(0, s, _GATHER_CHUNK):
+                chunk = seed_idx[start:start + _GATHER_CHUNK]
+                patches = gather_patches(tree, points, chunk, self.patch_radius, self.patch.num_points)
+                # Similar-sized patches share a batch, so the padded width P stays small.
+                order = np.argsort(patches.mask.sum(axis=1), kind="stable")
+                for b0 in range(0, len(chunk), self.batch_size):
+                    sel = order[b0:b0 + self.batch_size]
+                    d, sc, kp = self._forward(points, ps.normals, patches, sel)
+                    desc[start + sel], scores[start + sel], kp_idx[start + sel] = d, sc, kp
+        return GraphiteFeatures(
+            keypoints=ps.points[kp_idx].copy(), descriptors=desc, scores=scores,
+            seeds=seed_idx.copy(), keypoint_indices=kp_idx,
+        )
+
+    def _forward(self, points, normals, patches: Patches, sel: np.ndarray):
+        """Run the network on patches ``sel`` of ``patches``; returns numpy (desc, scores, keypoint idx)."""
+        width = int(patches.mask[sel].sum(axis=1).max())
+        sub = Patches(seeds=patches.seeds[sel], index=patches.index[sel, :width],
+                      mask=patches.mask[sel, :width], radius=patches.radius[sel])
+        feats, _ = canonical_node_features(points, normals, sub)
+        feats_t = torch.from_numpy(feats).to(self.device)
+        mask_t = torch.from_numpy(sub.mask).to(self.device)
+        graph = build_patch_graph(feats_t[..., :3], mask_t, self.patch.edge_factor)
+        out = self.model(feats_t.reshape(-1, feats.shape[-1])[graph.node_slot], graph)
+        values = torch.full((len(sel) * width,), -1.0, device=self.device)
+        values[graph.node_slot] = out.values
+        best = values.view(len(sel), width).argmax(dim=1).cpu().numpy()
+        kp = sub.index[np.arange(len(sel)), best]
+        return out.descriptors.cpu().numpy(), out.scores.cpu().numpy(), kp

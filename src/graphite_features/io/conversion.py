@@ -1,0 +1,201 @@
+"""The single place where user point-cloud objects become numpy arrays (and back).
+
+Accepted everywhere a cloud is taken: ``open3d.geometry.PointCloud``,
+``open3d.t.geometry.PointCloud``, numpy arrays or torch tensors of shape (N, 3) or (N, 6)
+(xyz + normals), ``trimesh.Trimesh`` (sampled on its surface), ``trimesh.PointCloud`` and file
+paths (.ply, .pcd, .xyz, .xyzn, .pts, .npy). Every function returns fresh copies: the caller's
+object is never modified.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from ..errors import InvalidArgumentError, InvalidPointCloudError
+
+#: Points sampled on a ``trimesh.Trimesh`` given as a cloud (seeded, so repeatable).
+MESH_SAMPLE_COUNT = 20_000
+#: File suffixes read by :func:`read_point_cloud`.
+SUPPORTED_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts", ".npy")
+
+
+@dataclass(frozen=True)
+class PointSet:
+    """A validated cloud: ``points`` (N, 3) float64 and optional unit ``normals`` (N, 3) float64."""
+
+    points: np.ndarray
+    normals: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def as_point_set(data, *, name: str = "pcd", min_points: int = 1, require_normals: bool = False) -> PointSet:
+    """Convert any supported cloud to a validated :class:`PointSet` (copies, never views).
+
+    Args:
+        data: the cloud (see module docstring for accepted types).
+        name: argument name used in error messages.
+        min_points: fewest points accepted.
+        require_normals: raise if the cloud carries no normals.
+
+    Returns:
+        PointSet with ``points`` (N, 3) float64 C-contiguous and ``normals`` (N, 3) float64 of unit
+        length, or None when the input has none.
+
+    Raises:
+        InvalidPointCloudError: unsupported type, wrong shape or dtype, fewer than ``min_points``
+            points, NaN/inf in points or normals, zero-length normals, unreadable file.
+    """
+    points, normals = _extract_arrays(data, name)
+    points = _clean_array(points, f"{name} points")
+    if len(points) < min_points:
+        raise InvalidPointCloudError(
+            f"{name} must have at least {min_points} points, got {len(points)}"
+            + (" (the cloud is empty)" if len(points) == 0 else "")
+        )
+    if normals is not None:
+        normals = _clean_array(normals, f"{name} normals")
+        if normals.shape != points.shape:
+            raise InvalidPointCloudError(f"{name} normals must be {points.shape}, got {normals.shape}")
+        lengths = np.linalg.norm(normals, axis=1)
+        bad = int(np.count_nonzero(lengths < 1e-12))
+        if bad:
+            raise InvalidPointCloudError(
+                f"{name} has {bad} zero-length normals; drop the normals (they are then estimated) or fix them"
+            )
+        normals = normals / lengths[:, None]
+    elif require_normals:
+        raise InvalidPointCloudError(f"{name} has no normals")
+    return PointSet(points=points, normals=normals)
+
+
+def _extract_arrays(data, name: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """Return (points, normals-or-None) as raw arrays of whatever dtype the input had."""
+    if isinstance(data, PointSet):
+        return data.points, data.normals
+    if isinstance(data, (str, os.PathLike)):
+        ps = read_point_cloud(data)
+        return ps.points, ps.normals
+    if isinstance(data, o3d.geometry.PointCloud):
+        pts = np.asarray(data.points)
+        return pts, (np.asarray(data.normals) if data.has_normals() else None)
+    if isinstance(data, o3d.t.geometry.PointCloud):
+        pts = data.point.positions.cpu().numpy() if "positions" in data.point else np.zeros((0, 3))
+        nrm = data.point.normals.cpu().numpy() if "normals" in data.point else None
+        return pts, nrm
+    try:
+        import trimesh
+    except ImportError:  # pragma: no cover - trimesh is a dependency
+        trimesh = None
+    if trimesh is not None and isinstance(data, trimesh.Trimesh):
+        if len(data.faces) == 0 or data.area <= 0:
+            raise InvalidPointCloudError(f"{name} is a trimesh.Trimesh with no surface area to sample")
+        pts, face_idx = trimesh.sample.sample_surface(data, MESH_SAMPLE_COUNT, seed=0)
+        return np.asarray(pts), np.asarray(data.face_normals)[face_idx]
+    if trimesh is not None and isinstance(data, trimesh.PointCloud):
+        return np.asarray(data.vertices), None
+    if type(data).__module__.startswith("torch"):
+        data = data.detach().cpu().numpy()
+    if isinstance(data, np.ndarray):
+        if data.ndim != 2 or data.shape[1] not in (3, 6):
+            raise InvalidPointCloudError(f"{name} must be an (N, 3) or (N, 6) array, got shape {data.shape}")
+        return data[:, :3], (data[:, 3:] if data.shape[1] == 6 else None)
+    raise InvalidPointCloudError(
+        f"{name} must be an open3d PointCloud, an (N, 3)/(N, 6) array, a trimesh object or a file path, "
+        f"got {type(data).__name__}"
+    )
+
+
+def _clean_array(a: np.ndarray, what: str) -> np.ndarray:
+    """Validate dtype, shape and finiteness; return a float64 C-contiguous copy."""
+    a = np.asarray(a)
+    if a.dtype == object or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)) or a.dtype == bool:
+        raise InvalidPointCloudError(f"{what} must have a real numeric dtype (float or int), got {a.dtype}")
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise InvalidPointCloudError(f"{what} must have shape (N, 3), got {a.shape}")
+    out = np.array(a, dtype=np.float64, order="C", copy=True)
+    bad = ~np.isfinite(out).all(axis=1)
+    if bad.any():
+        first = int(np.flatnonzero(bad)[0])
+        raise InvalidPointCloudError(
+            f"{what} contain {int(bad.sum())} rows with NaN or inf (first at index {first}); "
+            "remove them first, e.g. pcd.remove_non_finite_points() or pts[np.isfinite(pts).all(1)]"
+        )
+    return out
+
+
+def read_point_cloud(path: str | os.PathLike) -> PointSet:
+    """Read a cloud file into a :class:`PointSet`, failing loudly where Open3D returns an empty cloud.
+
+    Args:
+        path: .ply, .pcd, .xyz, .xyzn, .xyzrgb, .pts (through Open3D) or .npy ((N, 3) or (N, 6)).
+
+    Raises:
+        InvalidPointCloudError: missing file, unsupported suffix, unreadable or empty file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InvalidPointCloudError(f"point cloud file {str(path)!r} does not exist")
+    suffix = path.suffix.lower()
+    if suffix not in SUPPORTED_SUFFIXES:
+        raise InvalidPointCloudError(f"point cloud file {str(path)!r}: unsupported suffix {suffix!r}; use one of {SUPPORTED_SUFFIXES}")
+    if path.stat().st_size == 0:
+        raise InvalidPointCloudError(f"point cloud file {str(path)!r} is empty (0 bytes)")
+    if suffix == ".npy":
+        try:
+            arr = np.load(path, allow_pickle=False)
+        except Exception as exc:  # numpy raises several types for malformed files
+            raise InvalidPointCloudError(f"point cloud file {str(path)!r} is not a readable .npy array: {exc}") from exc
+        if arr.ndim != 2 or arr.shape[1] not in (3, 6):
+            raise InvalidPointCloudError(f"point cloud file {str(path)!r} must hold an (N, 3) or (N, 6) array, got {arr.shape}")
+        return PointSet(arr[:, :3], arr[:, 3:] if arr.shape[1] == 6 else None)
+    pcd = o3d.io.read_point_cloud(str(path), format="auto", remove_nan_points=False, remove_infinite_points=False)
+    if pcd.is_empty():
+        raise InvalidPointCloudError(f"point cloud file {str(path)!r} could not be read or holds no points")
+    return PointSet(np.asarray(pcd.points).copy(), np.asarray(pcd.normals).copy() if pcd.has_normals() else None)
+
+
+def estimate_normals(points: np.ndarray, radius: float | None = None, max_nn: int = 30) -> np.ndarray:
+    """Estimate unit normals with Open3D (hybrid search if ``radius`` is given, else kNN).
+
+    Args:
+        points: (N, 3) float64.
+        radius: search radius in the cloud's units, or None for ``max_nn`` nearest neighbours.
+        max_nn: neighbour cap.
+
+    Returns:
+        (N, 3) float64 unit normals. Their sign is arbitrary: Graphite orients them per patch.
+    """
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    param = (o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn) if radius
+             else o3d.geometry.KDTreeSearchParamKNN(knn=max_nn))
+    pcd.estimate_normals(param)
+    normals = np.asarray(pcd.normals).copy()
+    lengths = np.linalg.norm(normals, axis=1)
+    # Isolated points get a zero normal from Open3D; give them an arbitrary unit one.
+    normals[lengths < 1e-12] = (0.0, 0.0, 1.0)
+    return normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+def to_legacy_point_cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+    """Build a new legacy Open3D cloud from (N, 3) float64 arrays."""
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+    if normals is not None:
+        pcd.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals, dtype=np.float64))
+    return pcd
+
+
+def to_open3d_feature(descriptors: np.ndarray) -> o3d.pipelines.registration.Feature:
+    """Wrap (N, D) descriptors as an Open3D ``Feature`` (whose ``data`` is (D, N) float64)."""
+    descriptors = np.asarray(descriptors)
+    if descriptors.ndim != 2:
+        raise InvalidArgumentError(f"descriptors must be (N, D), got shape {descriptors.shape}")
+    feature = o3d.pipelines.registration.Feature()
+    feature.data = np.ascontiguousarray(descriptors.T, dtype=np.float64)
+    return feature

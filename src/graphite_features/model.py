@@ -1,0 +1,84 @@
+"""GraphiteNet: one graph network with three outputs (descriptor, per-node keypoint values, score).
+
+The core takes tensors only and knows nothing of Open3D.
+Activations (the paper does not name them): LeakyReLU(0.2) after every hidden layer; a sigmoid
+on the per-node keypoint values and on the score, so both lie in [0, 1] like their targets.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from .config import ModelConfig
+from .graph import PatchGraph
+from .nn import TAGConv
+
+
+class NetOutput(NamedTuple):
+    """Outputs for a batch of B patches over V nodes.
+
+    descriptors: (B, D) float32 unit norm. values: (V,) float32 in [0, 1] keypoint values.
+    scores: (B,) float32 in [0, 1] saliency.
+    """
+
+    descriptors: torch.Tensor
+    values: torch.Tensor
+    scores: torch.Tensor
+
+
+def scatter_max(h: torch.Tensor, batch: torch.Tensor, num_groups: int) -> torch.Tensor:
+    """Per-group maximum of rows. h: (V, F), batch: (V,) in [0, B) -> (B, F)."""
+    out = h.new_zeros(num_groups, h.shape[1])
+    return out.scatter_reduce(0, batch[:, None].expand_as(h), h, reduce="amax", include_self=False)
+
+
+class GraphiteNet(nn.Module):
+    """TAG layers 1-3 (trunk) -> descriptor head; layers 4-6 -> keypoint values; layer 5 -> score.
+
+    Args:
+        config: architecture sizes (defaults: METHOD.md's 6->8->16->32 and 32->16->8->1).
+    """
+
+    def __init__(self, config: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or ModelConfig()
+        c = self.config
+        widths = [c.in_features]
+        self.trunk = nn.ModuleList()
+        for out, k in c.trunk:
+            self.trunk.append(TAGConv(widths[-1], out, K=k))
+            widths.append(out)
+        self.keypoint = nn.ModuleList()
+        for out, k in c.keypoint:
+            self.keypoint.append(TAGConv(widths[-1], out, K=k))
+            widths.append(out)
+        trunk_width = c.trunk[-1][0]
+        self.descriptor_head = nn.Sequential(
+            nn.Linear(trunk_width, c.descriptor_hidden), nn.LeakyReLU(c.negative_slope),
+            nn.Linear(c.descriptor_hidden, c.descriptor_dim),
+        )
+        self.score_head = nn.Linear(c.keypoint[c.score_layer][0], 1)
+
+    def forward(self, x: torch.Tensor, graph: PatchGraph) -> NetOutput:
+        """x: (V, F_in) node features of ``graph``'s valid nodes."""
+        slope = self.config.negative_slope
+        adj, batch, b = graph.adjacency, graph.batch, graph.num_patches
+        h = x
+        for layer in self.trunk:
+            h = F.leaky_relu(layer(h, adj), slope)
+        desc = F.normalize(self.descriptor_head(scatter_max(h, batch, b)), dim=1)  # (B, D)
+        score_in = None
+        last = len(self.keypoint) - 1
+        for i, layer in enumerate(self.keypoint):
+            h = layer(h, adj)
+            if i < last:
+                h = F.leaky_relu(h, slope)
+            if i == self.config.score_layer:
+                score_in = h
+        values = torch.sigmoid(h[:, 0])  # (V,)
+        scores = torch.sigmoid(self.score_head(scatter_max(score_in, batch, b))[:, 0])  # (B,)
+        return NetOutput(desc, values, scores)

@@ -1,0 +1,192 @@
+"""Seeds, fixed-size patches with a validity mask, and the local reference frame (LRF).
+
+Dimension letters: N points, S seeds/patches, P points per patch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from .errors import InvalidArgumentError
+
+SEED_METHODS = ("fps", "random")
+
+
+def farthest_point_seeds(points: np.ndarray, count: int, start: int = 0) -> np.ndarray:
+    """Indices of ``count`` farthest-point samples of ``points`` (N, 3), starting at ``start``.
+
+    Uses Open3D's C++ sampler, then maps the sampled coordinates back to indices.
+
+    Returns:
+        (count,) int64 indices into ``points``, all distinct.
+    """
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    sampled = np.asarray(pcd.farthest_point_down_sample(count, start_index=int(start)).points)
+    _, idx = cKDTree(points).query(sampled, k=1)
+    idx = np.asarray(idx, dtype=np.int64)
+    if len(np.unique(idx)) != len(idx):  # duplicated coordinates: keep order, fill with unused points
+        seen, out = set(), []
+        for i in idx:
+            if i not in seen:
+                seen.add(i)
+                out.append(i)
+        rest = np.setdiff1d(np.arange(len(points)), out)[: count - len(out)]
+        idx = np.concatenate([np.asarray(out, dtype=np.int64), rest])
+    return idx
+
+
+def select_seeds(points: np.ndarray, seeds, *, default_count: int, method: str = "fps", rng_seed: int = 0) -> np.ndarray:
+    """Resolve the ``seeds`` argument of the extractor into point indices.
+
+    Args:
+        points: (N, 3) float64 cloud.
+        seeds: None (``default_count`` seeds, or every point if N is smaller), an int (that many
+            seeds by ``method``), ``"all"`` (every point, in order), or a 1-D sequence of indices
+            (used as given; duplicates are allowed and give identical rows).
+        default_count: seed count when ``seeds`` is None.
+        method: ``"fps"`` (farthest point) or ``"random"`` (uniform without replacement).
+        rng_seed: seeds the random choice and FPS's start point.
+
+    Returns:
+        (S,) int64 indices into ``points``.
+
+    Raises:
+        InvalidArgumentError: unknown method, count < 1, indices out of range or not integers.
+    """
+    n = len(points)
+    if method not in SEED_METHODS:
+        raise InvalidArgumentError(f"seed_method must be one of {SEED_METHODS}, got {method!r}")
+    if isinstance(seeds, str):
+        if seeds != "all":
+            raise InvalidArgumentError(f"seeds must be None, an int, 'all' or indices, got {seeds!r}")
+        return np.arange(n, dtype=np.int64)
+    if seeds is None or (np.isscalar(seeds) and not isinstance(seeds, (bool, np.bool_))):
+        count = default_count if seeds is None else seeds
+        if not isinstance(count, (int, np.integer)) or count < 1:
+            raise InvalidArgumentError(f"seeds as a count must be an integer >= 1, got {seeds!r}")
+        if count >= n:
+            return np.arange(n, dtype=np.int64)
+        rng = np.random.default_rng(rng_seed)
+        if method == "random":
+            return np.sort(rng.choice(n, size=int(count), replace=False)).astype(np.int64)
+        return farthest_point_seeds(points, int(count), start=int(rng.integers(n)))
+    idx = np.asarray(seeds)
+    if idx.ndim != 1 or idx.size == 0:
+        raise InvalidArgumentError(f"seeds as indices must be a non-empty 1-D sequence, got shape {idx.shape}")
+    if not np.issubdtype(idx.dtype, np.integer):
+        raise InvalidArgumentError(f"seeds as indices must be integers, got dtype {idx.dtype}")
+    if idx.min() < 0 or idx.max() >= n:
+        raise InvalidArgumentError(f"seed indices must lie in [0, {n - 1}], got range [{idx.min()}, {idx.max()}]")
+    return idx.astype(np.int64)
+
+
+@dataclass(frozen=True)
+class Patches:
+    """Neighbourhoods of S seeds.
+
+    Attributes:
+        seeds: (S,) int64 seed indices into the cloud.
+        index: (S, P) int64 member indices, sorted by distance to the seed; masked slots hold the seed.
+        mask: (S, P) bool, True for real members. The first slot is always valid (the seed).
+        radius: (S,) float64 patch radius used for scaling and LRF weights (cloud units).
+    """
+
+    seeds: np.ndarray
+    index: np.ndarray
+    mask: np.ndarray
+    radius: np.ndarray
+
+
+def gather_patches(tree: cKDTree, points: np.ndarray, seeds: np.ndarray, radius: float | None, num_points: int) -> Patches:
+    """Cut a patch of at most ``num_points`` nearest points within ``radius`` around each seed.
+
+    Short patches are masked, never filled with points from outside the ball. With
+    ``radius=None`` the patch is the ``num_points`` nearest neighbours and its radius is the
+    distance to the farthest of them.
+
+    Args:
+        tree: KD-tree built on ``points``.
+        points: (N, 3) float64 cloud.
+        seeds: (S,) int64 indices.
+        radius: ball radius, or None for pure kNN patches.
+        num_points: P.
+    """
+    k = min(num_points, len(points))
+    bound = np.inf if radius is None else radius * (1 + 1e-9)
+    dist, index = tree.query(points[seeds], k=k, distance_upper_bound=bound, workers=-1)
+    dist = np.asarray(dist, dtype=np.float64).reshape(len(seeds), k)
+    index = np.asarray(index, dtype=np.int64).reshape(len(seeds), k)
+    # The seed must be the patch's centre node; duplicated coordinates could put another index first.
+    index[:, 0] = seeds
+    dist[:, 0] = 0.0
+    mask = np.isfinite(dist)
+    index = np.where(mask, index, seeds[:, None])
+    if radius is None:
+        patch_radius = np.maximum(dist.max(axis=1), 1e-12)
+    else:
+        patch_radius = np.full(len(seeds), float(radius))
+    return Patches(seeds=seeds, index=index, mask=mask, radius=patch_radius)
+
+
+def local_reference_frames(rel: np.ndarray, mask: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """SHOT-style LRF of each patch: weighted covariance eigenvectors with sign disambiguation.
+
+    Weights are (R - d_i); x is the largest-variance axis, z the smallest, y = z x x. Each axis
+    is flipped so that the weighted majority of points lie on its positive side (SHOT).
+
+    Args:
+        rel: (S, P, 3) float64 member positions relative to their seed.
+        mask: (S, P) bool validity.
+        radius: (S,) patch radii.
+
+    Returns:
+        (S, 3, 3) float64 rotation matrices whose columns are the x, y, z axes (world frame),
+        so ``rel @ frames`` expresses points in the LRF.
+    """
+    d = np.linalg.norm(rel, axis=2)
+    w = np.where(mask, np.clip(radius[:, None] - d, 0.0, None) + 1e-6 * radius[:, None], 0.0)
+    cov = np.einsum("sp,spi,spj->sij", w, rel, rel) / w.sum(axis=1)[:, None, None]
+    _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
+    x, z = vecs[..., 2], vecs[..., 0]
+    x = x * _majority_sign(rel, w, x)[:, None]
+    z = z * _majority_sign(rel, w, z)[:, None]
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=2)
+
+
+def _majority_sign(rel: np.ndarray, w: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """+1 where the weighted majority of points project positively on ``axis``, else -1. (S,)"""
+    proj = np.einsum("spi,si->sp", rel, axis)
+    vote = (w * np.sign(proj)).sum(axis=1)
+    # Break exact ties (symmetric patches) by the third moment, then default to +1.
+    tie = np.abs(vote) < 1e-12 * w.sum(axis=1)
+    vote = np.where(tie, (w * proj**3).sum(axis=1), vote)
+    return np.where(vote < 0, -1.0, 1.0)
+
+
+def canonical_node_features(points: np.ndarray, normals: np.ndarray, patches: Patches) -> tuple[np.ndarray, np.ndarray]:
+    """Node features (x, y, z, a, b, c) of every patch in its canonical frame.
+
+    Positions are centred on the seed, rotated into the LRF and divided by the patch radius
+    (so they lie in the unit ball). Normals are rotated with them and flipped to have a
+    non-negative z component, which makes the features independent of the input normals' signs.
+
+    Args:
+        points: (N, 3) float64; normals: (N, 3) float64 unit; patches: from :func:`gather_patches`.
+
+    Returns:
+        features (S, P, 6) float32 (zeros in masked slots) and frames (S, 3, 3) float64.
+    """
+    rel = points[patches.index] - points[patches.seeds][:, None, :]  # (S, P, 3)
+    rel[~patches.mask] = 0.0
+    frames = local_reference_frames(rel, patches.mask, patches.radius)
+    xyz = np.einsum("spi,sij->spj", rel, frames) / patches.radius[:, None, None]
+    nrm = np.einsum("spi,sij->spj", normals[patches.index], frames)
+    nrm *= np.where(nrm[..., 2:3] < 0, -1.0, 1.0)
+    feats = np.concatenate([xyz, nrm], axis=2).astype(np.float32)
+    feats[~patches.mask] = 0.0
+    return feats, frames

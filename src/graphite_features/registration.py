@@ -1,0 +1,194 @@
+"""``register``: describe, match, Open3D correspondence RANSAC, then point-to-plane ICP.
+
+The same solver runs on Graphite or on Open3D FPFH features, so the two compare on equal terms.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import warnings
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from .config import RegistrationConfig
+from .errors import GraphiteWarning, InvalidArgumentError, check_positive
+from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
+from .io.conversion import PointSet, as_point_set, estimate_normals, to_legacy_point_cloud
+from .matching import match
+from .patches import select_seeds
+
+reg = o3d.pipelines.registration
+
+FEATURE_KINDS = ("graphite", "fpfh")
+#: The estimated voxel size is at least the cloud's extent divided by this (YOHO's 2.5 cm per 3 m rule).
+VOXELS_PER_EXTENT = 120.0
+
+
+def estimate_voxel_size(points: np.ndarray) -> float:
+    """Voxel size for ``register`` from the point spacing: max(median NN distance, extent / 120).
+
+    Args:
+        points: (N, 3) float64 cloud, N >= 2.
+
+    Returns:
+        Voxel size in the cloud's units (> 0).
+    """
+    sample = points if len(points) <= 20_000 else points[np.random.default_rng(0).choice(len(points), 20_000, replace=False)]
+    dist, _ = cKDTree(points).query(sample, k=2)
+    spacing = float(np.median(dist[:, 1]))
+    extent = float(np.linalg.norm(np.ptp(points, axis=0)))
+    voxel = max(spacing, extent / VOXELS_PER_EXTENT)
+    if not voxel > 0:
+        raise InvalidArgumentError("cannot estimate voxel_size: the cloud has all points identical; pass voxel_size")
+    return voxel
+
+
+@contextlib.contextmanager
+def reproducible_open3d(seed: int):
+    """Seed Open3D's RNG and run it on one thread, restoring the thread count afterwards.
+
+    Open3D's RANSAC draws from one shared generator inside a parallel loop, so a seed alone does
+    not make it repeatable (Open3D issues #7475, #6169); a single thread does.
+    """
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.random.seed(int(seed))
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(previous)
+
+
+def _downsample(ps: PointSet, voxel: float, cfg: RegistrationConfig) -> PointSet:
+    """Voxel-downsample (averaging normals if any) and make sure the result has unit normals."""
+    pcd = to_legacy_point_cloud(ps.points, ps.normals).voxel_down_sample(voxel)
+    points = np.asarray(pcd.points).copy()
+    if ps.normals is not None:
+        normals = np.asarray(pcd.normals).copy()
+        length = np.linalg.norm(normals, axis=1)
+        if (length > 1e-6).all():
+            return PointSet(points, normals / length[:, None])
+    return PointSet(points, estimate_normals(points, radius=cfg.normal_radius_factor * voxel, max_nn=cfg.normal_max_nn))
+
+
+def _describe(ps: PointSet, seeds: np.ndarray, features: str, extractor: GraphiteExtractor, voxel: float,
+              cfg: RegistrationConfig, min_score: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Descriptors (S', D) and the cloud index (S',) of the point each one stands for."""
+    if features == "fpfh":
+        pcd = to_legacy_point_cloud(ps.points, ps.normals)
+        fpfh = reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(
+            radius=cfg.fpfh_radius_factor * voxel, max_nn=cfg.fpfh_max_nn))
+        return np.asarray(fpfh.data).T[seeds], seeds
+    result = extractor.describe(ps, seeds)
+    keep = np.ones(len(seeds), dtype=bool) if min_score is None else result.scores > min_score
+    return result.descriptors[keep], result.keypoint_indices[keep]
+
+
+def _failed_result(message: str) -> reg.RegistrationResult:
+    warnings.warn(message, GraphiteWarning, stacklevel=3)
+    return reg.RegistrationResult()  # identity, fitness 0: the documented failure signal
+
+
+def register(
+    source,
+    target,
+    voxel_size: float | None = None,
+    *,
+    features: str = "graphite",
+    extractor: GraphiteExtractor | None = None,
+    icp: bool = True,
+    seed: int = 0,
+    mutual_filter: bool = True,
+    min_score: float | None = None,
+    num_seeds: int | None = None,
+    max_correspondence_distance: float | None = None,
+    config: RegistrationConfig | None = None,
+) -> reg.RegistrationResult:
+    """Register ``source`` onto ``target``: the returned transformation maps source into target.
+
+    Pipeline: voxel-downsample both clouds, estimate normals, pick ``num_seeds`` farthest-point
+    seeds, describe them (Graphite or FPFH), match descriptors (mutual nearest neighbours,
+    optionally only patches with score > ``min_score``), Open3D
+    ``registration_ransac_based_on_correspondence`` with edge-length and distance checkers, then
+    point-to-plane ICP on the downsampled clouds.
+
+    Args:
+        source, target: any supported clouds (not modified).
+        voxel_size: downsampling voxel in the clouds' units; None estimates it with
+            :func:`estimate_voxel_size` from the source. Patch radius, RANSAC and ICP distances
+            are multiples of it (see :class:`~graphite_features.config.RegistrationConfig`).
+        features: "graphite" or "fpfh".
+        extractor: Graphite extractor to use (default: bundled weights); its patch radius is
+            replaced by ``patch_radius_factor * voxel_size``.
+        icp: refine with point-to-plane ICP.
+        seed: seeds the seed selection and RANSAC. Results are repeatable for a given seed:
+            RANSAC runs single-threaded with Open3D's RNG seeded (see :func:`reproducible_open3d`).
+        mutual_filter: keep only mutual nearest-neighbour matches (never silently dropped).
+        min_score: keep only Graphite patches whose score exceeds it (the paper uses 0.2).
+        num_seeds: patches per cloud (default 5000, or every point of a smaller cloud).
+        max_correspondence_distance: RANSAC inlier distance (default 1.5 voxel).
+        config: other defaults.
+
+    Returns:
+        ``open3d.pipelines.registration.RegistrationResult``; ``fitness`` is the share of
+        downsampled source points with a target point within the ICP distance. A failed
+        registration (too few matches) returns the identity with fitness 0 and a GraphiteWarning,
+        never an exception: check ``result.fitness``.
+
+    Raises:
+        InvalidPointCloudError: a cloud is empty, too small, non-finite or malformed.
+        InvalidArgumentError: bad options.
+    """
+    cfg = config or RegistrationConfig()
+    if features not in FEATURE_KINDS:
+        raise InvalidArgumentError(f"features must be one of {FEATURE_KINDS}, got {features!r}")
+    src = as_point_set(source, name="source", min_points=MIN_CLOUD_POINTS)
+    tgt = as_point_set(target, name="target", min_points=MIN_CLOUD_POINTS)
+    voxel = estimate_voxel_size(src.points) if voxel_size is None else check_positive("voxel_size", voxel_size)
+    if num_seeds is not None:
+        cfg = dataclasses.replace(cfg, num_seeds=num_seeds)
+    if min_score is not None and not 0 <= min_score < 1:
+        raise InvalidArgumentError(f"min_score must lie in [0, 1), got {min_score}")
+    dist = cfg.ransac_distance_factor * voxel if max_correspondence_distance is None else check_positive(
+        "max_correspondence_distance", max_correspondence_distance)
+    src_d, tgt_d = _downsample(src, voxel, cfg), _downsample(tgt, voxel, cfg)
+    for name, d in (("source", src_d), ("target", tgt_d)):
+        if len(d) < MIN_CLOUD_POINTS:
+            raise InvalidArgumentError(
+                f"voxel_size={voxel:g} leaves only {len(d)} points of the {name}; use a smaller voxel_size")
+    if features == "graphite":
+        base = extractor if extractor is not None else GraphiteExtractor(patch_radius=cfg.patch_radius_factor * voxel)
+        extractor = base.replace(patch_radius=cfg.patch_radius_factor * voxel)
+
+    seeds_s = select_seeds(src_d.points, None, default_count=cfg.num_seeds, rng_seed=seed)
+    seeds_t = select_seeds(tgt_d.points, None, default_count=cfg.num_seeds, rng_seed=seed + 1)
+    desc_s, kp_s = _describe(src_d, seeds_s, features, extractor, voxel, cfg, min_score)
+    desc_t, kp_t = _describe(tgt_d, seeds_t, features, extractor, voxel, cfg, min_score)
+    if len(desc_s) < 3 or len(desc_t) < 3:
+        return _failed_result(f"registration failed: only {len(desc_s)}/{len(desc_t)} patches passed min_score={min_score}")
+    pairs = match(desc_s, desc_t, mutual=mutual_filter)
+    if len(pairs) < 3 and mutual_filter:
+        warnings.warn(f"only {len(pairs)} mutual matches; using one-way matches instead", GraphiteWarning, stacklevel=2)
+        pairs = match(desc_s, desc_t, mutual=False)
+    if len(pairs) < 3:
+        return _failed_result(f"registration failed: {len(pairs)} correspondences (3 needed)")
+    corres = np.ascontiguousarray(np.stack([kp_s[pairs[:, 0]], kp_t[pairs[:, 1]]], axis=1), dtype=np.int32)
+
+    src_pcd = to_legacy_point_cloud(src_d.points, src_d.normals)
+    tgt_pcd = to_legacy_point_cloud(tgt_d.points, tgt_d.normals)
+    checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.edge_length_similarity),
+                reg.CorrespondenceCheckerBasedOnDistance(dist)]
+    with reproducible_open3d(seed):
+        result = reg.registration_ransac_based_on_correspondence(
+            src_pcd, tgt_pcd, o3d.utility.Vector2iVector(corres), dist,
+            reg.TransformationEstimationPointToPoint(False), 3, checkers,
+            reg.RANSACConvergenceCriteria(cfg.max_iteration, cfg.confidence))
+    if icp:
+        with reproducible_open3d(seed):
+            result = reg.registration_icp(
+                src_pcd, tgt_pcd, cfg.icp_distance_factor * voxel, result.transformation,
+                reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=50))
+    return result

@@ -1,0 +1,104 @@
+"""Versioned weights files: the model config, the state dict and a checksum, in one torch file.
+
+Layout (a dict saved with ``torch.save``, read with ``weights_only=True``)::
+
+    format          "graphite-features-weights"
+    format_version  1
+    model_config    ModelConfig.to_dict()
+    state_dict      GraphiteNet.state_dict()
+    sha256          checksum of the state dict (names, dtypes, shapes and bytes)
+    metadata        free-form dict: training command, seed, steps, losses, ...
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.resources
+import os
+from pathlib import Path
+
+import torch
+
+from .config import ModelConfig
+from .errors import GraphiteError, WeightsError
+from .model import GraphiteNet
+
+FORMAT_NAME = "graphite-features-weights"
+FORMAT_VERSION = 1
+BUNDLED_WEIGHTS = "graphite.pt"
+
+
+def bundled_weights_path() -> Path:
+    """Path of the weights file shipped inside the package (it may not exist in a dev tree)."""
+    return Path(str(importlib.resources.files("graphite_features") / "data" / BUNDLED_WEIGHTS))
+
+
+def state_dict_checksum(state_dict: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over every tensor's name, dtype, shape and bytes, in sorted name order."""
+    h = hashlib.sha256()
+    for name in sorted(state_dict):
+        t = state_dict[name].detach().cpu().contiguous()
+        h.update(name.encode())
+        h.update(str(t.dtype).encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.float().numpy().tobytes())
+    return h.hexdigest()
+
+
+def save_weights(model: GraphiteNet, path: str | os.PathLike, metadata: dict | None = None) -> Path:
+    """Write ``model`` to ``path`` in the versioned format; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    payload = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "model_config": model.config.to_dict(),
+        "state_dict": state,
+        "sha256": state_dict_checksum(state),
+        "metadata": dict(metadata or {}),
+    }
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_weights(path: str | os.PathLike | None = None) -> tuple[GraphiteNet, dict]:
+    """Load a weights file into a :class:`GraphiteNet` in eval mode on the CPU.
+
+    Args:
+        path: a weights file, or None for the bundled one.
+
+    Returns:
+        (model, metadata).
+
+    Raises:
+        WeightsError: the file is missing, empty, truncated or corrupt, of another format version,
+            fails its checksum, or holds a different architecture; the message names the file.
+    """
+    path = bundled_weights_path() if path is None else Path(path)
+    where = f"weights file {str(path)!r}"
+    if not path.is_file():
+        raise WeightsError(f"{where} does not exist")
+    if path.stat().st_size == 0:
+        raise WeightsError(f"{where} is empty (0 bytes)")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for corrupt or truncated archives
+        raise WeightsError(f"{where} is corrupt or truncated and could not be read: {exc}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT_NAME:
+        raise WeightsError(f"{where} is not a graphite-features weights file")
+    version = payload.get("format_version")
+    if version != FORMAT_VERSION:
+        raise WeightsError(f"{where} has format version {version!r}; this graphite_features reads version {FORMAT_VERSION}")
+    state = payload.get("state_dict")
+    if not isinstance(state, dict) or payload.get("sha256") != state_dict_checksum(state):
+        raise WeightsError(f"{where} fails its checksum (the file was modified or damaged)")
+    try:
+        model = GraphiteNet(ModelConfig.from_dict(payload["model_config"]))
+        model.load_state_dict(state, strict=True)
+    except (GraphiteError, KeyError, TypeError, RuntimeError) as exc:
+        raise WeightsError(f"{where} holds an architecture this version cannot build: {exc}") from exc
+    model.eval()
+    return model, dict(payload.get("metadata") or {})

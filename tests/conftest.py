@@ -1,0 +1,61 @@
+"""Shared fixtures. Real data is read from ../shared/data; a missing folder fails loudly."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+import graphite_features as gf
+from graphite_features.evaluation.protocols import load_unit_mesh
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
+
+
+def data_path(*parts: str) -> Path:
+    path = DATA.joinpath(*parts)
+    if not path.exists():
+        pytest.fail(f"shared test data missing: {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def random_net() -> gf.GraphiteNet:
+    """A GraphiteNet from seeded random initialisation (tests must not depend on trained weights)."""
+    torch.manual_seed(1234)
+    return gf.GraphiteNet().eval()
+
+
+@pytest.fixture(scope="session")
+def object_extractor(random_net) -> gf.GraphiteExtractor:
+    """Extractor scaled for unit-size objects."""
+    return gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, patch_size=128, num_seeds=150)
+
+
+@pytest.fixture(scope="session")
+def duck_cloud() -> np.ndarray:
+    """(3000, 6) points + face normals sampled on a unit-size real mesh."""
+    mesh = load_unit_mesh(data_path("meshes", "duck.ply"))
+    pts, face = trimesh.sample.sample_surface(mesh, 3000, seed=1)
+    return np.hstack([pts, mesh.face_normals[face]])
+
+
+def rigid(seed: int = 3, translation=(0.3, -1.0, 2.0)) -> np.ndarray:
+    """A 4x4 rigid motion with a random rotation."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=seed).as_matrix()
+    T[:3, 3] = translation
+    return T
+
+
+def rotation_error_deg(T_est: np.ndarray, T_gt: np.ndarray) -> float:
+    dR = T_est[:3, :3].T @ T_gt[:3, :3]
+    return float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))

@@ -1,0 +1,138 @@
+"""GraphiteExtractor.compute: shapes, invariances, input types, determinism."""
+
+import numpy as np
+import open3d as o3d
+import pytest
+import torch
+import trimesh
+
+import graphite_features as gf
+from conftest import rigid
+
+
+def test_shapes_dtypes_and_ranges(object_extractor, duck_cloud):
+    out = object_extractor.compute(duck_cloud)
+    keypoints, descriptors, scores = out
+    assert keypoints.shape == (150, 3) and keypoints.dtype == np.float64
+    assert descriptors.shape == (150, 32) and descriptors.dtype == np.float32
+    assert scores.shape == (150,) and scores.dtype == np.float32
+    assert out.seeds.shape == (150,) and out.seeds.dtype == np.int64
+    np.testing.assert_allclose(np.linalg.norm(descriptors, axis=1), 1.0, atol=1e-5)
+    assert ((scores >= 0) & (scores <= 1)).all()
+    # keypoints are points of the cloud, inside their own patch
+    np.testing.assert_array_equal(keypoints, duck_cloud[out.keypoint_indices, :3])
+    assert (np.linalg.norm(keypoints - duck_cloud[out.seeds, :3], axis=1) <= 0.3 + 1e-9).all()
+    # descriptors are not all the same (a network that ignores its input would pass the checks above)
+    assert np.linalg.norm(descriptors - descriptors.mean(0), axis=1).mean() > 1e-3
+
+
+def test_permutation_invariance(object_extractor, duck_cloud):
+    a = object_extractor.compute(duck_cloud)
+    perm = np.random.default_rng(0).permutation(len(duck_cloud))
+    inverse = np.argsort(perm)
+    b = object_extractor.compute(duck_cloud[perm], seeds=inverse[a.seeds])
+    np.testing.assert_allclose(b.descriptors, a.descriptors, atol=1e-6)
+    np.testing.assert_allclose(b.keypoints, a.keypoints, atol=1e-12)
+    np.testing.assert_allclose(b.scores, a.scores, atol=1e-6)
+
+
+def test_rigid_motion_invariance(object_extractor, duck_cloud):
+    """Descriptors agree to 1e-5 under a rigid motion, keypoints move with the cloud.
+
+    Tolerance: the canonical features are computed in float64 relative to the seed and only then
+    rounded to float32, so a rigid motion changes them by ~1e-7; the network's float32 arithmetic
+    keeps that far below 1e-5. Exceptions would be patches whose LRF is ambiguous (equal
+    eigenvalues or an exactly tied sign vote), which real sampled surfaces do not produce.
+    """
+    T = rigid()
+    a = object_extractor.compute(duck_cloud)
+    moved = np.hstack([duck_cloud[:, :3] @ T[:3, :3].T + T[:3, 3], duck_cloud[:, 3:] @ T[:3, :3].T])
+    b = object_extractor.compute(moved, seeds=a.seeds)
+    np.testing.assert_allclose(b.descriptors, a.descriptors, atol=1e-5)
+    np.testing.assert_allclose(b.keypoints, a.keypoints @ T[:3, :3].T + T[:3, 3], atol=1e-9)
+    np.testing.assert_array_equal(b.keypoint_indices, a.keypoint_indices)
+
+
+def test_every_input_type_gives_the_same_result(object_extractor, duck_cloud, tmp_path):
+    seeds = np.arange(0, 3000, 60)
+    ref = object_extractor.compute(duck_cloud, seeds=seeds)
+    pts, nrm = duck_cloud[:, :3], duck_cloud[:, 3:]
+    legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    legacy.normals = o3d.utility.Vector3dVector(nrm)
+    tensor = o3d.t.geometry.PointCloud.from_legacy(legacy)
+    np.save(tmp_path / "c.npy", duck_cloud)
+    o3d.io.write_point_cloud(str(tmp_path / "c.ply"), legacy)
+    o3d.io.write_point_cloud(str(tmp_path / "c.pcd"), legacy)
+    inputs = {
+        "legacy": legacy, "tensor": tensor, "float32 array": duck_cloud.astype(np.float32),
+        "torch": torch.from_numpy(duck_cloud), "npy": tmp_path / "c.npy", "ply": str(tmp_path / "c.ply"),
+        "pcd": tmp_path / "c.pcd",
+    }
+    for name, data in inputs.items():
+        out = object_extractor.compute(data, seeds=seeds)
+        tol = 1e-4 if name == "float32 array" or name == "tensor" else 1e-6
+        np.testing.assert_allclose(out.descriptors, ref.descriptors, atol=tol, err_msg=name)
+    # Without normals (xyz array, trimesh.PointCloud, .xyz file) all estimate the same normals.
+    np.savetxt(tmp_path / "c.xyz", pts)
+    no_normals = [pts, trimesh.PointCloud(pts), tmp_path / "c.xyz"]
+    outs = [object_extractor.compute(d, seeds=seeds).descriptors for d in no_normals]
+    for o in outs[1:]:
+        np.testing.assert_allclose(o, outs[0], atol=1e-5)
+
+
+def test_trimesh_mesh_input_is_sampled(object_extractor, duck_cloud):
+    mesh = trimesh.creation.box(extents=(1, 1, 1))
+    out = object_extractor.compute(mesh, seeds=20)
+    assert out.descriptors.shape == (20, 32)
+    assert np.abs(np.abs(out.keypoints).max(axis=1) - 0.5).max() < 1e-9  # keypoints lie on the box surface
+
+
+def test_caller_data_is_not_modified(object_extractor, duck_cloud):
+    pts = duck_cloud[:, :3].copy()
+    legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    object_extractor.compute(legacy, seeds=10)
+    assert not legacy.has_normals(), "normals must be estimated on a copy"
+    arr = duck_cloud.copy()
+    object_extractor.compute(arr, seeds=10)
+    np.testing.assert_array_equal(arr, duck_cloud)
+
+
+def test_deterministic_and_batch_independent(random_net, duck_cloud):
+    a = gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, patch_size=128, num_seeds=100, batch_size=7).compute(duck_cloud)
+    b = gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, patch_size=128, num_seeds=100, batch_size=512).compute(duck_cloud)
+    np.testing.assert_array_equal(a.seeds, b.seeds)
+    np.testing.assert_allclose(a.descriptors, b.descriptors, atol=1e-6)
+    c = gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, patch_size=128, num_seeds=100, batch_size=7).compute(duck_cloud)
+    np.testing.assert_array_equal(a.descriptors, c.descriptors)
+
+
+def test_knn_patches_and_tiny_patches(random_net, duck_cloud):
+    ext = gf.GraphiteExtractor(weights=random_net, patch_radius=None, patch_size=32)
+    assert ext.compute(duck_cloud, seeds=10).descriptors.shape == (10, 32)
+    tiny = gf.GraphiteExtractor(weights=random_net, patch_radius=1e-6, patch_size=32)  # every patch is the seed alone
+    out = tiny.compute(duck_cloud, seeds=10)
+    np.testing.assert_array_equal(out.keypoint_indices, out.seeds)
+    assert np.isfinite(out.descriptors).all()
+
+
+@pytest.mark.parametrize("bad,match", [
+    (np.zeros((0, 3)), "at least 16 points"),
+    (np.zeros((5, 3)), "at least 16 points"),
+    (np.zeros((100, 3)), "identical"),
+    (np.full((100, 3), np.nan), "NaN or inf"),
+    (np.zeros((100, 4)), r"\(N, 3\) or \(N, 6\)"),
+    (np.zeros((100, 3), dtype=object), "numeric dtype"),
+    ("no/such/file.ply", "does not exist"),
+    ({"points": 1}, "must be an open3d PointCloud"),
+])
+def test_bad_inputs_raise_clear_errors(object_extractor, bad, match):
+    with pytest.raises(gf.InvalidPointCloudError, match=match):
+        object_extractor.compute(bad)
+
+
+def test_bad_constructor_arguments(random_net):
+    for kwargs, match in [({"patch_radius": 0}, "patch_radius"), ({"patch_radius": -1.0}, "patch_radius"),
+                          ({"patch_size": 1}, "patch_size"), ({"batch_size": 0}, "batch_size"),
+                          ({"device": "tpu"}, "device"), ({"seed_method": "grid"}, "seed_method")]:
+        with pytest.raises(gf.InvalidArgumentError, match=match):
+            gf.GraphiteExtractor(weights=random_net, **kwargs)

@@ -1,0 +1,86 @@
+"""Seeds, patch gathering with masks, and the local reference frame."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from conftest import rigid
+from graphite_features.errors import InvalidArgumentError
+from graphite_features.patches import (
+    canonical_node_features,
+    farthest_point_seeds,
+    gather_patches,
+    local_reference_frames,
+    select_seeds,
+)
+
+
+def test_select_seeds_forms():
+    pts = np.random.default_rng(0).random((100, 3))
+    assert len(select_seeds(pts, None, default_count=30)) == 30
+    np.testing.assert_array_equal(select_seeds(pts, None, default_count=500), np.arange(100))
+    np.testing.assert_array_equal(select_seeds(pts, "all", default_count=5), np.arange(100))
+    r = select_seeds(pts, 20, default_count=5, method="random", rng_seed=3)
+    assert len(np.unique(r)) == 20
+    np.testing.assert_array_equal(r, select_seeds(pts, 20, default_count=5, method="random", rng_seed=3))
+    np.testing.assert_array_equal(select_seeds(pts, [5, 5, 7], default_count=5), [5, 5, 7])
+    for bad in ([100], [-1], [1.5], 0, "some", [[1, 2]]):
+        with pytest.raises(InvalidArgumentError):
+            select_seeds(pts, bad, default_count=5)
+    with pytest.raises(InvalidArgumentError, match="seed_method"):
+        select_seeds(pts, 5, default_count=5, method="grid")
+
+
+def test_farthest_point_seeds_are_distinct_and_spread():
+    pts = np.random.default_rng(1).random((2000, 3))
+    idx = farthest_point_seeds(pts, 50, start=0)
+    assert len(np.unique(idx)) == 50 and idx[0] == 0
+    spread = cKDTree(pts[idx]).query(pts[idx], k=2)[0][:, 1].min()
+    rand = cKDTree(pts[:50]).query(pts[:50], k=2)[0][:, 1].min()
+    assert spread > rand  # FPS keeps seeds apart
+
+
+def test_short_patches_are_masked_never_padded_from_outside():
+    rng = np.random.default_rng(2)
+    pts = np.vstack([rng.normal(0, 0.01, (10, 3)), rng.uniform(2, 3, (500, 3))])  # a tiny isolated cluster
+    tree = cKDTree(pts)
+    p = gather_patches(tree, pts, np.array([0, 400]), radius=0.2, num_points=64)
+    assert p.mask[0].sum() == 10, "the isolated cluster has only 10 points in reach"
+    assert set(p.index[0, p.mask[0]]) == set(range(10))
+    assert (p.index[0, ~p.mask[0]] == 0).all()  # masked slots repeat the seed
+    d = np.linalg.norm(pts[p.index] - pts[p.seeds][:, None], axis=2)
+    assert (d[p.mask] <= 0.2).all()
+    assert p.index[1, 0] == 400 and p.mask[:, 0].all()
+
+
+def test_knn_patches_without_radius():
+    pts = np.random.default_rng(3).random((300, 3))
+    p = gather_patches(cKDTree(pts), pts, np.array([0, 1]), radius=None, num_points=20)
+    assert p.mask.all()
+    d = np.linalg.norm(pts[p.index] - pts[p.seeds][:, None], axis=2)
+    np.testing.assert_allclose(p.radius, d.max(axis=1))
+
+
+def test_lrf_is_a_rotation_and_equivariant(duck_cloud):
+    pts, nrm = duck_cloud[:, :3], duck_cloud[:, 3:]
+    seeds = np.arange(0, 3000, 37)
+    p = gather_patches(cKDTree(pts), pts, seeds, 0.3, 128)
+    rel = pts[p.index] - pts[p.seeds][:, None]
+    frames = local_reference_frames(rel, p.mask, p.radius)
+    eye = np.broadcast_to(np.eye(3), frames.shape)
+    np.testing.assert_allclose(np.einsum("sji,sjk->sik", frames, frames), eye, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(frames), 1.0, atol=1e-9)
+    T = rigid()
+    moved = pts @ T[:3, :3].T + T[:3, 3]
+    f1, _ = canonical_node_features(pts, nrm, p)
+    f2, _ = canonical_node_features(moved, nrm @ T[:3, :3].T, gather_patches(cKDTree(moved), moved, seeds, 0.3, 128))
+    np.testing.assert_allclose(f1, f2, atol=1e-5)
+    assert (np.abs(f1[..., :3]) <= 1 + 1e-6).all()  # scaled into the unit ball
+    assert (f1[..., 5][p.mask] >= 0).all()  # normals oriented to the frame's +z
+
+
+def test_features_ignore_normal_signs(duck_cloud):
+    pts, nrm = duck_cloud[:, :3], duck_cloud[:, 3:]
+    flips = np.where(np.random.default_rng(0).random(len(pts)) < 0.5, -1.0, 1.0)[:, None]
+    p = gather_patches(cKDTree(pts), pts, np.arange(0, 3000, 100), 0.3, 64)
+    np.testing.assert_array_equal(canonical_node_features(pts, nrm, p)[0], canonical_node_features(pts, nrm * flips, p)[0])

@@ -1,0 +1,92 @@
+"""register(): recovers known motions with FPFH and on the real 3DMatch pair; Graphite's path runs."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+import graphite_features as gf
+from conftest import data_path, rigid, rotation_error_deg
+from graphite_features.registration import estimate_voxel_size
+
+
+@pytest.fixture(scope="module")
+def object_pair(duck_cloud):
+    T = rigid(seed=5, translation=(0.2, -0.1, 0.3))
+    src = duck_cloud[:, :3]
+    rng = np.random.default_rng(0)
+    tgt = src[rng.permutation(len(src))] @ T[:3, :3].T + T[:3, 3]
+    return src, tgt, T
+
+
+def test_fpfh_recovers_known_motion(object_pair):
+    src, tgt, T = object_pair
+    result = gf.register(src, tgt, voxel_size=0.05, features="fpfh")
+    assert rotation_error_deg(result.transformation, T) < 2.0
+    assert np.linalg.norm(result.transformation[:3, 3] - T[:3, 3]) < 0.02
+    assert result.fitness > 0.8
+
+
+def test_graphite_path_runs(object_pair, object_extractor):
+    src, tgt, T = object_pair
+    result = gf.register(src, tgt, voxel_size=0.05, extractor=object_extractor, num_seeds=300)
+    assert result.transformation.shape == (4, 4)
+    R = result.transformation[:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
+    assert 0.0 <= result.fitness <= 1.0
+
+
+def test_real_3dmatch_pair_with_fpfh():
+    folder = data_path("scans", "3dmatch_pair")
+    src, ref, gt = (np.load(folder / f) for f in ("src.npy", "ref.npy", "gt.npy"))
+    result = gf.register(src, ref, voxel_size=0.025, features="fpfh")
+    assert rotation_error_deg(result.transformation, gt) < 15
+    assert np.linalg.norm(result.transformation[:3, 3] - gt[:3, 3]) < 0.3
+
+
+def test_reproducible_for_a_seed(object_pair):
+    src, tgt, _ = object_pair
+    runs = [gf.register(src, tgt, voxel_size=0.05, features="fpfh", seed=3).transformation for _ in range(3)]
+    for r in runs[1:]:
+        np.testing.assert_array_equal(r, runs[0])
+
+
+def test_without_icp_and_inputs_untouched(object_pair):
+    src, tgt, T = object_pair
+    src_copy = src.copy()
+    result = gf.register(src, tgt, voxel_size=0.05, features="fpfh", icp=False)
+    assert rotation_error_deg(result.transformation, T) < 5.0
+    np.testing.assert_array_equal(src, src_copy)
+
+
+def test_voxel_size_estimate(object_pair):
+    src, _, _ = object_pair
+    v = estimate_voxel_size(src)
+    spacing = 0.02  # about sqrt(area / N) for the unit duck with 3000 points
+    assert spacing / 3 < v < spacing * 3
+
+
+def test_register_option_errors(object_pair):
+    src, tgt, _ = object_pair
+    with pytest.raises(gf.InvalidArgumentError, match="features"):
+        gf.register(src, tgt, features="shot")
+    with pytest.raises(gf.InvalidArgumentError, match="voxel_size"):
+        gf.register(src, tgt, voxel_size=-1)
+    with pytest.raises(gf.InvalidArgumentError, match="voxel_size=10"):
+        gf.register(src, tgt, voxel_size=10.0, features="fpfh")
+    with pytest.raises(gf.InvalidPointCloudError, match="source"):
+        gf.register(np.zeros((3, 3)), tgt)
+
+
+def test_match_mutual_and_dimension_check():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(50, 8)).astype(np.float32)
+    b = a[::-1].copy()
+    pairs = gf.match(a, b)
+    assert pairs.dtype == np.int32 and pairs.shape == (50, 2)
+    np.testing.assert_array_equal(pairs[:, 1], 49 - pairs[:, 0])
+    extra = np.vstack([b, a[:5] + 1e-3])  # near-duplicates make some one-way matches non-mutual
+    assert len(gf.match(a, extra, mutual=False)) == 50
+    assert len(gf.match(extra, a, mutual=True)) == 50
+    with pytest.raises(gf.InvalidArgumentError, match="dimensions differ"):
+        gf.match(a, rng.normal(size=(5, 4)))
