@@ -60,10 +60,14 @@ def test_without_icp_and_inputs_untouched(object_pair):
 
 
 def test_voxel_size_estimate(object_pair):
+    from graphite_features.evaluation.protocols import load_unit_mesh
+
     src, _, _ = object_pair
-    v = estimate_voxel_size(src)
-    spacing = 0.02  # about sqrt(area / N) for the unit duck with 3000 points
-    assert spacing / 3 < v < spacing * 3
+    area = load_unit_mesh(data_path("meshes", "duck.ply")).area
+    spacing = np.sqrt(area / len(src))  # mean spacing of a uniform surface sample
+    assert 0.8 * spacing < estimate_voxel_size(src) < 1.25 * spacing
+    grid = np.stack(np.meshgrid(np.arange(40), np.arange(40), [0.0]), -1).reshape(-1, 3) * 0.025
+    assert 0.02 < estimate_voxel_size(grid) < 0.03  # a voxelised plane: its grid step
 
 
 def test_register_option_errors(object_pair):

@@ -57,6 +57,21 @@ def _cmd_demo(args) -> int:
     return run_demo(out_dir=args.out, quiet=args.quiet, features=args.features)
 
 
+def _cmd_train(args) -> int:
+    from .training.loop import TrainConfig, train
+
+    changes = {"stage": args.stage, "seed": args.seed}
+    for name in ("stage1_steps", "stage2_steps", "stage1_corners", "stage2_pairs", "batch_size"):
+        if getattr(args, name) is not None:
+            changes[name] = getattr(args, name)
+    cfg = TrainConfig.quick(**changes) if args.quick else TrainConfig(**changes)
+    history = train(args.output, cfg, mesh_dir=args.mesh_dir, cache_dir=args.cache_dir, device=args.device,
+                    resume=args.resume, progress=not args.quiet)
+    if not args.quiet:
+        print(f"wrote {args.output}  ({', '.join(f'{k} {v:.0f} s' for k, v in history['seconds'].items())})")
+    return 0
+
+
 def _cmd_dump_config(args) -> int:
     from .config import GraphiteConfig
 
@@ -100,6 +115,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", choices=("graphite", "fpfh", "both"), default="both")
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("train", help="train GraphiteNet (stage 1 corners, stage 2 pose pairs) and write weights")
+    p.add_argument("-o", "--output", required=True, help="weights file to write (.pt)")
+    p.add_argument("--stage", choices=("1", "2", "both"), default="both")
+    p.add_argument("--mesh-dir", default="../shared/data/meshes", help="stage-2 meshes (default ../shared/data/meshes)")
+    p.add_argument("--cache-dir", default=None, help="stage-1 data cache (default: beside the output)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quick", action="store_true", help="a few hundred steps on small data (smoke test)")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoint beside the output")
+    p.add_argument("--device", default="auto", help="auto (GPU when present), cpu or cuda")
+    for name in ("stage1-steps", "stage2-steps", "stage1-corners", "stage2-pairs", "batch-size"):
+        p.add_argument(f"--{name}", type=int, default=None)
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("dump-config", help="print the default configuration as JSON")
     p.set_defaults(func=_cmd_dump_config)

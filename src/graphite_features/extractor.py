@@ -11,7 +11,6 @@ from scipy.spatial import cKDTree
 
 from .config import PatchConfig
 from .errors import InvalidArgumentError, check_positive, check_positive_int
-from .graph import build_patch_graph
 from .io.conversion import PointSet, as_point_set, estimate_normals
 from .model import GraphiteNet
 from .patches import Patches, canonical_node_features, gather_patches, select_seeds
@@ -192,10 +191,8 @@ class GraphiteExtractor:
         feats, _ = canonical_node_features(points, normals, sub)
         feats_t = torch.from_numpy(feats).to(self.device)
         mask_t = torch.from_numpy(sub.mask).to(self.device)
-        graph = build_patch_graph(feats_t[..., :3], mask_t, self.patch.edge_factor)
-        out = self.model(feats_t.reshape(-1, feats.shape[-1])[graph.node_slot], graph)
-        values = torch.full((len(sel) * width,), -1.0, device=self.device)
-        values[graph.node_slot] = out.values
-        best = values.view(len(sel), width).argmax(dim=1).cpu().numpy()
+        out = self.model.forward_patches(feats_t, mask_t, self.patch.edge_factor)
+        values = out.values.masked_fill(~mask_t, -1.0)  # sigmoid values are >= 0, so masked slots never win
+        best = values.argmax(dim=1).cpu().numpy()
         kp = sub.index[np.arange(len(sel)), best]
         return out.descriptors.cpu().numpy(), out.scores.cpu().numpy(), kp

@@ -14,7 +14,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .config import ModelConfig
-from .graph import PatchGraph
+from .graph import PatchGraph, build_patch_graph
 from .nn import TAGConv
 
 
@@ -82,3 +82,16 @@ class GraphiteNet(nn.Module):
         values = torch.sigmoid(h[:, 0])  # (V,)
         scores = torch.sigmoid(self.score_head(scatter_max(score_in, batch, b))[:, 0])  # (B,)
         return NetOutput(desc, values, scores)
+
+    def forward_patches(self, feats: torch.Tensor, mask: torch.Tensor, edge_factor: float) -> NetOutput:
+        """Run on padded patches: builds their graph, returns values in the padded layout.
+
+        Shape:
+            feats: (B, P, F_in) canonical node features; mask: (B, P) bool validity.
+            Returns descriptors (B, D), values (B, P) (0 in masked slots), scores (B,).
+        """
+        b, p, f = feats.shape
+        graph = build_patch_graph(feats[..., :3], mask, edge_factor)
+        out = self(feats.reshape(b * p, f)[graph.node_slot], graph)
+        values = out.values.new_zeros(b * p).index_put((graph.node_slot,), out.values)
+        return NetOutput(out.descriptors, values.view(b, p), out.scores)

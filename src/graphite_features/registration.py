@@ -28,17 +28,22 @@ VOXELS_PER_EXTENT = 120.0
 
 
 def estimate_voxel_size(points: np.ndarray) -> float:
-    """Voxel size for ``register`` from the point spacing: max(median NN distance, extent / 120).
+    """Voxel size for ``register`` from the point spacing: max(spacing, extent / 120).
+
+    The spacing is 1 / sqrt(surface density), with the density taken from the median distance
+    r8 to the 8th neighbour (8 points in a disc of radius r8): spacing = r8 * sqrt(pi / 8). It
+    equals the grid step of an already voxelised scan (within about 10 %) and the mean spacing
+    of a randomly sampled surface, where the plain nearest-neighbour distance is only half of it.
 
     Args:
-        points: (N, 3) float64 cloud, N >= 2.
+        points: (N, 3) float64 cloud, N >= 9.
 
     Returns:
         Voxel size in the cloud's units (> 0).
     """
     sample = points if len(points) <= 20_000 else points[np.random.default_rng(0).choice(len(points), 20_000, replace=False)]
-    dist, _ = cKDTree(points).query(sample, k=2)
-    spacing = float(np.median(dist[:, 1]))
+    dist, _ = cKDTree(points).query(sample, k=min(9, len(points)))
+    spacing = float(np.median(dist[:, -1])) * np.sqrt(np.pi / 8.0)
     extent = float(np.linalg.norm(np.ptp(points, axis=0)))
     voxel = max(spacing, extent / VOXELS_PER_EXTENT)
     if not voxel > 0:
@@ -62,7 +67,7 @@ def reproducible_open3d(seed: int):
         o3d.utility.set_max_threads(previous)
 
 
-def _downsample(ps: PointSet, voxel: float, cfg: RegistrationConfig) -> PointSet:
+def downsample_with_normals(ps: PointSet, voxel: float, cfg: RegistrationConfig) -> PointSet:
     """Voxel-downsample (averaging normals if any) and make sure the result has unit normals."""
     pcd = to_legacy_point_cloud(ps.points, ps.normals).voxel_down_sample(voxel)
     points = np.asarray(pcd.points).copy()
@@ -154,7 +159,7 @@ def register(
         raise InvalidArgumentError(f"min_score must lie in [0, 1), got {min_score}")
     dist = cfg.ransac_distance_factor * voxel if max_correspondence_distance is None else check_positive(
         "max_correspondence_distance", max_correspondence_distance)
-    src_d, tgt_d = _downsample(src, voxel, cfg), _downsample(tgt, voxel, cfg)
+    src_d, tgt_d = downsample_with_normals(src, voxel, cfg), downsample_with_normals(tgt, voxel, cfg)
     for name, d in (("source", src_d), ("target", tgt_d)):
         if len(d) < MIN_CLOUD_POINTS:
             raise InvalidArgumentError(

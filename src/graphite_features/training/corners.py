@@ -200,14 +200,16 @@ def corner_score(mesh: trimesh.Trimesh, apex: np.ndarray) -> float:
 
 
 def _polar_heightfield(
-    height, breaks: np.ndarray, radius: float, n_theta: int = 48, n_rings: int = 12
+    height, breaks: np.ndarray, extent: float, slope=None, n_theta: int = 48, n_rings: int = 12
 ) -> trimesh.Trimesh:
-    """Triangulate ``z = height(r, theta)`` over a disk, apex vertex at the origin.
+    """Triangulate ``z = height(r, theta)`` over a star-shaped domain, apex at the origin.
 
     ``breaks`` are angles (radians, increasing, within [0, 2 pi)) that must be grid lines
     (face creases); sectors between them are subdivided to roughly ``n_theta`` steps in
-    total. Ring radii are graded towards the apex. Triangles are wound counter-clockwise
-    seen from +z, so face normals point up.
+    total. Along azimuth ``theta`` the domain reaches ``extent / sqrt(1 + slope(theta)^2)``
+    so that the surface extends about ``extent`` from the apex even when it is steep
+    (``slope`` defaults to 0). Ring radii are graded towards the apex. Triangles are wound
+    counter-clockwise seen from +z, so face normals point up.
     """
     breaks = np.sort(np.mod(np.asarray(breaks, dtype=np.float64), 2 * np.pi))
     if len(breaks) == 0:
@@ -218,8 +220,9 @@ def _polar_heightfield(
         m = max(1, int(np.ceil((b - a) / (2 * np.pi / n_theta))))
         thetas.append(a + (b - a) * np.arange(m) / m)
     theta = np.concatenate(thetas)
-    radii = radius * (np.arange(1, n_rings + 1) / n_rings) ** 1.7
-    rr, tt = np.meshgrid(radii, theta, indexing="ij")  # (n_rings, T)
+    rmax = extent / np.sqrt(1.0 + (0.0 if slope is None else slope(theta)) ** 2)
+    rr, tt = np.meshgrid(np.arange(1, n_rings + 1) / n_rings, theta, indexing="ij")
+    rr = rr**1.7 * rmax  # (n_rings, T)
     zz = height(rr, tt)
     ring_vertices = np.stack([rr * np.cos(tt), rr * np.sin(tt), zz], axis=-1).reshape(-1, 3)
     vertices = np.vstack([[0.0, 0.0, float(height(np.zeros(1), np.zeros(1))[0])], ring_vertices])
@@ -276,7 +279,8 @@ def pyramid_corner(thetas, slopes, radius: float = 1.0, curvature: float = 0.0,
     Args:
         thetas: (k,) edge azimuths, radians; consecutive gaps must be below pi.
         slopes: (k,) positive edge slopes.
-        radius: Horizontal extent of the faces, units.
+        radius: Distance the faces extend from the apex, units (the horizontal reach
+            along an azimuth of slope ``s`` is ``radius / sqrt(1 + s^2)``).
         curvature: Coefficient of the ``r^2`` term bending all faces, 1/units.
         rounding: Tip rounding radius, units.
         inner: Concave (dimple) instead of convex (spike) corner.
@@ -298,18 +302,21 @@ def pyramid_corner(thetas, slopes, radius: float = 1.0, curvature: float = 0.0,
     coef = np.empty((k, 2))
     for i in range(k):
         j = (i + 1) % k
-        A = np.array([[np.cos(thetas[i]), np.sin(thetas[i])], [np.cos(thetas[j]), np.sin(thetas[j])]])
+        A = np.array([[np.cos(thetas[i]), np.sin(thetas[i])],
+                      [np.cos(thetas[j]), np.sin(thetas[j])]])
         coef[i] = np.linalg.solve(A, -np.array([slopes[i], slopes[j]]))
     sign = -1.0 if inner else 1.0
 
-    def height(r, t):
+    def lin(t):
         t = np.mod(t, 2 * np.pi)
         sector = (np.searchsorted(thetas, t + 1e-12, side="right") - 1) % k
-        lin = coef[sector, 0] * np.cos(t) + coef[sector, 1] * np.sin(t)
-        rho = np.sqrt(r**2 + rounding**2) - rounding
-        return sign * rho * lin + curvature * r**2
+        return coef[sector, 0] * np.cos(t) + coef[sector, 1] * np.sin(t)
 
-    mesh = _polar_heightfield(height, thetas, radius)
+    def height(r, t):
+        rho = np.sqrt(r**2 + rounding**2) - rounding
+        return sign * rho * lin(t) + curvature * r**2
+
+    mesh = _polar_heightfield(height, thetas, radius, slope=lin)
     return _finish(mesh, k, kind or "pyramid")
 
 
@@ -323,7 +330,7 @@ def cone_corner(slope: float, radius: float = 1.0, eccentricity: float = 0.0,
 
     Args:
         slope: Mean slope of the cone's rulings (1 / tan(half opening angle)).
-        radius: Horizontal extent, units.
+        radius: Distance the surface extends from the apex along the rulings, units.
         eccentricity: In [0, 1), elliptic deformation.
         direction: Azimuth of the steepest ruling, radians.
         rounding: Tip rounding radius, units (kind becomes ``"rounded_cone"`` if > 0).
@@ -335,11 +342,14 @@ def cone_corner(slope: float, radius: float = 1.0, eccentricity: float = 0.0,
     """
     sign = -1.0 if inner else 1.0
 
-    def height(r, t):
-        s = slope * (1.0 + eccentricity * np.cos(2.0 * (t - direction)))
-        return -sign * s * (np.sqrt(r**2 + rounding**2) - rounding)
+    def ruling_slope(t):
+        return slope * (1.0 + eccentricity * np.cos(2.0 * (t - direction)))
 
-    mesh = _polar_heightfield(height, np.array([0.0]), radius, n_theta=n_facets)
+    def height(r, t):
+        return -sign * ruling_slope(t) * (np.sqrt(r**2 + rounding**2) - rounding)
+
+    mesh = _polar_heightfield(height, np.array([0.0]), radius, slope=ruling_slope,
+                              n_theta=n_facets)
     return _finish(mesh, 1, "rounded_cone" if rounding > 0 else "cone")
 
 
@@ -791,7 +801,8 @@ def _try_view(corner: Corner, rng: np.random.Generator, K: np.ndarray, width: in
         return None
     u, v = (K @ apex_cam)[:2] / apex_cam[2]
     margin = 0.15
-    if not (margin * width <= u <= (1 - margin) * width and margin * height <= v <= (1 - margin) * height):
+    if not (margin * width <= u <= (1 - margin) * width
+            and margin * height <= v <= (1 - margin) * height):
         return None
     if not _apex_visible(corner.mesh, cam[:3, 3], corner.apex):
         return None
