@@ -70,7 +70,7 @@ def test_every_input_type_gives_the_same_result(object_extractor, duck_cloud, tm
     }
     for name, data in inputs.items():
         out = object_extractor.compute(data, seeds=seeds)
-        tol = 1e-4 if name == "float32 array" or name == "tensor" else 1e-6
+        tol = 1e-4 if name in ("float32 array", "tensor", "pcd") else 1e-6  # these hold float32 coordinates
         np.testing.assert_allclose(out.descriptors, ref.descriptors, atol=tol, err_msg=name)
     # Without normals (xyz array, trimesh.PointCloud, .xyz file) all estimate the same normals.
     np.savetxt(tmp_path / "c.xyz", pts)
@@ -110,7 +110,8 @@ def test_knn_patches_and_tiny_patches(random_net, duck_cloud):
     ext = gf.GraphiteExtractor(weights=random_net, patch_radius=None, patch_size=32)
     assert ext.compute(duck_cloud, seeds=10).descriptors.shape == (10, 32)
     tiny = gf.GraphiteExtractor(weights=random_net, patch_radius=1e-6, patch_size=32)  # every patch is the seed alone
-    out = tiny.compute(duck_cloud, seeds=10)
+    with pytest.warns(gf.GraphiteWarning):
+        out = tiny.compute(duck_cloud, seeds=10)
     np.testing.assert_array_equal(out.keypoint_indices, out.seeds)
     assert np.isfinite(out.descriptors).all()
 

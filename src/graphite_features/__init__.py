@@ -1,5 +1,6 @@
 """graphite_features: learned Graphite keypoints and descriptors for point-cloud registration."""
 
+from .assessment import RegistrationAssessment, assess_registration
 from .config import GraphiteConfig, ModelConfig, PatchConfig, RegistrationConfig
 from .errors import (
     GraphiteError,
@@ -34,6 +35,8 @@ __all__ = [
     "RegistrationConfig",
     "WeightsError",
     "__version__",
+    "assess_registration",
+    "RegistrationAssessment",
     "compute_graphite_feature",
     "estimate_voxel_size",
     "match",

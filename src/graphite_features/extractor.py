@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -10,7 +11,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from .config import PatchConfig
-from .errors import InvalidArgumentError, check_positive, check_positive_int
+from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudError, check_positive, check_positive_int
 from .io.conversion import PointSet, as_point_set, estimate_normals
 from .model import GraphiteNet
 from .patches import Patches, canonical_node_features, gather_patches, select_seeds
@@ -18,6 +19,8 @@ from .weights import load_weights
 
 #: Fewest points a cloud may have: fewer cannot form a patch graph worth describing.
 MIN_CLOUD_POINTS = 16
+#: A patch radius above this many cloud diagonals is taken as a unit mistake and refused.
+MAX_RADIUS_TO_EXTENT = 10.0
 #: Seeds whose neighbourhoods are gathered per KD-tree query (bounds memory on huge clouds).
 _GATHER_CHUNK = 8192
 
@@ -132,11 +135,17 @@ class GraphiteExtractor:
     def prepare(self, pcd) -> PointSet:
         """Validate and copy ``pcd``, estimating normals if it has none (the input is untouched)."""
         ps = as_point_set(pcd, min_points=MIN_CLOUD_POINTS)
-        if self.patch_radius is not None:
-            span = float(np.ptp(ps.points, axis=0).max())
-            if span == 0.0:
-                from .errors import InvalidPointCloudError
-                raise InvalidPointCloudError("pcd has all points identical; there is no geometry to describe")
+        diagonal = float(np.linalg.norm(np.ptp(ps.points, axis=0)))
+        if diagonal == 0.0:
+            raise InvalidPointCloudError("pcd has all points identical; there is no geometry to describe")
+        if self.patch_radius is not None and self.patch_radius > MAX_RADIUS_TO_EXTENT * diagonal:
+            raise InvalidArgumentError(
+                f"patch_radius={self.patch_radius:g} is over {MAX_RADIUS_TO_EXTENT:g}x the cloud's size "
+                f"(bounding-box diagonal {diagonal:g}); are the units right (mm vs m)? Use a radius near "
+                f"{diagonal / 10:g}, or patch_radius=None for nearest-neighbour patches")
+        if self.patch_radius is not None and self.patch_radius > diagonal:
+            warnings.warn(f"patch_radius={self.patch_radius:g} exceeds the cloud's bounding-box diagonal {diagonal:g}: "
+                          "every patch spans the whole cloud", GraphiteWarning, stacklevel=3)
         if ps.normals is None:
             ps = PointSet(ps.points, estimate_normals(ps.points, max_nn=self.normal_max_nn))
         return ps
@@ -172,6 +181,10 @@ class GraphiteExtractor:
             for start in range(0, s, _GATHER_CHUNK):
                 chunk = seed_idx[start:start + _GATHER_CHUNK]
                 patches = gather_patches(tree, points, chunk, self.patch_radius, self.patch.num_points)
+                if start == 0 and np.median(patches.mask.sum(axis=1)) < 4:
+                    warnings.warn(f"patch_radius={self.patch_radius:g} holds fewer than 4 points in most patches; "
+                                  "the point spacing is too coarse for it (raise the radius or densify the cloud)",
+                                  GraphiteWarning, stacklevel=3)
                 # Similar-sized patches share a batch, so the padded width P stays small.
                 order = np.argsort(patches.mask.sum(axis=1), kind="stable")
                 for b0 in range(0, len(chunk), self.batch_size):

@@ -76,19 +76,21 @@ def build_patch_graph(xyz: torch.Tensor, mask: torch.Tensor, edge_factor: float)
     # Masked slots are moved far apart (beyond any radius) instead of masking the (B, P, P) block.
     far = (torch.arange(p, device=xyz.device, dtype=xyz.dtype) * 10.0 + 10.0)[None, :, None]
     pos = torch.where(mask[..., None], xyz, far)
-    dist = torch.cdist(pos, pos)  # (B, P, P)
-    dist.diagonal(dim1=1, dim2=2).fill_(float("inf"))
-    nearest = dist.min(dim=2).values  # (B, P)
+    sq = (pos * pos).sum(dim=2)  # (B, P)
+    # Squared distances by one batched product; square roots are taken on edges only.
+    dist2 = torch.baddbmm(sq[:, :, None] + sq[:, None, :], pos, pos.transpose(1, 2), alpha=-2.0).clamp_(min=0.0)
+    dist2.diagonal(dim1=1, dim2=2).fill_(float("inf"))
+    nearest2 = dist2.min(dim=2).values  # (B, P)
     counts = mask.sum(dim=1)
     # Median over each patch's valid nodes: masked slots sort last.
-    ranked = torch.sort(nearest.masked_fill(~mask, float("inf")), dim=1).values
-    spacing = ranked.gather(1, ((counts - 1).clamp(min=0) // 2)[:, None])[:, 0]
-    r = torch.where(counts > 1, edge_factor * spacing, torch.zeros_like(spacing))[:, None, None]
+    ranked = torch.sort(nearest2.masked_fill(~mask, float("inf")), dim=1).values
+    spacing = ranked.gather(1, ((counts - 1).clamp(min=0) // 2)[:, None])[:, 0].sqrt()
+    r = torch.where(counts > 1, edge_factor * spacing, torch.zeros_like(spacing))
     r = r.nan_to_num(0.0, posinf=0.0)
-    edges = dist < r
+    edges = dist2 < (r * r)[:, None, None]
     bb, jj, kk = edges.nonzero(as_tuple=True)  # row-major: sorted by (patch, row node)
-    d = dist[bb, jj, kk]
-    rr = r[bb, 0, 0]
+    d = dist2[bb, jj, kk].sqrt()
+    rr = r[bb]
     weight = rr / (rr + d)
     flat = mask.reshape(-1)
     compact = torch.cumsum(flat, 0) - 1  # flat slot -> node id

@@ -149,7 +149,7 @@ def local_reference_frames(rel: np.ndarray, mask: np.ndarray, radius: np.ndarray
     """
     d = np.linalg.norm(rel, axis=2)
     w = np.where(mask, np.clip(radius[:, None] - d, 0.0, None) + 1e-6 * radius[:, None], 0.0)
-    cov = np.einsum("sp,spi,spj->sij", w, rel, rel) / w.sum(axis=1)[:, None, None]
+    cov = np.matmul((rel * w[..., None]).transpose(0, 2, 1), rel) / w.sum(axis=1)[:, None, None]
     _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
     x, z = vecs[..., 2], vecs[..., 0]
     x = x * _majority_sign(rel, w, x)[:, None]
@@ -160,7 +160,7 @@ def local_reference_frames(rel: np.ndarray, mask: np.ndarray, radius: np.ndarray
 
 def _majority_sign(rel: np.ndarray, w: np.ndarray, axis: np.ndarray) -> np.ndarray:
     """+1 where the weighted majority of points project positively on ``axis``, else -1. (S,)"""
-    proj = np.einsum("spi,si->sp", rel, axis)
+    proj = np.matmul(rel, axis[:, :, None])[..., 0]
     vote = (w * np.sign(proj)).sum(axis=1)
     # Break exact ties (symmetric patches) by the third moment, then default to +1.
     tie = np.abs(vote) < 1e-12 * w.sum(axis=1)
@@ -184,8 +184,8 @@ def canonical_node_features(points: np.ndarray, normals: np.ndarray, patches: Pa
     rel = points[patches.index] - points[patches.seeds][:, None, :]  # (S, P, 3)
     rel[~patches.mask] = 0.0
     frames = local_reference_frames(rel, patches.mask, patches.radius)
-    xyz = np.einsum("spi,sij->spj", rel, frames) / patches.radius[:, None, None]
-    nrm = np.einsum("spi,sij->spj", normals[patches.index], frames)
+    xyz = np.matmul(rel, frames) / patches.radius[:, None, None]
+    nrm = np.matmul(normals[patches.index], frames)
     nrm *= np.where(nrm[..., 2:3] < 0, -1.0, 1.0)
     feats = np.concatenate([xyz, nrm], axis=2).astype(np.float32)
     feats[~patches.mask] = 0.0

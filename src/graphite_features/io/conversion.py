@@ -155,7 +155,9 @@ def read_point_cloud(path: str | os.PathLike) -> PointSet:
         if arr.ndim != 2 or arr.shape[1] not in (3, 6):
             raise InvalidPointCloudError(f"point cloud file {str(path)!r} must hold an (N, 3) or (N, 6) array, got {arr.shape}")
         return PointSet(arr[:, :3], arr[:, 3:] if arr.shape[1] == 6 else None)
-    pcd = o3d.io.read_point_cloud(str(path), format="auto", remove_nan_points=False, remove_infinite_points=False)
+    # Open3D prints its own warning for unreadable files; the error raised below says it better.
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        pcd = o3d.io.read_point_cloud(str(path), format="auto", remove_nan_points=False, remove_infinite_points=False)
     if pcd.is_empty():
         raise InvalidPointCloudError(f"point cloud file {str(path)!r} could not be read or holds no points")
     return PointSet(np.asarray(pcd.points).copy(), np.asarray(pcd.normals).copy() if pcd.has_normals() else None)

@@ -26,16 +26,17 @@ def tag_conv(x: torch.Tensor, adjacency: torch.Tensor, weights: list[torch.Tenso
     width; both orders are the same polynomial in Â.
     """
     f_out, f_in = weights[0].shape
+    k = len(weights) - 1
     if f_out < f_in:
-        out = x @ weights[-1].T  # (V, F_out)
-        for w in reversed(weights[:-1]):
-            out = torch.sparse.mm(adjacency, out) + x @ w.T
+        xw = x @ torch.cat(weights, dim=0).T  # (V, (K+1) F_out): every x W_k^T in one product
+        out = xw[:, k * f_out:]
+        for j in range(k - 1, -1, -1):
+            out = torch.sparse.mm(adjacency, out) + xw[:, j * f_out:(j + 1) * f_out]
     else:
-        out = x @ weights[0].T
-        h = x
-        for w in weights[1:]:
-            h = torch.sparse.mm(adjacency, h)  # (V, F_in)
-            out = out + h @ w.T
+        hops = [x]
+        for _ in range(k):
+            hops.append(torch.sparse.mm(adjacency, hops[-1]))  # (V, F_in)
+        out = torch.cat(hops, dim=1) @ torch.cat(weights, dim=1).T  # (V, F_out)
     if bias is not None:
         out = out + bias
     return out

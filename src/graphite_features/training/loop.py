@@ -165,7 +165,7 @@ def _schedule(optimizer, steps: int):
 
 
 def train(output: str | Path, config: TrainConfig | None = None, *, mesh_dir: str | Path, cache_dir: str | Path | None = None,
-          device: str = "auto", resume: bool = False, progress: bool = True) -> dict:
+          device: str = "auto", resume: bool = False, progress: bool = True, stop_after: int | None = None) -> dict:
     """Train GraphiteNet (stage 1, stage 2 or both) and write a weights file to ``output``.
 
     Args:
@@ -176,6 +176,10 @@ def train(output: str | Path, config: TrainConfig | None = None, *, mesh_dir: st
         device: "auto" (a GPU when present), "cpu" or "cuda".
         resume: continue from the checkpoint if one exists.
         progress: show tqdm progress bars with the running losses.
+        stop_after: stop after this many optimiser steps in this call, leaving a checkpoint and no
+            weights file (continue with ``resume=True``). Batches are drawn from a generator seeded
+            by (seed, stage, step), so a resumed run ends with the same weights as an
+            uninterrupted one.
 
     Returns:
         History dict: per-stage loss curves (every 10 steps), seconds, held-in mesh names.
@@ -200,6 +204,7 @@ def train(output: str | Path, config: TrainConfig | None = None, *, mesh_dir: st
         history = ckpt["history"]
     t_start = time.perf_counter()
     stage1 = None
+    steps_done = 0
     if "1" in stages or cfg.stage2_score_replay > 0:
         stage1 = load_or_build_stage1(cfg.stage1_corners, cfg.seed, cache_dir, cfg.patch_size)
     stage2, held_in = (build_stage2(cfg, Path(mesh_dir), progress) if "2" in stages else (None, []))
@@ -215,13 +220,18 @@ def train(output: str | Path, config: TrainConfig | None = None, *, mesh_dir: st
             optimizer.load_state_dict(ckpt["optimizer"])
             scheduler.load_state_dict(ckpt["scheduler"])
             start = state["step"]
-        rng = np.random.default_rng([cfg.seed, si, start])
         curve = history["curves"].setdefault(stage, [])
         t0 = time.perf_counter()
         bar = tqdm(range(start, steps), desc=f"stage {stage}", disable=not progress, initial=start, total=steps)
         running: dict[str, float] = {}
         model.train()
         for step in bar:
+            if stop_after is not None and steps_done >= stop_after:
+                _checkpoint(ckpt_path, model, optimizer, scheduler, si, step, history)
+                bar.close()
+                return history
+            steps_done += 1
+            rng = np.random.default_rng([cfg.seed, si, step])
             if stage == "1":
                 idx = rng.choice(len(stage1), size=min(cfg.batch_size, len(stage1)), replace=False)
                 loss, parts = stage1_loss(model, stage1, idx, edge_factor, dev, cfg.margin)

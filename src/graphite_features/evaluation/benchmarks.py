@@ -1,0 +1,110 @@
+"""Benchmarks that run Graphite and Open3D FPFH side by side, same solver, same seeds and poses.
+
+Each function returns plain dicts (one row per method) so scripts can print or save them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from ..config import RegistrationConfig
+from ..extractor import GraphiteExtractor
+from ..matching import match
+from ..registration import register
+from .metrics import feature_match_recall, inlier_ratio, registration_success, relative_pose_errors, summarize_object_registration
+from .protocols import iter_object_pairs, load_3dmatch_pair
+
+reg = o3d.pipelines.registration
+
+
+def object_registration(mesh_paths, *, features: str, pairs_per_mesh: int = 5, seed: int = 0, noise_sigma: float = 0.0,
+                        resample_target: bool = True, crop_ratio: float | None = None, icp: bool = True,
+                        extractor: GraphiteExtractor | None = None, config: RegistrationConfig | None = None,
+                        num_points: int = 1024) -> dict:
+    """DCP-style object registration on unit-normalised meshes.
+
+    Returns:
+        dict with the DCP metrics of :func:`summarize_object_registration` (degrees / units),
+        ``seconds_per_pair`` and ``num_pairs``.
+    """
+    T_est, T_gt, euler, seconds = [], [], [], []
+    for _, pair in iter_object_pairs(mesh_paths, seed, pairs_per_mesh, num_points=num_points, noise_sigma=noise_sigma,
+                                     resample_target=resample_target, crop_ratio=crop_ratio):
+        t0 = time.perf_counter()
+        result = register(pair.source, pair.target, features=features, extractor=extractor, icp=icp, seed=seed,
+                          config=config)
+        seconds.append(time.perf_counter() - t0)
+        T_est.append(np.asarray(result.transformation))
+        T_gt.append(pair.T_gt)
+        euler.append(pair.euler_deg)
+    summary = summarize_object_registration(np.stack(T_est), np.stack(T_gt), euler_gt_deg=np.stack(euler))
+    summary["seconds_per_pair"] = float(np.mean(seconds))
+    return summary
+
+
+def best_fpfh_radius(mesh_paths, factors=(2.5, 5.0, 7.5, 10.0), **kwargs) -> tuple[float, dict[float, dict]]:
+    """Sweep FPFH's radius (in voxels) on the given pairs; returns the best factor (by success
+    rate, then rotation MAE) and every sweep result."""
+    results = {}
+    for f in factors:
+        cfg = dataclasses.replace(RegistrationConfig(), fpfh_radius_factor=f)
+        results[f] = object_registration(mesh_paths, features="fpfh", config=cfg, **kwargs)
+    best = max(results, key=lambda f: (results[f]["success_rate"], -results[f]["rot_mae"]))
+    return best, results
+
+
+def scan_descriptor_matching(src: np.ndarray, ref: np.ndarray, T_gt: np.ndarray, *, features: str, voxel: float = 0.025,
+                             num_seeds: int = 5000, seed: int = 0, tau1: float = 0.1, tau2: float = 0.05,
+                             extractor: GraphiteExtractor | None = None, mutual: bool = False,
+                             fpfh_radius_factor: float = 5.0) -> dict:
+    """Inlier ratio of descriptor matches on a scan pair (3DMatch convention: tau1 0.1 m, tau2 0.05).
+
+    Both clouds are voxelised at ``voxel``, ``num_seeds`` random seeds are described, descriptors
+    are matched by nearest neighbour (``mutual`` optional) and a match is an inlier when the
+    ground-truth-aligned keypoints lie within ``tau1``.
+    """
+    from ..io.conversion import PointSet, to_legacy_point_cloud
+    from ..patches import select_seeds
+    from ..registration import downsample_with_normals
+
+    cfg = RegistrationConfig()
+    s = downsample_with_normals(PointSet(np.asarray(src, dtype=np.float64)), voxel, cfg)
+    r = downsample_with_normals(PointSet(np.asarray(ref, dtype=np.float64)), voxel, cfg)
+    seeds_s = select_seeds(s.points, num_seeds, default_count=num_seeds, method="random", rng_seed=seed)
+    seeds_r = select_seeds(r.points, num_seeds, default_count=num_seeds, method="random", rng_seed=seed + 1)
+    t0 = time.perf_counter()
+    if features == "fpfh":
+        param = o3d.geometry.KDTreeSearchParamHybrid(radius=fpfh_radius_factor * voxel, max_nn=cfg.fpfh_max_nn)
+        fs = np.asarray(reg.compute_fpfh_feature(to_legacy_point_cloud(s.points, s.normals), param).data).T[seeds_s]
+        fr = np.asarray(reg.compute_fpfh_feature(to_legacy_point_cloud(r.points, r.normals), param).data).T[seeds_r]
+        kp_s, kp_r = s.points[seeds_s], r.points[seeds_r]
+    else:
+        ext = (extractor or GraphiteExtractor()).replace(patch_radius=cfg.patch_radius_factor * voxel)
+        a, b = ext.describe(s, seeds_s), ext.describe(r, seeds_r)
+        fs, fr, kp_s, kp_r = a.descriptors, b.descriptors, a.keypoints, b.keypoints
+    seconds = time.perf_counter() - t0
+    pairs = match(fs, fr, mutual=mutual)
+    ir = inlier_ratio(kp_s[pairs[:, 0]], kp_r[pairs[:, 1]], T_gt, tau1=tau1)
+    return {"inlier_ratio": float(ir), "feature_match_recall": float(feature_match_recall([ir], tau2=tau2)),
+            "num_matches": int(len(pairs)), "describe_seconds": seconds}
+
+
+def scan_registration(src, ref, T_gt, *, features: str, seeds=range(10), voxel: float = 0.025,
+                      extractor: GraphiteExtractor | None = None) -> dict:
+    """Registration success over several seeds (3DMatch rule: RRE < 15 deg and RTE < 0.3 m)."""
+    ok, rre, rte, secs = [], [], [], []
+    for sd in seeds:
+        t0 = time.perf_counter()
+        result = register(src, ref, voxel, features=features, extractor=extractor, seed=int(sd))
+        secs.append(time.perf_counter() - t0)
+        e_r, e_t = relative_pose_errors(np.asarray(result.transformation), T_gt)
+        rre.append(e_r)
+        rte.append(e_t)
+        ok.append(bool(registration_success(np.asarray(result.transformation), T_gt)))
+    return {"success_rate": float(np.mean(ok)), "median_rre": float(np.median(rre)), "median_rte": float(np.median(rte)),
+            "seconds_per_run": float(np.mean(secs))}

@@ -1,0 +1,229 @@
+"""Bad and awkward input: every case gets a clear error or a correct answer (docs/robustness.md)."""
+
+import resource
+import threading
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+import graphite_features as gf
+
+SEEDS = np.arange(0, 3000, 100)
+
+
+@pytest.fixture(scope="module")
+def cloud(duck_cloud):
+    return duck_cloud
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 3, 15])
+def test_too_few_points(object_extractor, n):
+    with pytest.raises(gf.InvalidPointCloudError, match="at least 16 points"):
+        object_extractor.compute(np.random.default_rng(0).random((n, 3)))
+
+
+def test_fewer_points_than_a_patch_works(random_net):
+    pts = np.random.default_rng(0).random((20, 3))
+    out = gf.GraphiteExtractor(weights=random_net, patch_radius=10.0, patch_size=225).compute(pts)
+    assert out.descriptors.shape == (20, 32) and np.isfinite(out.descriptors).all()
+
+
+def test_all_points_identical(object_extractor):
+    with pytest.raises(gf.InvalidPointCloudError, match="identical"):
+        object_extractor.compute(np.ones((50, 3)))
+
+
+@pytest.mark.parametrize("kind", ["collinear", "coplanar"])
+def test_degenerate_geometry_gives_finite_features(object_extractor, kind):
+    t = np.linspace(0, 1, 400)
+    rng = np.random.default_rng(0)
+    pts = np.c_[t, 2 * t, np.zeros_like(t)] if kind == "collinear" else np.c_[rng.random((400, 2)), np.zeros(400)]
+    out = object_extractor.compute(pts, seeds=20)
+    assert np.isfinite(out.descriptors).all() and np.isfinite(out.scores).all()
+    np.testing.assert_allclose(np.linalg.norm(out.descriptors, axis=1), 1.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_non_finite_coordinates_are_rejected_with_their_index(object_extractor, cloud, value):
+    bad = cloud.copy()
+    bad[17, 1] = value
+    with pytest.raises(gf.InvalidPointCloudError, match=r"1 rows with NaN or inf \(first at index 17\)"):
+        object_extractor.compute(bad)
+
+
+def test_non_finite_and_zero_normals(object_extractor, cloud):
+    bad = cloud.copy()
+    bad[5, 4] = np.nan
+    with pytest.raises(gf.InvalidPointCloudError, match="normals contain 1 rows with NaN"):
+        object_extractor.compute(bad)
+    bad = cloud.copy()
+    bad[5, 3:] = 0
+    with pytest.raises(gf.InvalidPointCloudError, match="zero-length normals"):
+        object_extractor.compute(bad)
+
+
+def test_dtypes(object_extractor, cloud):
+    ref = object_extractor.compute(cloud[:, :3], seeds=SEEDS).descriptors
+    f16 = object_extractor.compute(cloud[:, :3].astype(np.float16), seeds=SEEDS)  # accepted, upcast
+    assert f16.descriptors.shape == ref.shape
+    ints = (cloud[:, :3] * 1000).astype(np.int32)  # e.g. millimetres as integers
+    assert object_extractor.replace(patch_radius=300.0).compute(ints, seeds=SEEDS).descriptors.shape == ref.shape
+    for dtype in (object, complex, bool):
+        with pytest.raises(gf.InvalidPointCloudError, match="numeric dtype"):
+            object_extractor.compute(cloud[:, :3].astype(dtype))
+
+
+@pytest.mark.parametrize("shape", [(100, 2), (100, 4), (100,), (10, 10, 3), (100, 7)])
+def test_wrong_shapes(object_extractor, shape):
+    with pytest.raises(gf.InvalidPointCloudError, match="shape"):
+        object_extractor.compute(np.zeros(shape))
+
+
+def test_non_contiguous_and_read_only_arrays(object_extractor, cloud):
+    ref = object_extractor.compute(cloud, seeds=SEEDS).descriptors
+    wide = np.zeros((len(cloud), 12))
+    wide[:, ::2] = cloud
+    view = wide[:, ::2]
+    assert not view.flags.c_contiguous
+    np.testing.assert_array_equal(object_extractor.compute(view, seeds=SEEDS).descriptors, ref)
+    ro = cloud.copy()
+    ro.flags.writeable = False
+    np.testing.assert_array_equal(object_extractor.compute(ro, seeds=SEEDS).descriptors, ref)
+
+
+def test_huge_coordinate_offsets_keep_precision(object_extractor, cloud):
+    ref = object_extractor.compute(cloud, seeds=SEEDS)
+    far = cloud.copy()
+    far[:, :3] += 1e6  # a georeferenced scan
+    out = object_extractor.compute(far, seeds=SEEDS)
+    np.testing.assert_allclose(out.descriptors, ref.descriptors, atol=1e-4)
+    np.testing.assert_allclose(out.keypoints - 1e6, ref.keypoints, atol=1e-6)
+
+
+def test_seeds_out_of_range_and_duplicated(object_extractor, cloud):
+    with pytest.raises(gf.InvalidArgumentError, match=r"seed indices must lie in \[0, 2999\]"):
+        object_extractor.compute(cloud, seeds=[0, 3000])
+    with pytest.raises(gf.InvalidArgumentError, match="seed indices"):
+        object_extractor.compute(cloud, seeds=[-1])
+    dup = object_extractor.compute(cloud, seeds=[7, 7, 9])
+    np.testing.assert_array_equal(dup.descriptors[0], dup.descriptors[1])
+
+
+@pytest.mark.parametrize("radius", [0.0, -0.1, np.nan, np.inf, "0.1"])
+def test_bad_radius(random_net, radius):
+    with pytest.raises(gf.InvalidArgumentError, match="patch_radius"):
+        gf.GraphiteExtractor(weights=random_net, patch_radius=radius)
+
+
+def test_radius_out_of_scale(random_net, cloud):
+    with pytest.raises(gf.InvalidArgumentError, match="units right"):
+        gf.GraphiteExtractor(weights=random_net, patch_radius=1e9).compute(cloud)
+    with pytest.warns(gf.GraphiteWarning, match="exceeds the cloud's bounding-box diagonal"):
+        gf.GraphiteExtractor(weights=random_net, patch_radius=5.0, patch_size=32).compute(cloud, seeds=5)
+    with pytest.warns(gf.GraphiteWarning, match="fewer than 4 points"):
+        gf.GraphiteExtractor(weights=random_net, patch_radius=1e-6).compute(cloud, seeds=5)
+
+
+def test_point_cloud_files(tmp_path):
+    with pytest.raises(gf.InvalidPointCloudError, match="does not exist"):
+        gf.read_point_cloud(tmp_path / "missing.ply")
+    (tmp_path / "empty.ply").write_bytes(b"")
+    with pytest.raises(gf.InvalidPointCloudError, match="empty"):
+        gf.read_point_cloud(tmp_path / "empty.ply")
+    (tmp_path / "bad.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\nxx")
+    with pytest.raises(gf.InvalidPointCloudError, match="could not be read"):
+        gf.read_point_cloud(tmp_path / "bad.ply")
+    (tmp_path / "bad.npy").write_bytes(b"\x93NUMPY garbage")
+    with pytest.raises(gf.InvalidPointCloudError, match="not a readable .npy"):
+        gf.read_point_cloud(tmp_path / "bad.npy")
+    (tmp_path / "c.obj").write_text("v 0 0 0\n")
+    with pytest.raises(gf.InvalidPointCloudError, match="unsupported suffix"):
+        gf.read_point_cloud(tmp_path / "c.obj")
+
+
+def test_registration_never_raises_on_unregistrable_pairs(cloud):
+    """A duck against a box far away: register returns a result, assessment says it failed."""
+    import trimesh
+
+    box = trimesh.sample.sample_surface(trimesh.creation.box((2.0, 0.2, 0.2)), 2000, seed=0)[0] + 50.0
+    result = gf.register(cloud[:, :3], box, 0.05, features="fpfh")
+    verdict = gf.assess_registration(cloud[:, :3], box, result, 0.05)
+    assert not verdict.success, verdict
+
+
+def test_bit_identical_across_runs_and_thread_counts(object_extractor, cloud):
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = object_extractor.compute(cloud, seeds=SEEDS).descriptors
+        torch.set_num_threads(2)
+        two = object_extractor.compute(cloud, seeds=SEEDS).descriptors
+        again = object_extractor.compute(cloud, seeds=SEEDS).descriptors
+    finally:
+        torch.set_num_threads(before)
+    np.testing.assert_array_equal(one, two)
+    np.testing.assert_array_equal(two, again)
+
+
+def test_thread_safety(object_extractor, cloud):
+    serial = [object_extractor.compute(cloud, seeds=SEEDS[i::4]).descriptors for i in range(4)]
+    results = [None] * 4
+
+    def work(i):
+        results[i] = object_extractor.compute(cloud, seeds=SEEDS[i::4]).descriptors
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for s, r in zip(serial, results):
+        np.testing.assert_array_equal(s, r)
+
+
+def test_two_million_points_memory_bounded(random_net):
+    """2M points, 5000 seeds: peak RSS grows by less than 3 GiB (batching bounds the patches)."""
+    rng = np.random.default_rng(0)
+    pts = rng.random((2_000_000, 3)) * np.array([10.0, 10.0, 0.1])
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    out = gf.GraphiteExtractor(weights=random_net, patch_radius=0.15, patch_size=225).compute(pts)
+    grown_gib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 2**20
+    assert out.descriptors.shape == (5000, 32)
+    assert grown_gib < 3.0, f"peak RSS grew by {grown_gib:.2f} GiB"
+
+
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(arr=hnp.arrays(dtype=st.sampled_from([np.float64, np.float32, np.int64, np.float16]),
+                      shape=hnp.array_shapes(min_dims=1, max_dims=3, min_side=0, max_side=40),
+                      elements=None))
+def test_fuzz_compute_either_works_or_raises_graphite_error(object_extractor, arr):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            out = object_extractor.compute(arr, seeds=5)
+        except gf.GraphiteError:
+            return
+    assert np.isfinite(out.descriptors).all()
+    assert ((out.scores >= 0) & (out.scores <= 1)).all()
+
+
+@settings(max_examples=60, deadline=None)
+@given(data=st.binary(max_size=600), suffix=st.sampled_from([".ply", ".pcd", ".xyz", ".xyzn", ".pts", ".npy"]),
+       header=st.sampled_from([b"", b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n",
+                               b"# .PCD v0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA ascii\n",
+                               b"\x93NUMPY\x01\x00v\x00{'descr': '<f8', 'fortran_order': False, 'shape': (2, 3), }"]))
+def test_fuzz_file_readers(tmp_path_factory, data, suffix, header):
+    path = tmp_path_factory.mktemp("fuzz") / f"cloud{suffix}"
+    path.write_bytes(header + data)
+    try:
+        ps = gf.read_point_cloud(path)
+    except gf.InvalidPointCloudError:
+        return
+    assert ps.points.ndim == 2 and ps.points.shape[1] == 3

@@ -1,0 +1,125 @@
+"""Training: labels, pose-pair matching, losses, and a --quick run that learns and writes weights."""
+
+import numpy as np
+import pytest
+import torch
+
+import graphite_features as gf
+from conftest import data_path
+from graphite_features.training.losses import carried_values, descriptor_triplet, ratio_triplet, value_triplet
+from graphite_features.training.loop import TrainConfig, stage1_loss
+from graphite_features.training.patch_data import hop_targets
+from graphite_features.training.stage1 import corner_patches, load_or_build_stage1
+from graphite_features.training.corners import generate_corner_views
+from graphite_features.training.stage2 import make_pose_pair, procedural_shape
+
+
+def test_hop_targets_on_a_chain():
+    xyz = np.zeros((1, 6, 6), dtype=np.float32)
+    xyz[0, :5, 0] = np.arange(5) * 0.1  # a chain: each point joins only its neighbours
+    mask = np.array([[True] * 5 + [False]])
+    t = hop_targets(xyz, mask, np.array([2]), edge_factor=1.5)
+    np.testing.assert_allclose(t[0], [1 / 3, 1 / 2, 1, 1 / 2, 1 / 3, 0], rtol=1e-6)
+
+
+def test_hop_targets_unreachable_nodes_are_zero():
+    xyz = np.zeros((1, 4, 6), dtype=np.float32)
+    xyz[0, :, 0] = [0.0, 0.1, 0.9, 1.0]  # two far-apart pairs
+    t = hop_targets(xyz, np.ones((1, 4), dtype=bool), np.array([0]), edge_factor=1.5)
+    np.testing.assert_allclose(t[0], [1, 0.5, 0, 0])
+
+
+def test_corner_patch_labels():
+    views = generate_corner_views(8, seed=3)
+    data = corner_patches(views, seed=0)
+    assert data.feats.shape[:2] == (8, 2) and data.values.shape == data.mask.shape
+    for c in range(8):
+        for v in range(2):
+            vals = data.values[c, v][data.mask[c, v]]
+            assert vals.max() == 1.0 and (vals == 1.0).sum() == 1  # exactly one keypoint node
+            assert (data.values[c, v][~data.mask[c, v]] == 0).all()
+    np.testing.assert_allclose(data.scores, [v.score for v in views])
+
+
+def test_stage1_cache_round_trip(tmp_path):
+    a = load_or_build_stage1(6, seed=1, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("stage1-*.npz"))) == 1
+    b = load_or_build_stage1(6, seed=1, cache_dir=tmp_path)
+    np.testing.assert_array_equal(a.feats, b.feats)
+
+
+def test_pose_pair_patches_overlap():
+    rng = np.random.default_rng(0)
+    pair = None
+    while pair is None:
+        pair = make_pose_pair(procedural_shape(rng), rng, num_seeds=8)
+    a, p = torch.from_numpy(pair.anchor_xyz), torch.from_numpy(pair.positive_xyz)
+    am, pm = torch.from_numpy(pair.anchor.mask), torch.from_numpy(pair.positive.mask)
+    _, gap = carried_values(torch.zeros(p.shape[:2]), a, p, pm)
+    # the true pose brings most anchor nodes next to a positive node (radius units)
+    assert (gap[am] < 0.2).float().mean() > 0.8
+    assert (a[:, 0].norm(dim=1) < 0.3).all()  # anchor seeds land near the positive seeds
+
+
+def test_losses():
+    assert ratio_triplet(torch.tensor([0.0]), torch.tensor([1.0])).item() == 0.0
+    assert abs(ratio_triplet(torch.tensor([1.0]), torch.tensor([1.0])).item() - 0.5) < 1e-6
+    a = torch.nn.functional.normalize(torch.randn(6, 8), dim=1)
+    eye = torch.eye(6, dtype=torch.bool)
+    assert descriptor_triplet(a, a, eye).item() == 0.0
+    assert descriptor_triplet(a, a.roll(1, 0), eye).item() > 0.3
+    xyz = torch.rand(2, 30, 3) - 0.5
+    mask = torch.ones(2, 30, dtype=torch.bool)
+    peaky = (-(xyz - xyz[:, :1]).norm(dim=2) * 5).exp()  # a repeatable, distinctive value map
+    axis = torch.tensor([[0.0, 0, 1], [0, 0, 1]])
+    good = value_triplet(peaky, peaky, xyz, xyz, mask, mask, axis, torch.tensor([2.0, 2.0]))
+    flat = value_triplet(torch.full((2, 30), 0.5) + 1e-3 * torch.rand(2, 30), torch.full((2, 30), 0.5), xyz, xyz, mask, mask,
+                         axis, torch.tensor([2.0, 2.0]))
+    assert good.item() < 0.1 < flat.item()
+
+
+def test_loss_goes_down_on_a_fixed_batch(tmp_path):
+    torch.manual_seed(0)
+    data = load_or_build_stage1(24, seed=0, cache_dir=tmp_path)
+    model = gf.GraphiteNet()
+    opt = torch.optim.Adam(model.parameters(), lr=5e-3)
+    idx = np.arange(24)
+    first = stage1_loss(model, data, idx, 2.0, "cpu", 1.0)[0].item()
+    for _ in range(40):
+        loss, _ = stage1_loss(model, data, idx, 2.0, "cpu", 1.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.8 * first
+
+
+@pytest.mark.slow
+def test_quick_training_run_writes_loadable_weights(tmp_path):
+    from graphite_features.cli import main
+
+    out = tmp_path / "quick.pt"
+    assert main(["train", "--quick", "-q", "-o", str(out), "--mesh-dir", str(data_path("meshes")),
+                 "--stage1-steps", "60", "--stage2-steps", "30"]) == 0
+    model, meta = gf.load_weights(out)
+    assert meta["train"]["stage1_steps"] == 60 and meta["edge_factor"] == 2.0
+    assert len(meta["training_meshes"]) == 21
+    ext = gf.GraphiteExtractor(weights=out, patch_radius=0.3, patch_size=64)
+    assert ext.compute(np.random.default_rng(0).random((200, 3)), seeds=5).descriptors.shape == (5, 32)
+    assert not (tmp_path / "quick.pt.ckpt").exists()
+
+
+def test_resumed_run_equals_uninterrupted_run(tmp_path):
+    from graphite_features.training.loop import train
+
+    cfg = TrainConfig.quick(stage="1", stage1_corners=24, stage1_steps=20, checkpoint_every=5, batch_size=8)
+    mesh_dir = data_path("meshes")
+    train(tmp_path / "a.pt", cfg, mesh_dir=mesh_dir, cache_dir=tmp_path / "cache", progress=False, device="cpu")
+    train(tmp_path / "b.pt", cfg, mesh_dir=mesh_dir, cache_dir=tmp_path / "cache", progress=False, device="cpu",
+          stop_after=12)
+    assert (tmp_path / "b.pt.ckpt").exists() and not (tmp_path / "b.pt").exists()
+    train(tmp_path / "b.pt", cfg, mesh_dir=mesh_dir, cache_dir=tmp_path / "cache", progress=False, device="cpu",
+          resume=True)
+    a, _ = gf.load_weights(tmp_path / "a.pt")
+    b, _ = gf.load_weights(tmp_path / "b.pt")
+    for k, v in a.state_dict().items():
+        torch.testing.assert_close(b.state_dict()[k], v, rtol=0, atol=1e-6)
