@@ -68,12 +68,14 @@ def test_losses():
     eye = torch.eye(6, dtype=torch.bool)
     assert descriptor_triplet(a, a, eye).item() == 0.0
     assert descriptor_triplet(a, a.roll(1, 0), eye).item() > 0.3
-    xyz = torch.rand(2, 30, 3) - 0.5
-    mask = torch.ones(2, 30, dtype=torch.bool)
+    g = torch.Generator().manual_seed(0)
+    xyz = torch.rand(2, 400, 3, generator=g) - 0.5
+    xyz[..., 2] *= 0.05  # a thin slab, rotated about z: every node keeps neighbours within max_gap
+    mask = torch.ones(2, 400, dtype=torch.bool)
     peaky = (-(xyz - xyz[:, :1]).norm(dim=2) * 5).exp()  # a repeatable, distinctive value map
     axis = torch.tensor([[0.0, 0, 1], [0, 0, 1]])
     good = value_triplet(peaky, peaky, xyz, xyz, mask, mask, axis, torch.tensor([2.0, 2.0]))
-    flat = value_triplet(torch.full((2, 30), 0.5) + 1e-3 * torch.rand(2, 30), torch.full((2, 30), 0.5), xyz, xyz, mask, mask,
+    flat = value_triplet(torch.full((2, 400), 0.5) + 1e-3 * torch.rand(2, 400, generator=g), torch.full((2, 400), 0.5), xyz, xyz, mask, mask,
                          axis, torch.tensor([2.0, 2.0]))
     assert good.item() < 0.1 < flat.item()
 

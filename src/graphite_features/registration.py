@@ -80,7 +80,7 @@ def downsample_with_normals(ps: PointSet, voxel: float, cfg: RegistrationConfig)
 
 
 def _describe(ps: PointSet, seeds: np.ndarray, features: str, extractor: GraphiteExtractor, voxel: float,
-              cfg: RegistrationConfig, min_score: float | None) -> tuple[np.ndarray, np.ndarray]:
+              cfg: RegistrationConfig, min_score: float | None, anchor: str) -> tuple[np.ndarray, np.ndarray]:
     """Descriptors (S', D) and the cloud index (S',) of the point each one stands for."""
     if features == "fpfh":
         pcd = to_legacy_point_cloud(ps.points, ps.normals)
@@ -89,7 +89,8 @@ def _describe(ps: PointSet, seeds: np.ndarray, features: str, extractor: Graphit
         return np.asarray(fpfh.data).T[seeds], seeds
     result = extractor.describe(ps, seeds)
     keep = np.ones(len(seeds), dtype=bool) if min_score is None else result.scores > min_score
-    return result.descriptors[keep], result.keypoint_indices[keep]
+    where = result.keypoint_indices if anchor == "keypoints" else result.seeds
+    return result.descriptors[keep], where[keep]
 
 
 def _failed_result(message: str) -> reg.RegistrationResult:
@@ -111,6 +112,7 @@ def register(
     num_seeds: int | None = None,
     max_correspondence_distance: float | None = None,
     config: RegistrationConfig | None = None,
+    anchor: str = "seeds",
 ) -> reg.RegistrationResult:
     """Register ``source`` onto ``target``: the returned transformation maps source into target.
 
@@ -136,6 +138,9 @@ def register(
         num_seeds: patches per cloud (default 5000, or every point of a smaller cloud).
         max_correspondence_distance: RANSAC inlier distance (default 1.5 voxel).
         config: other defaults.
+        anchor: where a Graphite correspondence is placed: "seeds" (the patch centre the
+            descriptor describes; default, the more accurate on our benchmarks) or "keypoints"
+            (the node with the largest keypoint value in the patch).
 
     Returns:
         ``open3d.pipelines.registration.RegistrationResult``; ``fitness`` is the share of
@@ -155,6 +160,8 @@ def register(
     voxel = estimate_voxel_size(src.points) if voxel_size is None else check_positive("voxel_size", voxel_size)
     if num_seeds is not None:
         cfg = dataclasses.replace(cfg, num_seeds=num_seeds)
+    if anchor not in ("seeds", "keypoints"):
+        raise InvalidArgumentError(f"anchor must be 'seeds' or 'keypoints', got {anchor!r}")
     if min_score is not None and not 0 <= min_score < 1:
         raise InvalidArgumentError(f"min_score must lie in [0, 1), got {min_score}")
     dist = cfg.ransac_distance_factor * voxel if max_correspondence_distance is None else check_positive(
@@ -170,8 +177,8 @@ def register(
 
     seeds_s = select_seeds(src_d.points, None, default_count=cfg.num_seeds, rng_seed=seed)
     seeds_t = select_seeds(tgt_d.points, None, default_count=cfg.num_seeds, rng_seed=seed + 1)
-    desc_s, kp_s = _describe(src_d, seeds_s, features, extractor, voxel, cfg, min_score)
-    desc_t, kp_t = _describe(tgt_d, seeds_t, features, extractor, voxel, cfg, min_score)
+    desc_s, kp_s = _describe(src_d, seeds_s, features, extractor, voxel, cfg, min_score, anchor)
+    desc_t, kp_t = _describe(tgt_d, seeds_t, features, extractor, voxel, cfg, min_score, anchor)
     if len(desc_s) < 3 or len(desc_t) < 3:
         return _failed_result(f"registration failed: only {len(desc_s)}/{len(desc_t)} patches passed min_score={min_score}")
     pairs = match(desc_s, desc_t, mutual=mutual_filter)

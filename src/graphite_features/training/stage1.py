@@ -13,9 +13,10 @@ from ..config import PatchConfig
 from .corners import CornerViews, generate_corner_views
 from .patch_data import cut_patches, hop_targets
 
-#: Stage-1 scale: voxel 0.05 and patch radius 6 voxels, as 3DMatch's 2.5 cm / 15 cm.
+#: Stage-1 scale: voxel 0.05; the patch radius is drawn per corner in this range of voxels
+#: (3DMatch's 15 cm at 2.5 cm is 6), so the network meets both sparse and dense patches.
 VOXEL_SIZE = 0.05
-RADIUS_VOXELS = 6.0
+RADIUS_VOXELS = (5.0, 10.0)
 #: Seeds are drawn within this fraction of the radius from the corner, independently per view.
 SEED_JITTER = 0.25
 
@@ -55,12 +56,12 @@ def corner_patches(views: list[CornerViews], seed: int, patch_size: int = 225,
                    edge_factor: float = PatchConfig.edge_factor) -> CornerPatchSet:
     """Cut one patch per view near each corner and label it."""
     rng = np.random.default_rng(seed)
-    radius = RADIUS_VOXELS * VOXEL_SIZE
     c = len(views)
     feats = np.zeros((c, 2, patch_size, 6), dtype=np.float32)
     mask = np.zeros((c, 2, patch_size), dtype=bool)
     keys = np.zeros((c, 2), dtype=np.int64)
     for i, v in enumerate(views):
+        radius = rng.uniform(*RADIUS_VOXELS) * VOXEL_SIZE
         for k, (pts, nrm) in enumerate(((v.points1, v.normals1), (v.points2, v.normals2))):
             f, m, key = _view_patch(pts, nrm, v.apex, rng, radius, patch_size)
             feats[i, k, : f.shape[0]], mask[i, k, : m.shape[0]], keys[i, k] = f, m, key
@@ -76,7 +77,7 @@ def load_or_build_stage1(num_corners: int, seed: int, cache_dir: Path, patch_siz
                          progress=None) -> CornerPatchSet:
     """Stage-1 set from ``cache_dir`` if built before with the same settings, else build and cache it."""
     key = json.dumps({"n": num_corners, "seed": seed, "p": patch_size, "voxel": VOXEL_SIZE, "r": RADIUS_VOXELS,
-                      "jitter": SEED_JITTER, "v": 1})
+                      "jitter": SEED_JITTER, "v": 2})
     path = Path(cache_dir) / f"stage1-{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
     if path.is_file():
         with np.load(path) as z:

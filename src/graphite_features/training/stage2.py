@@ -89,9 +89,11 @@ def random_pose(rng: np.random.Generator, max_translation: float = 0.5) -> np.nd
 
 def make_pose_pair(mesh: trimesh.Trimesh, rng: np.random.Generator, *, num_points: tuple[int, int] = (1024, 2048),
                    noise_max: float = 0.01, num_seeds: int = 24, patch_size: int = 225,
+                   radius_voxels: tuple[float, float] = (5.0, 10.0),
                    config: RegistrationConfig | None = None) -> PosePairPatches | None:
     """Sample P, resample and move Q, preprocess both as ``register`` does, and match patches.
 
+    The patch radius is drawn in ``radius_voxels`` (voxels of the estimated voxel size).
     A seed of P is matched to the Q point nearest its true image; seeds whose image has no Q
     point within one voxel are dropped. Returns None when fewer than 4 seeds survive.
     """
@@ -108,7 +110,7 @@ def make_pose_pair(mesh: trimesh.Trimesh, rng: np.random.Generator, *, num_point
     Q = downsample_with_normals(PointSet(q_pts), voxel, cfg)
     if len(P) < 32 or len(Q) < 32:
         return None
-    radius = cfg.patch_radius_factor * voxel
+    radius = rng.uniform(*radius_voxels) * voxel
     seeds_p = farthest_point_seeds(P.points, min(num_seeds, len(P)), start=int(rng.integers(len(P))))
     warped = P.points[seeds_p] @ T[:3, :3].T + T[:3, 3]
     q_tree = cKDTree(Q.points)
