@@ -15,6 +15,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 import graphite_features as gf
 from graphite_features.evaluation.benchmarks import best_fpfh_radius, object_registration, scan_descriptor_matching
 from graphite_features.evaluation.protocols import load_3dmatch_pair, split_meshes
@@ -40,10 +42,18 @@ def main(argv=None) -> int:
     rows = {"FPFH (best radius %.1f v)" % best: sweep[best],
             "Graphite": object_registration(held_out, features="graphite", extractor=ext, **common)}
     print("\nobjects, noise 0.01, resampled target, RANSAC + ICP")
-    print(f"{'method':28s} {'rot MSE':>9s} {'rot RMSE':>9s} {'rot MAE':>9s} {'t RMSE':>8s} {'t MAE':>8s} {'success':>8s} {'s/pair':>7s}")
+    print(f"{'method':28s} {'rot MSE':>9s} {'rot RMSE':>9s} {'rot MAE':>9s} {'t RMSE':>8s} {'t MAE':>8s} {'success':>8s} "
+          f"{'ADD-S ok':>8s} {'s/pair':>7s}")
     for name, r in rows.items():
         print(f"{name:28s} {r['rot_mse']:9.3f} {r['rot_rmse']:9.3f} {r['rot_mae']:9.3f} {r['trans_rmse']:8.4f} "
-              f"{r['trans_mae']:8.4f} {r['success_rate']:8.3f} {r['seconds_per_pair']:7.2f}")
+              f"{r['trans_mae']:8.4f} {r['success_rate']:8.3f} {r['adds_success_rate']:8.3f} {r['seconds_per_pair']:7.2f}")
+    print("\nper mesh: share of poses with rotation error < 5 deg | ADD-S < 0.05")
+    for mesh in sorted(next(iter(rows.values()))["per_mesh"]):
+        cells = []
+        for name, r in rows.items():
+            errs = np.asarray(r["per_mesh"][mesh])
+            cells.append(f"{name.split()[0]:8s} {np.mean(errs[:, 0] < 5):.2f} | {np.mean(errs[:, 1] < 0.05):.2f}")
+        print(f"  {mesh:18s} " + "   ".join(cells))
     src, ref, gt = load_3dmatch_pair(data / "scans" / "3dmatch_pair")
     scans = {"FPFH": scan_descriptor_matching(src, ref, gt, features="fpfh"),
              "Graphite": scan_descriptor_matching(src, ref, gt, features="graphite", extractor=ext)}

@@ -1,4 +1,9 @@
-"""The ``graphite`` command line: describe, register, demo, train, bench, dump-config."""
+"""The ``graphite`` command line: describe, register, demo, train, dump-config.
+
+Exit status: 0 success; 1 an error (bad input, missing file, unreadable weights, ...), reported
+as one line on stderr; 2 a usage error (unknown option, bad value), also one line; 3 the
+registration (``register``) or a demo run did not succeed; 130 interrupted.
+"""
 
 from __future__ import annotations
 
@@ -7,54 +12,182 @@ import dataclasses
 import json
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__
-from .errors import GraphiteError
+from .errors import GraphiteError, InvalidArgumentError, WeightsError
+
+#: Exit status of a registration or demo run that did not succeed (fitness 0 / ground-truth check).
+EXIT_NOT_SUCCESSFUL = 3
+#: Patches described per progress-bar step by ``graphite describe``.
+DESCRIBE_CHUNK = 1024
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line on stderr (exit status 2)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def _progress(total: int, desc: str, quiet: bool, unit: str = "it"):
+    """A tqdm bar on stderr: off with -q, and off by itself when stderr is not a terminal."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, disable=True if quiet else None, file=sys.stderr,
+                dynamic_ncols=True, leave=False)
+
+
+def _check_pictures(*paths) -> None:
+    """Fail before any long work if a picture path has a suffix matplotlib cannot write."""
+    todo = [p for p in paths if p]
+    if todo:
+        from .viz import check_image_path
+
+        for p in todo:
+            check_image_path(p)
+
+
+def _prepare_output(path) -> Path:
+    path = Path(path)
+    if path.is_dir():
+        raise InvalidArgumentError(f"output {str(path)!r} is a folder; give a file name")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _read_cloud(path: str, voxel_size: float | None):
+    """Read a cloud file (PointSet); voxel-downsample it (normals kept or re-estimated) if asked."""
+    from .config import RegistrationConfig
+    from .errors import check_positive
+    from .io.conversion import read_point_cloud
+    from .registration import downsample_with_normals
+
+    ps = read_point_cloud(path)
+    if voxel_size is not None:
+        ps = downsample_with_normals(ps, check_positive("voxel_size", voxel_size), RegistrationConfig())
+    return ps
+
+
+def describe_with_progress(extractor, cloud, seeds=None, quiet: bool = False):
+    """``extractor.compute(cloud, seeds)`` in chunks of :data:`DESCRIBE_CHUNK` patches, with a progress bar.
+
+    Gives the same patches, keypoints, descriptors and scores as one ``compute`` call.
+    """
+    from .extractor import GraphiteFeatures
+    from .patches import select_seeds
+
+    ps = extractor.prepare(cloud)
+    seed_idx = select_seeds(ps.points, seeds, default_count=extractor.num_seeds, method=extractor.seed_method,
+                            rng_seed=extractor.seed)
+    parts = []
+    with _progress(len(seed_idx), "describing", quiet, unit="patch") as bar:
+        for start in range(0, len(seed_idx), DESCRIBE_CHUNK):
+            parts.append(extractor.describe(ps, seed_idx[start:start + DESCRIBE_CHUNK]))
+            bar.update(len(parts[-1]))
+    fields = [f.name for f in dataclasses.fields(GraphiteFeatures)]
+    return ps, GraphiteFeatures(**{f: np.concatenate([getattr(p, f) for p in parts]) for f in fields})
+
+
+def _read_seeds_file(path: str) -> np.ndarray:
+    if not Path(path).is_file():
+        raise InvalidArgumentError(f"seeds file {path!r} does not exist")
+    try:
+        seeds = np.loadtxt(path, dtype=np.int64, ndmin=1)
+    except ValueError as exc:
+        raise InvalidArgumentError(f"seeds file {path!r} must hold one integer index a line: {exc}") from exc
+    if seeds.ndim != 1 or seeds.size == 0:
+        raise InvalidArgumentError(f"seeds file {path!r} must hold one integer index a line, got shape {seeds.shape}")
+    return seeds
 
 
 def _cmd_describe(args) -> int:
     from .extractor import GraphiteExtractor
 
-    ext = GraphiteExtractor(weights=args.weights, patch_radius=args.radius, patch_size=args.patch_size, seed=args.seed)
-    seeds = args.seeds
-    if args.seeds_file:
-        seeds = np.loadtxt(args.seeds_file, dtype=np.int64, ndmin=1)
+    _check_pictures(args.plot, args.plot_descriptors)
+    output = _prepare_output(args.output)
+    seeds = _read_seeds_file(args.seeds_file) if args.seeds_file else args.seeds
+    cloud = _read_cloud(args.cloud, args.voxel_size)
+    ext = GraphiteExtractor(weights=args.weights, patch_radius=args.radius, patch_size=args.patch_size, seed=args.seed,
+                            batch_size=args.batch_size)
     t0 = time.perf_counter()
-    out = ext.compute(args.cloud, seeds=seeds)
+    ps, out = describe_with_progress(ext, cloud, seeds, quiet=args.quiet)
     elapsed = time.perf_counter() - t0
-    np.savez(args.output, keypoints=out.keypoints, descriptors=out.descriptors, scores=out.scores,
-             seeds=out.seeds, keypoint_indices=out.keypoint_indices)
+    arrays = dict(keypoints=out.keypoints, descriptors=out.descriptors, scores=out.scores,
+                  seeds=out.seeds, keypoint_indices=out.keypoint_indices)
+    if args.voxel_size is not None:  # the indices refer to the downsampled cloud: keep it
+        arrays["points"] = ps.points
+    np.savez(output, **arrays)
     if not args.quiet:
-        print(f"described {len(out)} patches in {elapsed:.2f} s -> {args.output}")
+        print(f"described {len(out)} patches of {len(ps)} points in {elapsed:.2f} s -> {output}")
+    if args.plot or args.plot_descriptors:
+        from . import viz
+
+        if args.plot:
+            viz.plot_keypoints(ps.points, out.keypoints, out.scores, args.plot,
+                               title=f"{Path(args.cloud).name}: {len(out)} keypoints coloured by score")
+        if args.plot_descriptors:
+            viz.plot_descriptor_colors(ps.points[out.seeds], out.descriptors, args.plot_descriptors,
+                                       title=f"{Path(args.cloud).name}: descriptors as colours ({len(out)} patches)")
+        if not args.quiet:
+            print("wrote " + ", ".join(p for p in (args.plot, args.plot_descriptors) if p))
     return 0
 
 
 def _cmd_register(args) -> int:
+    from .io.conversion import read_point_cloud
     from .registration import register
 
-    t0 = time.perf_counter()
-    result = register(args.source, args.target, voxel_size=args.voxel_size, features=args.features,
-                      icp=not args.no_icp, seed=args.seed)
-    elapsed = time.perf_counter() - t0
-    T = np.asarray(result.transformation)
-    if args.output:
-        np.savetxt(args.output, T)
+    _check_pictures(args.plot)
+    output = _prepare_output(args.output) if args.output else None
+    extractor = None
+    with _progress(3 if args.plot else 2, "registering", args.quiet, unit="step") as bar:
+        bar.set_postfix_str("reading clouds")
+        source, target = read_point_cloud(args.source), read_point_cloud(args.target)
+        if args.features == "graphite":
+            from .extractor import GraphiteExtractor
+
+            extractor = GraphiteExtractor(weights=args.weights)
+        bar.update()
+        bar.set_postfix_str(f"{args.features} features, RANSAC{'' if args.no_icp else ', ICP'}")
+        t0 = time.perf_counter()
+        result = register(source, target, voxel_size=args.voxel_size, features=args.features, extractor=extractor,
+                          icp=not args.no_icp, seed=args.seed, num_seeds=args.num_seeds)
+        elapsed = time.perf_counter() - t0
+        bar.update()
+        T = np.asarray(result.transformation)
+        if args.plot:
+            from .viz import plot_registration
+
+            bar.set_postfix_str("plotting")
+            plot_registration(source, target, T, args.plot,
+                              title=f"{Path(args.source).name} -> {Path(args.target).name} ({args.features}), "
+                                    f"fitness {result.fitness:.3f}")
+            bar.update()
+    if output:
+        np.savetxt(output, T)
     if args.json:
         print(json.dumps({"transformation": T.tolist(), "fitness": result.fitness,
                           "inlier_rmse": result.inlier_rmse, "seconds": elapsed}))
     elif not args.quiet:
         print(np.array2string(T, precision=6, suppress_small=True))
         print(f"fitness {result.fitness:.4f}  inlier_rmse {result.inlier_rmse:.4f}  time {elapsed:.2f} s")
+        if args.plot:
+            print(f"wrote {args.plot}")
+    if result.fitness == 0:
+        print("graphite register: registration failed (fitness 0, identity returned)", file=sys.stderr)
+        return EXIT_NOT_SUCCESSFUL
     return 0
 
 
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
-    return run_demo(out_dir=args.out, quiet=args.quiet, features=args.features)
+    status = run_demo(out_dir=args.out, quiet=args.quiet, features=args.features, weights=args.weights)
+    return 0 if status == 0 else EXIT_NOT_SUCCESSFUL
 
 
 def _cmd_train(args) -> int:
@@ -72,6 +205,16 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _cmd_bench(args) -> int:
+    from .evaluation.suite import run_suite
+
+    log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    run_suite(args.out, quick=args.quick, data=args.data, weights=args.weights, log=log, parts=tuple(args.parts))
+    if not args.quiet:
+        print(f"wrote {Path(args.out) / 'benchmarks.md'} and results.json")
+    return 0
+
+
 def _cmd_dump_config(args) -> int:
     from .config import GraphiteConfig
 
@@ -81,21 +224,29 @@ def _cmd_dump_config(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``graphite`` (exposed for tests and docs)."""
-    parser = argparse.ArgumentParser(prog="graphite", description="Graphite keypoints, descriptors and registration.")
+    parser = _Parser(prog="graphite", description="Graphite keypoints, descriptors and registration.",
+                     epilog="Exit status: 0 ok, 1 error, 2 usage error, 3 registration / demo not successful.")
     parser.add_argument("--version", action="version", version=f"graphite_features {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("describe", help="keypoints, descriptors and scores of a cloud, saved as .npz")
-    p.add_argument("cloud", help="point cloud file (.ply, .pcd, .xyz, .npy)")
-    p.add_argument("-o", "--output", required=True, help="output .npz")
+    p.add_argument("cloud", help="point cloud file (.ply, .pcd, .xyz, .xyzn, .xyzrgb, .pts, .npy)")
+    p.add_argument("-o", "--output", required=True,
+                   help="output .npz: keypoints (S,3), descriptors (S,32), scores (S,), seeds (S,), keypoint_indices "
+                        "(S,), and points (N,3) of the downsampled cloud with --voxel-size")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--seeds", type=int, default=None, help="number of farthest-point seeds (default 5000)")
     g.add_argument("--seeds-file", help="text file of seed indices, one per line")
+    p.add_argument("--voxel-size", type=float, default=None,
+                   help="voxel-downsample the cloud first (cloud units; 3DMatch: 0.025); indices then refer to it")
     p.add_argument("--radius", type=float, default=0.15, help="patch radius in the cloud's units (default 0.15)")
     p.add_argument("--patch-size", type=int, default=225, help="points per patch (default 225)")
+    p.add_argument("--batch-size", type=int, default=512, help="patches per forward pass (default 512)")
     p.add_argument("--weights", default=None, help="weights file (default: bundled)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--plot", metavar="PNG", help="also draw the keypoints coloured by score into this picture")
+    p.add_argument("--plot-descriptors", metavar="PNG", help="also draw the descriptors as PCA colours into this picture")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
     p.set_defaults(func=_cmd_describe)
 
     p = sub.add_parser("register", help="register SRC onto TGT; prints the 4x4 transformation")
@@ -103,17 +254,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("target")
     p.add_argument("--voxel-size", type=float, default=None, help="voxel in the clouds' units (default: estimated)")
     p.add_argument("--features", choices=("graphite", "fpfh"), default="graphite")
+    p.add_argument("--weights", default=None, help="Graphite weights file (default: bundled)")
+    p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default 5000)")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-o", "--output", help="write the 4x4 transformation to this text file")
     p.add_argument("--json", action="store_true", help="print a JSON object instead of text")
-    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--plot", metavar="PNG", help="also draw a before/after picture of the registration")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
     p.set_defaults(func=_cmd_register)
 
     p = sub.add_parser("demo", help="register the bundled real scan pair and compare with ground truth")
-    p.add_argument("--out", default="graphite_demo", help="output folder for the pictures (default graphite_demo)")
+    p.add_argument("--out", default="graphite_demo",
+                   help="output folder for transformations and before_after.png (default graphite_demo)")
     p.add_argument("--features", choices=("graphite", "fpfh", "both"), default="both")
-    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--weights", default=None, help="Graphite weights file (default: bundled)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no report")
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("train", help="train GraphiteNet (stage 1 corners, stage 2 pose pairs) and write weights")
@@ -130,23 +286,57 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=_cmd_train)
 
+    p = sub.add_parser("bench", help="benchmark Graphite against Open3D FPFH (objects, scans, speed)")
+    p.add_argument("--quick", action="store_true", help="a small run (under 3 minutes) for CI")
+    p.add_argument("--out", default="bench_results", help="output folder for benchmarks.md, results.json, speed.png")
+    p.add_argument("--data", default="../shared/data", help="the shared data folder (default ../shared/data)")
+    p.add_argument("--weights", default=None, help="weights file (default: bundled)")
+    p.add_argument("--parts", nargs="+", choices=("objects", "scans", "speed"), default=["objects", "scans", "speed"])
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.set_defaults(func=_cmd_bench)
+
     p = sub.add_parser("dump-config", help="print the default configuration as JSON")
     p.set_defaults(func=_cmd_dump_config)
+    parser.commands = tuple(sub.choices)
     return parser
 
 
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``graphite`` console script; returns the exit status."""
+    """Entry point of the ``graphite`` console script; returns the exit status (never raises SystemExit)."""
     parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
     try:
-        return int(args.func(args) or 0)
-    except (GraphiteError, FileNotFoundError) as exc:
-        print(f"graphite {args.command}: error: {exc}", file=sys.stderr)
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version and usage errors
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
+    if not getattr(args, "func", None):
+        print(f"graphite: error: give a command: {', '.join(parser.commands)} (see 'graphite --help')", file=sys.stderr)
+        return 2
+    prog = f"graphite {args.command}"
+
+    def show_warning(message, category, filename, lineno, file=None, line=None):
+        print(f"{prog}: warning: {_one_line(message)}", file=sys.stderr)
+
+    try:
+        with warnings.catch_warnings():
+            warnings.showwarning = show_warning
+            return int(args.func(args) or 0)
+    except (GraphiteError, OSError) as exc:
+        hint = ""
+        if isinstance(exc, WeightsError) and getattr(args, "weights", "") is None:
+            hint = "; pass --weights PATH" + (" or --features fpfh" if hasattr(args, "features") else "")
+        print(f"{prog}: error: {_one_line(exc)}{hint}", file=sys.stderr)
         return 1
+    except ImportError as exc:  # an optional dependency (matplotlib for --plot)
+        print(f"{prog}: error: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import importlib.resources
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
+from .errors import InvalidArgumentError
 from .evaluation.metrics import relative_pose_errors
+from .extractor import GraphiteExtractor
 from .registration import register
 
 #: 3DMatch's registration success rule: rotation < 15 degrees and translation < 0.3 m.
@@ -23,24 +27,61 @@ def load_sample_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return z["source"], z["target"], z["T_gt"]
 
 
-def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, features: str = "both") -> int:
-    """Register the sample pair with each feature kind, print errors, return 0 if every run succeeded."""
+def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, features: str = "both", *,
+             weights=None, plot: bool = True) -> int:
+    """Register the sample pair with each feature kind, print errors, return 0 if every run succeeded.
+
+    Writes ``transformation_<kind>.txt`` (4x4, maps source into target) for every kind run, and
+    ``before_after.png`` (see :func:`graphite_features.viz.plot_registration`) of the first kind
+    run (Graphite when ``features="both"``), plus ``before_after_fpfh.png`` with ``"both"``.
+
+    Args:
+        out_dir: output folder (created).
+        quiet: no report and no progress bar.
+        features: "graphite", "fpfh" or "both".
+        weights: Graphite weights (path or GraphiteNet) instead of the bundled file.
+        plot: write the pictures (needs matplotlib; skipped with a note on stderr without it).
+    """
+    if features not in ("graphite", "fpfh", "both"):
+        raise InvalidArgumentError(f"features must be 'graphite', 'fpfh' or 'both', got {features!r}")
     src, tgt, gt = load_sample_pair()
     kinds = ("graphite", "fpfh") if features == "both" else (features,)
+    extractor = GraphiteExtractor(weights=weights) if "graphite" in kinds else None
+    if plot:
+        from . import viz
+
+        try:
+            viz.check_image_path("before_after.png")  # imports matplotlib
+        except ImportError as exc:
+            print(f"graphite demo: note: no pictures: {exc}", file=sys.stderr)
+            plot = False
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    ok = True
+    ok, written = True, []
     if not quiet:
         print(f"sample pair: source {len(src)} points, target {len(tgt)} points (3DMatch, metres)")
-    for kind in kinds:
+    bar = tqdm(kinds, desc="registering", unit="run", disable=True if quiet else None, file=sys.stderr, leave=False)
+    for i, kind in enumerate(bar):
+        bar.set_postfix_str(kind)
         t0 = time.perf_counter()
-        result = register(src, tgt, voxel_size=0.025, features=kind, seed=0)
+        result = register(src, tgt, voxel_size=0.025, features=kind, extractor=extractor, seed=0)
         seconds = time.perf_counter() - t0
-        rre, rte = relative_pose_errors(np.asarray(result.transformation), gt)
+        T = np.asarray(result.transformation)
+        rre, rte = relative_pose_errors(T, gt)
         success = rre < SUCCESS_RRE_DEG and rte < SUCCESS_RTE_M
         ok &= success
-        np.savetxt(out_dir / f"transformation_{kind}.txt", np.asarray(result.transformation))
+        np.savetxt(out_dir / f"transformation_{kind}.txt", T)
+        written.append(f"transformation_{kind}.txt")
+        if plot:
+            name = "before_after.png" if i == 0 else f"before_after_{kind}.png"
+            viz.plot_registration(src, tgt, T, out_dir / name,
+                                  title=f"bundled 3DMatch pair, {kind}: rotation error {rre:.1f} deg, "
+                                        f"translation error {rte:.2f} m")
+            written.append(name)
         if not quiet:
-            print(f"{kind:9s} rotation error {rre:6.2f} deg  translation error {rte:.3f} m  fitness {result.fitness:.3f}  "
-                  f"time {seconds:.2f} s  {'success' if success else 'FAILED'}")
+            bar.write(f"{kind:9s} rotation error {rre:6.2f} deg  translation error {rte:.3f} m  "
+                      f"fitness {result.fitness:.3f}  time {seconds:.2f} s  {'success' if success else 'FAILED'}",
+                      file=sys.stdout)
+    if not quiet:
+        print(f"wrote {', '.join(written)} in {out_dir}")
     return 0 if ok else 1

@@ -16,10 +16,22 @@ from ..config import RegistrationConfig
 from ..extractor import GraphiteExtractor
 from ..matching import match
 from ..registration import register
-from .metrics import feature_match_recall, inlier_ratio, registration_success, relative_pose_errors, summarize_object_registration
+from .metrics import (
+    feature_match_recall,
+    inlier_ratio,
+    registration_success,
+    relative_pose_errors,
+    rotation_error_deg,
+    summarize_object_registration,
+    symmetric_alignment_error,
+)
 from .protocols import iter_object_pairs, load_3dmatch_pair
 
 reg = o3d.pipelines.registration
+
+
+#: ADD-S success threshold for unit-sphere objects (5 % of the object radius).
+ADDS_SUCCESS = 0.05
 
 
 def object_registration(mesh_paths, *, features: str, pairs_per_mesh: int = 5, seed: int = 0, noise_sigma: float = 0.0,
@@ -30,20 +42,28 @@ def object_registration(mesh_paths, *, features: str, pairs_per_mesh: int = 5, s
 
     Returns:
         dict with the DCP metrics of :func:`summarize_object_registration` (degrees / units),
-        ``seconds_per_pair`` and ``num_pairs``.
+        ``adds_success_rate`` (symmetric alignment error < 0.05, which also accepts a symmetric
+        shape laid onto itself), ``seconds_per_pair``, ``num_pairs`` and ``per_mesh``
+        (mesh name -> list of (rotation error deg, ADD-S)).
     """
-    T_est, T_gt, euler, seconds = [], [], [], []
-    for _, pair in iter_object_pairs(mesh_paths, seed, pairs_per_mesh, num_points=num_points, noise_sigma=noise_sigma,
-                                     resample_target=resample_target, crop_ratio=crop_ratio):
+    T_est, T_gt, euler, seconds, adds = [], [], [], [], []
+    per_mesh: dict[str, list] = {}
+    for name, pair in iter_object_pairs(mesh_paths, seed, pairs_per_mesh, num_points=num_points, noise_sigma=noise_sigma,
+                                        resample_target=resample_target, crop_ratio=crop_ratio):
         t0 = time.perf_counter()
         result = register(pair.source, pair.target, features=features, extractor=extractor, icp=icp, seed=seed,
                           config=config)
         seconds.append(time.perf_counter() - t0)
-        T_est.append(np.asarray(result.transformation))
+        T = np.asarray(result.transformation)
+        T_est.append(T)
         T_gt.append(pair.T_gt)
         euler.append(pair.euler_deg)
+        adds.append(symmetric_alignment_error(pair.source, T, pair.T_gt))
+        per_mesh.setdefault(name, []).append((float(rotation_error_deg(T, pair.T_gt)), adds[-1]))
     summary = summarize_object_registration(np.stack(T_est), np.stack(T_gt), euler_gt_deg=np.stack(euler))
+    summary["adds_success_rate"] = float(np.mean(np.asarray(adds) < ADDS_SUCCESS))
     summary["seconds_per_pair"] = float(np.mean(seconds))
+    summary["per_mesh"] = per_mesh
     return summary
 
 
@@ -61,12 +81,14 @@ def best_fpfh_radius(mesh_paths, factors=(2.5, 5.0, 7.5, 10.0), **kwargs) -> tup
 def scan_descriptor_matching(src: np.ndarray, ref: np.ndarray, T_gt: np.ndarray, *, features: str, voxel: float = 0.025,
                              num_seeds: int = 5000, seed: int = 0, tau1: float = 0.1, tau2: float = 0.05,
                              extractor: GraphiteExtractor | None = None, mutual: bool = False,
-                             fpfh_radius_factor: float = 5.0) -> dict:
+                             fpfh_radius_factor: float = 5.0, patch_radius_factor: float | None = None,
+                             anchor: str = "seeds") -> dict:
     """Inlier ratio of descriptor matches on a scan pair (3DMatch convention: tau1 0.1 m, tau2 0.05).
 
     Both clouds are voxelised at ``voxel``, ``num_seeds`` random seeds are described, descriptors
     are matched by nearest neighbour (``mutual`` optional) and a match is an inlier when the
-    ground-truth-aligned keypoints lie within ``tau1``.
+    ground-truth-aligned points lie within ``tau1``. For Graphite, ``anchor`` picks the point a
+    descriptor stands for: its seed (patch centre) or its detected keypoint.
     """
     from ..io.conversion import PointSet, to_legacy_point_cloud
     from ..patches import select_seeds
@@ -84,9 +106,11 @@ def scan_descriptor_matching(src: np.ndarray, ref: np.ndarray, T_gt: np.ndarray,
         fr = np.asarray(reg.compute_fpfh_feature(to_legacy_point_cloud(r.points, r.normals), param).data).T[seeds_r]
         kp_s, kp_r = s.points[seeds_s], r.points[seeds_r]
     else:
-        ext = (extractor or GraphiteExtractor()).replace(patch_radius=cfg.patch_radius_factor * voxel)
+        factor = patch_radius_factor or cfg.patch_radius_factor
+        ext = (extractor or GraphiteExtractor()).replace(patch_radius=factor * voxel)
         a, b = ext.describe(s, seeds_s), ext.describe(r, seeds_r)
-        fs, fr, kp_s, kp_r = a.descriptors, b.descriptors, a.keypoints, b.keypoints
+        fs, fr = a.descriptors, b.descriptors
+        kp_s, kp_r = (a.keypoints, b.keypoints) if anchor == "keypoints" else (s.points[seeds_s], r.points[seeds_r])
     seconds = time.perf_counter() - t0
     pairs = match(fs, fr, mutual=mutual)
     ir = inlier_ratio(kp_s[pairs[:, 0]], kp_r[pairs[:, 1]], T_gt, tau1=tau1)
@@ -95,12 +119,12 @@ def scan_descriptor_matching(src: np.ndarray, ref: np.ndarray, T_gt: np.ndarray,
 
 
 def scan_registration(src, ref, T_gt, *, features: str, seeds=range(10), voxel: float = 0.025,
-                      extractor: GraphiteExtractor | None = None) -> dict:
+                      extractor: GraphiteExtractor | None = None, anchor: str = "seeds") -> dict:
     """Registration success over several seeds (3DMatch rule: RRE < 15 deg and RTE < 0.3 m)."""
     ok, rre, rte, secs = [], [], [], []
     for sd in seeds:
         t0 = time.perf_counter()
-        result = register(src, ref, voxel, features=features, extractor=extractor, seed=int(sd))
+        result = register(src, ref, voxel, features=features, extractor=extractor, seed=int(sd), anchor=anchor)
         secs.append(time.perf_counter() - t0)
         e_r, e_t = relative_pose_errors(np.asarray(result.transformation), T_gt)
         rre.append(e_r)

@@ -397,3 +397,24 @@ def registration_success(T_est, T_gt, rre_deg: float = 15.0, rte: float = 0.3) -
     e_r, e_t = relative_pose_errors(T_est, T_gt)
     ok = np.logical_and(np.asarray(e_r) < rre_deg, np.asarray(e_t) < rte)
     return bool(ok) if ok.ndim == 0 else ok
+
+
+def symmetric_alignment_error(points, T_est, T_gt) -> float:
+    """ADD-S: mean distance from each point moved by ``T_est`` to the nearest point moved by ``T_gt``.
+
+    Unlike rotation errors it is near 0 for any pose that lays the shape onto itself, so it judges
+    registrations of symmetric objects (cylinders, capsules, boxes) by their geometry.
+
+    Args:
+        points: (N, 3) source points; T_est, T_gt: (4, 4).
+
+    Returns:
+        Mean distance in the points' units.
+    """
+    from scipy.spatial import cKDTree
+
+    pts = _points(points, "points")
+    A, B = _homogeneous(T_est, "T_est"), _homogeneous(T_gt, "T_gt")
+    est = pts @ A[:3, :3].T + A[:3, 3]
+    ref = pts @ B[:3, :3].T + B[:3, 3]
+    return float(cKDTree(ref).query(est, k=1)[0].mean())

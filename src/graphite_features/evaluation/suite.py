@@ -69,15 +69,16 @@ def run_scans(data: Path, extractor: GraphiteExtractor, quick: bool, log) -> tup
     src, ref, gt = load_3dmatch_pair(data / "scans" / "3dmatch_pair")
     rows, records = [], []
     seeds = range(2) if quick else range(10)
-    for method in ("fpfh", "graphite"):
+    for method, anchor in (("fpfh", "seeds"), ("graphite", "seeds"), ("graphite", "keypoints")):
         ext = extractor if method == "graphite" else None
-        m = scan_descriptor_matching(src, ref, gt, features=method, extractor=ext)
-        mm = scan_descriptor_matching(src, ref, gt, features=method, extractor=ext, mutual=True)
-        r = scan_registration(src, ref, gt, features=method, seeds=seeds, extractor=ext)
-        records.append({"method": method, "matching": m, "mutual": mm, "registration": r})
-        rows.append([method, m["inlier_ratio"], mm["inlier_ratio"], m["feature_match_recall"], r["success_rate"],
+        m = scan_descriptor_matching(src, ref, gt, features=method, extractor=ext, anchor=anchor)
+        mm = scan_descriptor_matching(src, ref, gt, features=method, extractor=ext, mutual=True, anchor=anchor)
+        r = scan_registration(src, ref, gt, features=method, seeds=seeds, extractor=ext, anchor=anchor)
+        label = method if method == "fpfh" else f"graphite ({anchor})"
+        records.append({"method": label, "matching": m, "mutual": mm, "registration": r})
+        rows.append([label, m["inlier_ratio"], mm["inlier_ratio"], m["feature_match_recall"], r["success_rate"],
                      r["median_rre"], r["median_rte"], r["seconds_per_run"]])
-        log(f"scans {method:8s} inlier ratio {m['inlier_ratio']:.3f} registration success {r['success_rate']:.2f}")
+        log(f"scans {label:20s} inlier ratio {m['inlier_ratio']:.3f} registration success {r['success_rate']:.2f}")
     header = ["method", "inlier ratio", "inlier ratio (mutual)", "FMR (tau2 0.05)", f"success ({len(seeds)} seeds)",
               "median RRE deg", "median RTE m", "s / registration"]
     text = ("3DMatch pair (`../shared/data/scans/3dmatch_pair`), 2.5 cm voxel, 5000 random seeds per cloud, "
