@@ -170,6 +170,29 @@ def test_bit_identical_across_runs_and_thread_counts(object_extractor, cloud):
     np.testing.assert_array_equal(two, again)
 
 
+def test_register_same_transformation_across_runs_and_thread_counts(cloud, object_extractor):
+    from conftest import rigid
+
+    T = rigid(seed=8, translation=(0.1, 0.2, -0.3))
+    tgt = cloud[:, :3] @ T[:3, :3].T + T[:3, 3]
+    before = torch.get_num_threads()
+    results = []
+    try:
+        for threads in (1, 2, 1):
+            torch.set_num_threads(threads)
+            results.append(gf.register(cloud[:, :3], tgt, 0.05, extractor=object_extractor, num_seeds=200, seed=4).transformation)
+    finally:
+        torch.set_num_threads(before)
+    for r in results[1:]:
+        np.testing.assert_array_equal(r, results[0])
+
+
+def test_error_hierarchy():
+    for cls in (gf.InvalidPointCloudError, gf.InvalidArgumentError, gf.WeightsError):
+        assert issubclass(cls, gf.GraphiteError) and issubclass(cls, ValueError)
+    assert issubclass(gf.WeightsError, RuntimeError)
+
+
 def test_thread_safety(object_extractor, cloud):
     serial = [object_extractor.compute(cloud, seeds=SEEDS[i::4]).descriptors for i in range(4)]
     results = [None] * 4

@@ -1,7 +1,7 @@
 """Exceptions raised at the public boundary, and the small checks that raise them.
 
-Every error the library raises on bad input derives from :class:`GraphiteError`, and the
-input errors are also :class:`ValueError` so ``except ValueError`` keeps working.
+Every error the library raises on bad input derives from :class:`GraphiteError`, and all of
+them are also :class:`ValueError` so ``except ValueError`` keeps working.
 """
 
 from __future__ import annotations
@@ -21,8 +21,11 @@ class InvalidArgumentError(GraphiteError, ValueError):
     """An argument other than the cloud is out of range (radius, seeds, sizes, ...)."""
 
 
-class WeightsError(GraphiteError, RuntimeError):
-    """A weights file is missing, corrupt, truncated or incompatible with this version."""
+class WeightsError(GraphiteError, ValueError, RuntimeError):
+    """A weights file is missing, corrupt, truncated or incompatible with this version.
+
+    Also a ValueError (a bad file was given) and a RuntimeError (loading failed), so either
+    ``except`` clause catches it."""
 
 
 class GraphiteWarning(UserWarning):

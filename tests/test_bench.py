@@ -1,0 +1,26 @@
+"""`graphite bench --quick` runs in CI: every section, both methods, tables written."""
+
+import json
+
+import pytest
+
+from conftest import DATA, data_path
+from graphite_features.cli import main
+
+
+@pytest.mark.slow
+def test_quick_bench_writes_tables(tmp_path):
+    data_path("scans", "3dmatch_pair")
+    assert main(["bench", "--quick", "-q", "--out", str(tmp_path), "--data", str(DATA)]) == 0
+    text = (tmp_path / "benchmarks.md").read_text()
+    for heading in ("## objects", "## scans", "## speed"):
+        assert heading in text
+    results = json.loads((tmp_path / "results.json").read_text())
+    methods = {r["method"] for r in results["objects"]}
+    assert methods == {"fpfh", "graphite"}
+    assert {r["method"] for r in results["scans"]} == {"fpfh", "graphite (seeds)", "graphite (keypoints)"}
+    speed = results["speed"][0]
+    assert speed["seeds"] == 5000 and speed["graphite_per_s"] > 0 and speed["fpfh_per_s"] > 0
+    fpfh_scan = next(r for r in results["scans"] if r["method"] == "fpfh")
+    assert fpfh_scan["registration"]["success_rate"] == 1.0  # the real pair registers with FPFH
+    assert (tmp_path / "speed.png").is_file()
