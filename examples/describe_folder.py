@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     parser.add_argument("-o", "--output", required=True, help="folder for the .npz files (OUTDIR, created)")
     parser.add_argument("--voxel-size", type=float, default=None, help="voxel-downsample each cloud first (cloud units)")
     parser.add_argument("--seeds", type=int, default=5000, help="farthest-point patches per cloud (default 5000)")
-    parser.add_argument("--radius", type=float, default=0.15, help="patch radius in the clouds' units (default 0.15)")
+    parser.add_argument("--radius", type=float, default=0.25, help="patch radius in the clouds' units (default 0.25)")
     parser.add_argument("--patch-size", type=int, default=225, help="points per patch (default 225)")
     parser.add_argument("--batch-size", type=int, default=512, help="patches per forward pass (default 512)")
     parser.add_argument("--weights", help="Graphite weights file (default: the bundled weights)")

@@ -11,11 +11,11 @@ then point-to-plane ICP. Moving from FPFH to Graphite changes one line (plus the
      ...
      pcd_down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 2, max_nn=30))
     -pcd_fpfh = o3d.pipelines.registration.compute_fpfh_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 5, max_nn=100))
-    +pcd_fpfh = gf.compute_graphite_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 6, max_nn=225))
+    +pcd_fpfh = gf.compute_graphite_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 10, max_nn=225))
 
 Everything else (RANSAC, checkers, ICP) stays as it was: ``compute_graphite_feature`` returns an
-Open3D ``Feature`` (32 numbers per point instead of FPFH's 33). The patch radius 6 voxels and 225
-points are the 3DMatch convention (0.15 m at 2.5 cm). The script below keeps both lines so
+Open3D ``Feature`` (32 numbers per point instead of FPFH's 33). The patch radius of 10 voxels and 225
+points (0.25 m at 2.5 cm) matched better than the 3DMatch convention of 6 voxels (0.15 m). The script below keeps both lines so
 ``--features`` can pick either; ``--weights`` uses another weights file instead of the bundled one.
 
 By default it registers the bundled real 3DMatch pair and compares with its ground truth:
@@ -51,7 +51,7 @@ def preprocess_point_cloud(pcd, voxel_size, features="graphite", extractor=None)
     if features == "fpfh":
         pcd_fpfh = o3d.pipelines.registration.compute_fpfh_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 5, max_nn=100))
     else:  # the one line that replaces it (extractor=None: the bundled weights)
-        pcd_fpfh = gf.compute_graphite_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 6, max_nn=225), extractor=extractor)
+        pcd_fpfh = gf.compute_graphite_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 10, max_nn=225), extractor=extractor)
     return pcd_down, pcd_fpfh
 
 

@@ -29,7 +29,7 @@ def main(argv=None) -> int:
     parser.add_argument("-o", "--output", required=True, help="picture to write (.png, .pdf, .svg, ...)")
     parser.add_argument("--voxel-size", type=float, default=None, help="voxel-downsample the cloud first (cloud units)")
     parser.add_argument("--seeds", type=int, default=500, help="farthest-point patches to draw (default 500)")
-    parser.add_argument("--radius", type=float, default=0.15, help="patch radius in the cloud's units (default 0.15)")
+    parser.add_argument("--radius", type=float, default=0.25, help="patch radius in the cloud's units (default 0.25)")
     parser.add_argument("--patch-size", type=int, default=225, help="points per patch (default 225)")
     parser.add_argument("--weights", help="Graphite weights file (default: the bundled weights)")
     parser.add_argument("--view", choices=viz.VIEWS, default="auto", help="projection (default auto: top-down)")

@@ -93,7 +93,7 @@ def test_dump_config_prints_the_defaults(capsys):
     status, out, _ = run(capsys, "dump-config")
     assert status == 0
     cfg = json.loads(out)
-    assert cfg["patch"]["radius"] == 0.15 and cfg["patch"]["num_points"] == 225
+    assert cfg["patch"]["radius"] == 0.25 and cfg["patch"]["num_points"] == 225
     assert cfg["model"]["descriptor_dim"] == 32
 
 

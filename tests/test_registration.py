@@ -94,3 +94,20 @@ def test_match_mutual_and_dimension_check():
     assert len(gf.match(extra, a, mutual=True)) == 50
     with pytest.raises(gf.InvalidArgumentError, match="dimensions differ"):
         gf.match(a, rng.normal(size=(5, 4)))
+
+
+def test_real_3dmatch_pair_with_bundled_graphite_weights():
+    folder = data_path("scans", "3dmatch_pair")
+    src, ref, gt = (np.load(folder / f) for f in ("src.npy", "ref.npy", "gt.npy"))
+    result = gf.register(src, ref, voxel_size=0.025)  # default: Graphite, bundled weights
+    assert rotation_error_deg(result.transformation, gt) < 15
+    assert np.linalg.norm(result.transformation[:3, 3] - gt[:3, 3]) < 0.3
+    assert gf.assess_registration(src, ref, result, 0.025).success
+
+
+def test_bundled_weights_are_the_trained_ones():
+    model, meta = gf.load_weights()
+    assert meta["train"]["stage"] == "both" and meta["train"]["seed"] == 0
+    assert meta["train"]["stage1_steps"] == 4000 and meta["train"]["stage2_steps"] == 4000
+    held_out = {"boolean.ply", "capsule.ply", "cylinder.ply", "duck.ply", "large_block_obb.ply", "pins.ply", "tube.ply"}
+    assert not held_out & set(meta["training_meshes"]), "held-out meshes must not be trained on"

@@ -239,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seeds-file", help="text file of seed indices, one per line")
     p.add_argument("--voxel-size", type=float, default=None,
                    help="voxel-downsample the cloud first (cloud units; 3DMatch: 0.025); indices then refer to it")
-    p.add_argument("--radius", type=float, default=0.15, help="patch radius in the cloud's units (default 0.15)")
+    p.add_argument("--radius", type=float, default=0.25, help="patch radius in the cloud's units (default 0.25)")
     p.add_argument("--patch-size", type=int, default=225, help="points per patch (default 225)")
     p.add_argument("--batch-size", type=int, default=512, help="patches per forward pass (default 512)")
     p.add_argument("--weights", default=None, help="weights file (default: bundled)")

@@ -13,14 +13,15 @@ class PatchConfig:
     """How patches are cut around seeds.
 
     Attributes:
-        radius: patch radius in the cloud's units (metres for scans). 3DMatch convention 0.15 m.
+        radius: patch radius in the cloud's units (metres for scans); 10 voxels at 2.5 cm.
+            (3DMatch convention 0.15 m; 0.25 m matched better with the bundled weights.)
         num_points: points per patch, n; the nearest ``num_points`` inside ``radius`` are kept.
             Patches with fewer points are masked (never padded with outside points).
         edge_factor: graph edges join points closer than ``edge_factor`` times the patch's
             median nearest-neighbour spacing ("r follows the point resolution").
     """
 
-    radius: float = 0.15
+    radius: float = 0.25
     num_points: int = 225
     edge_factor: float = 2.0
 
@@ -89,7 +90,8 @@ class RegistrationConfig:
 
     Attributes:
         normal_radius_factor / normal_max_nn: normal estimation (Open3D tutorial: 2 v, 30).
-        patch_radius_factor: Graphite patch radius = factor * voxel (3DMatch: 0.15 / 0.025 = 6).
+        patch_radius_factor: Graphite patch radius = factor * voxel (3DMatch: 0.15 / 0.025 = 6;
+            10 matched better with the bundled weights: docs/model_card.md).
         fpfh_radius_factor / fpfh_max_nn: FPFH search (Open3D tutorial: 5 v, 100).
         num_seeds: patches described per cloud (3DMatch convention: 5000).
         ransac_distance_factor: RANSAC inlier distance = factor * voxel (tutorial: 1.5).
@@ -100,7 +102,7 @@ class RegistrationConfig:
 
     normal_radius_factor: float = 2.0
     normal_max_nn: int = 30
-    patch_radius_factor: float = 6.0
+    patch_radius_factor: float = 10.0
     fpfh_radius_factor: float = 5.0
     fpfh_max_nn: int = 100
     num_seeds: int = 5000

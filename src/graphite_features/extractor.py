@@ -68,7 +68,8 @@ class GraphiteExtractor:
     Args:
         weights: None for the bundled weights, a path to a weights file, or a
             :class:`~graphite_features.model.GraphiteNet` (used as given, switched to eval mode).
-        patch_radius: patch radius R in the cloud's units (3DMatch scans: 0.15 m). ``None`` makes
+        patch_radius: patch radius R in the cloud's units (default 0.25 m = 10 voxels at
+            2.5 cm; the 3DMatch convention 0.15 m matched worse with the bundled weights). ``None`` makes
             every patch the ``patch_size`` nearest neighbours, scaled by their farthest distance.
         patch_size: points per patch n (3DMatch: 225). Smaller patches are masked.
         device: "cpu" (default), "cuda", "cuda:N" or "auto".
@@ -90,7 +91,7 @@ class GraphiteExtractor:
     def __init__(
         self,
         weights: str | os.PathLike | GraphiteNet | None = None,
-        patch_radius: float | None = 0.15,
+        patch_radius: float | None = 0.25,
         patch_size: int = 225,
         device: str = "cpu",
         batch_size: int = 512,

@@ -60,7 +60,7 @@ def compute_graphite_feature(input, search_param, indices=None, *, extractor: Gr
         and ``registration_fgr_based_on_feature_matching``.
 
     Example:
-        >>> feat = compute_graphite_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=0.15, max_nn=225))  # doctest: +SKIP
+        >>> feat = compute_graphite_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=0.25, max_nn=225))  # doctest: +SKIP
     """
     radius, max_nn = search_param_to_patch(search_param)
     if max_nn < 2:
