@@ -1,7 +1,8 @@
 """Descriptor throughput and peak memory: Graphite vs Open3D FPFH, in one run, on one cloud.
 
 Default case (issue 2): ../shared/data/scans/3dmatch_fragments/cloud_bin_0.ply voxelised at
-2.5 cm, 5000 farthest-point seeds, Graphite patches of 225 points within 0.15 m, FPFH with
+2.5 cm, 5000 farthest-point seeds, Graphite patches of 225 points within 6 voxels (0.15 m, the
+3DMatch convention) and 10 voxels (0.25 m, the default), FPFH with
 radius 0.125 m (5 voxels) and max_nn 100 at the same 5000 points. Normals are estimated once,
 before timing, for both. Each method runs in its own process so its peak memory is its own.
 Speed does not depend on the weight values, so a seeded random network is timed unless
@@ -40,7 +41,7 @@ def _prepare(cloud: str, voxel: float, seeds: int):
     return down, pts, select_seeds(pts, seeds, default_count=seeds, rng_seed=0)
 
 
-def _run(method: str, cloud: str, voxel: float, seeds: int, repeats: int, weights, threads, queue) -> None:
+def _run(method: str, cloud: str, voxel: float, seeds: int, repeats: int, weights, threads, queue, radius_voxels=10.0) -> None:
     import numpy as np
     import open3d as o3d
     import torch
@@ -54,7 +55,7 @@ def _run(method: str, cloud: str, voxel: float, seeds: int, repeats: int, weight
 
         torch.manual_seed(0)
         net = gf.GraphiteNet() if weights is None else weights
-        ext = gf.GraphiteExtractor(weights=net, patch_radius=6 * voxel, patch_size=225)
+        ext = gf.GraphiteExtractor(weights=net, patch_radius=radius_voxels * voxel, patch_size=225)
         ps = PointSet(pts.copy(), np.asarray(down.normals).copy())
         fn = lambda: ext.describe(ps, seed_idx)  # noqa: E731
     else:
@@ -69,15 +70,16 @@ def _run(method: str, cloud: str, voxel: float, seeds: int, repeats: int, weight
         fn()
         times.append(time.perf_counter() - t0)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    queue.put({"method": method, "points": len(pts), "seeds": len(seed_idx), "best_s": min(times),
+    queue.put({"method": method if method == "fpfh" else f"graphite R={radius_voxels:g}v", "points": len(pts), "seeds": len(seed_idx), "best_s": min(times),
                "median_s": sorted(times)[len(times) // 2], "peak_rss_mib": peak / 1024, "rss_increase_mib": (peak - base) / 1024})
 
 
-def measure(method: str, cloud: str, voxel: float, seeds: int, repeats: int = 3, weights=None, threads=None) -> dict:
+def measure(method: str, cloud: str, voxel: float, seeds: int, repeats: int = 3, weights=None, threads=None,
+            radius_voxels: float = 10.0) -> dict:
     """Run one method in a fresh process and return its timing and memory row."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=_run, args=(method, cloud, voxel, seeds, repeats, weights, threads, q))
+    p = ctx.Process(target=_run, args=(method, cloud, voxel, seeds, repeats, weights, threads, q, radius_voxels))
     p.start()
     row = q.get()
     p.join()
@@ -99,14 +101,17 @@ def main(argv=None) -> int:
 
     print(f"machine: {platform.processor() or platform.machine()}, {mp.cpu_count()} cores; torch {torch.__version__} "
           f"({torch.get_num_threads()} threads), open3d {o3d.__version__}")
-    rows = [measure(m, args.cloud, args.voxel, args.seeds, args.repeats, args.weights) for m in ("fpfh", "graphite")]
+    rows = [measure("fpfh", args.cloud, args.voxel, args.seeds, args.repeats, args.weights)]
+    rows += [measure("graphite", args.cloud, args.voxel, args.seeds, args.repeats, args.weights, radius_voxels=rv)
+             for rv in (6.0, 10.0)]
     print(f"cloud {Path(args.cloud).name} at {args.voxel} m: {rows[0]['points']} points, {rows[0]['seeds']} seeds")
-    print(f"{'method':10s} {'best s':>8s} {'median s':>9s} {'desc/s':>10s} {'peak RSS MiB':>13s} {'+RSS MiB':>9s}")
+    print(f"{'method':18s} {'best s':>8s} {'median s':>9s} {'desc/s':>10s} {'peak RSS MiB':>13s} {'+RSS MiB':>9s}")
     for r in rows:
-        print(f"{r['method']:10s} {r['best_s']:8.3f} {r['median_s']:9.3f} {r['descriptors_per_s']:10.0f} "
+        print(f"{r['method']:18s} {r['best_s']:8.3f} {r['median_s']:9.3f} {r['descriptors_per_s']:10.0f} "
               f"{r['peak_rss_mib']:13.0f} {r['rss_increase_mib']:9.0f}")
-    ratio = rows[1]["descriptors_per_s"] / rows[0]["descriptors_per_s"]
-    print(f"Graphite / FPFH descriptor rate: {ratio:.3f}")
+    ratio = {r["method"]: r["descriptors_per_s"] / rows[0]["descriptors_per_s"] for r in rows[1:]}
+    for name, value in ratio.items():
+        print(f"{name} / FPFH descriptor rate: {value:.3f}")
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": rows, "ratio": ratio}, indent=2))
     return 0

@@ -130,12 +130,15 @@ def run_speed(data: Path, extractor: GraphiteExtractor, quick: bool, log, out_di
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for key, label in (("graphite_s", "Graphite"), ("fpfh_s", "Open3D FPFH")):
-            ax.loglog([r["seeds"] * 1 for r in records], [r[key] for r in records], "o-", label=label)
-        ax.set_xlabel("descriptors computed")
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for key, label, colour in (("graphite_s", "Graphite", "tab:blue"), ("fpfh_s", "Open3D FPFH", "tab:orange")):
+            ax.loglog([r["seeds"] for r in records], [r[key] for r in records], "o", color=colour, label=label)
+            for r in records:
+                ax.annotate(f"{r['points'] / 1000:.0f}k pts", (r["seeds"], r[key]), textcoords="offset points",
+                            xytext=(6, -3), fontsize=7, color=colour)
+        ax.set_xlabel("descriptors computed (seeds)")
         ax.set_ylabel("seconds")
-        ax.set_title("Descriptor time vs count (cloud sizes in the table)")
+        ax.set_title("Descriptor time: Graphite grows with seeds, FPFH with cloud points")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend()
         fig.tight_layout()
