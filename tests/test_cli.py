@@ -146,16 +146,17 @@ def test_describe_seeds_file_and_quiet(capsys, tmp_path, fragment, weights_file)
         assert z["descriptors"].shape == (12, 32)
 
 
-def test_chunked_describe_equals_one_compute(monkeypatch, random_net):
+def test_describe_with_progress_equals_one_compute_and_reports_every_batch(random_net):
     pts = np.load(data_path("scans", "3dmatch_pair", "src.npy"))[::20]
-    ext = gf.GraphiteExtractor(weights=random_net, num_seeds=45)
-    monkeypatch.setattr(cli, "DESCRIBE_CHUNK", 16)  # three chunks, the last one short
-    _, chunked = cli.describe_with_progress(ext, pts, quiet=True)
+    ext = gf.GraphiteExtractor(weights=random_net, num_seeds=45, batch_size=16)  # three batches, the last short
+    _, shown = cli.describe_with_progress(ext, pts, quiet=True)
     whole = ext.compute(pts)
     for name in ("seeds", "keypoint_indices"):
-        np.testing.assert_array_equal(getattr(chunked, name), getattr(whole, name))
-    np.testing.assert_allclose(chunked.descriptors, whole.descriptors, atol=1e-5)
-    np.testing.assert_allclose(chunked.scores, whole.scores, atol=1e-5)
+        np.testing.assert_array_equal(getattr(shown, name), getattr(whole, name))
+    np.testing.assert_array_equal(shown.descriptors, whole.descriptors)
+    calls = []
+    ext.compute(pts, progress=lambda done, total: calls.append((done, total)))
+    assert calls == [(16, 45), (32, 45), (45, 45)]
 
 
 # --- register and demo ------------------------------------------------------------------------

@@ -23,9 +23,6 @@ from .errors import GraphiteError, InvalidArgumentError, WeightsError
 #: Exit status of a registration or demo run that did not succeed (fitness 0 / ground-truth check).
 EXIT_NOT_SUCCESSFUL = 3
 #: Patches described per progress-bar step by ``graphite describe``.
-DESCRIBE_CHUNK = 1024
-
-
 class _Parser(argparse.ArgumentParser):
     """An ArgumentParser whose usage errors are one line on stderr (exit status 2)."""
 
@@ -73,23 +70,21 @@ def _read_cloud(path: str, voxel_size: float | None):
 
 
 def describe_with_progress(extractor, cloud, seeds=None, quiet: bool = False):
-    """``extractor.compute(cloud, seeds)`` in chunks of :data:`DESCRIBE_CHUNK` patches, with a progress bar.
-
-    Gives the same patches, keypoints, descriptors and scores as one ``compute`` call.
-    """
-    from .extractor import GraphiteFeatures
+    """``extractor.compute(cloud, seeds)`` with a progress bar; returns (prepared cloud, features)."""
     from .patches import select_seeds
 
     ps = extractor.prepare(cloud)
     seed_idx = select_seeds(ps.points, seeds, default_count=extractor.num_seeds, method=extractor.seed_method,
                             rng_seed=extractor.seed)
-    parts = []
     with _progress(len(seed_idx), "describing", quiet, unit="patch") as bar:
-        for start in range(0, len(seed_idx), DESCRIBE_CHUNK):
-            parts.append(extractor.describe(ps, seed_idx[start:start + DESCRIBE_CHUNK]))
-            bar.update(len(parts[-1]))
-    fields = [f.name for f in dataclasses.fields(GraphiteFeatures)]
-    return ps, GraphiteFeatures(**{f: np.concatenate([getattr(p, f) for p in parts]) for f in fields})
+        shown = [0]
+
+        def advance(done: int, total: int) -> None:
+            bar.update(done - shown[0])
+            shown[0] = done
+
+        out = extractor.describe(ps, seed_idx, progress=advance)
+    return ps, out
 
 
 def _read_seeds_file(path: str) -> np.ndarray:

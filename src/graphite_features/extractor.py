@@ -151,13 +151,15 @@ class GraphiteExtractor:
             ps = PointSet(ps.points, estimate_normals(ps.points, max_nn=self.normal_max_nn))
         return ps
 
-    def compute(self, pcd, seeds=None) -> GraphiteFeatures:
+    def compute(self, pcd, seeds=None, *, progress=None) -> GraphiteFeatures:
         """Describe the patches around ``seeds`` of ``pcd``.
 
         Args:
             pcd: any supported cloud (Open3D legacy or tensor cloud, (N, 3)/(N, 6) array, trimesh
                 object, file path). Not modified. Needs at least 16 points.
             seeds: None (``num_seeds`` by ``seed_method``), an int count, ``"all"``, or indices.
+            progress: optional callable ``progress(done, total)`` called after each batch of
+                patches (e.g. a tqdm bar's update), for long runs.
 
         Returns:
             GraphiteFeatures (unpacks as ``keypoints, descriptors, scores``).
@@ -167,10 +169,13 @@ class GraphiteExtractor:
         """
         ps = self.prepare(pcd)
         seed_idx = select_seeds(ps.points, seeds, default_count=self.num_seeds, method=self.seed_method, rng_seed=self.seed)
-        return self.describe(ps, seed_idx)
+        return self.describe(ps, seed_idx, progress=progress)
 
-    def describe(self, ps: PointSet, seed_idx: np.ndarray) -> GraphiteFeatures:
-        """Describe a prepared cloud (from :meth:`prepare`) at the given seed indices (S,)."""
+    def describe(self, ps: PointSet, seed_idx: np.ndarray, *, progress=None) -> GraphiteFeatures:
+        """Describe a prepared cloud (from :meth:`prepare`) at the given seed indices (S,).
+
+        ``progress(done, total)``, if given, is called after each batch of patches.
+        """
         centre = ps.points.mean(axis=0)
         points = ps.points - centre  # keeps float32 precision for far-from-origin scans
         tree = cKDTree(points)
@@ -192,6 +197,8 @@ class GraphiteExtractor:
                     sel = order[b0:b0 + self.batch_size]
                     d, sc, kp = self._forward(points, ps.normals, patches, sel)
                     desc[start + sel], scores[start + sel], kp_idx[start + sel] = d, sc, kp
+                    if progress is not None:
+                        progress(min(start + b0 + self.batch_size, start + len(chunk)), s)
         return GraphiteFeatures(
             keypoints=ps.points[kp_idx].copy(), descriptors=desc, scores=scores,
             seeds=seed_idx.copy(), keypoint_indices=kp_idx,
