@@ -61,3 +61,16 @@ def test_to_open3d_feature_transposes():
     f = to_open3d_feature(d)
     assert f.dimension() == 3 and f.num() == 4
     np.testing.assert_array_equal(f.data, d.T)
+
+
+def test_default_extractor_uses_the_bundled_weights_and_is_cached(down_cloud):
+    from graphite_features.features import _default_extractor
+
+    param = o3d.geometry.KDTreeSearchParamHybrid(radius=0.3, max_nn=64)
+    a = gf.compute_graphite_feature(down_cloud, param)
+    b = gf.compute_graphite_feature(down_cloud, param)
+    assert a.dimension() == 32 and a.num() == len(down_cloud.points)
+    np.testing.assert_array_equal(a.data, b.data)
+    assert _default_extractor(0.3, 64) is _default_extractor(0.3, 64)
+    bundled = gf.GraphiteExtractor(patch_radius=0.3, patch_size=64).compute(down_cloud, seeds="all")
+    np.testing.assert_array_equal(a.data.T.astype(np.float32), bundled.descriptors)

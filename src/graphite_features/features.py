@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import threading
+import functools
 
 import numpy as np
 import open3d as o3d
@@ -11,17 +11,10 @@ from .errors import InvalidArgumentError
 from .extractor import GraphiteExtractor
 from .io.conversion import to_open3d_feature
 
-_default_lock = threading.Lock()
-_default_extractors: dict[tuple, GraphiteExtractor] = {}
-
-
+@functools.lru_cache(maxsize=8)
 def _default_extractor(radius: float | None, max_nn: int) -> GraphiteExtractor:
-    """One cached extractor with the bundled weights per (radius, max_nn)."""
-    key = (radius, max_nn)
-    with _default_lock:
-        if key not in _default_extractors:
-            _default_extractors[key] = GraphiteExtractor(patch_radius=radius, patch_size=max_nn)
-        return _default_extractors[key]
+    """A cached extractor with the bundled weights per (radius, max_nn); the last 8 are kept."""
+    return GraphiteExtractor(patch_radius=radius, patch_size=max_nn)
 
 
 def search_param_to_patch(search_param) -> tuple[float | None, int]:
