@@ -54,8 +54,3 @@ def rigid(seed: int = 3, translation=(0.3, -1.0, 2.0)) -> np.ndarray:
     T[:3, :3] = Rotation.random(random_state=seed).as_matrix()
     T[:3, 3] = translation
     return T
-
-
-def rotation_error_deg(T_est: np.ndarray, T_gt: np.ndarray) -> float:
-    dR = T_est[:3, :3].T @ T_gt[:3, :3]
-    return float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 import graphite_features as gf
-from conftest import data_path, rigid, rotation_error_deg
+from conftest import data_path, rigid
+from graphite_features.evaluation.metrics import rotation_error_deg
 from graphite_features.registration import estimate_voxel_size
 
 
