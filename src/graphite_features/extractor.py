@@ -206,9 +206,7 @@ class GraphiteExtractor:
 
     def _forward(self, points, normals, patches: Patches, sel: np.ndarray):
         """Run the network on patches ``sel`` of ``patches``; returns numpy (desc, scores, keypoint idx)."""
-        width = int(patches.mask[sel].sum(axis=1).max())
-        sub = Patches(seeds=patches.seeds[sel], index=patches.index[sel, :width],
-                      mask=patches.mask[sel, :width], radius=patches.radius[sel])
+        sub = patches.take(sel)
         feats, _ = canonical_node_features(points, normals, sub)
         feats_t = torch.from_numpy(feats).to(self.device)
         mask_t = torch.from_numpy(sub.mask).to(self.device)

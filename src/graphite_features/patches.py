@@ -100,6 +100,13 @@ class Patches:
     mask: np.ndarray
     radius: np.ndarray
 
+    def take(self, rows: np.ndarray | None = None) -> "Patches":
+        """Patches ``rows`` (default all), cut to the widest of them: members are sorted by
+        distance, so masked slots come last and trimming drops only padding."""
+        rows = np.arange(len(self.seeds)) if rows is None else rows
+        width = int(self.mask[rows].sum(axis=1).max())
+        return Patches(self.seeds[rows], self.index[rows, :width], self.mask[rows, :width], self.radius[rows])
+
 
 def gather_patches(tree: cKDTree, points: np.ndarray, seeds: np.ndarray, radius: float | None, num_points: int) -> Patches:
     """Cut a patch of at most ``num_points`` nearest points within ``radius`` around each seed.

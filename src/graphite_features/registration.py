@@ -172,8 +172,8 @@ def register(
             raise InvalidArgumentError(
                 f"voxel_size={voxel:g} leaves only {len(d)} points of the {name}; use a smaller voxel_size")
     if features == "graphite":
-        base = extractor if extractor is not None else GraphiteExtractor(patch_radius=cfg.patch_radius_factor * voxel)
-        extractor = base.replace(patch_radius=cfg.patch_radius_factor * voxel)
+        radius = cfg.patch_radius_factor * voxel
+        extractor = GraphiteExtractor(patch_radius=radius) if extractor is None else extractor.replace(patch_radius=radius)
 
     seeds_s = select_seeds(src_d.points, None, default_count=cfg.num_seeds, rng_seed=seed)
     seeds_t = select_seeds(tgt_d.points, None, default_count=cfg.num_seeds, rng_seed=seed + 1)

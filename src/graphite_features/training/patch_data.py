@@ -15,7 +15,7 @@ from scipy.sparse.csgraph import shortest_path
 from scipy.spatial import cKDTree
 
 from ..graph import build_patch_graph
-from ..patches import Patches, canonical_node_features, gather_patches
+from ..patches import canonical_node_features, gather_patches
 
 
 @dataclass
@@ -39,9 +39,7 @@ def cut_patches(points: np.ndarray, normals: np.ndarray, seeds: np.ndarray, radi
                 tree: cKDTree | None = None) -> PatchArrays:
     """Patches around ``seeds`` of a cloud (N, 3) with unit normals (N, 3), trimmed to their widest member count."""
     tree = tree if tree is not None else cKDTree(points)
-    p = gather_patches(tree, points, seeds, radius, num_points)
-    width = int(p.mask.sum(axis=1).max())
-    p = Patches(p.seeds, p.index[:, :width], p.mask[:, :width], p.radius)
+    p = gather_patches(tree, points, seeds, radius, num_points).take()
     feats, frames = canonical_node_features(points, normals, p)
     return PatchArrays(feats=feats, mask=p.mask, index=p.index, frames=frames)
 
