@@ -106,6 +106,17 @@ def test_deterministic_and_batch_independent(random_net, duck_cloud):
     np.testing.assert_array_equal(a.descriptors, c.descriptors)
 
 
+def test_descriptors_only_path_gives_the_same_descriptors(object_extractor, duck_cloud):
+    full = object_extractor.compute(duck_cloud, seeds=60)
+    only = object_extractor.compute_descriptors(duck_cloud, seeds=60)
+    np.testing.assert_array_equal(only, full.descriptors)
+    ps = object_extractor.prepare(duck_cloud)
+    lean = object_extractor.describe(ps, full.seeds, keypoints=False)
+    assert lean.keypoints is None and lean.scores is None and lean.keypoint_indices is None
+    np.testing.assert_array_equal(lean.seeds, full.seeds)
+    np.testing.assert_array_equal(lean.descriptors, full.descriptors)
+
+
 def test_knn_patches_and_tiny_patches(random_net, duck_cloud):
     ext = gf.GraphiteExtractor(weights=random_net, patch_radius=None, patch_size=32)
     assert ext.compute(duck_cloud, seeds=10).descriptors.shape == (10, 32)

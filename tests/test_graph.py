@@ -44,6 +44,25 @@ def test_block_diagonal_batch_equals_per_patch_dense():
     np.testing.assert_allclose(dense, dense.T, atol=1e-7)
 
 
+def test_batches_larger_than_one_chunk_match_per_patch_graphs():
+    """The builder works on chunks of patches; edges and node ids must run on across chunks."""
+    rng = np.random.default_rng(1)
+    counts = rng.integers(1, 40, size=75)  # > 2 chunks of 32
+    p = int(counts.max())
+    xyz = np.zeros((len(counts), p, 3), dtype=np.float32)
+    mask = np.zeros((len(counts), p), dtype=bool)
+    for b, c in enumerate(counts):
+        xyz[b, :c] = rng.uniform(-1, 1, (c, 3))
+        mask[b, :c] = True
+    dense = build_patch_graph(torch.from_numpy(xyz), torch.from_numpy(mask), edge_factor=2.0).adjacency.to_dense().numpy()
+    offsets = np.cumsum([0, *counts])
+    for b, c in enumerate(counts):
+        one = build_patch_graph(torch.from_numpy(xyz[b:b + 1]), torch.from_numpy(mask[b:b + 1]), edge_factor=2.0)
+        np.testing.assert_array_equal(dense[offsets[b]:offsets[b + 1], offsets[b]:offsets[b + 1]], one.adjacency.to_dense().numpy())
+    assert np.count_nonzero(dense) == sum(
+        np.count_nonzero(dense[offsets[b]:offsets[b + 1], offsets[b]:offsets[b + 1]]) for b in range(len(counts)))
+
+
 def test_masked_slots_never_join_the_graph():
     xyz = torch.zeros(1, 6, 3)
     xyz[0, :3] = torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0]])

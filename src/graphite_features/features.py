@@ -65,5 +65,4 @@ def compute_graphite_feature(input, search_param, indices=None, *, extractor: Gr
     else:
         ext = extractor.replace(patch_radius=radius, patch_size=max_nn)
     seeds = "all" if indices is None else np.asarray(indices, dtype=np.int64)
-    result = ext.compute(input, seeds=seeds)
-    return to_open3d_feature(result.descriptors)
+    return to_open3d_feature(ext.compute_descriptors(input, seeds=seeds))

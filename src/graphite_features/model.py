@@ -22,7 +22,8 @@ class NetOutput(NamedTuple):
     """Outputs for a batch of B patches over V nodes.
 
     descriptors: (B, D) float32 unit norm. values: (V,) float32 in [0, 1] keypoint values.
-    scores: (B,) float32 in [0, 1] saliency.
+    scores: (B,) float32 in [0, 1] saliency. values and scores are None when only the
+    descriptor was asked for.
     """
 
     descriptors: torch.Tensor
@@ -63,14 +64,20 @@ class GraphiteNet(nn.Module):
         )
         self.score_head = nn.Linear(c.keypoint[c.score_layer][0], 1)
 
-    def forward(self, x: torch.Tensor, graph: PatchGraph) -> NetOutput:
-        """x: (V, F_in) node features of ``graph``'s valid nodes."""
+    def forward(self, x: torch.Tensor, graph: PatchGraph, keypoints: bool = True) -> NetOutput:
+        """x: (V, F_in) node features of ``graph``'s valid nodes.
+
+        ``keypoints=False`` skips layers 4-6 and the score head (about 40 % of the work) and
+        returns values and scores as None; the descriptors are the same.
+        """
         slope = self.config.negative_slope
         adj, batch, b = graph.adjacency, graph.batch, graph.num_patches
         h = x
         for layer in self.trunk:
             h = F.leaky_relu(layer(h, adj), slope)
         desc = F.normalize(self.descriptor_head(scatter_max(h, batch, b)), dim=1)  # (B, D)
+        if not keypoints:
+            return NetOutput(desc, None, None)
         score_in = None
         last = len(self.keypoint) - 1
         for i, layer in enumerate(self.keypoint):
@@ -83,15 +90,19 @@ class GraphiteNet(nn.Module):
         scores = torch.sigmoid(self.score_head(scatter_max(score_in, batch, b))[:, 0])  # (B,)
         return NetOutput(desc, values, scores)
 
-    def forward_patches(self, feats: torch.Tensor, mask: torch.Tensor, edge_factor: float) -> NetOutput:
+    def forward_patches(self, feats: torch.Tensor, mask: torch.Tensor, edge_factor: float,
+                        keypoints: bool = True) -> NetOutput:
         """Run on padded patches: builds their graph, returns values in the padded layout.
 
         Shape:
             feats: (B, P, F_in) canonical node features; mask: (B, P) bool validity.
-            Returns descriptors (B, D), values (B, P) (0 in masked slots), scores (B,).
+            Returns descriptors (B, D), values (B, P) (0 in masked slots), scores (B,)
+            (values and scores None with ``keypoints=False``).
         """
         b, p, f = feats.shape
         graph = build_patch_graph(feats[..., :3], mask, edge_factor)
-        out = self(feats.reshape(b * p, f)[graph.node_slot], graph)
+        out = self(feats.reshape(b * p, f)[graph.node_slot], graph, keypoints)
+        if not keypoints:
+            return out
         values = out.values.new_zeros(b * p).index_put((graph.node_slot,), out.values)
         return NetOutput(out.descriptors, values.view(b, p), out.scores)

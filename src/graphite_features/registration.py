@@ -87,7 +87,8 @@ def _describe(ps: PointSet, seeds: np.ndarray, features: str, extractor: Graphit
         fpfh = reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(
             radius=cfg.fpfh_radius_factor * voxel, max_nn=cfg.fpfh_max_nn))
         return np.asarray(fpfh.data).T[seeds], seeds
-    result = extractor.describe(ps, seeds)
+    # Seed-anchored matching without a score filter needs no keypoint branch.
+    result = extractor.describe(ps, seeds, keypoints=anchor == "keypoints" or min_score is not None)
     keep = np.ones(len(seeds), dtype=bool) if min_score is None else result.scores > min_score
     where = result.keypoint_indices if anchor == "keypoints" else result.seeds
     return result.descriptors[keep], where[keep]

@@ -108,7 +108,8 @@ def scan_descriptor_matching(src: np.ndarray, ref: np.ndarray, T_gt: np.ndarray,
     else:
         factor = patch_radius_factor or cfg.patch_radius_factor
         ext = (extractor or GraphiteExtractor()).replace(patch_radius=factor * voxel)
-        a, b = ext.describe(s, seeds_s), ext.describe(r, seeds_r)
+        with_kp = anchor == "keypoints"
+        a, b = ext.describe(s, seeds_s, keypoints=with_kp), ext.describe(r, seeds_r, keypoints=with_kp)
         fs, fr = a.descriptors, b.descriptors
         kp_s, kp_r = (a.keypoints, b.keypoints) if anchor == "keypoints" else (s.points[seeds_s], r.points[seeds_r])
     seconds = time.perf_counter() - t0

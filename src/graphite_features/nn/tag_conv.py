@@ -28,15 +28,17 @@ def tag_conv(x: torch.Tensor, adjacency: torch.Tensor, weights: list[torch.Tenso
     f_out, f_in = weights[0].shape
     k = len(weights) - 1
     if f_out < f_in:
-        xw = x @ torch.cat(weights, dim=0).T  # (V, (K+1) F_out): every x W_k^T in one product
-        out = xw[:, k * f_out:]
+        # x W_k^T for every k by one batched product, each (V, F_out) block contiguous.
+        xw = torch.matmul(x, torch.stack(weights).transpose(1, 2))  # (K + 1, V, F_out)
+        out = xw[k]
         for j in range(k - 1, -1, -1):
-            out = torch.sparse.mm(adjacency, out) + xw[:, j * f_out:(j + 1) * f_out]
+            out = torch.addmm(xw[j], adjacency, out)  # xw[j] + Â out, fused
     else:
-        hops = [x]
-        for _ in range(k):
-            hops.append(torch.sparse.mm(adjacency, hops[-1]))  # (V, F_in)
-        out = torch.cat(hops, dim=1) @ torch.cat(weights, dim=1).T  # (V, F_out)
+        out = x @ weights[0].T
+        hop = x
+        for j in range(1, k + 1):
+            hop = torch.sparse.mm(adjacency, hop)  # Â^j x, (V, F_in)
+            out = out.addmm_(hop, weights[j].T)
     if bias is not None:
         out = out + bias
     return out
