@@ -5,10 +5,13 @@ Default case (issue 2): ../shared/data/scans/3dmatch_fragments/cloud_bin_0.ply v
 3DMatch convention) and 10 voxels (0.25 m, the default), FPFH with
 radius 0.125 m (5 voxels) and max_nn 100 at the same 5000 points. Normals are estimated once,
 before timing, for both. Each method runs in its own process so its peak memory is its own.
-Speed does not depend on the weight values, so a seeded random network is timed unless
---weights is given.
+Graphite is timed twice at 10 voxels: with keypoints and scores (``describe``) and descriptors
+only (``describe(keypoints=False)``, what ``compute_graphite_feature`` and seed-anchored
+``register`` run). Speed does not depend on the weight values, so a seeded random network is
+timed unless --weights is given. ``--profile`` also prints where Graphite's time goes (the
+extractor's torch.profiler labels: neighbour gather, LRF + features, graph building, network).
 
-    python benchmarks/bench_speed.py [--cloud PLY] [--voxel 0.025] [--seeds 5000] [--repeats 3]
+    python benchmarks/bench_speed.py [--cloud PLY] [--voxel 0.025] [--seeds 5000] [--repeats 3] [--profile]
 """
 
 from __future__ import annotations
@@ -41,7 +44,8 @@ def _prepare(cloud: str, voxel: float, seeds: int):
     return down, pts, select_seeds(pts, seeds, default_count=seeds, rng_seed=0)
 
 
-def _run(method: str, cloud: str, voxel: float, seeds: int, repeats: int, weights, threads, queue, radius_voxels=10.0) -> None:
+def _run(method: str, cloud: str, voxel: float, seeds: int, repeats: int, weights, threads, queue, radius_voxels=10.0,
+         keypoints=True) -> None:
     import numpy as np
     import open3d as o3d
     import torch
@@ -57,7 +61,7 @@ def _run(method: str, cloud: str, voxel: float, seeds: int, repeats: int, weight
         net = gf.GraphiteNet() if weights is None else weights
         ext = gf.GraphiteExtractor(weights=net, patch_radius=radius_voxels * voxel, patch_size=225)
         ps = PointSet(pts.copy(), np.asarray(down.normals).copy())
-        fn = lambda: ext.describe(ps, seed_idx)  # noqa: E731
+        fn = lambda: ext.describe(ps, seed_idx, keypoints=keypoints)  # noqa: E731
     else:
         param = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)
         idx = seed_idx.tolist()
@@ -70,21 +74,49 @@ def _run(method: str, cloud: str, voxel: float, seeds: int, repeats: int, weight
         fn()
         times.append(time.perf_counter() - t0)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    queue.put({"method": method if method == "fpfh" else f"graphite R={radius_voxels:g}v", "points": len(pts), "seeds": len(seed_idx), "best_s": min(times),
+    name = "fpfh" if method == "fpfh" else f"graphite R={radius_voxels:g}v" + ("" if keypoints else " desc-only")
+    queue.put({"method": name, "points": len(pts), "seeds": len(seed_idx), "best_s": min(times),
                "median_s": sorted(times)[len(times) // 2], "peak_rss_mib": peak / 1024, "rss_increase_mib": (peak - base) / 1024})
 
 
 def measure(method: str, cloud: str, voxel: float, seeds: int, repeats: int = 3, weights=None, threads=None,
-            radius_voxels: float = 10.0) -> dict:
+            radius_voxels: float = 10.0, keypoints: bool = True) -> dict:
     """Run one method in a fresh process and return its timing and memory row."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=_run, args=(method, cloud, voxel, seeds, repeats, weights, threads, q, radius_voxels))
+    p = ctx.Process(target=_run, args=(method, cloud, voxel, seeds, repeats, weights, threads, q, radius_voxels, keypoints))
     p.start()
     row = q.get()
     p.join()
     row["descriptors_per_s"] = row["seeds"] / row["best_s"]
     return row
+
+
+def print_profile(cloud: str, voxel: float, seeds: int, weights=None) -> None:
+    """Time the extractor's labelled stages (torch.profiler record_function blocks) at 10 voxels."""
+    import numpy as np
+    import torch
+    from torch.profiler import profile
+
+    import graphite_features as gf
+    from graphite_features.io.conversion import PointSet
+
+    down, pts, seed_idx = _prepare(cloud, voxel, seeds)
+    torch.manual_seed(0)
+    ext = gf.GraphiteExtractor(weights=gf.GraphiteNet() if weights is None else weights, patch_radius=10 * voxel)
+    ps = PointSet(pts.copy(), np.asarray(down.normals).copy())
+    ext.describe(ps, seed_idx)  # warm-up
+    for keypoints in (True, False):
+        t0 = time.perf_counter()
+        with profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+            ext.describe(ps, seed_idx, keypoints=keypoints)
+        total = time.perf_counter() - t0
+        stages = {e.key: e.cpu_time_total / 1e6 for e in prof.key_averages() if e.key.startswith("graphite.")}
+        print(f"profile, {'with keypoints' if keypoints else 'descriptors only'} (total {total:.3f} s under the profiler):")
+        for key in sorted(stages):
+            print(f"  {key:36s} {stages[key]:7.3f} s  {100 * stages[key] / total:5.1f} %")
+        top = sorted(stages.get(k, 0.0) for k in ("graphite.gather", "graphite.frames", "graphite.graph", "graphite.network"))
+        print(f"  {'other (seeding, copies, Python)':36s} {total - sum(top):7.3f} s")
 
 
 def main(argv=None) -> int:
@@ -95,6 +127,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--weights", default=None, help="weights file (default: seeded random network; speed is the same)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--profile", action="store_true", help="also print where Graphite's time goes (10 voxels)")
     args = ap.parse_args(argv)
     import torch
     import open3d as o3d
@@ -104,6 +137,7 @@ def main(argv=None) -> int:
     rows = [measure("fpfh", args.cloud, args.voxel, args.seeds, args.repeats, args.weights)]
     rows += [measure("graphite", args.cloud, args.voxel, args.seeds, args.repeats, args.weights, radius_voxels=rv)
              for rv in (6.0, 10.0)]
+    rows.append(measure("graphite", args.cloud, args.voxel, args.seeds, args.repeats, args.weights, keypoints=False))
     print(f"cloud {Path(args.cloud).name} at {args.voxel} m: {rows[0]['points']} points, {rows[0]['seeds']} seeds")
     print(f"{'method':18s} {'best s':>8s} {'median s':>9s} {'desc/s':>10s} {'peak RSS MiB':>13s} {'+RSS MiB':>9s}")
     for r in rows:
@@ -112,6 +146,8 @@ def main(argv=None) -> int:
     ratio = {r["method"]: r["descriptors_per_s"] / rows[0]["descriptors_per_s"] for r in rows[1:]}
     for name, value in ratio.items():
         print(f"{name} / FPFH descriptor rate: {value:.3f}")
+    if args.profile:
+        print_profile(args.cloud, args.voxel, args.seeds, args.weights)
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": rows, "ratio": ratio}, indent=2))
     return 0

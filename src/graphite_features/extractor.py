@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
+from torch.profiler import record_function
 
 from .config import PatchConfig
 from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudError, check_positive, check_positive_int
@@ -201,7 +202,8 @@ class GraphiteExtractor:
         with torch.inference_mode():
             for start in range(0, s, _GATHER_CHUNK):
                 chunk = seed_idx[start:start + _GATHER_CHUNK]
-                patches = gather_patches(tree, points, chunk, self.patch_radius, self.patch.num_points)
+                with record_function("graphite.gather"):
+                    patches = gather_patches(tree, points, chunk, self.patch_radius, self.patch.num_points)
                 if start == 0 and np.median(patches.mask.sum(axis=1)) < 4:
                     warnings.warn(f"patch_radius={self.patch_radius:g} holds fewer than 4 points in most patches; "
                                   "the point spacing is too coarse for it (raise the radius or densify the cloud)",
@@ -227,7 +229,8 @@ class GraphiteExtractor:
         """Run the network on patches ``sel`` of ``patches``; returns numpy (desc, scores, keypoint idx)
         (the last two None without ``keypoints``)."""
         sub = patches.take(sel)
-        feats, _ = canonical_node_features(points, normals, sub)
+        with record_function("graphite.frames"):
+            feats, _ = canonical_node_features(points, normals, sub)
         feats_t = torch.from_numpy(feats).to(self.device)
         mask_t = torch.from_numpy(sub.mask).to(self.device)
         out = self.model.forward_patches(feats_t, mask_t, self.patch.edge_factor, keypoints)

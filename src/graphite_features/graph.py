@@ -100,24 +100,33 @@ def assemble_graph(row: torch.Tensor, col: torch.Tensor, dist2: torch.Tensor, r_
     return PatchGraph(adjacency=adj, batch=node_slot // p, node_slot=node_slot, num_patches=b, slots=p)
 
 
-def _patch_edges(xyz: torch.Tensor, mask: torch.Tensor, edge_factor: float):
+def _patch_edges(xyz: torch.Tensor, mask: torch.Tensor, edge_factor: float, dist2: torch.Tensor, near: torch.Tensor):
     """Every radius edge of every patch of one chunk, from all pairwise distances.
+
+    Args:
+        xyz, mask: (b, P, 3) positions and (b, P) validity of the chunk.
+        dist2, near: (>= b, P, P) float and bool scratch buffers, reused between chunks so the
+            large blocks are not allocated (and page-faulted) again for every chunk.
 
     Returns:
         (patch, j, k, dist2, r): (E,) int64 patch ids and slots sorted by (patch, j, k), (E,)
-        squared lengths, and (B,) edge radii.
+        squared lengths, and (b,) edge radii.
     """
     b, p, _ = xyz.shape
+    dist2, near = dist2[:b], near[:b]
     # Masked slots are moved far apart (beyond any radius) instead of masking the (B, P, P) block.
     far = (torch.arange(p, device=xyz.device, dtype=xyz.dtype) * 10.0 + 10.0)[None, :, None]
     pos = torch.where(mask[..., None], xyz, far)
-    sq = (pos * pos).sum(dim=2)  # (B, P)
+    sq = (pos * pos).sum(dim=2)  # (b, P)
     # Squared distances by one batched product; square roots are taken on edges only.
-    dist2 = torch.baddbmm(sq[:, :, None] + sq[:, None, :], pos, pos.transpose(1, 2), alpha=-2.0).clamp_(min=0.0)
+    torch.add(sq[:, :, None], sq[:, None, :], out=dist2)
+    dist2.baddbmm_(pos, pos.transpose(1, 2), alpha=-2.0).clamp_(min=0.0)
     dist2.diagonal(dim1=1, dim2=2).fill_(float("inf"))
-    r = edge_radius(dist2.min(dim=2).values, mask, edge_factor)
-    bb, jj, kk = (dist2 < (r * r)[:, None, None]).nonzero(as_tuple=True)  # row-major: sorted by (patch, j)
-    return bb, jj, kk, dist2[bb, jj, kk], r
+    r = edge_radius(dist2.amin(dim=2), mask, edge_factor)
+    torch.lt(dist2, (r * r)[:, None, None], out=near)
+    flat = near.view(-1).nonzero()[:, 0]  # row-major: sorted by (patch, j, k); 1-D is faster than 3-D
+    bb, rest = flat // (p * p), flat % (p * p)
+    return bb, rest // p, rest % p, dist2.view(-1)[flat], r
 
 
 def build_patch_graph(xyz: torch.Tensor, mask: torch.Tensor, edge_factor: float) -> PatchGraph:
@@ -139,7 +148,9 @@ def build_patch_graph(xyz: torch.Tensor, mask: torch.Tensor, edge_factor: float)
     b, p, _ = xyz.shape
     # Chunks of a few patches keep the (chunk, P, P) distance block in cache: 2x faster than
     # one block for the whole batch, with the same result.
-    parts = [_patch_edges(xyz[s:s + _CHUNK], mask[s:s + _CHUNK], edge_factor) for s in range(0, b, _CHUNK)]
+    dist2 = torch.empty((min(b, _CHUNK), p, p), dtype=xyz.dtype, device=xyz.device)
+    near = torch.empty((min(b, _CHUNK), p, p), dtype=torch.bool, device=xyz.device)
+    parts = [_patch_edges(xyz[s:s + _CHUNK], mask[s:s + _CHUNK], edge_factor, dist2, near) for s in range(0, b, _CHUNK)]
     bb = torch.cat([part[0] + s for part, s in zip(parts, range(0, b, _CHUNK))])
     jj, kk, d2, r = (torch.cat([part[i] for part in parts]) for i in range(1, 5))
     compact = torch.cumsum(mask.reshape(-1), 0) - 1  # flat slot -> node id

@@ -12,6 +12,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 from torch.nn import functional as F
+from torch.profiler import record_function
 
 from .config import ModelConfig
 from .graph import PatchGraph, build_patch_graph
@@ -78,16 +79,17 @@ class GraphiteNet(nn.Module):
         desc = F.normalize(self.descriptor_head(scatter_max(h, batch, b)), dim=1)  # (B, D)
         if not keypoints:
             return NetOutput(desc, None, None)
-        score_in = None
-        last = len(self.keypoint) - 1
-        for i, layer in enumerate(self.keypoint):
-            h = layer(h, adj)
-            if i < last:
-                h = F.leaky_relu(h, slope)
-            if i == self.config.score_layer:
-                score_in = h
-        values = torch.sigmoid(h[:, 0])  # (V,)
-        scores = torch.sigmoid(self.score_head(scatter_max(score_in, batch, b))[:, 0])  # (B,)
+        with record_function("graphite.network.keypoint_branch"):
+            score_in = None
+            last = len(self.keypoint) - 1
+            for i, layer in enumerate(self.keypoint):
+                h = layer(h, adj)
+                if i < last:
+                    h = F.leaky_relu(h, slope)
+                if i == self.config.score_layer:
+                    score_in = h
+            values = torch.sigmoid(h[:, 0])  # (V,)
+            scores = torch.sigmoid(self.score_head(scatter_max(score_in, batch, b))[:, 0])  # (B,)
         return NetOutput(desc, values, scores)
 
     def forward_patches(self, feats: torch.Tensor, mask: torch.Tensor, edge_factor: float,
@@ -100,8 +102,11 @@ class GraphiteNet(nn.Module):
             (values and scores None with ``keypoints=False``).
         """
         b, p, f = feats.shape
-        graph = build_patch_graph(feats[..., :3], mask, edge_factor)
-        out = self(feats.reshape(b * p, f)[graph.node_slot], graph, keypoints)
+        # Labels for torch.profiler (benchmarks/bench_speed.py --profile); free otherwise.
+        with record_function("graphite.graph"):
+            graph = build_patch_graph(feats[..., :3], mask, edge_factor)
+        with record_function("graphite.network"):
+            out = self(feats.reshape(b * p, f)[graph.node_slot], graph, keypoints)
         if not keypoints:
             return out
         values = out.values.new_zeros(b * p).index_put((graph.node_slot,), out.values)
