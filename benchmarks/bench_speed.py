@@ -105,7 +105,8 @@ def print_profile(cloud: str, voxel: float, seeds: int, weights=None) -> None:
     torch.manual_seed(0)
     ext = gf.GraphiteExtractor(weights=gf.GraphiteNet() if weights is None else weights, patch_radius=10 * voxel)
     ps = PointSet(pts.copy(), np.asarray(down.normals).copy())
-    ext.describe(ps, seed_idx)  # warm-up
+    with profile(activities=[torch.profiler.ProfilerActivity.CPU]):
+        ext.describe(ps, seed_idx)  # warm-up, the profiler's first session included
     for keypoints in (True, False):
         t0 = time.perf_counter()
         with profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
