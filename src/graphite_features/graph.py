@@ -16,6 +16,8 @@ warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta 
 
 #: Patches whose (chunk, P, P) distance block is built at once (32 x 225^2 floats = 6.5 MB).
 _CHUNK = 32
+#: On a GPU the block is not cache-bound and kernel launches dominate: take whole batches.
+_CHUNK_GPU = 1024
 
 
 @dataclass(frozen=True)
@@ -148,10 +150,12 @@ def build_patch_graph(xyz: torch.Tensor, mask: torch.Tensor, edge_factor: float)
     b, p, _ = xyz.shape
     # Chunks of a few patches keep the (chunk, P, P) distance block in cache: 2x faster than
     # one block for the whole batch, with the same result.
-    dist2 = torch.empty((min(b, _CHUNK), p, p), dtype=xyz.dtype, device=xyz.device)
-    near = torch.empty((min(b, _CHUNK), p, p), dtype=torch.bool, device=xyz.device)
-    parts = [_patch_edges(xyz[s:s + _CHUNK], mask[s:s + _CHUNK], edge_factor, dist2, near) for s in range(0, b, _CHUNK)]
-    bb = torch.cat([part[0] + s for part, s in zip(parts, range(0, b, _CHUNK))])
+    chunk = _CHUNK if xyz.device.type == "cpu" else _CHUNK_GPU
+    dist2 = torch.empty((min(b, chunk), p, p), dtype=xyz.dtype, device=xyz.device)
+    near = torch.empty((min(b, chunk), p, p), dtype=torch.bool, device=xyz.device)
+    starts = range(0, b, chunk)
+    parts = [_patch_edges(xyz[s:s + chunk], mask[s:s + chunk], edge_factor, dist2, near) for s in starts]
+    bb = torch.cat([part[0] + s for part, s in zip(parts, starts)])
     jj, kk, d2, r = (torch.cat([part[i] for part in parts]) for i in range(1, 5))
     compact = torch.cumsum(mask.reshape(-1), 0) - 1  # flat slot -> node id
     return assemble_graph(compact[bb * p + jj], compact[bb * p + kk], d2, r[bb], mask)

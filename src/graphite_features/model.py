@@ -75,7 +75,7 @@ class GraphiteNet(nn.Module):
         adj, batch, b = graph.adjacency, graph.batch, graph.num_patches
         h = x
         for layer in self.trunk:
-            h = F.leaky_relu(layer(h, adj), slope)
+            h = F.leaky_relu(layer(h, adj), slope, inplace=True)
         desc = F.normalize(self.descriptor_head(scatter_max(h, batch, b)), dim=1)  # (B, D)
         if not keypoints:
             return NetOutput(desc, None, None)
@@ -85,7 +85,7 @@ class GraphiteNet(nn.Module):
             for i, layer in enumerate(self.keypoint):
                 h = layer(h, adj)
                 if i < last:
-                    h = F.leaky_relu(h, slope)
+                    h = F.leaky_relu(h, slope, inplace=True)
                 if i == self.config.score_layer:
                     score_in = h
             values = torch.sigmoid(h[:, 0])  # (V,)

@@ -40,7 +40,7 @@ def tag_conv(x: torch.Tensor, adjacency: torch.Tensor, weights: list[torch.Tenso
             hop = torch.sparse.mm(adjacency, hop)  # Â^j x, (V, F_in)
             out = out.addmm_(hop, weights[j].T)
     if bias is not None:
-        out = out + bias
+        out = out.add_(bias)  # out is always a fresh tensor here
     return out
 
 
