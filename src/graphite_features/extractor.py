@@ -176,7 +176,7 @@ class GraphiteExtractor:
         return self.describe(ps, seed_idx, progress=progress)
 
     def compute_descriptors(self, pcd, seeds=None, *, progress=None) -> np.ndarray:
-        """Descriptors only, (S, 32) float32, about 1.3x faster than :meth:`compute`.
+        """Descriptors only, (S, 32) float32; 10-25 % faster than :meth:`compute` (measured).
 
         Skips the keypoint layers and the score head; the descriptors equal those of
         :meth:`compute` for the same ``pcd`` and ``seeds`` (arguments as there). Row i

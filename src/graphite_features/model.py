@@ -68,7 +68,7 @@ class GraphiteNet(nn.Module):
     def forward(self, x: torch.Tensor, graph: PatchGraph, keypoints: bool = True) -> NetOutput:
         """x: (V, F_in) node features of ``graph``'s valid nodes.
 
-        ``keypoints=False`` skips layers 4-6 and the score head (about 40 % of the work) and
+        ``keypoints=False`` skips layers 4-6 and the score head (about half the network's work) and
         returns values and scores as None; the descriptors are the same.
         """
         slope = self.config.negative_slope
