@@ -116,8 +116,8 @@ def print_profile(cloud: str, voxel: float, seeds: int, weights=None) -> None:
         print(f"profile, {'with keypoints' if keypoints else 'descriptors only'} (total {total:.3f} s under the profiler):")
         for key in sorted(stages):
             print(f"  {key:36s} {stages[key]:7.3f} s  {100 * stages[key] / total:5.1f} %")
-        top = sorted(stages.get(k, 0.0) for k in ("graphite.gather", "graphite.frames", "graphite.graph", "graphite.network"))
-        print(f"  {'other (seeding, copies, Python)':36s} {total - sum(top):7.3f} s")
+        top = sum(stages.get(k, 0.0) for k in ("graphite.gather", "graphite.frames", "graphite.graph", "graphite.network"))
+        print(f"  {'other (seeding, copies, Python)':36s} {total - top:7.3f} s")
 
 
 def main(argv=None) -> int:

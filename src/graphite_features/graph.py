@@ -61,7 +61,7 @@ def normalized_adjacency(edge_index: torch.Tensor, edge_weight: torch.Tensor, nu
     return adj.to_sparse_csr()
 
 
-def edge_radius(nearest2: torch.Tensor, mask: torch.Tensor, edge_factor: float) -> torch.Tensor:
+def _edge_radius(nearest2: torch.Tensor, mask: torch.Tensor, edge_factor: float) -> torch.Tensor:
     """Edge radius r of each patch: ``edge_factor`` times the median nearest-neighbour distance.
 
     Args:
@@ -79,7 +79,7 @@ def edge_radius(nearest2: torch.Tensor, mask: torch.Tensor, edge_factor: float) 
     return r.nan_to_num(0.0, posinf=0.0)
 
 
-def assemble_graph(row: torch.Tensor, col: torch.Tensor, dist2: torch.Tensor, r_row: torch.Tensor,
+def _assemble_graph(row: torch.Tensor, col: torch.Tensor, dist2: torch.Tensor, r_row: torch.Tensor,
                    mask: torch.Tensor) -> PatchGraph:
     """Weight edges r / (r + d), normalise symmetrically and pack a block-diagonal CSR matrix.
 
@@ -124,7 +124,7 @@ def _patch_edges(xyz: torch.Tensor, mask: torch.Tensor, edge_factor: float, dist
     torch.add(sq[:, :, None], sq[:, None, :], out=dist2)
     dist2.baddbmm_(pos, pos.transpose(1, 2), alpha=-2.0).clamp_(min=0.0)
     dist2.diagonal(dim1=1, dim2=2).fill_(float("inf"))
-    r = edge_radius(dist2.amin(dim=2), mask, edge_factor)
+    r = _edge_radius(dist2.amin(dim=2), mask, edge_factor)
     torch.lt(dist2, (r * r)[:, None, None], out=near)
     flat = near.view(-1).nonzero()[:, 0]  # row-major: sorted by (patch, j, k); 1-D is faster than 3-D
     bb, rest = flat // (p * p), flat % (p * p)
@@ -148,8 +148,8 @@ def build_patch_graph(xyz: torch.Tensor, mask: torch.Tensor, edge_factor: float)
         PatchGraph over the V = mask.sum() valid nodes.
     """
     b, p, _ = xyz.shape
-    # Chunks of a few patches keep the (chunk, P, P) distance block in cache: 2x faster than
-    # one block for the whole batch, with the same result.
+    # Chunks of a few patches keep the (chunk, P, P) distance block in cache: 1.6-1.8x faster
+    # than one block for the whole batch, with the same result.
     chunk = _CHUNK if xyz.device.type == "cpu" else _CHUNK_GPU
     dist2 = torch.empty((min(b, chunk), p, p), dtype=xyz.dtype, device=xyz.device)
     near = torch.empty((min(b, chunk), p, p), dtype=torch.bool, device=xyz.device)
@@ -158,4 +158,4 @@ def build_patch_graph(xyz: torch.Tensor, mask: torch.Tensor, edge_factor: float)
     bb = torch.cat([part[0] + s for part, s in zip(parts, starts)])
     jj, kk, d2, r = (torch.cat([part[i] for part in parts]) for i in range(1, 5))
     compact = torch.cumsum(mask.reshape(-1), 0) - 1  # flat slot -> node id
-    return assemble_graph(compact[bb * p + jj], compact[bb * p + kk], d2, r[bb], mask)
+    return _assemble_graph(compact[bb * p + jj], compact[bb * p + kk], d2, r[bb], mask)
