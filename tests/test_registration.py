@@ -1,7 +1,5 @@
 """register(): recovers known motions with FPFH and on the real 3DMatch pair; Graphite's path runs."""
 
-import warnings
-
 import numpy as np
 import pytest
 

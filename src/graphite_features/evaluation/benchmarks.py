@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from pathlib import Path
 
 import numpy as np
 import open3d as o3d
@@ -25,7 +24,7 @@ from .metrics import (
     summarize_object_registration,
     symmetric_alignment_error,
 )
-from .protocols import iter_object_pairs, load_3dmatch_pair
+from .protocols import iter_object_pairs
 
 reg = o3d.pipelines.registration
 

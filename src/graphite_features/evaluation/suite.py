@@ -99,7 +99,6 @@ def _time_describe(fn, repeats: int) -> float:
 def run_speed(data: Path, extractor: GraphiteExtractor, quick: bool, log, out_dir: Path) -> tuple[str, list[dict]]:
     """Descriptors per second vs cloud size and seed count (same process, normals precomputed)."""
     pcd = o3d.io.read_point_cloud(str(data / "scans" / "3dmatch_fragments" / "cloud_bin_0.ply"))
-    full = np.asarray(pcd.points)
     sizes = [(0.025, 5000)] if quick else [(0.05, 1000), (0.025, 1000), (0.025, 5000), (0.0125, 5000), (0.0125, 20000), (0.006, 20000)]
     rows, records = [], []
     for voxel, n_seeds in sizes:
