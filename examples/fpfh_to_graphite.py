@@ -39,7 +39,7 @@ import open3d as o3d
 
 import graphite_features as gf
 from graphite_features.demo import load_sample_pair
-from graphite_features.evaluation.metrics import relative_pose_errors
+from graphite_features.metrics import relative_pose_errors
 
 reg = o3d.pipelines.registration
 
@@ -127,4 +127,4 @@ if __name__ == "__main__":
     try:
         raise SystemExit(main())
     except gf.GraphiteError as exc:  # bad file, bad weights, bad option: one line, exit status 1
-        raise SystemExit(f"fpfh_to_graphite.py: error: {exc}")
+        raise SystemExit(f"fpfh_to_graphite.py: error: {exc}") from None

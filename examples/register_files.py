@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 import graphite_features as gf
-from graphite_features.evaluation.metrics import relative_pose_errors
+from graphite_features.metrics import relative_pose_errors
 
 
 def load_matrix(path: str) -> np.ndarray:

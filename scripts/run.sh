@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Set up a fresh machine and run one job:  bash scripts/run.sh demo | test | bench
+# Set up a fresh machine and run one job:  bash scripts/run.sh demo | test | lint | bench
 # Installs libusb-1.0 (needed by Open3D's wheel) when missing, creates .venv, installs the
 # package with its test extras (CPU torch pinned by .ci/constraints.txt), then runs the job.
 set -euo pipefail
@@ -19,8 +19,10 @@ if [ ! -x .venv/bin/python ]; then
 fi
 # shellcheck disable=SC1091
 . .venv/bin/activate
-if ! python -c "import graphite_features, torch_geometric, pytest" >/dev/null 2>&1; then
-  if ! python -m pip install -q --disable-pip-version-check -c .ci/constraints.txt -e ".[test,viz]" > .venv/install.log 2>&1; then
+if ! python -c "import graphite_features, graphite_bench, graphite_train, torch_geometric, pytest, ruff" >/dev/null 2>&1; then
+  # The SDK with its test extras, plus the repository's benchmark harness and trainer.
+  if ! python -m pip install -q --disable-pip-version-check -c .ci/constraints.txt \
+      -e ".[test,viz]" -e ./benchmarks -e ./training > .venv/install.log 2>&1; then
     grep -v "^WARNING: Location" .venv/install.log >&2
     echo "pip install failed (log: .venv/install.log)" >&2
     exit 1
@@ -30,7 +32,8 @@ python -c "import graphite_features" # fail here, clearly, if the install did no
 
 case "$job" in
   test)  python -m pytest -q tests "$@" ;;
+  lint)  ruff check . ;;
   demo)  graphite demo "$@" ;;
-  bench) graphite bench "$@" ;;
-  *)     echo "usage: bash scripts/run.sh demo|test|bench [args]" >&2; exit 2 ;;
+  bench) graphite bench --data ../shared/data "$@" ;;
+  *)     echo "usage: bash scripts/run.sh demo|test|lint|bench [args]" >&2; exit 2 ;;
 esac

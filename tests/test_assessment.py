@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 import trimesh
+from conftest import data_path
 
 import graphite_features as gf
-from conftest import data_path
 
 
 def test_real_pair_at_ground_truth_succeeds_and_identity_fails():

@@ -3,8 +3,8 @@
 import json
 
 import pytest
-
 from conftest import DATA, data_path
+
 from graphite_features.cli import main
 
 

@@ -13,13 +13,12 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import data_path
 
 import graphite_features as gf
 from graphite_features import cli
 from graphite_features.demo import SUCCESS_RRE_DEG, SUCCESS_RTE_M, load_sample_pair
-from graphite_features.evaluation.metrics import relative_pose_errors
-
-from conftest import data_path
+from graphite_features.metrics import relative_pose_errors
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -16,11 +16,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import data_path
 
 import graphite_features as gf
-from graphite_features.evaluation.metrics import relative_pose_errors
-
-from conftest import data_path
+from graphite_features.metrics import relative_pose_errors
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 SCRIPTS = ("fpfh_to_graphite.py", "register_files.py", "describe_folder.py", "visualize_keypoints.py")

@@ -5,9 +5,9 @@ import open3d as o3d
 import pytest
 import torch
 import trimesh
+from conftest import rigid
 
 import graphite_features as gf
-from conftest import rigid
 
 
 def test_shapes_dtypes_and_ranges(object_extractor, duck_cloud):

@@ -56,7 +56,7 @@ def test_batches_larger_than_one_chunk_match_per_patch_graphs():
         mask[b, :c] = True
     dense = build_patch_graph(torch.from_numpy(xyz), torch.from_numpy(mask), edge_factor=2.0).adjacency.to_dense().numpy()
     offsets = np.cumsum([0, *counts])
-    for b, c in enumerate(counts):
+    for b in range(len(counts)):
         one = build_patch_graph(torch.from_numpy(xyz[b:b + 1]), torch.from_numpy(mask[b:b + 1]), edge_factor=2.0)
         np.testing.assert_array_equal(dense[offsets[b]:offsets[b + 1], offsets[b]:offsets[b + 1]], one.adjacency.to_dense().numpy())
     assert np.count_nonzero(dense) == sum(

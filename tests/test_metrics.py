@@ -1,4 +1,4 @@
-"""Tests for graphite_features.evaluation.metrics."""
+"""Tests for graphite_features.metrics."""
 
 import numpy as np
 import pytest
@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from graphite_features.evaluation.metrics import (
+from graphite_features.metrics import (
     euler_errors,
     feature_match_recall,
     inlier_ratio,

@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from conftest import rigid
 from scipy.spatial import cKDTree
 
-from conftest import rigid
 from graphite_features.errors import InvalidArgumentError
 from graphite_features.patches import (
     canonical_node_features,

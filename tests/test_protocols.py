@@ -1,4 +1,4 @@
-"""Tests for graphite_features.evaluation.protocols (uses ../shared/data)."""
+"""Tests for graphite_bench.protocols (uses ../shared/data)."""
 
 import shutil
 from pathlib import Path
@@ -9,8 +9,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from graphite_features.evaluation.metrics import inlier_ratio
-from graphite_features.evaluation.protocols import (
+from graphite_bench.protocols import (
     ObjectPair,
     crop_by_plane,
     dcp_pose,
@@ -22,6 +21,7 @@ from graphite_features.evaluation.protocols import (
     make_object_pair,
     split_meshes,
 )
+from graphite_features.metrics import inlier_ratio
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 MESH_DIR = DATA / "meshes"

@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
+from conftest import data_path, rigid
 
 import graphite_features as gf
-from conftest import data_path, rigid
-from graphite_features.evaluation.metrics import rotation_error_deg
+from graphite_features.metrics import rotation_error_deg
 from graphite_features.registration import estimate_voxel_size
 
 
@@ -59,7 +59,7 @@ def test_without_icp_and_inputs_untouched(object_pair):
 
 
 def test_voxel_size_estimate(object_pair):
-    from graphite_features.evaluation.protocols import load_unit_mesh
+    from graphite_bench.protocols import load_unit_mesh
 
     src, _, _ = object_pair
     area = load_unit_mesh(data_path("meshes", "duck.ply")).area

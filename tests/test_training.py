@@ -3,15 +3,15 @@
 import numpy as np
 import pytest
 import torch
+from conftest import data_path
 
 import graphite_features as gf
-from conftest import data_path
-from graphite_features.training.losses import carried_values, descriptor_triplet, ratio_triplet, value_triplet
-from graphite_features.training.loop import TrainConfig, stage1_loss
-from graphite_features.training.patch_data import hop_targets
-from graphite_features.training.stage1 import corner_patches, load_or_build_stage1
-from graphite_features.training.corners import generate_corner_views
-from graphite_features.training.stage2 import make_pose_pair, procedural_shape
+from graphite_train.corners import generate_corner_views
+from graphite_train.loop import TrainConfig, stage1_loss
+from graphite_train.losses import carried_values, descriptor_triplet, ratio_triplet, value_triplet
+from graphite_train.patch_data import hop_targets
+from graphite_train.stage1 import corner_patches, load_or_build_stage1
+from graphite_train.stage2 import make_pose_pair, procedural_shape
 
 
 def test_hop_targets_on_a_chain():
@@ -111,7 +111,7 @@ def test_quick_training_run_writes_loadable_weights(tmp_path):
 
 
 def test_resumed_run_equals_uninterrupted_run(tmp_path):
-    from graphite_features.training.loop import train
+    from graphite_train.loop import train
 
     cfg = TrainConfig.quick(stage="1", stage1_corners=24, stage1_steps=20, checkpoint_every=5, batch_size=8)
     mesh_dir = data_path("meshes")

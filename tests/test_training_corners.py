@@ -1,4 +1,4 @@
-"""Tests for the stage-1 synthetic corner generator (graphite_features.training.corners)."""
+"""Tests for the stage-1 synthetic corner generator (graphite_train.corners)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from graphite_features.training import corners as C
+from graphite_train import corners as C
 
 VOXEL = 0.05
 

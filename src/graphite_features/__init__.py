@@ -12,10 +12,10 @@ from .errors import (
 )
 from .extractor import GraphiteExtractor, GraphiteFeatures
 from .features import compute_graphite_feature
-from .matching import match
-from .registration import estimate_voxel_size, register
 from .io import read_point_cloud, to_open3d_feature
+from .matching import match
 from .model import GraphiteNet
+from .registration import estimate_voxel_size, register
 from .weights import load_weights, save_weights
 
 __version__ = "0.1.0"

@@ -1,4 +1,4 @@
-"""The ``graphite`` command line: describe, register, demo, train, dump-config.
+"""The ``graphite`` command line: describe, register, demo, dump-config; train and bench when installed.
 
 Exit status: 0 success; 1 an error (bad input, missing file, unreadable weights, ...), reported
 as one line on stderr; 2 a usage error (unknown option, bad value), also one line; 3 the
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import json
 import sys
 import time
@@ -22,7 +23,7 @@ from .errors import GraphiteError, InvalidArgumentError, WeightsError
 
 #: Exit status of a registration or demo run that did not succeed (fitness 0 / ground-truth check).
 EXIT_NOT_SUCCESSFUL = 3
-#: Patches described per progress-bar step by ``graphite describe``.
+
 class _Parser(argparse.ArgumentParser):
     """An ArgumentParser whose usage errors are one line on stderr (exit status 2)."""
 
@@ -185,29 +186,25 @@ def _cmd_demo(args) -> int:
     return 0 if status == 0 else EXIT_NOT_SUCCESSFUL
 
 
-def _cmd_train(args) -> int:
-    from .training.loop import TrainConfig, train
-
-    changes = {"stage": args.stage, "seed": args.seed}
-    for name in ("stage1_steps", "stage2_steps", "stage1_corners", "stage2_pairs", "batch_size"):
-        if getattr(args, name) is not None:
-            changes[name] = getattr(args, name)
-    cfg = TrainConfig.quick(**changes) if args.quick else TrainConfig(**changes)
-    history = train(args.output, cfg, mesh_dir=args.mesh_dir, cache_dir=args.cache_dir, device=args.device,
-                    resume=args.resume, progress=not args.quiet)
-    if not args.quiet:
-        print(f"wrote {args.output}  ({', '.join(f'{k} {v:.0f} s' for k, v in history['seconds'].items())})")
-    return 0
+#: Commands that live in the repository's development packages, not in the installed SDK:
+#: name -> (module with ``main(argv, prog)``, its folder in a checkout of the repository).
+_DEV_COMMANDS = {"train": ("graphite_train.cli", "training"), "bench": ("graphite_bench.cli", "benchmarks")}
 
 
-def _cmd_bench(args) -> int:
-    from .evaluation.suite import run_suite
-
-    log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
-    run_suite(args.out, quick=args.quick, data=args.data, weights=args.weights, log=log, parts=tuple(args.parts))
-    if not args.quiet:
-        print(f"wrote {Path(args.out) / 'benchmarks.md'} and results.json")
-    return 0
+def _cmd_delegated(args) -> int:
+    module_name, folder = _DEV_COMMANDS[args.command]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name and module_name.startswith(exc.name):
+            raise InvalidArgumentError(
+                f"'graphite {args.command}' needs the {module_name.split('.')[0]} package, which is not installed; "
+                f"from a checkout of the graphite_features repository: pip install -e ./{folder}") from None
+        raise
+    try:
+        return module.main(args.rest, prog=f"graphite {args.command}")
+    except SystemExit as exc:  # the command's own --help and usage errors
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
 
 
 def _cmd_dump_config(args) -> int:
@@ -267,28 +264,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no report")
     p.set_defaults(func=_cmd_demo)
 
-    p = sub.add_parser("train", help="train GraphiteNet (stage 1 corners, stage 2 pose pairs) and write weights")
-    p.add_argument("-o", "--output", required=True, help="weights file to write (.pt)")
-    p.add_argument("--stage", choices=("1", "2", "both"), default="both")
-    p.add_argument("--mesh-dir", default="../shared/data/meshes", help="stage-2 meshes (default ../shared/data/meshes)")
-    p.add_argument("--cache-dir", default=None, help="stage-1 data cache (default: beside the output)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--quick", action="store_true", help="a few hundred steps on small data (smoke test)")
-    p.add_argument("--resume", action="store_true", help="continue from the checkpoint beside the output")
-    p.add_argument("--device", default="auto", help="auto (GPU when present), cpu or cuda")
-    for name in ("stage1-steps", "stage2-steps", "stage1-corners", "stage2-pairs", "batch-size"):
-        p.add_argument(f"--{name}", type=int, default=None)
-    p.add_argument("-q", "--quiet", action="store_true")
-    p.set_defaults(func=_cmd_train)
-
-    p = sub.add_parser("bench", help="benchmark Graphite against Open3D FPFH (objects, scans, speed)")
-    p.add_argument("--quick", action="store_true", help="a small run (under 3 minutes) for CI")
-    p.add_argument("--out", default="bench_results", help="output folder for benchmarks.md, results.json, speed.png")
-    p.add_argument("--data", default="../shared/data", help="the shared data folder (default ../shared/data)")
-    p.add_argument("--weights", default=None, help="weights file (default: bundled)")
-    p.add_argument("--parts", nargs="+", choices=("objects", "scans", "speed"), default=["objects", "scans", "speed"])
-    p.add_argument("-q", "--quiet", action="store_true")
-    p.set_defaults(func=_cmd_bench)
+    for name, help_text in (("train", "train GraphiteNet and write a weights file (needs ./training installed)"),
+                            ("bench", "benchmark Graphite against Open3D FPFH (needs ./benchmarks installed)")):
+        p = sub.add_parser(name, help=help_text, add_help=False, prefix_chars="\0")
+        p.add_argument("rest", nargs=argparse.REMAINDER, help="options of the command (see its --help)")
+        p.set_defaults(func=_cmd_delegated)
 
     p = sub.add_parser("dump-config", help="print the default configuration as JSON")
     p.set_defaults(func=_cmd_dump_config)

@@ -75,7 +75,7 @@ class ModelConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise InvalidArgumentError."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names

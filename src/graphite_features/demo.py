@@ -11,8 +11,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .errors import InvalidArgumentError
-from .evaluation.metrics import relative_pose_errors
 from .extractor import GraphiteExtractor
+from .metrics import relative_pose_errors
 from .registration import register
 
 #: 3DMatch's registration success rule: rotation < 15 degrees and translation < 0.3 m.

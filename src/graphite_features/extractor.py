@@ -126,7 +126,7 @@ class GraphiteExtractor:
         self._options = dict(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
                              num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn)
 
-    def replace(self, **changes) -> "GraphiteExtractor":
+    def replace(self, **changes) -> GraphiteExtractor:
         """A new extractor sharing this one's network, with some constructor options changed."""
         new = GraphiteExtractor(self.model, **{**self._options, **changes})
         new.metadata = self.metadata

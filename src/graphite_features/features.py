@@ -11,6 +11,7 @@ from .errors import InvalidArgumentError
 from .extractor import GraphiteExtractor
 from .io.conversion import to_open3d_feature
 
+
 @functools.lru_cache(maxsize=8)
 def _default_extractor(radius: float | None, max_nn: int) -> GraphiteExtractor:
     """A cached extractor with the bundled weights per (radius, max_nn); the last 8 are kept."""

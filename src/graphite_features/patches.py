@@ -100,7 +100,7 @@ class Patches:
     mask: np.ndarray
     radius: np.ndarray
 
-    def take(self, rows: np.ndarray | None = None) -> "Patches":
+    def take(self, rows: np.ndarray | None = None) -> Patches:
         """Patches ``rows`` (default all), cut to the widest of them: members are sorted by
         distance, so masked slots come last and trimming drops only padding."""
         rows = np.arange(len(self.seeds)) if rows is None else rows

@@ -11,11 +11,10 @@ import time
 import numpy as np
 import open3d as o3d
 
-from ..config import RegistrationConfig
-from ..extractor import GraphiteExtractor
-from ..matching import match
-from ..registration import register
-from .metrics import (
+from graphite_features.config import RegistrationConfig
+from graphite_features.extractor import GraphiteExtractor
+from graphite_features.matching import match
+from graphite_features.metrics import (
     feature_match_recall,
     inlier_ratio,
     registration_success,
@@ -24,6 +23,8 @@ from .metrics import (
     summarize_object_registration,
     symmetric_alignment_error,
 )
+from graphite_features.registration import register
+
 from .protocols import iter_object_pairs
 
 reg = o3d.pipelines.registration
@@ -89,9 +90,9 @@ def scan_descriptor_matching(src: np.ndarray, ref: np.ndarray, T_gt: np.ndarray,
     ground-truth-aligned points lie within ``tau1``. For Graphite, ``anchor`` picks the point a
     descriptor stands for: its seed (patch centre) or its detected keypoint.
     """
-    from ..io.conversion import PointSet, to_legacy_point_cloud
-    from ..patches import select_seeds
-    from ..registration import downsample_with_normals
+    from graphite_features.io.conversion import PointSet, to_legacy_point_cloud
+    from graphite_features.patches import select_seeds
+    from graphite_features.registration import downsample_with_normals
 
     cfg = RegistrationConfig()
     s = downsample_with_normals(PointSet(np.asarray(src, dtype=np.float64)), voxel, cfg)

@@ -14,8 +14,8 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 from scipy.spatial import cKDTree
 
-from ..graph import build_patch_graph
-from ..patches import canonical_node_features, gather_patches
+from graphite_features.graph import build_patch_graph
+from graphite_features.patches import canonical_node_features, gather_patches
 
 
 @dataclass

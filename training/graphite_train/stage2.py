@@ -14,11 +14,12 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from ..config import RegistrationConfig
-from ..evaluation.protocols import load_unit_mesh
-from ..io.conversion import PointSet
-from ..patches import farthest_point_seeds
-from ..registration import downsample_with_normals, estimate_voxel_size
+from graphite_bench.protocols import load_unit_mesh
+from graphite_features.config import RegistrationConfig
+from graphite_features.io.conversion import PointSet
+from graphite_features.patches import farthest_point_seeds
+from graphite_features.registration import downsample_with_normals, estimate_voxel_size
+
 from .patch_data import PatchArrays, cut_patches
 
 

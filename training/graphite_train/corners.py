@@ -378,8 +378,8 @@ def box_corner(extents=(1.0, 1.0, 1.0), inner: bool = False) -> Corner:
     quads = [(0, 2, 4, 3), (0, 3, 5, 1), (0, 1, 6, 2)]
     normals = np.eye(3)
     faces = []
-    for (i, j, k, l), n in zip(quads, normals):
-        for tri in ((i, j, k), (i, k, l)):
+    for (i, j, k, m), n in zip(quads, normals):
+        for tri in ((i, j, k), (i, k, m)):
             v = vertices[list(tri)]
             if np.dot(np.cross(v[1] - v[0], v[2] - v[0]), n) < 0:
                 tri = tri[::-1]

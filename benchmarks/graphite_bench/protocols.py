@@ -35,9 +35,9 @@ from __future__ import annotations
 import hashlib
 import math
 import warnings
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Iterable, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import trimesh
@@ -56,15 +56,15 @@ __all__ = [
     "split_meshes",
 ]
 
-PathLike = Union[str, Path]
-RngLike = Union[np.random.Generator, int, np.random.SeedSequence, None]
+PathLike = str | Path
+RngLike = np.random.Generator | int | np.random.SeedSequence | None
 
 #: File extensions treated as meshes by :func:`list_mesh_files` / :func:`split_meshes`.
 MESH_EXTENSIONS = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf", ".dae", ".3mf")
 
 
 # --------------------------------------------------------------------------- meshes
-def list_mesh_files(mesh_dir: PathLike) -> List[Path]:
+def list_mesh_files(mesh_dir: PathLike) -> list[Path]:
     """List mesh files in a folder (non-recursive), sorted by file name.
 
     Args:
@@ -154,8 +154,8 @@ def load_unit_mesh(path: PathLike) -> trimesh.Trimesh:
 
 
 def load_meshes(
-    paths: Union[PathLike, Iterable[PathLike]],
-) -> Tuple[Dict[str, trimesh.Trimesh], Dict[str, str]]:
+    paths: PathLike | Iterable[PathLike],
+) -> tuple[dict[str, trimesh.Trimesh], dict[str, str]]:
     """Load several meshes with :func:`load_unit_mesh`, reporting failures.
 
     Args:
@@ -171,8 +171,8 @@ def load_meshes(
         paths = list_mesh_files(paths)
     elif isinstance(paths, (str, Path)):
         paths = [paths]
-    meshes: Dict[str, trimesh.Trimesh] = {}
-    failures: Dict[str, str] = {}
+    meshes: dict[str, trimesh.Trimesh] = {}
+    failures: dict[str, str] = {}
     for path in paths:
         p = Path(path)
         try:
@@ -185,7 +185,7 @@ def load_meshes(
 # --------------------------------------------------------------------------- poses
 def dcp_pose(
     rng: RngLike, max_angle_deg: float = 45.0, max_translation: float = 0.5
-) -> Tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray]:
     """Draw a random rigid transform following the DCP protocol.
 
     The three angles are drawn in DCP's order (x, then y, then z), each uniform
@@ -306,7 +306,7 @@ def make_object_pair(
     noise_sigma: float = 0.0,
     noise_clip: float = 0.05,
     resample_target: bool = True,
-    crop_ratio: Optional[float] = None,
+    crop_ratio: float | None = None,
     *,
     max_angle_deg: float = 45.0,
     max_translation: float = 0.5,
@@ -383,7 +383,7 @@ def make_object_pair(
     return ObjectPair(source=src, target=tgt, T_gt=T, euler_deg=euler)
 
 
-def _name_words(name: str) -> List[int]:
+def _name_words(name: str) -> list[int]:
     digest = hashlib.sha256(name.encode("utf-8")).digest()
     return [int.from_bytes(digest[i : i + 4], "little") for i in range(0, 16, 4)]
 
@@ -395,7 +395,7 @@ def iter_object_pairs(
     *,
     on_error: str = "raise",
     **kwargs,
-) -> Iterator[Tuple[str, ObjectPair]]:
+) -> Iterator[tuple[str, ObjectPair]]:
     """Yield deterministic object pairs for a list of meshes.
 
     Pair ``k`` of mesh ``name`` (file stem) uses its own generator seeded with
@@ -440,7 +440,7 @@ def iter_object_pairs(
 
 
 # --------------------------------------------------------------------------- scans
-def load_3dmatch_pair(folder: PathLike) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+def load_3dmatch_pair(folder: PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Load a 3DMatch fragment pair stored as ``src.npy``, ``ref.npy``, ``gt.npy``.
 
     Args:
@@ -477,7 +477,7 @@ def load_3dmatch_pair(folder: PathLike) -> Tuple[np.ndarray, np.ndarray, np.ndar
 # --------------------------------------------------------------------------- splits
 def split_meshes(
     mesh_dir: PathLike, held_out_fraction: float = 0.25, seed: int = 0
-) -> Tuple[List[Path], List[Path]]:
+) -> tuple[list[Path], list[Path]]:
     """Deterministic train / held-out split of the meshes in a folder.
 
     Files (see :func:`list_mesh_files`) are ranked by
@@ -510,8 +510,8 @@ def split_meshes(
     if n >= 2 and 0.0 < held_out_fraction < 1.0:
         n_test = min(max(n_test, 1), n - 1)
 
-    def key(p: Path) -> Tuple[str, str]:
-        return hashlib.sha256(f"{int(seed)}:{p.name}".encode("utf-8")).hexdigest(), p.name
+    def key(p: Path) -> tuple[str, str]:
+        return hashlib.sha256(f"{int(seed)}:{p.name}".encode()).hexdigest(), p.name
 
     ranked = sorted(files, key=key)
     test = sorted(ranked[:n_test], key=lambda p: p.name)

@@ -130,8 +130,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--profile", action="store_true", help="also print where Graphite's time goes (10 voxels)")
     args = ap.parse_args(argv)
-    import torch
     import open3d as o3d
+    import torch
 
     print(f"machine: {platform.processor() or platform.machine()}, {mp.cpu_count()} cores; torch {torch.__version__} "
           f"({torch.get_num_threads()} threads), open3d {o3d.__version__}")

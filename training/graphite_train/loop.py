@@ -12,10 +12,11 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ..config import ModelConfig, PatchConfig
-from ..evaluation.protocols import split_meshes
-from ..model import GraphiteNet
-from ..weights import save_weights
+from graphite_bench.protocols import split_meshes
+from graphite_features.config import ModelConfig, PatchConfig
+from graphite_features.model import GraphiteNet
+from graphite_features.weights import save_weights
+
 from .losses import descriptor_triplet, masked_mse, value_triplet
 from .stage1 import CornerPatchSet, load_or_build_stage1
 from .stage2 import PosePairPatches, make_pose_pair, training_shapes
@@ -57,7 +58,7 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
 
     @classmethod
-    def quick(cls, **changes) -> "TrainConfig":
+    def quick(cls, **changes) -> TrainConfig:
         """A few hundred steps on small data: for tests and smoke runs."""
         base = dict(stage1_corners=96, stage1_steps=150, stage2_pairs=12, stage2_steps=100, num_procedural=4,
                     batch_size=24, checkpoint_every=100, stage2_seeds=12)

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import PatchConfig
+from graphite_features.config import PatchConfig
+
 from .corners import CornerViews, generate_corner_views
 from .patch_data import cut_patches, hop_targets
 

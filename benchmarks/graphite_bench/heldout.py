@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 import graphite_features as gf
-from graphite_features.evaluation.benchmarks import best_fpfh_radius, object_registration, scan_descriptor_matching
-from graphite_features.evaluation.protocols import load_3dmatch_pair, split_meshes
+from graphite_bench.protocols import load_3dmatch_pair, split_meshes
+from graphite_bench.tasks import best_fpfh_radius, object_registration, scan_descriptor_matching
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     best, sweep = best_fpfh_radius(held_out, **common)
     for f, r in sweep.items():
         print(f"  FPFH radius {f:4.1f} voxels: success {r['success_rate']:.3f}  rot MAE {r['rot_mae']:.3f}")
-    rows = {"FPFH (best radius %.1f v)" % best: sweep[best],
+    rows = {f"FPFH (best radius {best:.1f} v)": sweep[best],
             "Graphite": object_registration(held_out, features="graphite", extractor=ext, **common)}
     print("\nobjects, noise 0.01, resampled target, RANSAC + ICP")
     print(f"{'method':28s} {'rot MSE':>9s} {'rot RMSE':>9s} {'rot MAE':>9s} {'t RMSE':>8s} {'t MAE':>8s} {'success':>8s} "

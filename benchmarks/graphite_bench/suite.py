@@ -18,12 +18,13 @@ import numpy as np
 import open3d as o3d
 import torch
 
-from ..config import RegistrationConfig
-from ..extractor import GraphiteExtractor
-from ..io.conversion import PointSet
-from ..patches import select_seeds
-from .benchmarks import object_registration, scan_descriptor_matching, scan_registration
+from graphite_features.config import RegistrationConfig
+from graphite_features.extractor import GraphiteExtractor
+from graphite_features.io.conversion import PointSet
+from graphite_features.patches import select_seeds
+
 from .protocols import load_3dmatch_pair, split_meshes
+from .tasks import object_registration, scan_descriptor_matching, scan_registration
 
 #: Object cases: name -> make_object_pair options.
 OBJECT_CASES = {
@@ -111,9 +112,11 @@ def run_speed(data: Path, extractor: GraphiteExtractor, quick: bool, log, out_di
         param = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)
         repeats = 1 if quick or len(pts) > 100_000 else 2
         before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        t_g = _time_describe(lambda: ext.describe(ps, seeds), repeats)
+        t_g = _time_describe(lambda ext=ext, ps=ps, seeds=seeds: ext.describe(ps, seeds), repeats)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        t_f = _time_describe(lambda: o3d.pipelines.registration.compute_fpfh_feature(down, param, indices=seeds.tolist()), repeats)
+        t_f = _time_describe(
+            lambda down=down, param=param, seeds=seeds: o3d.pipelines.registration.compute_fpfh_feature(down, param, indices=seeds.tolist()),
+            repeats)
         rec = {"voxel": voxel, "points": len(pts), "seeds": len(seeds), "graphite_s": t_g, "fpfh_s": t_f,
                "graphite_per_s": len(seeds) / t_g, "fpfh_per_s": len(seeds) / t_f, "ratio": t_f / t_g,
                "peak_rss_mib": peak / 1024, "rss_growth_mib": (peak - before) / 1024}

@@ -23,7 +23,7 @@ Conventions (see ``ECOSYSTEM.md`` section 4):
 
 from __future__ import annotations
 
-from typing import Dict, Optional, Sequence, Tuple, Union
+from collections.abc import Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -40,7 +40,7 @@ __all__ = [
     "registration_success",
 ]
 
-FloatOrArray = Union[float, np.ndarray]
+FloatOrArray = float | np.ndarray
 
 
 # --------------------------------------------------------------------------- helpers
@@ -107,7 +107,7 @@ def _points(x, name: str) -> np.ndarray:
     return arr
 
 
-def _error_stats(diff: np.ndarray) -> Dict[str, float]:
+def _error_stats(diff: np.ndarray) -> dict[str, float]:
     mse = float(np.mean(diff**2))
     return {"mse": mse, "rmse": float(np.sqrt(mse)), "mae": float(np.mean(np.abs(diff)))}
 
@@ -162,7 +162,7 @@ def translation_error(t_est, t_gt) -> FloatOrArray:
     return _scalar_or_array(np.linalg.norm(te - tg, axis=-1))
 
 
-def relative_pose_errors(T_est, T_gt) -> Tuple[FloatOrArray, FloatOrArray]:
+def relative_pose_errors(T_est, T_gt) -> tuple[FloatOrArray, FloatOrArray]:
     """Rotation and translation errors of homogeneous transforms.
 
     Args:
@@ -197,7 +197,7 @@ def _matrix_to_euler_zyx_deg(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(R).as_euler("zyx", degrees=True)
 
 
-def euler_errors(R_est, R_gt=None, *, euler_gt_deg=None) -> Dict[str, float]:
+def euler_errors(R_est, R_gt=None, *, euler_gt_deg=None) -> dict[str, float]:
     """DCP-style Euler-angle errors (MSE / RMSE / MAE in degrees).
 
     Both rotations are converted with
@@ -236,7 +236,7 @@ def euler_errors(R_est, R_gt=None, *, euler_gt_deg=None) -> Dict[str, float]:
     return _error_stats(_matrix_to_euler_zyx_deg(Re) - eg)
 
 
-def translation_errors(t_est, t_gt) -> Dict[str, float]:
+def translation_errors(t_est, t_gt) -> dict[str, float]:
     """DCP-style translation errors (MSE / RMSE / MAE).
 
     Args:
@@ -264,9 +264,9 @@ def summarize_object_registration(
     T_gt,
     success_deg: float = 5.0,
     *,
-    success_trans: Optional[float] = None,
+    success_trans: float | None = None,
     euler_gt_deg=None,
-) -> Dict[str, float]:
+) -> dict[str, float]:
     """Summary of an object-registration run (DCP table metrics plus RRE/RTE).
 
     Args:
@@ -376,7 +376,7 @@ def feature_match_recall(inlier_ratios: Sequence[float], tau2: float = 0.05) -> 
     return float(np.mean(ir >= tau2))
 
 
-def registration_success(T_est, T_gt, rre_deg: float = 15.0, rte: float = 0.3) -> Union[bool, np.ndarray]:
+def registration_success(T_est, T_gt, rre_deg: float = 15.0, rte: float = 0.3) -> bool | np.ndarray:
     """Registration success test ``RRE < rre_deg and RTE < rte`` (DGR / GeoTransformer).
 
     This is the pose-error variant of registration recall, not the 3DMatch
