@@ -103,7 +103,7 @@ def test_quick_training_run_writes_loadable_weights(tmp_path):
     assert main(["train", "--quick", "-q", "-o", str(out), "--mesh-dir", str(data_path("meshes")),
                  "--stage1-steps", "60", "--stage2-steps", "30"]) == 0
     model, meta = gf.load_weights(out)
-    assert meta["train"]["stage1_steps"] == 60 and meta["edge_factor"] == 2.0
+    assert meta["train"]["stage1_steps"] == 60 and meta["train"]["graph"]["edge_factor"] == 2.0
     assert len(meta["training_meshes"]) == 21
     ext = gf.GraphiteExtractor(weights=out, patch_radius=0.3, patch_size=64)
     assert ext.compute(np.random.default_rng(0).random((200, 3)), seeds=5).descriptors.shape == (5, 32)

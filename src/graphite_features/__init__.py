@@ -1,7 +1,7 @@
 """graphite_features: learned Graphite keypoints and descriptors for point-cloud registration."""
 
 from .assessment import RegistrationAssessment, assess_registration
-from .config import GraphiteConfig, ModelConfig, PatchConfig, RegistrationConfig
+from .config import GraphConfig, GraphiteConfig, ModelConfig, PatchConfig, RegistrationConfig
 from .errors import (
     GraphiteError,
     GraphiteWarning,
@@ -21,6 +21,7 @@ from .weights import load_weights, save_weights
 __version__ = "0.1.0"
 
 __all__ = [
+    "GraphConfig",
     "GraphiteConfig",
     "GraphiteError",
     "GraphiteExtractor",

@@ -17,18 +17,41 @@ class PatchConfig:
             (3DMatch convention 0.15 m; 0.25 m matched better with the bundled weights.)
         num_points: points per patch, n; the nearest ``num_points`` inside ``radius`` are kept.
             Patches with fewer points are masked (never padded with outside points).
-        edge_factor: graph edges join points closer than ``edge_factor`` times the patch's
-            median nearest-neighbour spacing ("r follows the point resolution").
     """
 
     radius: float = 0.25
     num_points: int = 225
-    edge_factor: float = 2.0
 
     def __post_init__(self) -> None:
         check_positive("PatchConfig.radius", self.radius)
         check_positive_int("PatchConfig.num_points", self.num_points, minimum=2)
-        check_positive("PatchConfig.edge_factor", self.edge_factor)
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """The patch-graph rule the network was trained with; saved inside weights files.
+
+    Attributes:
+        edge_factor: graph edges join points closer than ``edge_factor`` times the patch's
+            median nearest-neighbour spacing ("r follows the point resolution").
+    """
+
+    edge_factor: float = 2.0
+
+    def __post_init__(self) -> None:
+        check_positive("GraphConfig.edge_factor", self.edge_factor)
+
+    def to_dict(self) -> dict:
+        """Plain-Python form for saving in a weights file."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GraphConfig:
+        """Inverse of :meth:`to_dict`; unknown keys raise InvalidArgumentError."""
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise InvalidArgumentError(f"unknown GraphConfig fields {sorted(unknown)}")
+        return cls(**d)
 
 
 @dataclass(frozen=True)
@@ -128,5 +151,6 @@ class GraphiteConfig:
     """All sections together; ``graphite dump-config`` prints the defaults."""
 
     patch: PatchConfig = field(default_factory=PatchConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)

@@ -12,6 +12,7 @@ from scipy.spatial import cKDTree
 from torch.profiler import record_function
 
 from .config import PatchConfig
+from .device import resolve_device
 from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudError, check_positive, check_positive_int
 from .io.conversion import PointSet, as_point_set, estimate_normals
 from .model import GraphiteNet
@@ -52,18 +53,6 @@ class GraphiteFeatures:
 
     def __len__(self) -> int:
         return len(self.seeds)
-
-
-def _resolve_device(device: str | torch.device) -> torch.device:
-    if str(device) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as exc:
-        raise InvalidArgumentError(f"device must be 'cpu', 'cuda', 'cuda:N' or 'auto', got {device!r}") from exc
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise InvalidArgumentError(f"device {device!r} was asked for but CUDA is not available; use device='cpu'")
-    return dev
 
 
 class GraphiteExtractor:
@@ -109,12 +98,10 @@ class GraphiteExtractor:
             self.model, self.metadata = weights, {}
         else:
             self.model, self.metadata = load_weights(weights)
-        edge_factor = float(self.metadata.get("edge_factor", PatchConfig.edge_factor))
         radius = None if patch_radius is None else check_positive("patch_radius", patch_radius)
-        self.patch = PatchConfig(radius=radius or 1.0, num_points=check_positive_int("patch_size", patch_size, minimum=2),
-                                 edge_factor=edge_factor)
+        self.patch = PatchConfig(radius=radius or 1.0, num_points=check_positive_int("patch_size", patch_size, minimum=2))
         self.patch_radius = radius
-        self.device = _resolve_device(device)
+        self.device = resolve_device(device)
         self.model = self.model.to(self.device).eval()
         self.batch_size = check_positive_int("batch_size", batch_size)
         self.num_seeds = check_positive_int("num_seeds", num_seeds)
@@ -130,7 +117,6 @@ class GraphiteExtractor:
         """A new extractor sharing this one's network, with some constructor options changed."""
         new = GraphiteExtractor(self.model, **{**self._options, **changes})
         new.metadata = self.metadata
-        new.patch = PatchConfig(radius=new.patch.radius, num_points=new.patch.num_points, edge_factor=self.patch.edge_factor)
         return new
 
     def __repr__(self) -> str:
@@ -233,7 +219,7 @@ class GraphiteExtractor:
             feats, _ = canonical_node_features(points, normals, sub)
         feats_t = torch.from_numpy(feats).to(self.device)
         mask_t = torch.from_numpy(sub.mask).to(self.device)
-        out = self.model.forward_patches(feats_t, mask_t, self.patch.edge_factor, keypoints)
+        out = self.model.forward_patches(feats_t, mask_t, keypoints)
         if not keypoints:
             return out.descriptors.cpu().numpy(), None, None
         values = out.values.masked_fill(~mask_t, -1.0)  # sigmoid values are >= 0, so masked slots never win

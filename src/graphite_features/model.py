@@ -14,7 +14,7 @@ from torch import nn
 from torch.nn import functional as F
 from torch.profiler import record_function
 
-from .config import ModelConfig
+from .config import GraphConfig, ModelConfig
 from .graph import PatchGraph, build_patch_graph
 from .nn import TAGConv
 
@@ -43,11 +43,13 @@ class GraphiteNet(nn.Module):
 
     Args:
         config: architecture sizes (defaults: METHOD.md's 6->8->16->32 and 32->16->8->1).
+        graph: the patch-graph rule (edge radius) the network runs on; travels with its weights.
     """
 
-    def __init__(self, config: ModelConfig | None = None) -> None:
+    def __init__(self, config: ModelConfig | None = None, graph: GraphConfig | None = None) -> None:
         super().__init__()
         self.config = config or ModelConfig()
+        self.graph_config = graph or GraphConfig()
         c = self.config
         widths = [c.in_features]
         self.trunk = nn.ModuleList()
@@ -92,8 +94,7 @@ class GraphiteNet(nn.Module):
             scores = torch.sigmoid(self.score_head(scatter_max(score_in, batch, b))[:, 0])  # (B,)
         return NetOutput(desc, values, scores)
 
-    def forward_patches(self, feats: torch.Tensor, mask: torch.Tensor, edge_factor: float,
-                        keypoints: bool = True) -> NetOutput:
+    def forward_patches(self, feats: torch.Tensor, mask: torch.Tensor, keypoints: bool = True) -> NetOutput:
         """Run on padded patches: builds their graph, returns values in the padded layout.
 
         Shape:
@@ -104,7 +105,7 @@ class GraphiteNet(nn.Module):
         b, p, f = feats.shape
         # Labels for torch.profiler (benchmarks/bench_speed.py --profile); free otherwise.
         with record_function("graphite.graph"):
-            graph = build_patch_graph(feats[..., :3], mask, edge_factor)
+            graph = build_patch_graph(feats[..., :3], mask, self.graph_config.edge_factor)
         with record_function("graphite.network"):
             out = self(feats.reshape(b * p, f)[graph.node_slot], graph, keypoints)
         if not keypoints:

@@ -3,8 +3,9 @@
 Layout (a dict saved with ``torch.save``, read with ``weights_only=True``)::
 
     format          "graphite-features-weights"
-    format_version  1
+    format_version  2 (version 1 files, without graph_config, are still read)
     model_config    ModelConfig.to_dict()
+    graph_config    GraphConfig.to_dict(): the patch-graph rule the weights were trained with
     state_dict      GraphiteNet.state_dict()
     sha256          checksum of the state dict (names, dtypes, shapes and bytes)
     metadata        free-form dict: training command, seed, steps, losses, ...
@@ -19,12 +20,14 @@ from pathlib import Path
 
 import torch
 
-from .config import ModelConfig
+from .config import GraphConfig, ModelConfig
 from .errors import GraphiteError, WeightsError
 from .model import GraphiteNet
 
 FORMAT_NAME = "graphite-features-weights"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Versions this release reads: 1 kept its graph rule in ``metadata["edge_factor"]``.
+READABLE_VERSIONS = (1, 2)
 BUNDLED_WEIGHTS = "graphite.pt"
 
 
@@ -54,6 +57,7 @@ def save_weights(model: GraphiteNet, path: str | os.PathLike, metadata: dict | N
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
         "model_config": model.config.to_dict(),
+        "graph_config": model.graph_config.to_dict(),
         "state_dict": state,
         "sha256": state_dict_checksum(state),
         "metadata": dict(metadata or {}),
@@ -90,15 +94,18 @@ def load_weights(path: str | os.PathLike | None = None) -> tuple[GraphiteNet, di
     if not isinstance(payload, dict) or payload.get("format") != FORMAT_NAME:
         raise WeightsError(f"{where} is not a graphite-features weights file")
     version = payload.get("format_version")
-    if version != FORMAT_VERSION:
-        raise WeightsError(f"{where} has format version {version!r}; this graphite_features reads version {FORMAT_VERSION}")
+    if version not in READABLE_VERSIONS:
+        raise WeightsError(f"{where} has format version {version!r}; this graphite_features reads versions {READABLE_VERSIONS}")
     state = payload.get("state_dict")
     if not isinstance(state, dict) or payload.get("sha256") != state_dict_checksum(state):
         raise WeightsError(f"{where} fails its checksum (the file was modified or damaged)")
     try:
-        model = GraphiteNet(ModelConfig.from_dict(payload["model_config"]))
+        metadata = dict(payload.get("metadata") or {})
+        graph = (GraphConfig(edge_factor=float(metadata.get("edge_factor", GraphConfig.edge_factor))) if version == 1
+                 else GraphConfig.from_dict(payload["graph_config"]))
+        model = GraphiteNet(ModelConfig.from_dict(payload["model_config"]), graph)
         model.load_state_dict(state, strict=True)
     except (GraphiteError, KeyError, TypeError, RuntimeError) as exc:
         raise WeightsError(f"{where} holds an architecture this version cannot build: {exc}") from exc
     model.eval()
-    return model, dict(payload.get("metadata") or {})
+    return model, metadata

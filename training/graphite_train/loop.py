@@ -13,7 +13,8 @@ import torch
 from tqdm.auto import tqdm
 
 from graphite_bench.protocols import split_meshes
-from graphite_features.config import ModelConfig, PatchConfig
+from graphite_features.config import GraphConfig, ModelConfig
+from graphite_features.device import resolve_device
 from graphite_features.model import GraphiteNet
 from graphite_features.weights import save_weights
 
@@ -56,6 +57,7 @@ class TrainConfig:
     patch_size: int = 225
     checkpoint_every: int = 500
     model: ModelConfig = field(default_factory=ModelConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
 
     @classmethod
     def quick(cls, **changes) -> TrainConfig:
@@ -131,7 +133,7 @@ def stage1_loss(model, data: CornerPatchSet, idx: np.ndarray, edge_factor: float
     mask, feats, values = _trim(data.mask[idx].reshape(2 * b, -1), feats, data.values[idx].reshape(2 * b, -1))
     feats_t, mask_t, values_t = _to(device, feats, mask, values)
     score_t = torch.from_numpy(np.repeat(data.scores[idx], 2)).to(device)
-    out = model.forward_patches(feats_t, mask_t, edge_factor)
+    out = model.forward_patches(feats_t, mask_t)
     d = out.descriptors.view(b, 2, -1)
     l_d = descriptor_triplet(d[:, 0], d[:, 1], torch.eye(b, dtype=torch.bool, device=device), margin)
     l_v = masked_mse(out.values, values_t, mask_t.float())
@@ -148,7 +150,7 @@ def stage2_loss(model, data: _Stage2Set, idx: np.ndarray, edge_factor: float, de
     feats = np.concatenate([_pad(af, width), _pad(pf, width)])
     mask = np.concatenate([_pad(am, width), _pad(pm, width)])
     feats_t, mask_t = _to(device, feats, mask)
-    out = model.forward_patches(feats_t, mask_t, edge_factor)
+    out = model.forward_patches(feats_t, mask_t)
     pair = data.pair_id[idx]
     seeds = data.seeds_q[idx]
     close = np.linalg.norm(seeds[:, None] - seeds[None], axis=2) < 1.5  # overlapping patches are no negatives
@@ -191,10 +193,10 @@ def train(output: str | Path, config: TrainConfig | None = None, *, mesh_dir: st
     output = Path(output)
     ckpt_path = output.with_name(output.name + ".ckpt")
     cache_dir = Path(cache_dir) if cache_dir else output.parent / "cache"
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
+    dev = resolve_device(device)
     torch.manual_seed(cfg.seed)
-    model = GraphiteNet(cfg.model).to(dev)
-    edge_factor = PatchConfig.edge_factor
+    model = GraphiteNet(cfg.model, cfg.graph).to(dev)
+    edge_factor = cfg.graph.edge_factor
     stages = {"1": ["1"], "2": ["2"], "both": ["1", "2"]}[cfg.stage]
     history: dict = {"config": _plain(cfg), "curves": {}, "seconds": {}}
     state = {"stage_index": 0, "step": 0}
@@ -260,7 +262,7 @@ def train(output: str | Path, config: TrainConfig | None = None, *, mesh_dir: st
         _checkpoint(ckpt_path, model, None, None, si + 1, 0, history)
     model.eval().cpu()
     history["final_running_losses"] = running if stages else {}
-    save_weights(model, output, metadata={"edge_factor": edge_factor, "train": history["config"],
+    save_weights(model, output, metadata={"train": history["config"],
                                           "seconds": history["seconds"], "training_meshes": held_in,
                                           "final_losses": history.get("final_running_losses", {})})
     ckpt_path.unlink(missing_ok=True)
@@ -272,7 +274,7 @@ def _score_replay(model, data: CornerPatchSet, idx, edge_factor, device):
     feats = data.feats[idx].reshape(2 * b, *data.feats.shape[2:])
     mask, feats = _trim(data.mask[idx].reshape(2 * b, -1), feats)
     feats_t, mask_t = _to(device, feats, mask)
-    out = model.forward_patches(feats_t, mask_t, edge_factor)
+    out = model.forward_patches(feats_t, mask_t)
     target = torch.from_numpy(np.repeat(data.scores[idx], 2)).to(device)
     loss = ((out.scores - target) ** 2).mean()
     return out, loss
@@ -290,4 +292,5 @@ def _checkpoint(path: Path, model, optimizer, scheduler, stage_index: int, step:
 def _plain(cfg: TrainConfig) -> dict:
     d = dataclasses.asdict(cfg)
     d["model"] = cfg.model.to_dict()
+    d["graph"] = cfg.graph.to_dict()
     return d

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from graphite_features.config import PatchConfig
+from graphite_features.config import GraphConfig
 
 from .corners import CornerViews, generate_corner_views
 from .patch_data import cut_patches, hop_targets
@@ -54,7 +54,7 @@ def _view_patch(points, normals, apex, rng, radius, patch_size):
 
 
 def corner_patches(views: list[CornerViews], seed: int, patch_size: int = 225,
-                   edge_factor: float = PatchConfig.edge_factor) -> CornerPatchSet:
+                   edge_factor: float = GraphConfig.edge_factor) -> CornerPatchSet:
     """Cut one patch per view near each corner and label it."""
     rng = np.random.default_rng(seed)
     c = len(views)
