@@ -108,7 +108,7 @@ def _cmd_describe(args) -> int:
     seeds = _read_seeds_file(args.seeds_file) if args.seeds_file else args.seeds
     cloud = _read_cloud(args.cloud, args.voxel_size)
     ext = GraphiteExtractor(weights=args.weights, patch_radius=args.radius, patch_size=args.patch_size, seed=args.seed,
-                            batch_size=args.batch_size)
+                            batch_size=args.batch_size, num_threads=args.threads)
     t0 = time.perf_counter()
     ps, out = describe_with_progress(ext, cloud, seeds, quiet=args.quiet)
     elapsed = time.perf_counter() - t0
@@ -151,7 +151,7 @@ def _cmd_register(args) -> int:
         bar.set_postfix_str(f"{args.features} features, RANSAC{'' if args.no_icp else ', ICP'}")
         t0 = time.perf_counter()
         result = register(source, target, voxel_size=args.voxel_size, features=args.features, extractor=extractor,
-                          icp=not args.no_icp, seed=args.seed, num_seeds=args.num_seeds)
+                          icp=not args.no_icp, seed=args.seed, num_seeds=args.num_seeds, num_threads=args.threads)
         elapsed = time.perf_counter() - t0
         bar.update()
         T = np.asarray(result.transformation)
@@ -214,6 +214,11 @@ def _cmd_dump_config(args) -> int:
     return 0
 
 
+def _add_threads_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="CPU threads (default: the cores other processes leave idle; results do not depend on it)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``graphite`` (exposed for tests and docs)."""
     parser = _Parser(prog="graphite", description="Graphite keypoints, descriptors and registration.",
@@ -236,6 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=512, help="patches per forward pass (default 512)")
     p.add_argument("--weights", default=None, help="weights file (default: bundled)")
     p.add_argument("--seed", type=int, default=0)
+    _add_threads_option(p)
     p.add_argument("--plot", metavar="PNG", help="also draw the keypoints coloured by score into this picture")
     p.add_argument("--plot-descriptors", metavar="PNG", help="also draw the descriptors as PCA colours into this picture")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
@@ -250,6 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default 5000)")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")
     p.add_argument("--seed", type=int, default=0)
+    _add_threads_option(p)
     p.add_argument("-o", "--output", help="write the 4x4 transformation to this text file")
     p.add_argument("--json", action="store_true", help="print a JSON object instead of text")
     p.add_argument("--plot", metavar="PNG", help="also draw a before/after picture of the registration")

@@ -17,6 +17,7 @@ from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudErro
 from .io.conversion import PointSet, as_point_set, estimate_normals
 from .model import GraphiteNet
 from .patches import Patches, canonical_node_features, gather_patches, select_seeds
+from .threads import limit_threads, resolve_num_threads
 from .weights import load_weights
 
 #: Fewest points a cloud may have: fewer cannot form a patch graph worth describing.
@@ -71,6 +72,10 @@ class GraphiteExtractor:
         seed_method: "fps" (farthest point) or "random".
         seed: seeds the seed selection, so results are repeatable.
         normal_max_nn: neighbours used to estimate normals when the cloud has none.
+        num_threads: CPU threads for a call (torch, Open3D and the KD-tree); None (default) takes
+            the cores not kept busy by other processes when the call starts, at most
+            ``torch.get_num_threads()``. The caller's torch and Open3D settings are restored
+            afterwards, and the results do not depend on it.
 
     Example:
         >>> import numpy as np, graphite_features as gf
@@ -93,6 +98,7 @@ class GraphiteExtractor:
         seed_method: str = "fps",
         seed: int = 0,
         normal_max_nn: int = 30,
+        num_threads: int | None = None,
     ) -> None:
         if isinstance(weights, GraphiteNet):
             self.model, self.metadata = weights, {}
@@ -110,8 +116,10 @@ class GraphiteExtractor:
         self.seed_method = seed_method
         self.seed = int(seed)
         self.normal_max_nn = check_positive_int("normal_max_nn", normal_max_nn, minimum=3)
+        self.num_threads = None if num_threads is None else check_positive_int("num_threads", num_threads)
         self._options = dict(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
-                             num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn)
+                             num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn,
+                             num_threads=num_threads)
 
     def replace(self, **changes) -> GraphiteExtractor:
         """A new extractor sharing this one's network, with some constructor options changed."""
@@ -157,9 +165,10 @@ class GraphiteExtractor:
         Raises:
             InvalidPointCloudError: bad cloud. InvalidArgumentError: bad seeds.
         """
-        ps = self.prepare(pcd)
-        seed_idx = select_seeds(ps.points, seeds, default_count=self.num_seeds, method=self.seed_method, rng_seed=self.seed)
-        return self.describe(ps, seed_idx, progress=progress)
+        with self._threads() as workers:
+            ps = self.prepare(pcd)
+            seed_idx = select_seeds(ps.points, seeds, default_count=self.num_seeds, method=self.seed_method, rng_seed=self.seed)
+            return self._describe(ps, seed_idx, progress, True, workers)
 
     def compute_descriptors(self, pcd, seeds=None, *, progress=None) -> np.ndarray:
         """Descriptors only, (S, 32) float32; 10-25 % faster than :meth:`compute` (measured).
@@ -168,9 +177,14 @@ class GraphiteExtractor:
         :meth:`compute` for the same ``pcd`` and ``seeds`` (arguments as there). Row i
         describes the patch around seed i, e.g. ``seeds=idx`` gives one row per index.
         """
-        ps = self.prepare(pcd)
-        seed_idx = select_seeds(ps.points, seeds, default_count=self.num_seeds, method=self.seed_method, rng_seed=self.seed)
-        return self.describe(ps, seed_idx, progress=progress, keypoints=False).descriptors
+        with self._threads() as workers:
+            ps = self.prepare(pcd)
+            seed_idx = select_seeds(ps.points, seeds, default_count=self.num_seeds, method=self.seed_method, rng_seed=self.seed)
+            return self._describe(ps, seed_idx, progress, False, workers).descriptors
+
+    def _threads(self):
+        """Context running a call on this extractor's thread count (see ``num_threads``)."""
+        return limit_threads(resolve_num_threads(self.num_threads), open3d=True)
 
     def describe(self, ps: PointSet, seed_idx: np.ndarray, *, progress=None, keypoints: bool = True) -> GraphiteFeatures:
         """Describe a prepared cloud (from :meth:`prepare`) at the given seed indices (S,).
@@ -178,6 +192,10 @@ class GraphiteExtractor:
         ``progress(done, total)``, if given, is called after each batch of patches.
         ``keypoints=False`` computes descriptors only (keypoints and scores come back None).
         """
+        with self._threads() as workers:
+            return self._describe(ps, seed_idx, progress, keypoints, workers)
+
+    def _describe(self, ps: PointSet, seed_idx: np.ndarray, progress, keypoints: bool, workers: int) -> GraphiteFeatures:
         centre = ps.points.mean(axis=0)
         points = ps.points - centre  # keeps float32 precision for far-from-origin scans
         tree = cKDTree(points)
@@ -189,7 +207,7 @@ class GraphiteExtractor:
             for start in range(0, s, _GATHER_CHUNK):
                 chunk = seed_idx[start:start + _GATHER_CHUNK]
                 with record_function("graphite.gather"):
-                    patches = gather_patches(tree, points, chunk, self.patch_radius, self.patch.num_points)
+                    patches = gather_patches(tree, points, chunk, self.patch_radius, self.patch.num_points, workers=workers)
                 if start == 0 and np.median(patches.mask.sum(axis=1)) < 4:
                     warnings.warn(f"patch_radius={self.patch_radius:g} holds fewer than 4 points in most patches; "
                                   "the point spacing is too coarse for it (raise the radius or densify the cloud)",

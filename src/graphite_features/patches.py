@@ -108,7 +108,8 @@ class Patches:
         return Patches(self.seeds[rows], self.index[rows, :width], self.mask[rows, :width], self.radius[rows])
 
 
-def gather_patches(tree: cKDTree, points: np.ndarray, seeds: np.ndarray, radius: float | None, num_points: int) -> Patches:
+def gather_patches(tree: cKDTree, points: np.ndarray, seeds: np.ndarray, radius: float | None, num_points: int,
+                   *, workers: int = -1) -> Patches:
     """Cut a patch of at most ``num_points`` nearest points within ``radius`` around each seed.
 
     Short patches are masked, never filled with points from outside the ball. With
@@ -121,10 +122,11 @@ def gather_patches(tree: cKDTree, points: np.ndarray, seeds: np.ndarray, radius:
         seeds: (S,) int64 indices.
         radius: ball radius, or None for pure kNN patches.
         num_points: P.
+        workers: threads of the KD-tree query (-1: every core).
     """
     k = min(num_points, len(points))
     bound = np.inf if radius is None else radius * (1 + 1e-9)
-    dist, index = tree.query(points[seeds], k=k, distance_upper_bound=bound, workers=-1)
+    dist, index = tree.query(points[seeds], k=k, distance_upper_bound=bound, workers=workers)
     dist = np.asarray(dist, dtype=np.float64).reshape(len(seeds), k)
     index = np.asarray(index, dtype=np.int64).reshape(len(seeds), k)
     # The seed must be the patch's centre node; duplicated coordinates could put another index first.

@@ -19,6 +19,7 @@ from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
 from .io.conversion import PointSet, as_point_set, estimate_normals, to_legacy_point_cloud
 from .matching import match
 from .patches import select_seeds
+from .threads import limit_threads, resolve_num_threads
 
 reg = o3d.pipelines.registration
 
@@ -114,6 +115,7 @@ def register(
     max_correspondence_distance: float | None = None,
     config: RegistrationConfig | None = None,
     anchor: str = "seeds",
+    num_threads: int | None = None,
 ) -> reg.RegistrationResult:
     """Register ``source`` onto ``target``: the returned transformation maps source into target.
 
@@ -142,6 +144,10 @@ def register(
         anchor: where a Graphite correspondence is placed: "seeds" (the patch centre the
             descriptor describes; default, the more accurate on our benchmarks) or "keypoints"
             (the node with the largest keypoint value in the patch).
+        num_threads: CPU threads for torch and Open3D during the call; None (default) takes the
+            extractor's ``num_threads`` if it has one, else the cores not kept busy by other
+            processes when the call starts (at most ``torch.get_num_threads()``). The caller's
+            torch and Open3D settings are restored afterwards; the result does not depend on it.
 
     Returns:
         ``open3d.pipelines.registration.RegistrationResult``; ``fitness`` is the share of
@@ -167,41 +173,46 @@ def register(
         raise InvalidArgumentError(f"min_score must lie in [0, 1), got {min_score}")
     dist = cfg.ransac_distance_factor * voxel if max_correspondence_distance is None else check_positive(
         "max_correspondence_distance", max_correspondence_distance)
-    src_d, tgt_d = downsample_with_normals(src, voxel, cfg), downsample_with_normals(tgt, voxel, cfg)
-    for name, d in (("source", src_d), ("target", tgt_d)):
-        if len(d) < MIN_CLOUD_POINTS:
-            raise InvalidArgumentError(
-                f"voxel_size={voxel:g} leaves only {len(d)} points of the {name}; use a smaller voxel_size")
-    if features == "graphite":
-        radius = cfg.patch_radius_factor * voxel
-        extractor = GraphiteExtractor(patch_radius=radius) if extractor is None else extractor.replace(patch_radius=radius)
+    if num_threads is None and extractor is not None:
+        num_threads = extractor.num_threads
+    threads = resolve_num_threads(num_threads)
+    with limit_threads(threads, open3d=True):
+        src_d, tgt_d = downsample_with_normals(src, voxel, cfg), downsample_with_normals(tgt, voxel, cfg)
+        for name, d in (("source", src_d), ("target", tgt_d)):
+            if len(d) < MIN_CLOUD_POINTS:
+                raise InvalidArgumentError(
+                    f"voxel_size={voxel:g} leaves only {len(d)} points of the {name}; use a smaller voxel_size")
+        if features == "graphite":
+            radius = cfg.patch_radius_factor * voxel
+            extractor = (GraphiteExtractor(patch_radius=radius, num_threads=threads) if extractor is None
+                         else extractor.replace(patch_radius=radius, num_threads=threads))
 
-    seeds_s = select_seeds(src_d.points, None, default_count=cfg.num_seeds, rng_seed=seed)
-    seeds_t = select_seeds(tgt_d.points, None, default_count=cfg.num_seeds, rng_seed=seed + 1)
-    desc_s, kp_s = _describe(src_d, seeds_s, features, extractor, voxel, cfg, min_score, anchor)
-    desc_t, kp_t = _describe(tgt_d, seeds_t, features, extractor, voxel, cfg, min_score, anchor)
-    if len(desc_s) < 3 or len(desc_t) < 3:
-        return _failed_result(f"registration failed: only {len(desc_s)}/{len(desc_t)} patches passed min_score={min_score}")
-    pairs = match(desc_s, desc_t, mutual=mutual_filter)
-    if len(pairs) < 3 and mutual_filter:
-        warnings.warn(f"only {len(pairs)} mutual matches; using one-way matches instead", GraphiteWarning, stacklevel=2)
-        pairs = match(desc_s, desc_t, mutual=False)
-    if len(pairs) < 3:
-        return _failed_result(f"registration failed: {len(pairs)} correspondences (3 needed)")
-    corres = np.ascontiguousarray(np.stack([kp_s[pairs[:, 0]], kp_t[pairs[:, 1]]], axis=1), dtype=np.int32)
+        seeds_s = select_seeds(src_d.points, None, default_count=cfg.num_seeds, rng_seed=seed)
+        seeds_t = select_seeds(tgt_d.points, None, default_count=cfg.num_seeds, rng_seed=seed + 1)
+        desc_s, kp_s = _describe(src_d, seeds_s, features, extractor, voxel, cfg, min_score, anchor)
+        desc_t, kp_t = _describe(tgt_d, seeds_t, features, extractor, voxel, cfg, min_score, anchor)
+        if len(desc_s) < 3 or len(desc_t) < 3:
+            return _failed_result(f"registration failed: only {len(desc_s)}/{len(desc_t)} patches passed min_score={min_score}")
+        pairs = match(desc_s, desc_t, mutual=mutual_filter)
+        if len(pairs) < 3 and mutual_filter:
+            warnings.warn(f"only {len(pairs)} mutual matches; using one-way matches instead", GraphiteWarning, stacklevel=2)
+            pairs = match(desc_s, desc_t, mutual=False)
+        if len(pairs) < 3:
+            return _failed_result(f"registration failed: {len(pairs)} correspondences (3 needed)")
+        corres = np.ascontiguousarray(np.stack([kp_s[pairs[:, 0]], kp_t[pairs[:, 1]]], axis=1), dtype=np.int32)
 
-    src_pcd = to_legacy_point_cloud(src_d.points, src_d.normals)
-    tgt_pcd = to_legacy_point_cloud(tgt_d.points, tgt_d.normals)
-    checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.edge_length_similarity),
-                reg.CorrespondenceCheckerBasedOnDistance(dist)]
-    with reproducible_open3d(seed):
-        result = reg.registration_ransac_based_on_correspondence(
-            src_pcd, tgt_pcd, o3d.utility.Vector2iVector(corres), dist,
-            reg.TransformationEstimationPointToPoint(False), 3, checkers,
-            reg.RANSACConvergenceCriteria(cfg.max_iteration, cfg.confidence))
-    if icp:
+        src_pcd = to_legacy_point_cloud(src_d.points, src_d.normals)
+        tgt_pcd = to_legacy_point_cloud(tgt_d.points, tgt_d.normals)
+        checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.edge_length_similarity),
+                    reg.CorrespondenceCheckerBasedOnDistance(dist)]
         with reproducible_open3d(seed):
-            result = reg.registration_icp(
-                src_pcd, tgt_pcd, cfg.icp_distance_factor * voxel, result.transformation,
-                reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=50))
-    return result
+            result = reg.registration_ransac_based_on_correspondence(
+                src_pcd, tgt_pcd, o3d.utility.Vector2iVector(corres), dist,
+                reg.TransformationEstimationPointToPoint(False), 3, checkers,
+                reg.RANSACConvergenceCriteria(cfg.max_iteration, cfg.confidence))
+        if icp:
+            with reproducible_open3d(seed):
+                result = reg.registration_icp(
+                    src_pcd, tgt_pcd, cfg.icp_distance_factor * voxel, result.transformation,
+                    reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=50))
+        return result

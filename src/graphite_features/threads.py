@@ -1,0 +1,92 @@
+"""How many CPU threads the library uses, and running code under that count.
+
+On a machine where other processes keep cores busy, torch's default (one thread per core)
+oversubscribes the CPU: every parallel operation ends in a barrier that waits for the thread
+the scheduler put aside, and ``register`` took 32-36 s instead of 5 s with one busy process on
+two cores. The default here takes only the cores that are idle when a call starts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+
+import open3d as o3d
+import torch
+
+from .errors import check_positive_int
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _own_running_threads() -> int:
+    """Threads of this process in the running state (Linux ``/proc/self/task``)."""
+    count = 0
+    for task in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{task}/stat") as f:
+                state = f.read().rsplit(")", 1)[1].split()[0]
+        except (OSError, IndexError):
+            continue
+        count += state == "R"
+    return count
+
+
+def busy_cores_elsewhere(samples: int = 3, interval_s: float = 0.002) -> int:
+    """Cores kept busy by other processes right now: runnable threads on the machine
+    (``/proc/loadavg``) less this process's own, the fewest over a few samples (so a
+    short-lived process does not count). 0 where the OS does not expose the counts."""
+    try:
+        seen = []
+        for i in range(samples):
+            if i:
+                time.sleep(interval_s)
+            with open("/proc/loadavg") as f:
+                running = int(f.read().split()[3].split("/")[0])
+            seen.append(running - _own_running_threads())
+        return max(0, min(seen))
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def resolve_num_threads(num_threads: int | None) -> int:
+    """The thread count for a call: ``num_threads`` as given, or with None the idle cores.
+
+    Args:
+        num_threads: an int >= 1 (used as given), or None: the cores not kept busy by other
+            processes when the call starts (:func:`busy_cores_elsewhere`), at least 1 and at
+            most ``torch.get_num_threads()`` (the caller's torch setting is a ceiling).
+
+    Raises:
+        InvalidArgumentError: ``num_threads`` is not None or an integer >= 1.
+    """
+    if num_threads is not None:
+        return check_positive_int("num_threads", num_threads)
+    idle = usable_cores() - busy_cores_elsewhere()
+    return max(1, min(torch.get_num_threads(), idle))
+
+
+@contextlib.contextmanager
+def limit_threads(num_threads: int, *, open3d: bool = False):
+    """Run the block with torch (and optionally Open3D) on ``num_threads`` threads, restoring
+    the caller's settings afterwards, also when the block raises."""
+    previous = torch.get_num_threads()
+    previous_o3d = o3d.utility.get_max_threads() if open3d else None
+    if num_threads != previous:
+        torch.set_num_threads(num_threads)
+    if open3d:
+        o3d.utility.set_max_threads(num_threads)
+    try:
+        yield num_threads
+    finally:
+        if torch.get_num_threads() != previous:
+            torch.set_num_threads(previous)
+        if open3d:
+            o3d.utility.set_max_threads(previous_o3d)

@@ -1,0 +1,140 @@
+"""Thread policy: num_threads on the extractor, register and the CLI; the caller's settings restored."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import open3d as o3d
+import pytest
+import torch
+from conftest import data_path
+
+import graphite_features as gf
+from graphite_features import cli, threads
+from graphite_features import registration as registration_module
+
+
+@pytest.fixture()
+def caller_threads():
+    """The caller runs torch on 2 threads and Open3D on 2; restored after the test whatever happens."""
+    before, before_o3d = torch.get_num_threads(), o3d.utility.get_max_threads()
+    torch.set_num_threads(2)
+    o3d.utility.set_max_threads(2)
+    yield 2
+    torch.set_num_threads(before)
+    o3d.utility.set_max_threads(before_o3d)
+
+
+@pytest.fixture()
+def seen_threads(monkeypatch):
+    """Records torch's thread count each time the network runs."""
+    seen = []
+    forward = gf.GraphiteNet.forward_patches
+
+    def spy(self, *args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return forward(self, *args, **kwargs)
+
+    monkeypatch.setattr(gf.GraphiteNet, "forward_patches", spy)
+    return seen
+
+
+def test_extractor_runs_on_the_asked_threads_and_restores_the_callers(random_net, duck_cloud, caller_threads, seen_threads):
+    ext = gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, patch_size=128, num_seeds=40, num_threads=1)
+    ext.compute(duck_cloud)
+    ext.compute_descriptors(duck_cloud)
+    ext.describe(ext.prepare(duck_cloud), np.arange(10))
+    assert seen_threads and set(seen_threads) == {1}
+    assert torch.get_num_threads() == caller_threads
+    assert o3d.utility.get_max_threads() == caller_threads
+
+
+def test_settings_restored_after_an_exception(random_net, duck_cloud, caller_threads):
+    ext = gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, patch_size=128, num_seeds=40, num_threads=1)
+
+    def fail(done, total):
+        raise KeyboardInterrupt  # e.g. the user pressing Ctrl-C in a progress callback
+
+    with pytest.raises(KeyboardInterrupt):
+        ext.compute(duck_cloud, progress=fail)
+    assert torch.get_num_threads() == caller_threads
+    assert o3d.utility.get_max_threads() == caller_threads
+
+
+def test_register_restores_settings_also_after_an_exception(random_net, duck_cloud, caller_threads, monkeypatch):
+    src = duck_cloud[:, :3]
+    ext = gf.GraphiteExtractor(weights=random_net, patch_size=128)
+    gf.register(src, src + 0.01, voxel_size=0.05, extractor=ext, num_seeds=60, num_threads=1)
+    assert torch.get_num_threads() == caller_threads and o3d.utility.get_max_threads() == caller_threads
+
+    def broken_match(*args, **kwargs):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(registration_module, "match", broken_match)
+    with pytest.raises(RuntimeError, match="boom"):
+        gf.register(src, src + 0.01, voxel_size=0.05, features="fpfh", num_threads=1)
+    assert torch.get_num_threads() == caller_threads and o3d.utility.get_max_threads() == caller_threads
+
+
+def test_results_do_not_depend_on_the_thread_count(random_net, duck_cloud):
+    one, two = (gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, patch_size=128, num_seeds=120, num_threads=n)
+                .compute(duck_cloud) for n in (1, 2))
+    np.testing.assert_array_equal(one.seeds, two.seeds)
+    np.testing.assert_array_equal(one.keypoint_indices, two.keypoint_indices)
+    np.testing.assert_allclose(one.descriptors, two.descriptors, atol=1e-6)
+    np.testing.assert_allclose(one.scores, two.scores, atol=1e-6)
+
+
+def test_register_on_the_real_pair_does_not_depend_on_the_thread_count():
+    folder = data_path("scans", "3dmatch_pair")
+    src, ref = np.load(folder / "src.npy"), np.load(folder / "ref.npy")
+    one, two = (gf.register(src, ref, voxel_size=0.05, features="fpfh", num_threads=n).transformation for n in (1, 2))
+    np.testing.assert_allclose(one, two, atol=1e-9)
+
+
+def test_default_takes_the_idle_cores_and_the_callers_setting_as_ceiling(random_net, duck_cloud, caller_threads,
+                                                                        seen_threads, monkeypatch):
+    monkeypatch.setattr(threads, "usable_cores", lambda: 4)
+    monkeypatch.setattr(threads, "busy_cores_elsewhere", lambda: 3)
+    assert threads.resolve_num_threads(None) == 1
+    ext = gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, patch_size=128, num_seeds=20)
+    ext.compute(duck_cloud)
+    assert set(seen_threads) == {1}
+    monkeypatch.setattr(threads, "busy_cores_elsewhere", lambda: 0)
+    assert threads.resolve_num_threads(None) == caller_threads  # 4 idle cores, but the caller asked torch for 2
+    monkeypatch.setattr(threads, "busy_cores_elsewhere", lambda: 9)
+    assert threads.resolve_num_threads(None) == 1  # never fewer than one
+    assert threads.resolve_num_threads(3) == 3  # a number is used as given
+
+
+def test_busy_cores_is_a_count():
+    busy = threads.busy_cores_elsewhere()
+    assert isinstance(busy, int) and busy >= 0
+    assert 1 <= threads.usable_cores()
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, "2", True])
+def test_bad_num_threads(random_net, duck_cloud, bad):
+    with pytest.raises(gf.InvalidArgumentError, match="num_threads"):
+        gf.GraphiteExtractor(weights=random_net, num_threads=bad)
+    with pytest.raises(gf.InvalidArgumentError, match="num_threads"):
+        gf.register(duck_cloud[:, :3], duck_cloud[:, :3], voxel_size=0.05, features="fpfh", num_threads=bad)
+
+
+def test_replace_keeps_num_threads(random_net):
+    ext = gf.GraphiteExtractor(weights=random_net, num_threads=1)
+    assert ext.replace(patch_radius=0.5).num_threads == 1
+
+
+def test_cli_threads_option(capsys, tmp_path, caller_threads):
+    folder = data_path("scans", "3dmatch_pair")
+    status = cli.main(["register", str(folder / "src.npy"), str(folder / "ref.npy"), "--features", "fpfh",
+                       "--voxel-size", "0.05", "--threads", "1", "--json"])
+    out, err = capsys.readouterr()
+    assert status == 0, err
+    assert np.array(json.loads(out)["transformation"]).shape == (4, 4)
+    assert torch.get_num_threads() == caller_threads
+    status = cli.main(["describe", str(folder / "src.npy"), "-o", str(tmp_path / "d.npz"), "--threads", "0"])
+    _, err = capsys.readouterr()
+    assert status == 1 and "num_threads" in err and len(err.strip().splitlines()) == 1
