@@ -80,3 +80,65 @@ def test_normalized_adjacency_uses_in_degree():
     assert a[2, 1] == 0  # node 1 has in-degree 0, so it sends nothing
     torch.testing.assert_close(a[2, 0], 1.0 / (2.0 ** 0.5 * 4.0 ** 0.5) * torch.ones((), dtype=torch.float64))
     torch.testing.assert_close(a[0, 2], 2.0 / (4.0 ** 0.5 * 2.0 ** 0.5) * torch.ones((), dtype=torch.float64))
+
+
+def torch_block_reference(xyz: torch.Tensor, mask: torch.Tensor, edge_factor: float) -> torch.Tensor:
+    """The builder's rule with plain torch passes over one (B, P, P) block, distances clamped
+    before anything else: what the CPU fast path (numpy passes, clamping on edges only) must equal."""
+    b, p, _ = xyz.shape
+    far = (torch.arange(p, dtype=xyz.dtype) * 10.0 + 10.0)[None, :, None]
+    pos = torch.where(mask[..., None], xyz, far)
+    sq = (pos * pos).sum(dim=2)
+    dist2 = torch.baddbmm(sq[:, :, None] + sq[:, None, :], pos, pos.transpose(1, 2), alpha=-2.0).clamp_(min=0.0)
+    dist2.diagonal(dim1=1, dim2=2).fill_(float("inf"))
+    counts = mask.sum(dim=1)
+    ranked = torch.sort(dist2.amin(dim=2).masked_fill(~mask, float("inf")), dim=1).values
+    spacing = ranked.gather(1, ((counts - 1).clamp(min=0) // 2)[:, None])[:, 0].sqrt()
+    r = torch.where(counts > 1, edge_factor * spacing, torch.zeros_like(spacing)).nan_to_num(0.0, posinf=0.0)
+    bb, jj, kk = (dist2 < (r * r)[:, None, None]).nonzero(as_tuple=True)
+    d = dist2[bb, jj, kk].sqrt()
+    weight = r[bb] / (r[bb] + d)
+    compact = torch.cumsum(mask.reshape(-1), 0) - 1
+    row, col = compact[bb * p + jj], compact[bb * p + kk]
+    n = int(mask.sum())
+    deg = torch.zeros(n).index_add_(0, row, weight)
+    inv = deg.pow(-0.5).masked_fill_(deg == 0, 0.0)
+    return torch.sparse_coo_tensor(torch.stack([row, col]), inv[row] * weight * inv[col], (n, n)).coalesce()
+
+
+def assert_same_graph(xyz: torch.Tensor, mask: torch.Tensor) -> None:
+    adj = build_patch_graph(xyz, mask, edge_factor=2.0).adjacency.to_sparse_coo().coalesce()
+    ref = torch_block_reference(xyz, mask, 2.0)
+    assert torch.equal(adj.indices(), ref.indices())
+    assert torch.equal(adj.values(), ref.values())  # bit for bit, not just close
+
+
+def test_fast_path_equals_the_plain_block_rule_bit_for_bit():
+    rng = np.random.default_rng(2)
+    counts = rng.integers(1, 60, size=70)
+    counts[3] = 58
+    p = int(counts.max())
+    xyz = np.zeros((len(counts), p, 3), dtype=np.float32)
+    mask = np.zeros((len(counts), p), dtype=bool)
+    for b, c in enumerate(counts):
+        xyz[b, :c] = rng.uniform(-1, 1, (c, 3))
+        mask[b, :c] = True
+    xyz[3, 1:58:2] = xyz[3, 0:57:2]  # every point twice: spacing 0, so no edges, though rounding
+    # leaves some squared distances between twins below 0
+    xyz[5, 1:4] = xyz[5, 0]  # a few duplicates: rounding can make squared distances negative
+    assert_same_graph(torch.from_numpy(xyz), torch.from_numpy(mask))
+
+
+def test_fast_path_equals_the_plain_block_rule_on_real_patches():
+    from conftest import data_path
+    from scipy.spatial import cKDTree
+
+    from graphite_features.io.conversion import estimate_normals
+    from graphite_features.patches import canonical_node_features, gather_patches, select_seeds
+
+    pts = np.load(data_path("scans", "3dmatch_pair", "src.npy")).astype(np.float64)
+    pts = pts - pts.mean(axis=0)
+    seeds = select_seeds(pts, 96, default_count=96, method="random")
+    patches = gather_patches(cKDTree(pts), pts, seeds, 0.25, 225)
+    feats, _ = canonical_node_features(pts, estimate_normals(pts, max_nn=30), patches)
+    assert_same_graph(torch.from_numpy(feats[..., :3].copy()), torch.from_numpy(patches.mask))

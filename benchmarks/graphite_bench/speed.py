@@ -19,13 +19,15 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import platform
 import resource
+import subprocess
 import sys
 import time
 from pathlib import Path
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 DEFAULT_CLOUD = DATA / "scans" / "3dmatch_fragments" / "cloud_bin_0.ply"
 
 
@@ -118,6 +120,164 @@ def print_profile(cloud: str, voxel: float, seeds: int, weights=None) -> None:
             print(f"  {key:36s} {stages[key]:7.3f} s  {100 * stages[key] / total:5.1f} %")
         top = sum(stages.get(k, 0.0) for k in ("graphite.gather", "graphite.frames", "graphite.graph", "graphite.network"))
         print(f"  {'other (seeding, copies, Python)':36s} {total - top:7.3f} s")
+
+
+def _pair(data: Path):
+    import numpy as np
+
+    folder = data / "scans" / "3dmatch_pair"
+    return np.load(folder / "src.npy"), np.load(folder / "ref.npy")
+
+
+def register_stages(src, ref, voxel: float, features: str, num_threads: int, extractor=None) -> dict:
+    """Seconds per stage of ``register(src, ref, voxel, features=...)`` with its defaults, the
+    stages run one by one exactly as ``register`` runs them (same functions, same order)."""
+    import numpy as np
+    import open3d as o3d
+
+    import graphite_features as gf
+    from graphite_features import registration as R
+    from graphite_features.config import RegistrationConfig
+    from graphite_features.io.conversion import as_point_set, to_legacy_point_cloud
+    from graphite_features.matching import match
+    from graphite_features.patches import select_seeds
+    from graphite_features.threads import limit_threads
+
+    reg = o3d.pipelines.registration
+    cfg, times = RegistrationConfig(), {}
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        out = fn()
+        times[name] = times.get(name, 0.0) + time.perf_counter() - t0
+        return out
+
+    with limit_threads(num_threads, open3d=True):
+        src_d, tgt_d = (timed("downsample + normals", lambda c=c: R.downsample_with_normals(as_point_set(c), voxel, cfg))
+                        for c in (src, ref))
+        seeds = [timed("seeds (FPS)", lambda d=d, k=k: select_seeds(d.points, None, default_count=cfg.num_seeds, rng_seed=k))
+                 for d, k in ((src_d, 0), (tgt_d, 1))]
+        ext = None
+        if features == "graphite":
+            ext = (extractor or gf.GraphiteExtractor()).replace(patch_radius=cfg.patch_radius_factor * voxel,
+                                                                num_threads=num_threads)
+        desc = [timed("describe", lambda d=d, s=s: R._describe(d, s, features, ext, voxel, cfg, None, "seeds"))
+                for d, s in ((src_d, seeds[0]), (tgt_d, seeds[1]))]
+        pairs = timed("match", lambda: match(desc[0][0], desc[1][0], mutual=True))
+        corres = np.ascontiguousarray(np.stack([desc[0][1][pairs[:, 0]], desc[1][1][pairs[:, 1]]], axis=1), dtype=np.int32)
+        src_pcd, tgt_pcd = (to_legacy_point_cloud(d.points, d.normals) for d in (src_d, tgt_d))
+        dist = cfg.ransac_distance_factor * voxel
+        checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.edge_length_similarity),
+                    reg.CorrespondenceCheckerBasedOnDistance(dist)]
+
+        def ransac():
+            with R.reproducible_open3d(0):
+                return reg.registration_ransac_based_on_correspondence(
+                    src_pcd, tgt_pcd, o3d.utility.Vector2iVector(corres), dist, reg.TransformationEstimationPointToPoint(False),
+                    3, checkers, reg.RANSACConvergenceCriteria(cfg.max_iteration, cfg.confidence))
+
+        result = timed("RANSAC", ransac)
+
+        def icp():
+            with R.reproducible_open3d(0):
+                return reg.registration_icp(src_pcd, tgt_pcd, cfg.icp_distance_factor * voxel, result.transformation,
+                                            reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=50))
+
+        timed("ICP", icp)
+    times["total"] = sum(times.values())
+    return times
+
+
+def _best(fn, repeats: int) -> tuple[float, float]:
+    """(best, median) seconds of ``repeats`` calls of ``fn`` after one warm-up call."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times), sorted(times)[len(times) // 2]
+
+
+def _competitor() -> subprocess.Popen:
+    """A process that keeps one core busy (pure-Python spin) until killed."""
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print) -> dict:
+    """The three ratios of issue 12, measured in one run with Open3D side by side.
+
+    1. ``register`` on the 3DMatch pair (defaults, 2.5 cm): FPFH + RANSAC + ICP time / Graphite time.
+    2. ``compute_graphite_feature`` on every point of ``cloud_bin_0.ply`` at 2.5 cm (radius 10
+       voxels, 225 points) against ``compute_fpfh_feature`` (5 voxels, 100): FPFH time / Graphite time.
+    3. ``register`` with one core kept busy by a process started here, over its quiet time; also
+       with every core (torch's own default, what ``register`` did before ``num_threads``).
+
+    Plus each stage's seconds for both pipelines. Best of ``repeats`` after a warm-up;
+    ``os.getloadavg()`` before and after says how loaded the machine was.
+    """
+    import open3d as o3d
+
+    import graphite_features as gf
+    from graphite_features.threads import busy_cores_elsewhere, resolve_num_threads, usable_cores
+
+    reg = o3d.pipelines.registration
+    ext = extractor or gf.GraphiteExtractor()
+    src, ref = _pair(data)
+    out = {"load_before": os.getloadavg(), "cores": usable_cores(), "busy_elsewhere_at_start": busy_cores_elsewhere()}
+    quiet_threads = resolve_num_threads(None)
+    g = _best(lambda: gf.register(src, ref, 0.025, extractor=ext), repeats)
+    f = _best(lambda: gf.register(src, ref, 0.025, features="fpfh"), repeats)
+    out["register"] = {"graphite_s": g[0], "graphite_median_s": g[1], "fpfh_s": f[0], "fpfh_median_s": f[1],
+                       "ratio": f[0] / g[0], "threads": quiet_threads}
+    log(f"register: graphite {g[0]:.2f} s, fpfh {f[0]:.2f} s, ratio {f[0] / g[0]:.3f} ({quiet_threads} threads)")
+    out["stages"] = {kind: register_stages(src, ref, 0.025, kind, quiet_threads, ext) for kind in ("graphite", "fpfh")}
+
+    pcd = o3d.io.read_point_cloud(str(data / "scans" / "3dmatch_fragments" / "cloud_bin_0.ply")).voxel_down_sample(0.025)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
+    hybrid = o3d.geometry.KDTreeSearchParamHybrid
+    g2 = _best(lambda: gf.compute_graphite_feature(pcd, hybrid(radius=0.25, max_nn=225), extractor=ext), repeats)
+    f2 = _best(lambda: reg.compute_fpfh_feature(pcd, hybrid(radius=0.125, max_nn=100)), repeats)
+    n = len(pcd.points)
+    out["drop_in"] = {"points": n, "graphite_s": g2[0], "fpfh_s": f2[0], "graphite_per_s": n / g2[0],
+                      "fpfh_per_s": n / f2[0], "ratio": f2[0] / g2[0]}
+    log(f"drop-in, {n} points: graphite {g2[0]:.2f} s, fpfh {f2[0]:.3f} s, rate ratio {f2[0] / g2[0]:.3f}")
+
+    spin = _competitor()
+    try:
+        time.sleep(0.5)
+        busy_threads = resolve_num_threads(None)
+        b = _best(lambda: gf.register(src, ref, 0.025, extractor=ext), repeats)
+        every = _best(lambda: gf.register(src, ref, 0.025, extractor=ext, num_threads=usable_cores()), max(1, repeats - 2))
+    finally:
+        spin.kill()
+        spin.wait()
+    out["busy"] = {"quiet_s": g[0], "busy_s": b[0], "busy_median_s": b[1], "ratio": b[0] / g[0], "threads": busy_threads,
+                   "busy_every_core_s": every[0], "every_core_ratio": every[0] / g[0]}
+    log(f"busy: {b[0]:.2f} s on {busy_threads} threads ({b[0] / g[0]:.2f}x quiet); on every core "
+        f"{every[0]:.2f} s ({every[0] / g[0]:.2f}x)")
+    out["load_after"] = os.getloadavg()
+    return out
+
+
+def ratios_markdown(r: dict) -> str:
+    """The ratios and the stage times of :func:`issue_ratios` as Markdown tables."""
+    reg_, drop, busy = r["register"], r["drop_in"], r["busy"]
+    lines = [f"Load average before / after: {r['load_before'][0]:.1f} / {r['load_after'][0]:.1f} on {r['cores']} cores "
+             f"({r['busy_elsewhere_at_start']} kept busy by other processes at the start).", "",
+             "| measure | Graphite | Open3D / reference | ratio | target |", "| --- | --- | --- | --- | --- |",
+             f"| `register`, 3DMatch pair, defaults ({reg_['threads']} threads) | {reg_['graphite_s']:.2f} s | "
+             f"FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s | {reg_['ratio']:.2f} | >= 1.0 |",
+             f"| `compute_graphite_feature`, all {drop['points']} points at 2.5 cm | {drop['graphite_per_s']:.0f} /s | "
+             f"`compute_fpfh_feature` {drop['fpfh_per_s']:.0f} /s | {drop['ratio']:.3f} | >= 0.5 |",
+             f"| `register`, one core busy (default: {busy['threads']} threads) | {busy['busy_s']:.2f} s | quiet "
+             f"{busy['quiet_s']:.2f} s | {busy['ratio']:.2f}x | <= 2x |",
+             f"| `register`, one core busy, every core (`num_threads={r['cores']}`) | {busy['busy_every_core_s']:.2f} s | "
+             f"quiet {busy['quiet_s']:.2f} s | {busy['every_core_ratio']:.2f}x | — |", "",
+             "| stage (s) | Graphite | FPFH |", "| --- | --- | --- |"]
+    g, f = r["stages"]["graphite"], r["stages"]["fpfh"]
+    lines += [f"| {k} | {g[k]:.3f} | {f.get(k, 0.0):.3f} |" for k in g]
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
