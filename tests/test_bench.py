@@ -21,6 +21,12 @@ def test_quick_bench_writes_tables(tmp_path):
     assert {r["method"] for r in results["scans"]} == {"fpfh", "graphite (seeds)", "graphite (keypoints)"}
     speed = results["speed"][0]
     assert speed["seeds"] == 5000 and speed["graphite_per_s"] > 0 and speed["fpfh_per_s"] > 0
+    ratios = results["speed_ratios"]
+    for part in ("register", "drop_in", "busy"):
+        assert ratios[part]["ratio"] > 0
+    assert ratios["drop_in"]["points"] > 19_000  # every point of the 2.5 cm fragment
+    assert set(ratios["stages"]["graphite"]) >= {"describe", "RANSAC", "ICP", "total"}
+    assert "The ratios of issue 12" in text
     fpfh_scan = next(r for r in results["scans"] if r["method"] == "fpfh")
     assert fpfh_scan["registration"]["success_rate"] == 1.0  # the real pair registers with FPFH
     assert (tmp_path / "speed.png").is_file()

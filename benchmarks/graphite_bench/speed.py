@@ -1,4 +1,11 @@
-"""Descriptor throughput and peak memory: Graphite vs Open3D FPFH, in one run, on one cloud.
+"""Speed against Open3D FPFH, in one run: the ratios of issue 12, descriptor throughput and memory.
+
+``--ratios`` (also part of ``graphite bench --parts speed``): ``register`` on the 3DMatch pair
+against FPFH + RANSAC + ICP, ``compute_graphite_feature`` on every point of the 2.5 cm fragment
+against ``compute_fpfh_feature``, and ``register`` with one core kept busy by a process this
+benchmark starts, against its quiet time; plus each stage's seconds (:func:`issue_ratios`).
+
+Descriptor throughput and peak memory, Graphite vs Open3D FPFH, on one cloud:
 
 Default case (issue 2): ../shared/data/scans/3dmatch_fragments/cloud_bin_0.ply voxelised at
 2.5 cm, 5000 farthest-point seeds, Graphite patches of 225 points within 6 voxels (0.15 m, the
@@ -11,7 +18,7 @@ only (``describe(keypoints=False)``, what ``compute_graphite_feature`` and seed-
 timed unless --weights is given. ``--profile`` also prints where Graphite's time goes (the
 extractor's torch.profiler labels: neighbour gather, LRF + features, graph building, network).
 
-    python benchmarks/bench_speed.py [--cloud PLY] [--voxel 0.025] [--seeds 5000] [--repeats 3] [--profile]
+    python -m graphite_bench.speed [--cloud PLY] [--voxel 0.025] [--seeds 5000] [--repeats 3] [--profile] [--ratios]
 """
 
 from __future__ import annotations
@@ -188,9 +195,10 @@ def register_stages(src, ref, voxel: float, features: str, num_threads: int, ext
     return times
 
 
-def _best(fn, repeats: int) -> tuple[float, float]:
-    """(best, median) seconds of ``repeats`` calls of ``fn`` after one warm-up call."""
-    fn()
+def _best(fn, repeats: int, warm_up: bool = True) -> tuple[float, float]:
+    """(best, median) seconds of ``repeats`` calls of ``fn`` (after one warm-up call)."""
+    if warm_up:
+        fn()
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -204,7 +212,7 @@ def _competitor() -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
 
 
-def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print) -> dict:
+def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print, warm_up: bool = True) -> dict:
     """The three ratios of issue 12, measured in one run with Open3D side by side.
 
     1. ``register`` on the 3DMatch pair (defaults, 2.5 cm): FPFH + RANSAC + ICP time / Graphite time.
@@ -226,8 +234,8 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print)
     src, ref = _pair(data)
     out = {"load_before": os.getloadavg(), "cores": usable_cores(), "busy_elsewhere_at_start": busy_cores_elsewhere()}
     quiet_threads = resolve_num_threads(None)
-    g = _best(lambda: gf.register(src, ref, 0.025, extractor=ext), repeats)
-    f = _best(lambda: gf.register(src, ref, 0.025, features="fpfh"), repeats)
+    g = _best(lambda: gf.register(src, ref, 0.025, extractor=ext), repeats, warm_up)
+    f = _best(lambda: gf.register(src, ref, 0.025, features="fpfh"), repeats, warm_up)
     out["register"] = {"graphite_s": g[0], "graphite_median_s": g[1], "fpfh_s": f[0], "fpfh_median_s": f[1],
                        "ratio": f[0] / g[0], "threads": quiet_threads}
     log(f"register: graphite {g[0]:.2f} s, fpfh {f[0]:.2f} s, ratio {f[0] / g[0]:.3f} ({quiet_threads} threads)")
@@ -236,8 +244,8 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print)
     pcd = o3d.io.read_point_cloud(str(data / "scans" / "3dmatch_fragments" / "cloud_bin_0.ply")).voxel_down_sample(0.025)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
     hybrid = o3d.geometry.KDTreeSearchParamHybrid
-    g2 = _best(lambda: gf.compute_graphite_feature(pcd, hybrid(radius=0.25, max_nn=225), extractor=ext), repeats)
-    f2 = _best(lambda: reg.compute_fpfh_feature(pcd, hybrid(radius=0.125, max_nn=100)), repeats)
+    g2 = _best(lambda: gf.compute_graphite_feature(pcd, hybrid(radius=0.25, max_nn=225), extractor=ext), repeats, warm_up)
+    f2 = _best(lambda: reg.compute_fpfh_feature(pcd, hybrid(radius=0.125, max_nn=100)), repeats, warm_up)
     n = len(pcd.points)
     out["drop_in"] = {"points": n, "graphite_s": g2[0], "fpfh_s": f2[0], "graphite_per_s": n / g2[0],
                       "fpfh_per_s": n / f2[0], "ratio": f2[0] / g2[0]}
@@ -247,8 +255,8 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print)
     try:
         time.sleep(0.5)
         busy_threads = resolve_num_threads(None)
-        b = _best(lambda: gf.register(src, ref, 0.025, extractor=ext), repeats)
-        every = _best(lambda: gf.register(src, ref, 0.025, extractor=ext, num_threads=usable_cores()), max(1, repeats - 2))
+        b = _best(lambda: gf.register(src, ref, 0.025, extractor=ext), repeats, warm_up)
+        every = _best(lambda: gf.register(src, ref, 0.025, extractor=ext, num_threads=usable_cores()), max(1, repeats - 2), warm_up)
     finally:
         spin.kill()
         spin.wait()
@@ -289,7 +297,14 @@ def main(argv=None) -> int:
     ap.add_argument("--weights", default=None, help="weights file (default: seeded random network; speed is the same)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--profile", action="store_true", help="also print where Graphite's time goes (10 voxels)")
+    ap.add_argument("--ratios", action="store_true", help="only the ratios of issue 12 and the register stages")
     args = ap.parse_args(argv)
+    if args.ratios:
+        r = issue_ratios(DATA, args.repeats)
+        print(ratios_markdown(r))
+        if args.json:
+            Path(args.json).write_text(json.dumps(r, indent=2))
+        return 0
     import open3d as o3d
     import torch
 

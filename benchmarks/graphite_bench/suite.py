@@ -24,6 +24,7 @@ from graphite_features.io.conversion import PointSet
 from graphite_features.patches import select_seeds
 
 from .protocols import load_3dmatch_pair, split_meshes
+from .speed import issue_ratios, ratios_markdown
 from .tasks import object_registration, scan_descriptor_matching, scan_registration
 
 #: Object cases: name -> make_object_pair options.
@@ -164,6 +165,9 @@ def run_suite(out_dir: str | Path, *, quick: bool = False, data: str | Path = ".
     for part in parts:
         if part == "speed":
             text, rec = run_speed(data, extractor, quick, log, out_dir)
+            ratios = issue_ratios(data, repeats=1 if quick else 3, extractor=extractor, log=log, warm_up=not quick)
+            text += "\n\n### The ratios of issue 12 (one run, Open3D side by side)\n\n" + ratios_markdown(ratios)
+            results["speed_ratios"] = ratios
         else:
             text, rec = runners[part](data, extractor, quick, log)
         sections.append(f"## {part}\n\n{text}\n")

@@ -103,7 +103,7 @@ class GraphiteNet(nn.Module):
             (values and scores None with ``keypoints=False``).
         """
         b, p, f = feats.shape
-        # Labels for torch.profiler (benchmarks/bench_speed.py --profile); free otherwise.
+        # Labels for torch.profiler (python -m graphite_bench.speed --profile); free otherwise.
         with record_function("graphite.graph"):
             graph = build_patch_graph(feats[..., :3], mask, self.graph_config.edge_factor)
         with record_function("graphite.network"):
