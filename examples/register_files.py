@@ -51,11 +51,11 @@ def main(argv=None) -> int:
     source = gf.read_point_cloud(args.source)  # raises InvalidPointCloudError on a missing / empty file
     target = gf.read_point_cloud(args.target)
     gt = load_matrix(args.gt) if args.gt else None
-    extractor = gf.GraphiteExtractor(weights=args.weights) if args.features == "graphite" else None
     voxel = args.voxel_size or gf.estimate_voxel_size(source.points)
 
     t0 = time.perf_counter()
-    result = gf.register(source, target, voxel_size=voxel, features=args.features, extractor=extractor,
+    weights = args.weights if args.features == "graphite" else None
+    result = gf.register(source, target, voxel_size=voxel, features=args.features, weights=weights,
                          seed=args.seed, num_seeds=args.num_seeds)
     seconds = time.perf_counter() - t0
 

@@ -148,7 +148,7 @@ def test_describe_seeds_file_and_quiet(capsys, tmp_path, fragment, weights_file)
 def test_describe_with_progress_equals_one_compute_and_reports_every_batch(random_net):
     pts = np.load(data_path("scans", "3dmatch_pair", "src.npy"))[::20]
     ext = gf.GraphiteExtractor(weights=random_net, num_seeds=45, batch_size=16)  # three batches, the last short
-    _, shown = cli.describe_with_progress(ext, pts, quiet=True)
+    shown = cli.describe_with_progress(ext, pts, quiet=True)
     whole = ext.compute(pts)
     for name in ("seeds", "keypoint_indices"):
         np.testing.assert_array_equal(getattr(shown, name), getattr(whole, name))

@@ -148,3 +148,17 @@ def test_bad_constructor_arguments(random_net):
                           ({"device": "tpu"}, "device"), ({"seed_method": "grid"}, "seed_method")]:
         with pytest.raises(gf.InvalidArgumentError, match=match):
             gf.GraphiteExtractor(weights=random_net, **kwargs)
+
+
+def test_replace_keeps_the_network_and_validates_like_the_constructor(random_net):
+    ext = gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, num_seeds=10)
+    new = ext.replace(patch_radius=None, num_seeds=20)
+    assert new.model is ext.model and new.metadata is ext.metadata
+    assert (new.patch_radius, new.num_seeds, ext.patch_radius, ext.num_seeds) == (None, 20, 0.3, 10)
+    assert new.patch.radius is None and new.patch.num_points == ext.patch.num_points
+    with pytest.raises(gf.InvalidArgumentError, match="unknown options"):
+        ext.replace(radius=0.2)
+    with pytest.raises(gf.InvalidArgumentError, match="seed_method"):
+        ext.replace(seed_method="grid")
+    with pytest.raises(gf.InvalidArgumentError, match="patch_radius"):
+        ext.replace(patch_radius=-1.0)

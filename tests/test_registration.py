@@ -110,3 +110,35 @@ def test_bundled_weights_are_the_trained_ones():
     assert meta["train"]["stage1_steps"] == 4000 and meta["train"]["stage2_steps"] == 4000
     held_out = {"boolean.ply", "capsule.ply", "cylinder.ply", "duck.ply", "large_block_obb.ply", "pins.ply", "tube.ply"}
     assert not held_out & set(meta["training_meshes"]), "held-out meshes must not be trained on"
+
+
+class _RecordingExtractor(gf.GraphiteExtractor):
+    """An extractor that records what register asks it to describe."""
+
+    def describe(self, ps, seed_idx, **kwargs):
+        self.calls.append((self.patch_radius, len(seed_idx)))
+        return super().describe(ps, seed_idx, **kwargs)
+
+
+def test_register_honours_the_extractor_it_is_given(object_pair, random_net):
+    src, tgt, _ = object_pair
+    ext = _RecordingExtractor(weights=random_net, patch_radius=0.3, patch_size=64, num_seeds=40, seed_method="random")
+    ext.calls = []
+    gf.register(src, tgt, voxel_size=0.05, extractor=ext, icp=False)
+    assert ext.calls == [(0.3, 40), (0.3, 40)]  # its radius and seed count, not 10 voxels / 5000
+    ext.calls = []
+    gf.register(src, tgt, voxel_size=0.05, extractor=ext, icp=False, num_seeds=25)
+    assert ext.calls == [(0.3, 25), (0.3, 25)]  # an explicit num_seeds wins
+
+
+def test_register_default_extractor_follows_the_voxel(object_pair, tmp_path, random_net, monkeypatch):
+    src, tgt, _ = object_pair
+    seen = []
+    original = gf.GraphiteExtractor.describe
+    monkeypatch.setattr(gf.GraphiteExtractor, "describe",
+                        lambda self, ps, idx, **kw: seen.append(self.patch_radius) or original(self, ps, idx, **kw))
+    weights = gf.save_weights(random_net, tmp_path / "w.pt")
+    gf.register(src, tgt, voxel_size=0.05, weights=weights, num_seeds=30, icp=False)
+    assert seen == [pytest.approx(0.5), pytest.approx(0.5)]  # patch_radius_factor 10 x voxel
+    with pytest.raises(gf.InvalidArgumentError, match="not both"):
+        gf.register(src, tgt, voxel_size=0.05, weights=weights, extractor=gf.GraphiteExtractor(weights=random_net))

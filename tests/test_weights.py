@@ -88,3 +88,27 @@ def test_not_a_weights_file(tmp_path):
     torch.save({"hello": 1}, tmp_path / "other.pt")
     with pytest.raises(gf.WeightsError, match="not a graphite-features weights file"):
         load_weights(tmp_path / "other.pt")
+
+
+def test_graph_rule_travels_with_the_weights(tmp_path):
+    torch.manual_seed(0)
+    net = gf.GraphiteNet(graph=gf.GraphConfig(edge_factor=3.0))
+    model, _ = load_weights(save_weights(net, tmp_path / "g.pt"))
+    assert model.graph_config == gf.GraphConfig(edge_factor=3.0)
+    ext = gf.GraphiteExtractor(weights=tmp_path / "g.pt")
+    assert ext.model.graph_config.edge_factor == 3.0
+
+
+def test_format_1_files_keep_their_graph_rule_in_metadata(saved):
+    payload = torch.load(saved, weights_only=True)
+    payload.pop("graph_config")
+    payload["format_version"] = 1
+    payload["metadata"] = {"edge_factor": 2.5}
+    torch.save(payload, saved)
+    model, meta = load_weights(saved)
+    assert model.graph_config.edge_factor == 2.5 and meta == {"edge_factor": 2.5}
+
+
+def test_bundled_weights_load_with_their_graph_rule():
+    model, meta = load_weights()
+    assert model.graph_config == gf.GraphConfig() and "train" in meta

@@ -13,6 +13,7 @@ import open3d as o3d
 
 from graphite_features.config import RegistrationConfig
 from graphite_features.extractor import GraphiteExtractor
+from graphite_features.io.conversion import PointSet
 from graphite_features.matching import match
 from graphite_features.metrics import (
     feature_match_recall,
@@ -23,7 +24,8 @@ from graphite_features.metrics import (
     summarize_object_registration,
     symmetric_alignment_error,
 )
-from graphite_features.registration import register
+from graphite_features.patches import select_seeds
+from graphite_features.registration import describe_for_matching, downsample_with_normals, estimate_voxel_size, register
 
 from .protocols import iter_object_pairs
 
@@ -32,6 +34,17 @@ reg = o3d.pipelines.registration
 
 #: ADD-S success threshold for unit-sphere objects (5 % of the object radius).
 ADDS_SUCCESS = 0.05
+
+
+def _scaled(extractor: GraphiteExtractor | None, source, config: RegistrationConfig | None,
+            voxel: float | None = None) -> GraphiteExtractor | None:
+    """``extractor`` with register's default patch radius (``patch_radius_factor`` voxels), so that
+    a benchmark's patches follow each cloud's voxel size as the default extractor's do."""
+    if extractor is None:
+        return None
+    cfg = config or RegistrationConfig()
+    voxel = estimate_voxel_size(np.asarray(source, dtype=np.float64)) if voxel is None else voxel
+    return extractor.replace(patch_radius=cfg.patch_radius_factor * voxel)
 
 
 def object_registration(mesh_paths, *, features: str, pairs_per_mesh: int = 5, seed: int = 0, noise_sigma: float = 0.0,
@@ -51,8 +64,8 @@ def object_registration(mesh_paths, *, features: str, pairs_per_mesh: int = 5, s
     for name, pair in iter_object_pairs(mesh_paths, seed, pairs_per_mesh, num_points=num_points, noise_sigma=noise_sigma,
                                         resample_target=resample_target, crop_ratio=crop_ratio):
         t0 = time.perf_counter()
-        result = register(pair.source, pair.target, features=features, extractor=extractor, icp=icp, seed=seed,
-                          config=config)
+        result = register(pair.source, pair.target, features=features, extractor=_scaled(extractor, pair.source, config),
+                          icp=icp, seed=seed, config=config)
         seconds.append(time.perf_counter() - t0)
         T = np.asarray(result.transformation)
         T_est.append(T)
@@ -90,28 +103,18 @@ def scan_descriptor_matching(src: np.ndarray, ref: np.ndarray, T_gt: np.ndarray,
     ground-truth-aligned points lie within ``tau1``. For Graphite, ``anchor`` picks the point a
     descriptor stands for: its seed (patch centre) or its detected keypoint.
     """
-    from graphite_features.io.conversion import PointSet, to_legacy_point_cloud
-    from graphite_features.patches import select_seeds
-    from graphite_features.registration import downsample_with_normals
-
-    cfg = RegistrationConfig()
+    cfg = dataclasses.replace(RegistrationConfig(), fpfh_radius_factor=fpfh_radius_factor)
     s = downsample_with_normals(PointSet(np.asarray(src, dtype=np.float64)), voxel, cfg)
     r = downsample_with_normals(PointSet(np.asarray(ref, dtype=np.float64)), voxel, cfg)
     seeds_s = select_seeds(s.points, num_seeds, default_count=num_seeds, method="random", rng_seed=seed)
     seeds_r = select_seeds(r.points, num_seeds, default_count=num_seeds, method="random", rng_seed=seed + 1)
+    ext = None
+    if features == "graphite":
+        ext = (extractor or GraphiteExtractor()).replace(patch_radius=(patch_radius_factor or cfg.patch_radius_factor) * voxel)
     t0 = time.perf_counter()
-    if features == "fpfh":
-        param = o3d.geometry.KDTreeSearchParamHybrid(radius=fpfh_radius_factor * voxel, max_nn=cfg.fpfh_max_nn)
-        fs = np.asarray(reg.compute_fpfh_feature(to_legacy_point_cloud(s.points, s.normals), param).data).T[seeds_s]
-        fr = np.asarray(reg.compute_fpfh_feature(to_legacy_point_cloud(r.points, r.normals), param).data).T[seeds_r]
-        kp_s, kp_r = s.points[seeds_s], r.points[seeds_r]
-    else:
-        factor = patch_radius_factor or cfg.patch_radius_factor
-        ext = (extractor or GraphiteExtractor()).replace(patch_radius=factor * voxel)
-        with_kp = anchor == "keypoints"
-        a, b = ext.describe(s, seeds_s, keypoints=with_kp), ext.describe(r, seeds_r, keypoints=with_kp)
-        fs, fr = a.descriptors, b.descriptors
-        kp_s, kp_r = (a.keypoints, b.keypoints) if anchor == "keypoints" else (s.points[seeds_s], r.points[seeds_r])
+    fs, idx_s = describe_for_matching(s, seeds_s, features=features, extractor=ext, voxel=voxel, config=cfg, anchor=anchor)
+    fr, idx_r = describe_for_matching(r, seeds_r, features=features, extractor=ext, voxel=voxel, config=cfg, anchor=anchor)
+    kp_s, kp_r = s.points[idx_s], r.points[idx_r]
     seconds = time.perf_counter() - t0
     pairs = match(fs, fr, mutual=mutual)
     ir = inlier_ratio(kp_s[pairs[:, 0]], kp_r[pairs[:, 1]], T_gt, tau1=tau1)
@@ -125,7 +128,8 @@ def scan_registration(src, ref, T_gt, *, features: str, seeds=range(10), voxel: 
     ok, rre, rte, secs = [], [], [], []
     for sd in seeds:
         t0 = time.perf_counter()
-        result = register(src, ref, voxel, features=features, extractor=extractor, seed=int(sd), anchor=anchor)
+        result = register(src, ref, voxel, features=features, extractor=_scaled(extractor, src, None, voxel), seed=int(sd),
+                          anchor=anchor)
         secs.append(time.perf_counter() - t0)
         e_r, e_t = relative_pose_errors(np.asarray(result.transformation), T_gt)
         rre.append(e_r)

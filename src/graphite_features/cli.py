@@ -71,21 +71,13 @@ def _read_cloud(path: str, voxel_size: float | None):
 
 
 def describe_with_progress(extractor, cloud, seeds=None, quiet: bool = False):
-    """``extractor.compute(cloud, seeds)`` with a progress bar; returns (prepared cloud, features)."""
-    from .patches import select_seeds
-
-    ps = extractor.prepare(cloud)
-    seed_idx = select_seeds(ps.points, seeds, default_count=extractor.num_seeds, method=extractor.seed_method,
-                            rng_seed=extractor.seed)
-    with _progress(len(seed_idx), "describing", quiet, unit="patch") as bar:
-        shown = [0]
-
+    """``extractor.compute(cloud, seeds)`` with a progress bar over the patches."""
+    with _progress(None, "describing", quiet, unit="patch") as bar:
         def advance(done: int, total: int) -> None:
-            bar.update(done - shown[0])
-            shown[0] = done
+            bar.total = total
+            bar.update(done - bar.n)
 
-        out = extractor.describe(ps, seed_idx, progress=advance)
-    return ps, out
+        return extractor.compute(cloud, seeds, progress=advance)
 
 
 def _read_seeds_file(path: str) -> np.ndarray:
@@ -110,7 +102,8 @@ def _cmd_describe(args) -> int:
     ext = GraphiteExtractor(weights=args.weights, patch_radius=args.radius, patch_size=args.patch_size, seed=args.seed,
                             batch_size=args.batch_size)
     t0 = time.perf_counter()
-    ps, out = describe_with_progress(ext, cloud, seeds, quiet=args.quiet)
+    out = describe_with_progress(ext, cloud, seeds, quiet=args.quiet)
+    ps = cloud  # seeds and keypoint indices refer to its points
     elapsed = time.perf_counter() - t0
     arrays = dict(keypoints=out.keypoints, descriptors=out.descriptors, scores=out.scores,
                   seeds=out.seeds, keypoint_indices=out.keypoint_indices)
@@ -139,18 +132,15 @@ def _cmd_register(args) -> int:
 
     _check_pictures(args.plot)
     output = _prepare_output(args.output) if args.output else None
-    extractor = None
+    if args.weights is not None and args.features != "graphite":
+        raise InvalidArgumentError("--weights applies to --features graphite only")
     with _progress(3 if args.plot else 2, "registering", args.quiet, unit="step") as bar:
         bar.set_postfix_str("reading clouds")
         source, target = read_point_cloud(args.source), read_point_cloud(args.target)
-        if args.features == "graphite":
-            from .extractor import GraphiteExtractor
-
-            extractor = GraphiteExtractor(weights=args.weights)
         bar.update()
         bar.set_postfix_str(f"{args.features} features, RANSAC{'' if args.no_icp else ', ICP'}")
         t0 = time.perf_counter()
-        result = register(source, target, voxel_size=args.voxel_size, features=args.features, extractor=extractor,
+        result = register(source, target, voxel_size=args.voxel_size, features=args.features, weights=args.weights,
                           icp=not args.no_icp, seed=args.seed, num_seeds=args.num_seeds)
         elapsed = time.perf_counter() - t0
         bar.update()

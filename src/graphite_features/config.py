@@ -15,15 +15,17 @@ class PatchConfig:
     Attributes:
         radius: patch radius in the cloud's units (metres for scans); 10 voxels at 2.5 cm.
             (3DMatch convention 0.15 m; 0.25 m matched better with the bundled weights.)
+            None makes every patch the ``num_points`` nearest neighbours, scaled by the farthest.
         num_points: points per patch, n; the nearest ``num_points`` inside ``radius`` are kept.
             Patches with fewer points are masked (never padded with outside points).
     """
 
-    radius: float = 0.25
+    radius: float | None = 0.25
     num_points: int = 225
 
     def __post_init__(self) -> None:
-        check_positive("PatchConfig.radius", self.radius)
+        if self.radius is not None:
+            check_positive("PatchConfig.radius", self.radius)
         check_positive_int("PatchConfig.num_points", self.num_points, minimum=2)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import os
 import warnings
 from dataclasses import dataclass
@@ -16,7 +17,7 @@ from .device import resolve_device
 from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudError, check_positive, check_positive_int
 from .io.conversion import PointSet, as_point_set, estimate_normals
 from .model import GraphiteNet
-from .patches import Patches, canonical_node_features, gather_patches, select_seeds
+from .patches import Patches, canonical_node_features, check_seed_method, gather_patches, select_seeds
 from .weights import load_weights
 
 #: Fewest points a cloud may have: fewer cannot form a patch graph worth describing.
@@ -98,25 +99,41 @@ class GraphiteExtractor:
             self.model, self.metadata = weights, {}
         else:
             self.model, self.metadata = load_weights(weights)
-        radius = None if patch_radius is None else check_positive("patch_radius", patch_radius)
-        self.patch = PatchConfig(radius=radius or 1.0, num_points=check_positive_int("patch_size", patch_size, minimum=2))
-        self.patch_radius = radius
+        self._configure(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
+                        num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn)
+
+    def _configure(self, *, patch_radius, patch_size, device, batch_size, num_seeds, seed_method, seed,
+                   normal_max_nn) -> None:
+        """Validate and set every option but the network (shared by the constructor and :meth:`replace`)."""
+        self.patch = PatchConfig(radius=None if patch_radius is None else check_positive("patch_radius", patch_radius),
+                                 num_points=check_positive_int("patch_size", patch_size, minimum=2))
         self.device = resolve_device(device)
         self.model = self.model.to(self.device).eval()
         self.batch_size = check_positive_int("batch_size", batch_size)
         self.num_seeds = check_positive_int("num_seeds", num_seeds)
-        if seed_method not in ("fps", "random"):
-            raise InvalidArgumentError(f"seed_method must be 'fps' or 'random', got {seed_method!r}")
-        self.seed_method = seed_method
+        self.seed_method = check_seed_method(seed_method)
         self.seed = int(seed)
         self.normal_max_nn = check_positive_int("normal_max_nn", normal_max_nn, minimum=3)
         self._options = dict(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
                              num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn)
 
+    @property
+    def patch_radius(self) -> float | None:
+        """Patch radius in the cloud's units (None: nearest-neighbour patches)."""
+        return self.patch.radius
+
     def replace(self, **changes) -> GraphiteExtractor:
-        """A new extractor sharing this one's network, with some constructor options changed."""
-        new = GraphiteExtractor(self.model, **{**self._options, **changes})
-        new.metadata = self.metadata
+        """A new extractor with the same network and weights metadata, some constructor options changed.
+
+        The network is shared, not copied, unless ``device`` changes (then the copy moves).
+        """
+        unknown = set(changes) - set(self._options)
+        if unknown:
+            raise InvalidArgumentError(f"replace() got unknown options {sorted(unknown)}; known: {sorted(self._options)}")
+        new = copy.copy(self)
+        if "device" in changes and resolve_device(changes["device"]) != self.device:
+            new.model = copy.deepcopy(self.model)
+        new._configure(**{**self._options, **changes})
         return new
 
     def __repr__(self) -> str:

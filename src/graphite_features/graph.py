@@ -39,8 +39,25 @@ class PatchGraph:
     slots: int
 
 
+def normalized_edge_weights(dst: torch.Tensor, src: torch.Tensor, weight: torch.Tensor, num_nodes: int) -> torch.Tensor:
+    """PyG ``gcn_norm`` without self loops: the value d_j^-1/2 e(j->i) d_i^-1/2 of every edge.
+
+    Args:
+        dst, src: (E,) int64 target i and source j of every edge j -> i.
+        weight: (E,) edge weights e(j -> i).
+        num_nodes: V.
+
+    Returns:
+        (E,) normalised weights; d is the in-degree (sum of the weights into a node), and an edge
+        touching a node of degree 0 gets 0.
+    """
+    deg = torch.zeros(num_nodes, dtype=weight.dtype, device=weight.device).index_add_(0, dst, weight)
+    inv_sqrt = deg.pow(-0.5).masked_fill_(deg == 0, 0.0)
+    return inv_sqrt[src] * weight * inv_sqrt[dst]
+
+
 def normalized_adjacency(edge_index: torch.Tensor, edge_weight: torch.Tensor, num_nodes: int) -> torch.Tensor:
-    """PyG ``gcn_norm`` without self loops, as a sparse CSR matrix.
+    """The normalised adjacency Â of any weighted directed graph, as a sparse CSR matrix.
 
     Args:
         edge_index: (2, E) int64, row 0 the source j, row 1 the target i.
@@ -48,15 +65,11 @@ def normalized_adjacency(edge_index: torch.Tensor, edge_weight: torch.Tensor, nu
         num_nodes: V.
 
     Returns:
-        (V, V) sparse CSR Â with Â[i, j] = d_j^-1/2 e(j->i) d_i^-1/2, d the in-degree
-        (0 where a degree is 0); duplicate edges add up.
+        (V, V) sparse CSR Â with Â[i, j] = :func:`normalized_edge_weights`; duplicate edges add up.
+        Patch graphs are built by :func:`build_patch_graph` with the same normalisation.
     """
     src, dst = edge_index[0], edge_index[1]
-    deg = torch.zeros(num_nodes, dtype=edge_weight.dtype, device=edge_weight.device)
-    deg.index_add_(0, dst, edge_weight)
-    inv_sqrt = deg.pow(-0.5)
-    inv_sqrt[~torch.isfinite(inv_sqrt)] = 0.0
-    values = inv_sqrt[src] * edge_weight * inv_sqrt[dst]
+    values = normalized_edge_weights(dst, src, edge_weight, num_nodes)
     adj = torch.sparse_coo_tensor(torch.stack([dst, src]), values, (num_nodes, num_nodes), check_invariants=False).coalesce()
     return adj.to_sparse_csr()
 
@@ -92,9 +105,7 @@ def _assemble_graph(row: torch.Tensor, col: torch.Tensor, dist2: torch.Tensor, r
     b, p = mask.shape
     weight = r_row / (r_row + dist2.sqrt())
     num_nodes = int(mask.sum())
-    deg = torch.zeros(num_nodes, dtype=weight.dtype, device=mask.device).index_add_(0, row, weight)
-    inv_sqrt = deg.pow(-0.5).masked_fill_(deg == 0, 0.0)
-    values = inv_sqrt[row] * weight * inv_sqrt[col]
+    values = normalized_edge_weights(row, col, weight, num_nodes)  # symmetric graph: row is the target
     crow = torch.zeros(num_nodes + 1, dtype=torch.int64, device=mask.device)
     crow[1:] = torch.cumsum(torch.bincount(row, minlength=num_nodes), 0)
     adj = torch.sparse_csr_tensor(crow, col, values, (num_nodes, num_nodes), check_invariants=False)

@@ -16,6 +16,13 @@ from .errors import InvalidArgumentError
 SEED_METHODS = ("fps", "random")
 
 
+def check_seed_method(method: str) -> str:
+    """``method`` if it is one of :data:`SEED_METHODS`, else InvalidArgumentError."""
+    if method not in SEED_METHODS:
+        raise InvalidArgumentError(f"seed_method must be one of {SEED_METHODS}, got {method!r}")
+    return method
+
+
 def farthest_point_seeds(points: np.ndarray, count: int, start: int = 0) -> np.ndarray:
     """Indices of ``count`` farthest-point samples of ``points`` (N, 3), starting at ``start``.
 
@@ -58,8 +65,7 @@ def select_seeds(points: np.ndarray, seeds, *, default_count: int, method: str =
         InvalidArgumentError: unknown method, count < 1, indices out of range or not integers.
     """
     n = len(points)
-    if method not in SEED_METHODS:
-        raise InvalidArgumentError(f"seed_method must be one of {SEED_METHODS}, got {method!r}")
+    check_seed_method(method)
     if isinstance(seeds, str):
         if seeds != "all":
             raise InvalidArgumentError(f"seeds must be None, an int, 'all' or indices, got {seeds!r}")

@@ -6,7 +6,6 @@ The same solver runs on Graphite or on Open3D FPFH features, so the two compare 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import warnings
 
 import numpy as np
@@ -14,7 +13,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from .config import RegistrationConfig
-from .errors import GraphiteWarning, InvalidArgumentError, check_positive
+from .errors import GraphiteWarning, InvalidArgumentError, check_positive, check_positive_int
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
 from .io.conversion import PointSet, as_point_set, estimate_normals, to_legacy_point_cloud
 from .matching import match
@@ -79,9 +78,22 @@ def downsample_with_normals(ps: PointSet, voxel: float, cfg: RegistrationConfig)
     return PointSet(points, estimate_normals(points, radius=cfg.normal_radius_factor * voxel, max_nn=cfg.normal_max_nn))
 
 
-def _describe(ps: PointSet, seeds: np.ndarray, features: str, extractor: GraphiteExtractor, voxel: float,
-              cfg: RegistrationConfig, min_score: float | None, anchor: str) -> tuple[np.ndarray, np.ndarray]:
-    """Descriptors (S', D) and the cloud index (S',) of the point each one stands for."""
+def describe_for_matching(ps: PointSet, seeds: np.ndarray, *, features: str, extractor: GraphiteExtractor | None,
+                          voxel: float, config: RegistrationConfig | None = None, min_score: float | None = None,
+                          anchor: str = "seeds") -> tuple[np.ndarray, np.ndarray]:
+    """The description step of :func:`register`, for code that scores matches without RANSAC.
+
+    Args:
+        ps: a cloud prepared by :func:`downsample_with_normals` (N points with normals).
+        seeds: (S,) int64 indices of the points to describe.
+        features: "graphite" (with ``extractor``) or "fpfh" (radius ``fpfh_radius_factor * voxel``).
+        voxel: the voxel size in the cloud's units. config: the factors (default RegistrationConfig()).
+        min_score: keep only Graphite patches whose score exceeds it. anchor: "seeds" or "keypoints".
+
+    Returns:
+        Descriptors (S', D) float and the cloud index (S',) int64 of the point each one stands for.
+    """
+    cfg = config or RegistrationConfig()
     if features == "fpfh":
         pcd = to_legacy_point_cloud(ps.points, ps.normals)
         fpfh = reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(
@@ -106,8 +118,9 @@ def register(
     *,
     features: str = "graphite",
     extractor: GraphiteExtractor | None = None,
+    weights=None,
     icp: bool = True,
-    seed: int = 0,
+    seed: int | None = None,
     mutual_filter: bool = True,
     min_score: float | None = None,
     num_seeds: int | None = None,
@@ -117,26 +130,31 @@ def register(
 ) -> reg.RegistrationResult:
     """Register ``source`` onto ``target``: the returned transformation maps source into target.
 
-    Pipeline: voxel-downsample both clouds, estimate normals, pick ``num_seeds`` farthest-point
-    seeds, describe them (Graphite or FPFH), match descriptors (mutual nearest neighbours,
-    optionally only patches with score > ``min_score``), Open3D
-    ``registration_ransac_based_on_correspondence`` with edge-length and distance checkers, then
-    point-to-plane ICP on the downsampled clouds.
+    Pipeline: voxel-downsample both clouds, estimate normals, pick seeds, describe them
+    (Graphite or FPFH), match descriptors (mutual nearest neighbours, optionally only patches
+    with score > ``min_score``), Open3D ``registration_ransac_based_on_correspondence`` with
+    edge-length and distance checkers, then point-to-plane ICP on the downsampled clouds.
 
     Args:
         source, target: any supported clouds (not modified).
         voxel_size: downsampling voxel in the clouds' units; None estimates it with
-            :func:`estimate_voxel_size` from the source. Patch radius, RANSAC and ICP distances
-            are multiples of it (see :class:`~graphite_features.config.RegistrationConfig`).
+            :func:`estimate_voxel_size` from the source. RANSAC and ICP distances (and the
+            default extractor's patch radius) are multiples of it (see
+            :class:`~graphite_features.config.RegistrationConfig`).
         features: "graphite" or "fpfh".
-        extractor: Graphite extractor to use (default: bundled weights); its patch radius is
-            replaced by ``patch_radius_factor * voxel_size``.
+        extractor: the Graphite extractor to use, honoured as configured: its patch radius, patch
+            size, ``num_seeds`` and ``seed_method``. Default: the bundled (or ``weights``) network
+            with a patch radius of ``patch_radius_factor * voxel_size`` (10 voxels), 5000
+            farthest-point seeds. Not used with ``features="fpfh"``.
+        weights: weights file for the default extractor (not with ``extractor``).
         icp: refine with point-to-plane ICP.
-        seed: seeds the seed selection and RANSAC. Results are repeatable for a given seed:
-            RANSAC runs single-threaded with Open3D's RNG seeded (see :func:`reproducible_open3d`).
+        seed: seeds the seed selection and RANSAC (default: the extractor's ``seed``, else 0).
+            Results are repeatable for a given seed: RANSAC runs single-threaded with Open3D's
+            RNG seeded (see :func:`reproducible_open3d`).
         mutual_filter: keep only mutual nearest-neighbour matches (never silently dropped).
         min_score: keep only Graphite patches whose score exceeds it (the paper uses 0.2).
-        num_seeds: patches per cloud (default 5000, or every point of a smaller cloud).
+        num_seeds: patches per cloud; overrides the extractor's ``num_seeds`` (FPFH: default 5000;
+            every point of a smaller cloud).
         max_correspondence_distance: RANSAC inlier distance (default 1.5 voxel).
         config: other defaults.
         anchor: where a Graphite correspondence is placed: "seeds" (the patch centre the
@@ -156,15 +174,15 @@ def register(
     cfg = config or RegistrationConfig()
     if features not in FEATURE_KINDS:
         raise InvalidArgumentError(f"features must be one of {FEATURE_KINDS}, got {features!r}")
-    src = as_point_set(source, name="source", min_points=MIN_CLOUD_POINTS)
-    tgt = as_point_set(target, name="target", min_points=MIN_CLOUD_POINTS)
-    voxel = estimate_voxel_size(src.points) if voxel_size is None else check_positive("voxel_size", voxel_size)
-    if num_seeds is not None:
-        cfg = dataclasses.replace(cfg, num_seeds=num_seeds)
+    if extractor is not None and weights is not None:
+        raise InvalidArgumentError("give extractor or weights, not both (the extractor carries its own weights)")
     if anchor not in ("seeds", "keypoints"):
         raise InvalidArgumentError(f"anchor must be 'seeds' or 'keypoints', got {anchor!r}")
     if min_score is not None and not 0 <= min_score < 1:
         raise InvalidArgumentError(f"min_score must lie in [0, 1), got {min_score}")
+    src = as_point_set(source, name="source", min_points=MIN_CLOUD_POINTS)
+    tgt = as_point_set(target, name="target", min_points=MIN_CLOUD_POINTS)
+    voxel = estimate_voxel_size(src.points) if voxel_size is None else check_positive("voxel_size", voxel_size)
     dist = cfg.ransac_distance_factor * voxel if max_correspondence_distance is None else check_positive(
         "max_correspondence_distance", max_correspondence_distance)
     src_d, tgt_d = downsample_with_normals(src, voxel, cfg), downsample_with_normals(tgt, voxel, cfg)
@@ -172,14 +190,21 @@ def register(
         if len(d) < MIN_CLOUD_POINTS:
             raise InvalidArgumentError(
                 f"voxel_size={voxel:g} leaves only {len(d)} points of the {name}; use a smaller voxel_size")
+    seed_count, seed_method = cfg.num_seeds, "fps"
     if features == "graphite":
-        radius = cfg.patch_radius_factor * voxel
-        extractor = GraphiteExtractor(patch_radius=radius) if extractor is None else extractor.replace(patch_radius=radius)
+        if extractor is None:
+            extractor = GraphiteExtractor(weights, patch_radius=cfg.patch_radius_factor * voxel, num_seeds=cfg.num_seeds)
+        seed_count, seed_method = extractor.num_seeds, extractor.seed_method
+        seed = extractor.seed if seed is None else seed
+    seed = 0 if seed is None else int(seed)
+    if num_seeds is not None:
+        seed_count = check_positive_int("num_seeds", num_seeds)
 
-    seeds_s = select_seeds(src_d.points, None, default_count=cfg.num_seeds, rng_seed=seed)
-    seeds_t = select_seeds(tgt_d.points, None, default_count=cfg.num_seeds, rng_seed=seed + 1)
-    desc_s, kp_s = _describe(src_d, seeds_s, features, extractor, voxel, cfg, min_score, anchor)
-    desc_t, kp_t = _describe(tgt_d, seeds_t, features, extractor, voxel, cfg, min_score, anchor)
+    seeds_s = select_seeds(src_d.points, None, default_count=seed_count, method=seed_method, rng_seed=seed)
+    seeds_t = select_seeds(tgt_d.points, None, default_count=seed_count, method=seed_method, rng_seed=seed + 1)
+    common = dict(features=features, extractor=extractor, voxel=voxel, config=cfg, min_score=min_score, anchor=anchor)
+    desc_s, kp_s = describe_for_matching(src_d, seeds_s, **common)
+    desc_t, kp_t = describe_for_matching(tgt_d, seeds_t, **common)
     if len(desc_s) < 3 or len(desc_t) < 3:
         return _failed_result(f"registration failed: only {len(desc_s)}/{len(desc_t)} patches passed min_score={min_score}")
     pairs = match(desc_s, desc_t, mutual=mutual_filter)

@@ -2,7 +2,8 @@
 
 Computes exactly what ``torch_geometric.nn.TAGConv`` computes (normalize=True):
 ``out = x W_0^T + sum_{k=1..K} (Â^k x) W_k^T + b`` with Â the normalised adjacency built by
-:func:`graphite_features.graph.normalized_adjacency`. Parameter names match PyG
+:func:`graphite_features.graph.normalized_edge_weights` (patch graphs come from
+:func:`graphite_features.graph.build_patch_graph`). Parameter names match PyG
 (``lins.{k}.weight``, ``bias``) so one state dict loads into both.
 """
 
