@@ -21,7 +21,7 @@ import graphite_features as gf
 from graphite_bench.protocols import load_3dmatch_pair, split_meshes
 from graphite_bench.tasks import best_fpfh_radius, object_registration, scan_descriptor_matching
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"  # beside a checkout of the repository
 
 
 def main(argv=None) -> int:
