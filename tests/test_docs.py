@@ -9,7 +9,9 @@ from pathlib import Path
 import pytest
 
 import graphite_features as gf
+from graphite_bench import cli as bench_cli
 from graphite_features import cli, viz
+from graphite_train import cli as train_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -161,7 +163,9 @@ def test_cli_page_covers_every_command_and_option():
     for command in parser.commands:
         assert f"## `graphite {command}`" in text, command
     subparsers = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
-    for command, sub in subparsers.choices.items():
+    commands = dict(subparsers.choices)
+    commands.update(train=train_cli.build_parser(), bench=bench_cli.build_parser())  # delegated to the dev packages
+    for command, sub in commands.items():
         for action in sub._actions + parser._actions:
             for option in action.option_strings:
                 assert re.search(rf"`{re.escape(option)}[` ]", text), f"docs/cli.md lacks {command} {option}"
