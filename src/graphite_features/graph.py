@@ -53,7 +53,7 @@ def normalized_edge_weights(dst: torch.Tensor, src: torch.Tensor, weight: torch.
     """
     deg = torch.zeros(num_nodes, dtype=weight.dtype, device=weight.device).index_add_(0, dst, weight)
     inv_sqrt = deg.pow(-0.5).masked_fill_(deg == 0, 0.0)
-    return inv_sqrt[src] * weight * inv_sqrt[dst]
+    return inv_sqrt[dst] * weight * inv_sqrt[src]
 
 
 def normalized_adjacency(edge_index: torch.Tensor, edge_weight: torch.Tensor, num_nodes: int) -> torch.Tensor:
