@@ -6,7 +6,7 @@ Every setting runs ``register`` with its defaults except the one changed (seeds 
 paper's score filter S > 0.2) on the same pairs in the same run, next to FPFH + RANSAC + ICP.
 Success: RRE < 15 deg and RTE < 0.3 m (3DMatch). Validation data only: nothing here trains.
 
-    python -m graphite_bench.seed_curve [--stride 25] [--seeds 500 1000 2000 5000] [--score-seeds 2000 5000] [--threads 1] [--json F]
+    python -m graphite_bench.seed_curve [--stride 25] [--offset 0] [--seeds 500 1000 2000 5000] [--score-seeds 2000 5000] [--threads 1] [--json F]
 """
 
 from __future__ import annotations
@@ -33,17 +33,17 @@ def read_gt_log(path: Path) -> list[tuple[int, int, np.ndarray]]:
     return records
 
 
-def fixed_pairs(folder: Path, stride: int) -> list[tuple[int, int, np.ndarray]]:
-    """Every ``stride``-th pair of the 3DMatch list (a fixed, spread-out subset)."""
-    return read_gt_log(folder / "3DMatch" / "gt.log")[::stride]
+def fixed_pairs(folder: Path, stride: int, offset: int = 0) -> list[tuple[int, int, np.ndarray]]:
+    """Every ``stride``-th pair of the 3DMatch list from ``offset`` on (a fixed, spread-out subset)."""
+    return read_gt_log(folder / "3DMatch" / "gt.log")[offset::stride]
 
 
 def run_curve(folder: Path, stride: int, seed_counts: list[int], score_seeds: list[int], threads: int,
-              log=print) -> list[dict]:
+              log=print, offset: int = 0, fpfh: bool = True) -> list[dict]:
     import graphite_features as gf
     from graphite_features.metrics import relative_pose_errors
 
-    pairs = fixed_pairs(folder, stride)
+    pairs = fixed_pairs(folder, stride, offset)
     clouds = {}
 
     def cloud(k: int) -> np.ndarray:
@@ -52,7 +52,7 @@ def run_curve(folder: Path, stride: int, seed_counts: list[int], score_seeds: li
         return clouds[k]
 
     ext = gf.GraphiteExtractor(num_threads=threads)
-    settings = [("fpfh", dict(features="fpfh"))]
+    settings = [("fpfh", dict(features="fpfh"))] if fpfh else []
     settings += [(f"graphite {n} seeds", dict(extractor=ext, num_seeds=n)) for n in seed_counts]
     settings += [(f"graphite {n} seeds, S > 0.2", dict(extractor=ext, num_seeds=n, min_score=0.2)) for n in score_seeds]
     rows = []
@@ -76,6 +76,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=str(DATA))
     ap.add_argument("--stride", type=int, default=25, help="every N-th pair of the 506 (default 25: 21 pairs)")
+    ap.add_argument("--offset", type=int, default=0, help="first pair of the subset (default 0)")
+    ap.add_argument("--no-fpfh", action="store_true", help="skip the FPFH reference row")
     ap.add_argument("--seeds", type=int, nargs="+", default=[500, 1000, 2000, 5000])
     ap.add_argument("--score-seeds", type=int, nargs="*", default=[2000, 5000],
                     help="seed counts also run with the paper's score filter S > 0.2")
@@ -83,9 +85,10 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     folder = Path(args.data) / "scans" / "3dmatch_redkitchen"
-    print(f"pairs: every {args.stride}th of {folder / '3DMatch' / 'gt.log'}; threads {args.threads}; "
+    print(f"pairs: every {args.stride}th from {args.offset} of {folder / '3DMatch' / 'gt.log'}; threads {args.threads}; "
           f"load {os.getloadavg()[0]:.1f}")
-    rows = run_curve(folder, args.stride, args.seeds, args.score_seeds, args.threads)
+    rows = run_curve(folder, args.stride, args.seeds, args.score_seeds, args.threads, offset=args.offset,
+                     fpfh=not args.no_fpfh)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0

@@ -34,7 +34,7 @@ import sys
 import time
 from pathlib import Path
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"  # beside a checkout of the repository
 DEFAULT_CLOUD = DATA / "scans" / "3dmatch_fragments" / "cloud_bin_0.ply"
 
 
@@ -168,7 +168,8 @@ def register_stages(src, ref, voxel: float, features: str, num_threads: int, ext
         if features == "graphite":
             ext = (extractor or gf.GraphiteExtractor()).replace(patch_radius=cfg.patch_radius_factor * voxel,
                                                                 num_threads=num_threads)
-        desc = [timed("describe", lambda d=d, s=s: R._describe(d, s, features, ext, voxel, cfg, None, "seeds"))
+        desc = [timed("describe", lambda d=d, s=s: R.describe_for_matching(d, s, features=features, extractor=ext,
+                                                                           voxel=voxel, config=cfg))
                 for d, s in ((src_d, seeds[0]), (tgt_d, seeds[1]))]
         pairs = timed("match", lambda: match(desc[0][0], desc[1][0], mutual=True))
         corres = np.ascontiguousarray(np.stack([desc[0][1][pairs[:, 0]], desc[1][1][pairs[:, 1]]], axis=1), dtype=np.int32)
