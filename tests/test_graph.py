@@ -103,7 +103,8 @@ def torch_block_reference(xyz: torch.Tensor, mask: torch.Tensor, edge_factor: fl
     n = int(mask.sum())
     deg = torch.zeros(n).index_add_(0, row, weight)
     inv = deg.pow(-0.5).masked_fill_(deg == 0, 0.0)
-    return torch.sparse_coo_tensor(torch.stack([row, col]), inv[row] * weight * inv[col], (n, n)).coalesce()
+    return torch.sparse_coo_tensor(torch.stack([row, col]), inv[row] * weight * inv[col], (n, n),
+                                   check_invariants=False).coalesce()
 
 
 def assert_same_graph(xyz: torch.Tensor, mask: torch.Tensor) -> None:
