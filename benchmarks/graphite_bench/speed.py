@@ -213,7 +213,8 @@ def _competitor() -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
 
 
-def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print, warm_up: bool = True) -> dict:
+def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print, warm_up: bool = True,
+                 fewer_seeds: tuple[int, ...] = (2000, 1000)) -> dict:
     """The three ratios of issue 12, measured in one run with Open3D side by side.
 
     1. ``register`` on the 3DMatch pair (defaults, 2.5 cm): FPFH + RANSAC + ICP time / Graphite time.
@@ -222,8 +223,10 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     3. ``register`` with one core kept busy by a process started here, over its quiet time; also
        with every core (torch's own default, what ``register`` did before ``num_threads``).
 
-    Plus each stage's seconds for both pipelines. Best of ``repeats`` after a warm-up;
-    ``os.getloadavg()`` before and after says how loaded the machine was.
+    Also ``register`` with ``fewer_seeds`` patches per cloud (:mod:`graphite_bench.seed_curve`
+    says what they cost in recall), and each stage's seconds for both pipelines. Best of
+    ``repeats`` after a warm-up; ``os.getloadavg()`` before and after says how loaded the
+    machine was.
     """
     import open3d as o3d
 
@@ -240,6 +243,11 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     out["register"] = {"graphite_s": g[0], "graphite_median_s": g[1], "fpfh_s": f[0], "fpfh_median_s": f[1],
                        "ratio": f[0] / g[0], "threads": quiet_threads}
     log(f"register: graphite {g[0]:.2f} s, fpfh {f[0]:.2f} s, ratio {f[0] / g[0]:.3f} ({quiet_threads} threads)")
+    out["register_fewer_seeds"] = {}
+    for n in fewer_seeds:
+        t = _best(lambda n=n: gf.register(src, ref, 0.025, extractor=ext, num_seeds=n), repeats, warm_up)
+        out["register_fewer_seeds"][n] = {"graphite_s": t[0], "ratio": f[0] / t[0]}
+        log(f"register, {n} seeds: graphite {t[0]:.2f} s, ratio {f[0] / t[0]:.3f}")
     out["stages"] = {kind: register_stages(src, ref, 0.025, kind, quiet_threads, ext) for kind in ("graphite", "fpfh")}
 
     pcd = o3d.io.read_point_cloud(str(data / "scans" / "3dmatch_fragments" / "cloud_bin_0.ply")).voxel_down_sample(0.025)
@@ -277,6 +285,8 @@ def ratios_markdown(r: dict) -> str:
              "| measure | Graphite | Open3D / reference | ratio | target |", "| --- | --- | --- | --- | --- |",
              f"| `register`, 3DMatch pair, defaults ({reg_['threads']} threads) | {reg_['graphite_s']:.2f} s | "
              f"FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s | {reg_['ratio']:.2f} | >= 1.0 |",
+             *(f"| `register`, `num_seeds={n}` | {v['graphite_s']:.2f} s | FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s | "
+               f"{v['ratio']:.2f} | — |" for n, v in r.get("register_fewer_seeds", {}).items()),
              f"| `compute_graphite_feature`, all {drop['points']} points at 2.5 cm | {drop['graphite_per_s']:.0f} /s | "
              f"`compute_fpfh_feature` {drop['fpfh_per_s']:.0f} /s | {drop['ratio']:.3f} | >= 0.5 |",
              f"| `register`, one core busy (default: {busy['threads']} threads) | {busy['busy_s']:.2f} s | quiet "
