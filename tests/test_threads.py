@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import open3d as o3d
@@ -108,9 +112,15 @@ def test_default_takes_the_idle_cores_and_the_callers_setting_as_ceiling(random_
     assert threads.resolve_num_threads(3) == 3  # a number is used as given
 
 
-def test_busy_cores_is_a_count():
-    busy = threads.busy_cores_elsewhere()
-    assert isinstance(busy, int) and busy >= 0
+@pytest.mark.skipif(not Path("/proc/loadavg").exists(), reason="counts come from Linux's /proc")
+def test_a_busy_process_elsewhere_is_counted():
+    spin = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.5)
+        assert threads.busy_cores_elsewhere() >= 1
+    finally:
+        spin.kill()
+        spin.wait()
     assert 1 <= threads.usable_cores()
 
 
