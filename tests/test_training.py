@@ -6,11 +6,11 @@ import torch
 from conftest import data_path
 
 import graphite_features as gf
+from graphite_train.config import TrainConfig
 from graphite_train.corners import generate_corner_views
-from graphite_train.loop import TrainConfig, stage1_loss
 from graphite_train.losses import carried_values, descriptor_triplet, ratio_triplet, value_triplet
 from graphite_train.patch_data import hop_targets
-from graphite_train.stage1 import corner_patches, load_or_build_stage1
+from graphite_train.stage1 import corner_loss, corner_patches, load_or_build_stage1
 from graphite_train.stage2 import make_pose_pair, procedural_shape
 
 
@@ -86,9 +86,9 @@ def test_loss_goes_down_on_a_fixed_batch(tmp_path):
     model = gf.GraphiteNet()
     opt = torch.optim.Adam(model.parameters(), lr=5e-3)
     idx = np.arange(24)
-    first = stage1_loss(model, data, idx, 2.0, "cpu", 1.0)[0].item()
+    first = corner_loss(model, data, idx, "cpu", 1.0)[0].item()
     for _ in range(40):
-        loss, _ = stage1_loss(model, data, idx, 2.0, "cpu", 1.0)
+        loss, _ = corner_loss(model, data, idx, "cpu", 1.0)
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -30,7 +30,8 @@ def build_parser(prog: str = "graphite train") -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None, prog: str = "graphite train") -> int:
     """Parse ``argv`` and train; returns the exit status (errors propagate to the caller's handler)."""
-    from .loop import TrainConfig, train
+    from .config import TrainConfig
+    from .loop import train
 
     args = build_parser(prog).parse_args(argv)
     if not Path(args.mesh_dir).is_dir():

@@ -33,6 +33,11 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> 
     return ((pred - target) ** 2 * mask).sum() / mask.sum().clamp(min=1)
 
 
+def score_loss(scores: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Score loss L_S: mean squared error of predicted patch scores (B,) against targets (B,)."""
+    return ((scores - target) ** 2).mean()
+
+
 def carried_values(values_q: torch.Tensor, xyz_p: torch.Tensor, xyz_q: torch.Tensor, mask_q: torch.Tensor,
                    k: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
     """Values of Q's patch carried to P's nodes by inverse-distance weights over k nearest Q nodes.

@@ -1,4 +1,4 @@
-"""Stage-1 data: rendered primitive corners cut into labelled patch pairs (cached to disk)."""
+"""Stage 1: rendered primitive corners cut into labelled patch pairs (cached to disk), and their loss."""
 
 from __future__ import annotations
 
@@ -8,10 +8,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
+from tqdm.auto import tqdm
 
 from graphite_features.config import GraphConfig
+from graphite_features.model import GraphiteNet
 
+from .batches import to_device, trim
 from .corners import CornerViews, generate_corner_views
+from .losses import descriptor_triplet, masked_mse, score_loss
 from .patch_data import cut_patches, hop_targets
 
 #: Stage-1 scale: voxel 0.05; the patch radius is drawn per corner in this range of voxels
@@ -20,6 +25,10 @@ VOXEL_SIZE = 0.05
 RADIUS_VOXELS = (5.0, 10.0)
 #: Seeds are drawn within this fraction of the radius from the corner, independently per view.
 SEED_JITTER = 0.25
+#: Corners rendered per call of generate_corner_views (each chunk has its own seed).
+_CHUNK = 64
+#: Version of the cached data layout and generator; part of the cache key.
+_CACHE_VERSION = 2
 
 
 @dataclass
@@ -40,6 +49,82 @@ class CornerPatchSet:
 
     def __len__(self) -> int:
         return len(self.scores)
+
+
+@dataclass
+class CornerBatch:
+    """Corner pairs ``idx`` on the device, both views stacked: patch 2i is view 1, 2i+1 view 2 of pair i.
+
+    Attributes:
+        feats: (2B, W, 6) float32; mask: (2B, W) bool; values: (2B, W) float32 node targets;
+        scores: (2B,) float32 score targets. W is the widest valid patch of the batch.
+    """
+
+    feats: torch.Tensor
+    mask: torch.Tensor
+    values: torch.Tensor
+    scores: torch.Tensor
+
+
+def corner_batch(data: CornerPatchSet, idx: np.ndarray, device: torch.device | str) -> CornerBatch:
+    """Gather corner pairs ``idx`` (B,) of ``data`` into a :class:`CornerBatch`."""
+    b = len(idx)
+    feats = data.feats[idx].reshape(2 * b, *data.feats.shape[2:])
+    mask, feats, values = trim(data.mask[idx].reshape(2 * b, -1), feats, data.values[idx].reshape(2 * b, -1))
+    feats_t, mask_t, values_t, scores_t = to_device(device, feats, mask, values, np.repeat(data.scores[idx], 2))
+    return CornerBatch(feats_t, mask_t, values_t, scores_t)
+
+
+def corner_loss(model: GraphiteNet, data: CornerPatchSet, idx: np.ndarray, device: torch.device | str,
+                margin: float) -> tuple[torch.Tensor, dict[str, float]]:
+    """L_D + L_V + L_S of METHOD.md on corner pairs ``idx``; returns (total, parts)."""
+    batch = corner_batch(data, idx, device)
+    out = model.forward_patches(batch.feats, batch.mask)
+    b = len(idx)
+    d = out.descriptors.view(b, 2, -1)
+    l_d = descriptor_triplet(d[:, 0], d[:, 1], torch.eye(b, dtype=torch.bool, device=d.device), margin)
+    l_v = masked_mse(out.values, batch.values, batch.mask.float())
+    l_s = score_loss(out.scores, batch.scores)
+    return l_d + l_v + l_s, {"L_D": l_d.item(), "L_V": l_v.item(), "L_S": l_s.item()}
+
+
+class CornerStage:
+    """Stage 1: descriptor, value and score losses on synthetic corner pairs.
+
+    Args:
+        steps: optimiser steps. num_corners: corner pairs generated. batch_size: pairs per step.
+        margin: triplet margin. patch_size: points per patch. graph: the patch-graph rule of the labels.
+    """
+
+    name = "corners"
+
+    def __init__(self, *, steps: int, num_corners: int, batch_size: int, margin: float = 1.0,
+                 patch_size: int = 225, graph: GraphConfig | None = None) -> None:
+        self.steps = steps
+        self.num_corners = num_corners
+        self.batch_size = batch_size
+        self.margin = margin
+        self.patch_size = patch_size
+        self.graph = graph or GraphConfig()
+        self.data: CornerPatchSet | None = None
+
+    def prepare(self, seed: int, cache_dir: Path, progress: bool) -> None:
+        """Load the corner set from ``cache_dir`` or build it (once per object)."""
+        if self.data is None:
+            self.data = load_or_build_stage1(self.num_corners, seed, cache_dir, self.patch_size,
+                                             edge_factor=self.graph.edge_factor, progress=progress)
+
+    def _draw(self, rng: np.random.Generator, size: int) -> np.ndarray:
+        return rng.choice(len(self.data), size=min(size, len(self.data)), replace=False)
+
+    def loss(self, model: GraphiteNet, rng: np.random.Generator, device: torch.device) -> tuple[torch.Tensor, dict[str, float]]:
+        return corner_loss(model, self.data, self._draw(rng, self.batch_size), device, self.margin)
+
+    def score_replay(self, model: GraphiteNet, rng: np.random.Generator, device: torch.device,
+                     batch_size: int) -> torch.Tensor:
+        """L_S alone on ``batch_size`` corner pairs drawn with ``rng`` (replayed by later stages)."""
+        batch = corner_batch(self.data, self._draw(rng, batch_size), device)
+        return score_loss(model.forward_patches(batch.feats, batch.mask).scores, batch.scores)
 
 
 def _view_patch(points, normals, apex, rng, radius, patch_size):
@@ -74,22 +159,22 @@ def corner_patches(views: list[CornerViews], seed: int, patch_size: int = 225,
     return CornerPatchSet(feats, mask, values, scores)
 
 
-def load_or_build_stage1(num_corners: int, seed: int, cache_dir: Path, patch_size: int = 225,
-                         progress=None) -> CornerPatchSet:
+def load_or_build_stage1(num_corners: int, seed: int, cache_dir: Path, patch_size: int = 225, *,
+                         edge_factor: float = GraphConfig.edge_factor, progress: bool = False) -> CornerPatchSet:
     """Stage-1 set from ``cache_dir`` if built before with the same settings, else build and cache it."""
     key = json.dumps({"n": num_corners, "seed": seed, "p": patch_size, "voxel": VOXEL_SIZE, "r": RADIUS_VOXELS,
-                      "jitter": SEED_JITTER, "v": 2})
+                      "jitter": SEED_JITTER, "edge": edge_factor, "v": _CACHE_VERSION})
     path = Path(cache_dir) / f"stage1-{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
     if path.is_file():
         with np.load(path) as z:
             return CornerPatchSet(z["feats"], z["mask"], z["values"], z["scores"])
     views = []
-    chunk = 64
-    for start in range(0, num_corners, chunk):
-        views += generate_corner_views(min(chunk, num_corners - start), seed=seed * 100003 + start, voxel_size=VOXEL_SIZE)
-        if progress is not None:
-            progress(min(start + chunk, num_corners), num_corners)
-    data = corner_patches(views, seed, patch_size)
+    with tqdm(total=num_corners, desc="stage 1 data", disable=not progress, leave=False) as bar:
+        for start in range(0, num_corners, _CHUNK):
+            n = min(_CHUNK, num_corners - start)
+            views += generate_corner_views(n, seed=seed * 100003 + start, voxel_size=VOXEL_SIZE)
+            bar.update(n)
+    data = corner_patches(views, seed, patch_size, edge_factor)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, feats=data.feats, mask=data.mask, values=data.values, scores=data.scores)

@@ -1,4 +1,4 @@
-"""Stage-2 data: shapes moved by random 6D poses, resampled with noise, and matched patches.
+"""Stage 2: shapes moved by random 6D poses, resampled with noise, matched patches, and their loss.
 
 Each pair goes through the inference preprocessing of ``register`` (voxel size from the point
 spacing, voxel downsampling, normal estimation), so stage 2 trains on what the network meets.
@@ -10,17 +10,26 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
+from tqdm.auto import tqdm
 
-from graphite_bench.protocols import load_unit_mesh
+from graphite_bench.protocols import load_unit_mesh, split_meshes
 from graphite_features.config import RegistrationConfig
 from graphite_features.io.conversion import PointSet
+from graphite_features.model import GraphiteNet
 from graphite_features.patches import farthest_point_seeds
 from graphite_features.registration import downsample_with_normals, estimate_voxel_size
 
+from .batches import pad, to_device, trim
+from .losses import descriptor_triplet, value_triplet
 from .patch_data import PatchArrays, cut_patches
+from .stage1 import CornerStage
+
+#: Seeds closer than this (patch-radius units) in the same pair overlap: never each other's negatives.
+OVERLAP_RADII = 1.5
 
 
 def procedural_shape(rng: np.random.Generator) -> trimesh.Trimesh:
@@ -128,3 +137,135 @@ def make_pose_pair(mesh: trimesh.Trimesh, rng: np.random.Generator, *, num_point
     return PosePairPatches(anchor=anchor, positive=positive, anchor_xyz=anchor_xyz.astype(np.float32),
                            positive_xyz=positive_xyz.astype(np.float32),
                            positive_frames=positive.frames.astype(np.float32), seeds_q=Q.points[seeds_q] / radius)
+
+
+@dataclass
+class PosePairSet:
+    """All matched patches of the stage-2 pose pairs (M patch pairs, padded to P).
+
+    Attributes:
+        anchor_feats / pos_feats: (M, P, 6) float32; anchor_mask / pos_mask: (M, P) bool.
+        anchor_xyz / pos_xyz: (M, P, 3) float32 members in Q's frame relative to the positive seed,
+            patch-radius units (see :class:`PosePairPatches`).
+        pos_axis: (M, 3) float32 normal axis (LRF z) of each positive patch.
+        seeds_q: (M, 3) positive seeds in Q's frame, patch-radius units. pair_id: (M,) pose pair index.
+    """
+
+    anchor_feats: np.ndarray
+    anchor_mask: np.ndarray
+    anchor_xyz: np.ndarray
+    pos_feats: np.ndarray
+    pos_mask: np.ndarray
+    pos_xyz: np.ndarray
+    pos_axis: np.ndarray
+    seeds_q: np.ndarray
+    pair_id: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.pair_id)
+
+
+def build_pose_pair_set(mesh_dir: Path, *, num_pairs: int, seed: int, num_seeds: int, num_procedural: int,
+                        held_out_fraction: float, patch_size: int,
+                        progress: bool = False) -> tuple[PosePairSet, list[str]]:
+    """Generate the pose pairs in memory (deterministic from ``seed``); returns them and the held-in mesh names."""
+    train_paths, _ = split_meshes(mesh_dir, held_out_fraction=held_out_fraction, seed=0)
+    shapes = training_shapes(train_paths, num_procedural, seed=seed + 17)
+    rng = np.random.default_rng(seed + 29)
+    pairs: list[PosePairPatches] = []
+    with tqdm(total=num_pairs, desc="stage 2 data", disable=not progress, leave=False) as bar:
+        while len(pairs) < num_pairs:
+            pair = make_pose_pair(shapes[int(rng.integers(len(shapes)))], rng, num_seeds=num_seeds,
+                                  patch_size=patch_size)
+            if pair is not None:
+                pairs.append(pair)
+                bar.update(1)
+
+    def cat(get):
+        return np.concatenate([pad(get(p), patch_size) for p in pairs])
+
+    data = PosePairSet(
+        anchor_feats=cat(lambda p: p.anchor.feats), anchor_mask=cat(lambda p: p.anchor.mask),
+        anchor_xyz=cat(lambda p: p.anchor_xyz), pos_feats=cat(lambda p: p.positive.feats),
+        pos_mask=cat(lambda p: p.positive.mask), pos_xyz=cat(lambda p: p.positive_xyz),
+        pos_axis=np.concatenate([p.positive_frames[:, :, 2] for p in pairs]).astype(np.float32),
+        seeds_q=np.concatenate([p.seeds_q for p in pairs]),
+        pair_id=np.concatenate([np.full(len(p.seeds_q), i) for i, p in enumerate(pairs)]),
+    )
+    return data, [p.name for p in train_paths]
+
+
+def pose_pair_loss(model: GraphiteNet, data: PosePairSet, idx: np.ndarray, device: torch.device | str,
+                   margin: float, rng: np.random.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+    """L_D + value triplet on patch pairs ``idx``; ``rng`` draws the wrong-alignment angles. Returns (total, parts)."""
+    b = len(idx)
+    am, af, ax = trim(data.anchor_mask[idx], data.anchor_feats[idx], data.anchor_xyz[idx])
+    pm, pf, px = trim(data.pos_mask[idx], data.pos_feats[idx], data.pos_xyz[idx])
+    width = max(am.shape[1], pm.shape[1])
+    feats = np.concatenate([pad(af, width), pad(pf, width)])
+    mask = np.concatenate([pad(am, width), pad(pm, width)])
+    feats_t, mask_t = to_device(device, feats, mask)
+    out = model.forward_patches(feats_t, mask_t)
+    pair = data.pair_id[idx]
+    seeds = data.seeds_q[idx]
+    close = np.linalg.norm(seeds[:, None] - seeds[None], axis=2) < OVERLAP_RADII
+    not_neg = torch.from_numpy((pair[:, None] == pair[None]) & close).to(device)
+    l_d = descriptor_triplet(out.descriptors[:b], out.descriptors[b:], not_neg, margin)
+    angle = torch.from_numpy(rng.uniform(np.pi / 3, 5 * np.pi / 3, b).astype(np.float32)).to(device)
+    ax_t, px_t, am_t, pm_t, axis_t = to_device(device, ax, px, am, pm, data.pos_axis[idx])
+    l_v = value_triplet(out.values[:b, : am.shape[1]], out.values[b:, : pm.shape[1]], ax_t, px_t, am_t, pm_t,
+                        axis_t, angle, margin)
+    return l_d + l_v, {"L_D": l_d.item(), "L_Vt": l_v.item()}
+
+
+class PosePairStage:
+    """Stage 2: descriptor and value triplet losses on matched patches of pose pairs of meshes.
+
+    The score has no stage-2 target; with ``replay`` (the run's corner stage) its score loss on
+    ``batch_size // 2`` corner pairs is added with weight ``replay_weight`` to keep it calibrated.
+
+    Args:
+        steps: optimiser steps. mesh_dir: folder of training meshes (a held-out share is kept out).
+        num_pairs / num_seeds: pose pairs and matched patches per pair. num_procedural: procedural
+        shapes added. held_out_fraction: see split_meshes. batch_size: patch pairs per step.
+        margin: triplet margin. patch_size: points per patch.
+    """
+
+    name = "pose_pairs"
+
+    def __init__(self, *, steps: int, mesh_dir: Path, num_pairs: int, num_seeds: int, num_procedural: int,
+                 held_out_fraction: float, batch_size: int, margin: float = 1.0, patch_size: int = 225,
+                 replay: CornerStage | None = None, replay_weight: float = 0.0) -> None:
+        self.steps = steps
+        self.mesh_dir = Path(mesh_dir)
+        self.num_pairs = num_pairs
+        self.num_seeds = num_seeds
+        self.num_procedural = num_procedural
+        self.held_out_fraction = held_out_fraction
+        self.batch_size = batch_size
+        self.margin = margin
+        self.patch_size = patch_size
+        self.replay = replay if replay_weight > 0 else None
+        self.replay_weight = replay_weight
+        self.data: PosePairSet | None = None
+        self.metadata: dict = {}
+
+    def prepare(self, seed: int, cache_dir: Path, progress: bool) -> None:
+        """Generate the pose pairs (and load the replayed corner set)."""
+        if self.replay is not None:
+            self.replay.prepare(seed, cache_dir, progress)
+        if self.data is None:
+            self.data, names = build_pose_pair_set(
+                self.mesh_dir, num_pairs=self.num_pairs, seed=seed, num_seeds=self.num_seeds,
+                num_procedural=self.num_procedural, held_out_fraction=self.held_out_fraction,
+                patch_size=self.patch_size, progress=progress)
+            self.metadata = {"training_meshes": names}
+
+    def loss(self, model: GraphiteNet, rng: np.random.Generator, device: torch.device) -> tuple[torch.Tensor, dict[str, float]]:
+        idx = rng.choice(len(self.data), size=min(self.batch_size, len(self.data)), replace=False)
+        loss, parts = pose_pair_loss(model, self.data, idx, device, self.margin, rng)
+        if self.replay is not None:
+            l_s = self.replay.score_replay(model, rng, device, self.batch_size // 2)
+            loss = loss + self.replay_weight * l_s
+            parts["L_S"] = l_s.item()
+        return loss, parts
