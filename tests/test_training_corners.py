@@ -8,6 +8,10 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from graphite_train import corners as C
+from graphite_train.corners import dataset
+from graphite_train.corners._zbuffer import _ray_triangles
+from graphite_train.corners._zbuffer import render_depth_and_faces as zbuffer_depth_and_faces
+from graphite_train.stage1 import corner_patches
 
 VOXEL = 0.05
 
@@ -181,7 +185,7 @@ def test_renderer_matches_trimesh_nearest_hit(seed):
         eye = corner.apex + distance * corner.axis + rng.normal(0, 0.05, 3)
         cam = C.look_at(eye, corner.apex + rng.normal(0, 0.05, 3), roll=rng.uniform(0, 6))
         depth = C.render_depth(corner.mesh, cam, K, W, H).ravel()
-        rays = C._pixel_rays(K, W, H) @ cam[:3, :3].T
+        rays = C.pixel_rays(K, W, H) @ cam[:3, :3].T
         origins = np.repeat(cam[None, :3, 3], len(rays), axis=0)
         _, ray_id, loc = corner.mesh.ray.intersects_id(origins, rays, multiple_hits=False,
                                                        return_locations=True)
@@ -257,3 +261,102 @@ def test_deterministic_from_seed():
     # sample i depends only on (seed, i)
     first = C.generate_corner_views(1, seed=123, voxel_size=VOXEL, noise_sigma=0.005)[0]
     np.testing.assert_array_equal(first.points2, a[0].points2)
+
+
+# ------------------------------------------------------------------ RaycastingScene against the z-buffer
+
+
+def _corner_cameras(rng, kind, W, H):
+    """A corner of ``kind`` and cameras looking at it: far, near (mesh partly behind the camera), oblique."""
+    corner = C.make_corner(rng, kind)
+    cams = []
+    for distance, spread in ((2.0, 0.05), (0.4, 0.05), (2.5, 0.6)):
+        eye = corner.apex + distance * corner.axis + rng.normal(0, spread, 3)
+        cams.append(C.look_at(eye, corner.apex + rng.normal(0, 0.05, 3), roll=rng.uniform(0, 6)))
+    return corner, cams
+
+
+@pytest.mark.parametrize("kind", sorted(C.CORNER_KINDS))
+def test_raycasting_matches_the_zbuffer_rasteriser(kind):
+    W = H = 80  # the stage-1 image size
+    K = C.make_intrinsics(W, H, 60.0)
+    rng = np.random.default_rng(sorted(C.CORNER_KINDS).index(kind))
+    for _ in range(2):
+        corner, cams = _corner_cameras(rng, kind, W, H)
+        for cam in cams:
+            d_ref, f_ref = zbuffer_depth_and_faces(corner.mesh, cam, K, W, H)
+            depth, face = C.render_depth_and_faces(corner.mesh, cam, K, W, H)
+            hit_ref, hit = np.isfinite(d_ref), np.isfinite(depth)
+            assert np.sum(hit_ref != hit) <= 2  # a ray through an exact silhouette edge may differ
+            assert np.array_equal(hit, face >= 0)
+            both = hit_ref & hit
+            assert both.sum() > 50
+            np.testing.assert_allclose(depth[both], d_ref[both], rtol=0, atol=1e-9)
+            assert np.mean(face[both] == f_ref[both]) > 0.99  # rays through shared edges may pick either side
+
+
+def test_corner_views_match_the_zbuffer_pipeline(monkeypatch):
+    """The whole view generation gives the same points and normals with either renderer."""
+    new = C.generate_corner_views(12, seed=5, voxel_size=VOXEL)
+
+    def zbuffer_depth(self, cam, K, w, h):
+        return zbuffer_depth_and_faces(self.mesh, cam, K, w, h)
+
+    def zbuffer_visible(self, eye, point):
+        vec = point - eye
+        dist = np.linalg.norm(vec)
+        t = _ray_triangles(eye, (vec / dist)[None], np.asarray(self.mesh.triangles))
+        return bool(t.min() >= dist - 1e-4 * max(1.0, dist))
+
+    original_init = dataset.MeshCaster.__init__
+
+    def init(self, mesh):
+        original_init(self, mesh)
+        self.mesh = mesh
+
+    monkeypatch.setattr(dataset.MeshCaster, "__init__", init)
+    monkeypatch.setattr(dataset.MeshCaster, "depth_and_faces", zbuffer_depth)
+    monkeypatch.setattr(dataset.MeshCaster, "visible", zbuffer_visible)
+    old = C.generate_corner_views(12, seed=5, voxel_size=VOXEL)
+    for a, b in zip(old, new):
+        for name in ("points1", "normals1", "points2", "normals2", "cam1", "cam2"):
+            np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=1e-9)
+        assert (a.apex_index1, a.apex_index2) == (b.apex_index1, b.apex_index2)
+
+
+# ------------------------------------------------------------------ stage-1 data statistics
+
+#: Statistics of 128 stage-1 corners (seed 0, built as load_or_build_stage1 builds them), measured
+#: with the former z-buffer rasteriser (commit 54a7686). Rendering with RaycastingScene gives the
+#: same views up to which of two points equally close to a voxel's centroid is kept.
+STAGE1_REFERENCE = {
+    "points_mean": 907.50391, "points_p10": 310.0, "points_p50": 864.5, "points_p90": 1555.5,
+    "apex_dist_mean": 0.02482, "patch_nodes_mean": 130.08594, "value_mean": 0.18039, "value_ge_half": 0.04585,
+    "score_mean": 0.67198, "score_std": 0.272,
+}
+STAGE1_REFERENCE_KINDS = {"prism": 14, "curved_pyramid": 21, "rounded_cone": 10, "pyramid": 30, "box": 16,
+                          "flat": 9, "cone": 21, "box_inner": 7}
+#: Relative tolerance per statistic.
+STAGE1_TOLERANCE = {"points": 0.01, "apex_dist": 0.03, "patch_nodes": 0.02, "value": 0.03, "score": 0.01}
+
+
+def stage1_statistics(views, data) -> dict[str, float]:
+    points = np.array([[len(v.points1), len(v.points2)] for v in views]).ravel()
+    apex_dist = [np.linalg.norm(p[i] - v.apex) for v in views
+                 for p, i in ((v.points1, v.apex_index1), (v.points2, v.apex_index2))]
+    values = data.values[data.mask]
+    return {"points_mean": points.mean(), "points_p10": np.percentile(points, 10),
+            "points_p50": np.median(points), "points_p90": np.percentile(points, 90),
+            "apex_dist_mean": np.mean(apex_dist), "patch_nodes_mean": data.mask.sum(-1).mean(),
+            "value_mean": values.mean(), "value_ge_half": (values >= 0.5).mean(),
+            "score_mean": data.scores.mean(), "score_std": data.scores.std()}
+
+
+def test_stage1_statistics_match_the_reference():
+    views = C.generate_corner_views(64, seed=0, voxel_size=VOXEL) + C.generate_corner_views(64, seed=64, voxel_size=VOXEL)
+    stats = stage1_statistics(views, corner_patches(views, seed=0))
+    for name, ref in STAGE1_REFERENCE.items():
+        rel = next(tol for prefix, tol in STAGE1_TOLERANCE.items() if name.startswith(prefix))
+        assert stats[name] == pytest.approx(ref, rel=rel), name
+    kinds = {k: sum(v.kind == k for v in views) for k in C.CORNER_KINDS}
+    assert all(abs(kinds[k] - n) <= 1 for k, n in STAGE1_REFERENCE_KINDS.items()), kinds
