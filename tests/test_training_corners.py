@@ -8,9 +8,6 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from graphite_train import corners as C
-from graphite_train.corners import dataset
-from graphite_train.corners._zbuffer import _ray_triangles
-from graphite_train.corners._zbuffer import render_depth_and_faces as zbuffer_depth_and_faces
 from graphite_train.stage1 import corner_patches
 
 VOXEL = 0.05
@@ -175,28 +172,42 @@ def test_zbuffer_picks_nearest_of_stacked_planes():
     assert set(np.unique(np.round(depth, 9))) == {2.0, 3.0}
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_renderer_matches_trimesh_nearest_hit(seed):
-    rng = np.random.default_rng(seed)
+def _corner_cameras(rng, kind):
+    """A corner of ``kind`` and cameras looking at it: far, near (mesh partly behind the camera), oblique."""
+    corner = C.make_corner(rng, kind)
+    cams = []
+    for distance, spread in ((2.0, 0.05), (0.4, 0.05), (2.5, 0.6)):
+        eye = corner.apex + distance * corner.axis + rng.normal(0, spread, 3)
+        cams.append(C.look_at(eye, corner.apex + rng.normal(0, 0.05, 3), roll=rng.uniform(0, 6)))
+    return corner, cams
+
+
+@pytest.mark.parametrize("kind", sorted(C.CORNER_KINDS))
+def test_renderer_matches_trimesh_nearest_hit(kind):
+    """Same pixels hit and the same z-depth as trimesh's exact ray casting, on every kind of corner."""
+    rng = np.random.default_rng(sorted(C.CORNER_KINDS).index(kind))
     W = H = 40
     K = C.make_intrinsics(W, H, 60.0)
-    for distance in (0.4, 2.0):  # 0.4: part of the mesh lies behind the camera (clipping)
-        corner = C.make_corner(rng, "pyramid")
-        eye = corner.apex + distance * corner.axis + rng.normal(0, 0.05, 3)
-        cam = C.look_at(eye, corner.apex + rng.normal(0, 0.05, 3), roll=rng.uniform(0, 6))
-        depth = C.render_depth(corner.mesh, cam, K, W, H).ravel()
+    corner, cams = _corner_cameras(rng, kind)
+    for cam in cams:
+        depth, face = C.render_depth_and_faces(corner.mesh, cam, K, W, H)
+        depth, face = depth.ravel(), face.ravel()
         rays = C.pixel_rays(K, W, H) @ cam[:3, :3].T
         origins = np.repeat(cam[None, :3, 3], len(rays), axis=0)
-        _, ray_id, loc = corner.mesh.ray.intersects_id(origins, rays, multiple_hits=False,
-                                                       return_locations=True)
+        tri_id, ray_id, loc = corner.mesh.ray.intersects_id(origins, rays, multiple_hits=False,
+                                                            return_locations=True)
         ref = np.full(W * H, np.inf)
+        ref_face = np.full(W * H, -1)
         if len(ray_id):
             ref[ray_id] = (np.reshape(loc, (-1, 3)) - cam[:3, 3]) @ cam[:3, 2]
+            ref_face[ray_id] = tri_id
         hit_ref, hit = np.isfinite(ref), np.isfinite(depth)
-        assert np.sum(hit_ref != hit) <= 2  # rays through exact edges may differ
+        assert np.sum(hit_ref != hit) <= 2  # rays through exact silhouette edges may differ
+        assert np.array_equal(hit, face >= 0)
         both = hit_ref & hit
         assert both.sum() > 20
-        np.testing.assert_allclose(depth[both], ref[both], atol=1e-9)
+        np.testing.assert_allclose(depth[both], ref[both], rtol=0, atol=1e-9)
+        assert np.mean(face[both] == ref_face[both]) > 0.98  # rays through shared edges may pick either side
 
 
 def test_voxel_subsample_one_real_point_per_voxel():
@@ -261,67 +272,6 @@ def test_deterministic_from_seed():
     # sample i depends only on (seed, i)
     first = C.generate_corner_views(1, seed=123, voxel_size=VOXEL, noise_sigma=0.005)[0]
     np.testing.assert_array_equal(first.points2, a[0].points2)
-
-
-# ------------------------------------------------------------------ RaycastingScene against the z-buffer
-
-
-def _corner_cameras(rng, kind, W, H):
-    """A corner of ``kind`` and cameras looking at it: far, near (mesh partly behind the camera), oblique."""
-    corner = C.make_corner(rng, kind)
-    cams = []
-    for distance, spread in ((2.0, 0.05), (0.4, 0.05), (2.5, 0.6)):
-        eye = corner.apex + distance * corner.axis + rng.normal(0, spread, 3)
-        cams.append(C.look_at(eye, corner.apex + rng.normal(0, 0.05, 3), roll=rng.uniform(0, 6)))
-    return corner, cams
-
-
-@pytest.mark.parametrize("kind", sorted(C.CORNER_KINDS))
-def test_raycasting_matches_the_zbuffer_rasteriser(kind):
-    W = H = 80  # the stage-1 image size
-    K = C.make_intrinsics(W, H, 60.0)
-    rng = np.random.default_rng(sorted(C.CORNER_KINDS).index(kind))
-    for _ in range(2):
-        corner, cams = _corner_cameras(rng, kind, W, H)
-        for cam in cams:
-            d_ref, f_ref = zbuffer_depth_and_faces(corner.mesh, cam, K, W, H)
-            depth, face = C.render_depth_and_faces(corner.mesh, cam, K, W, H)
-            hit_ref, hit = np.isfinite(d_ref), np.isfinite(depth)
-            assert np.sum(hit_ref != hit) <= 2  # a ray through an exact silhouette edge may differ
-            assert np.array_equal(hit, face >= 0)
-            both = hit_ref & hit
-            assert both.sum() > 50
-            np.testing.assert_allclose(depth[both], d_ref[both], rtol=0, atol=1e-9)
-            assert np.mean(face[both] == f_ref[both]) > 0.99  # rays through shared edges may pick either side
-
-
-def test_corner_views_match_the_zbuffer_pipeline(monkeypatch):
-    """The whole view generation gives the same points and normals with either renderer."""
-    new = C.generate_corner_views(12, seed=5, voxel_size=VOXEL)
-
-    def zbuffer_depth(self, cam, K, w, h):
-        return zbuffer_depth_and_faces(self.mesh, cam, K, w, h)
-
-    def zbuffer_visible(self, eye, point):
-        vec = point - eye
-        dist = np.linalg.norm(vec)
-        t = _ray_triangles(eye, (vec / dist)[None], np.asarray(self.mesh.triangles))
-        return bool(t.min() >= dist - 1e-4 * max(1.0, dist))
-
-    original_init = dataset.MeshCaster.__init__
-
-    def init(self, mesh):
-        original_init(self, mesh)
-        self.mesh = mesh
-
-    monkeypatch.setattr(dataset.MeshCaster, "__init__", init)
-    monkeypatch.setattr(dataset.MeshCaster, "depth_and_faces", zbuffer_depth)
-    monkeypatch.setattr(dataset.MeshCaster, "visible", zbuffer_visible)
-    old = C.generate_corner_views(12, seed=5, voxel_size=VOXEL)
-    for a, b in zip(old, new):
-        for name in ("points1", "normals1", "points2", "normals2", "cam1", "cam2"):
-            np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=1e-9)
-        assert (a.apex_index1, a.apex_index2) == (b.apex_index1, b.apex_index2)
 
 
 # ------------------------------------------------------------------ stage-1 data statistics

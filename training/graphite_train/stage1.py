@@ -28,7 +28,7 @@ SEED_JITTER = 0.25
 #: Corners rendered per call of generate_corner_views (each chunk has its own seed).
 _CHUNK = 64
 #: Version of the cached data layout and generator; part of the cache key.
-_CACHE_VERSION = 2
+_CACHE_VERSION = 3
 
 
 @dataclass
