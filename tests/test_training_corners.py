@@ -218,6 +218,13 @@ def test_voxel_subsample_one_real_point_per_voxel():
     assert len(np.unique(keys, axis=0)) == len(idx) == 64
 
 
+def test_voxel_subsample_breaks_ties_by_index_not_by_rounding():
+    pts = np.array([[0.01, 0.01, 0.01], [0.03, 0.01, 0.01]])  # one voxel: both equally far from the centroid
+    for eps in (0.0, 1e-15, -1e-15):
+        assert C.voxel_subsample(pts + [[0, 0, 0], [eps, 0, 0]], 0.25).tolist() == [0]
+    assert C.voxel_subsample(pts[::-1], 0.25).tolist() == [0]
+
+
 # ------------------------------------------------------------------ camera pairs
 
 

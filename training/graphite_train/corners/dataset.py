@@ -58,6 +58,9 @@ class CornerViews:
 def voxel_subsample(points: np.ndarray, voxel_size: float, offset=None) -> np.ndarray:
     """Keep one real sample per occupied voxel: the one closest to the voxel's centroid.
 
+    Distances equal to 1e-9 voxel count as ties and go to the lowest index, so the choice does
+    not depend on float rounding (two points of a voxel are always equally far from its centroid).
+
     Args:
         points: (P, 3) points.
         voxel_size: Voxel edge length, units.
