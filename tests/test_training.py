@@ -125,3 +125,23 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path):
     b, _ = gf.load_weights(tmp_path / "b.pt")
     for k, v in a.state_dict().items():
         torch.testing.assert_close(b.state_dict()[k], v, rtol=0, atol=1e-6)
+
+
+def test_both_stages_resumed_between_stages_equal_an_uninterrupted_run(tmp_path):
+    from graphite_train.loop import train
+    from graphite_train.trainer import load_checkpoint
+
+    cfg = TrainConfig.quick(stage1_corners=16, stage1_steps=4, stage2_pairs=4, stage2_steps=3, stage2_seeds=6,
+                            num_procedural=2, batch_size=8, checkpoint_every=2)
+    kw = dict(mesh_dir=data_path("meshes"), cache_dir=tmp_path / "cache", progress=False, device="cpu")
+    train(tmp_path / "a.pt", cfg, **kw)
+    train(tmp_path / "b.pt", cfg, stop_after=4, **kw)
+    state = load_checkpoint(tmp_path / "b.pt.ckpt", torch.device("cpu"))
+    assert (state["stage_index"], state["step"]) == (1, 0)
+    history = train(tmp_path / "b.pt", cfg, resume=True, **kw)
+    assert set(history["curves"]) == {"corners", "pose_pairs"} and "L_S" in history["curves"]["pose_pairs"][0]
+    a, meta_a = gf.load_weights(tmp_path / "a.pt")
+    b, meta_b = gf.load_weights(tmp_path / "b.pt")
+    for k, v in a.state_dict().items():
+        torch.testing.assert_close(b.state_dict()[k], v, rtol=0, atol=0)
+    assert meta_a["final_losses"] == meta_b["final_losses"] and meta_b["training_meshes"] == meta_a["training_meshes"]
