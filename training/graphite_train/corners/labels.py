@@ -18,8 +18,9 @@ def _deficit_within(mesh: trimesh.Trimesh, center: np.ndarray, radius: float) ->
     )
     boundary = np.zeros(len(mesh.vertices), dtype=bool)
     edges = mesh.edges_sorted
-    _, inverse, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
-    boundary[edges[counts[inverse.ravel()] == 1].ravel()] = True
+    key = edges[:, 0].astype(np.int64) * len(mesh.vertices) + edges[:, 1]  # one integer per undirected edge
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    boundary[edges[counts[inverse] == 1].ravel()] = True  # an edge of a single face lies on the boundary
     near = np.linalg.norm(mesh.vertices - center, axis=1) < radius
     return float(defects[near & ~boundary].sum())
 

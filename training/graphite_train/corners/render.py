@@ -144,11 +144,14 @@ def look_at(eye, target, roll: float = 0.0) -> np.ndarray:
 
 
 def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """(H*W, 3) camera-frame ray directions with z = 1, row-major pixel order."""
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=0)
-    d = np.linalg.solve(K, pix).T
-    return d / d[:, 2:3]
+    """(H*W, 3) camera-frame ray directions with z = 1, row-major pixel order.
+
+    ``K`` is a pinhole matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` (skew ``s`` allowed).
+    """
+    (fx, s, cx), (_, fy, cy) = K[0], K[1]
+    v, u = np.divmod(np.arange(width * height, dtype=np.float64), width)
+    y = (v - cy) / fy
+    return np.stack([(u - cx - s * y) / fx, y, np.ones_like(u)], axis=1)
 
 
 def backproject(depth: np.ndarray, cam_to_world: np.ndarray, K: np.ndarray) -> np.ndarray:
