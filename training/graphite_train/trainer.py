@@ -72,6 +72,7 @@ def cosine_schedule(optimizer: torch.optim.Optimizer, steps: int) -> torch.optim
 
 def save_checkpoint(path: Path, state: dict) -> None:
     """Write ``state`` (tensors and plain Python values only) atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **state}, tmp)
     tmp.replace(path)
@@ -207,7 +208,10 @@ class Trainer:
         history["final_running_losses"] = dict(running)
         return budget
 
-    def _state(self, model, history, stage_index, step, optimizer, scheduler, running) -> dict:
+    def _state(self, model: GraphiteNet, history: dict, stage_index: int, step: int,
+               optimizer: torch.optim.Optimizer | None, scheduler: torch.optim.lr_scheduler.LRScheduler | None,
+               running: dict[str, float]) -> dict:
+        """Everything a checkpoint holds: resume continues at ``step`` of stage ``stage_index``."""
         return {"stages": [s.name for s in self.stages], "stage_index": stage_index, "step": step,
                 "model": model.state_dict(), "history": history, "running": dict(running),
                 "optimizer": optimizer.state_dict() if optimizer is not None else None,
