@@ -8,6 +8,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from graphite_train import corners as C
+from graphite_train.stage1 import corner_patches
 
 VOXEL = 0.05
 
@@ -171,28 +172,42 @@ def test_zbuffer_picks_nearest_of_stacked_planes():
     assert set(np.unique(np.round(depth, 9))) == {2.0, 3.0}
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_renderer_matches_trimesh_nearest_hit(seed):
-    rng = np.random.default_rng(seed)
+def _corner_cameras(rng, kind):
+    """A corner of ``kind`` and cameras looking at it: far, near (mesh partly behind the camera), oblique."""
+    corner = C.make_corner(rng, kind)
+    cams = []
+    for distance, spread in ((2.0, 0.05), (0.4, 0.05), (2.5, 0.6)):
+        eye = corner.apex + distance * corner.axis + rng.normal(0, spread, 3)
+        cams.append(C.look_at(eye, corner.apex + rng.normal(0, 0.05, 3), roll=rng.uniform(0, 6)))
+    return corner, cams
+
+
+@pytest.mark.parametrize("kind", sorted(C.CORNER_KINDS))
+def test_renderer_matches_trimesh_nearest_hit(kind):
+    """Same pixels hit and the same z-depth as trimesh's exact ray casting, on every kind of corner."""
+    rng = np.random.default_rng(sorted(C.CORNER_KINDS).index(kind))
     W = H = 40
     K = C.make_intrinsics(W, H, 60.0)
-    for distance in (0.4, 2.0):  # 0.4: part of the mesh lies behind the camera (clipping)
-        corner = C.make_corner(rng, "pyramid")
-        eye = corner.apex + distance * corner.axis + rng.normal(0, 0.05, 3)
-        cam = C.look_at(eye, corner.apex + rng.normal(0, 0.05, 3), roll=rng.uniform(0, 6))
-        depth = C.render_depth(corner.mesh, cam, K, W, H).ravel()
-        rays = C._pixel_rays(K, W, H) @ cam[:3, :3].T
+    corner, cams = _corner_cameras(rng, kind)
+    for cam in cams:
+        depth, face = C.render_depth_and_faces(corner.mesh, cam, K, W, H)
+        depth, face = depth.ravel(), face.ravel()
+        rays = C.pixel_rays(K, W, H) @ cam[:3, :3].T
         origins = np.repeat(cam[None, :3, 3], len(rays), axis=0)
-        _, ray_id, loc = corner.mesh.ray.intersects_id(origins, rays, multiple_hits=False,
-                                                       return_locations=True)
+        tri_id, ray_id, loc = corner.mesh.ray.intersects_id(origins, rays, multiple_hits=False,
+                                                            return_locations=True)
         ref = np.full(W * H, np.inf)
+        ref_face = np.full(W * H, -1)
         if len(ray_id):
             ref[ray_id] = (np.reshape(loc, (-1, 3)) - cam[:3, 3]) @ cam[:3, 2]
+            ref_face[ray_id] = tri_id
         hit_ref, hit = np.isfinite(ref), np.isfinite(depth)
-        assert np.sum(hit_ref != hit) <= 2  # rays through exact edges may differ
+        assert np.sum(hit_ref != hit) <= 2  # rays through exact silhouette edges may differ
+        assert np.array_equal(hit, face >= 0)
         both = hit_ref & hit
         assert both.sum() > 20
-        np.testing.assert_allclose(depth[both], ref[both], atol=1e-9)
+        np.testing.assert_allclose(depth[both], ref[both], rtol=0, atol=1e-9)
+        assert np.mean(face[both] == ref_face[both]) > 0.98  # rays through shared edges may pick either side
 
 
 def test_voxel_subsample_one_real_point_per_voxel():
@@ -201,6 +216,13 @@ def test_voxel_subsample_one_real_point_per_voxel():
     idx = C.voxel_subsample(pts, 0.25)
     keys = np.floor(pts[idx] / 0.25).astype(int)
     assert len(np.unique(keys, axis=0)) == len(idx) == 64
+
+
+def test_voxel_subsample_breaks_ties_by_index_not_by_rounding():
+    pts = np.array([[0.01, 0.01, 0.01], [0.03, 0.01, 0.01]])  # one voxel: both equally far from the centroid
+    for eps in (0.0, 1e-15, -1e-15):
+        assert C.voxel_subsample(pts + [[0, 0, 0], [eps, 0, 0]], 0.25).tolist() == [0]
+    assert C.voxel_subsample(pts[::-1], 0.25).tolist() == [0]
 
 
 # ------------------------------------------------------------------ camera pairs
@@ -257,3 +279,41 @@ def test_deterministic_from_seed():
     # sample i depends only on (seed, i)
     first = C.generate_corner_views(1, seed=123, voxel_size=VOXEL, noise_sigma=0.005)[0]
     np.testing.assert_array_equal(first.points2, a[0].points2)
+
+
+# ------------------------------------------------------------------ stage-1 data statistics
+
+#: Statistics of 128 stage-1 corners (seed 0, built as load_or_build_stage1 builds them), measured
+#: with the former z-buffer rasteriser (commit 54a7686). Rendering with RaycastingScene gives the
+#: same views up to which of two points equally close to a voxel's centroid is kept.
+STAGE1_REFERENCE = {
+    "points_mean": 907.50391, "points_p10": 310.0, "points_p50": 864.5, "points_p90": 1555.5,
+    "apex_dist_mean": 0.02482, "patch_nodes_mean": 130.08594, "value_mean": 0.18039, "value_ge_half": 0.04585,
+    "score_mean": 0.67198, "score_std": 0.272,
+}
+STAGE1_REFERENCE_KINDS = {"prism": 14, "curved_pyramid": 21, "rounded_cone": 10, "pyramid": 30, "box": 16,
+                          "flat": 9, "cone": 21, "box_inner": 7}
+#: Relative tolerance per statistic.
+STAGE1_TOLERANCE = {"points": 0.01, "apex_dist": 0.03, "patch_nodes": 0.02, "value": 0.03, "score": 0.01}
+
+
+def stage1_statistics(views, data) -> dict[str, float]:
+    points = np.array([[len(v.points1), len(v.points2)] for v in views]).ravel()
+    apex_dist = [np.linalg.norm(p[i] - v.apex) for v in views
+                 for p, i in ((v.points1, v.apex_index1), (v.points2, v.apex_index2))]
+    values = data.values[data.mask]
+    return {"points_mean": points.mean(), "points_p10": np.percentile(points, 10),
+            "points_p50": np.median(points), "points_p90": np.percentile(points, 90),
+            "apex_dist_mean": np.mean(apex_dist), "patch_nodes_mean": data.mask.sum(-1).mean(),
+            "value_mean": values.mean(), "value_ge_half": (values >= 0.5).mean(),
+            "score_mean": data.scores.mean(), "score_std": data.scores.std()}
+
+
+def test_stage1_statistics_match_the_reference():
+    views = C.generate_corner_views(64, seed=0, voxel_size=VOXEL) + C.generate_corner_views(64, seed=64, voxel_size=VOXEL)
+    stats = stage1_statistics(views, corner_patches(views, seed=0))
+    for name, ref in STAGE1_REFERENCE.items():
+        rel = next(tol for prefix, tol in STAGE1_TOLERANCE.items() if name.startswith(prefix))
+        assert stats[name] == pytest.approx(ref, rel=rel), name
+    kinds = {k: sum(v.kind == k for v in views) for k in C.CORNER_KINDS}
+    assert all(abs(kinds[k] - n) <= 1 for k, n in STAGE1_REFERENCE_KINDS.items()), kinds
