@@ -142,3 +142,26 @@ def test_register_default_extractor_follows_the_voxel(object_pair, tmp_path, ran
     assert seen == [pytest.approx(0.5), pytest.approx(0.5)]  # patch_radius_factor 10 x voxel
     with pytest.raises(gf.InvalidArgumentError, match="not both"):
         gf.register(src, tgt, voxel_size=0.05, weights=weights, extractor=gf.GraphiteExtractor(weights=random_net))
+
+
+def test_default_seed_counts_graphite_2000_fpfh_5000(monkeypatch):
+    """register's default Graphite extractor describes 2000 patches per cloud (the seed curve in
+    docs/benchmarks.md), FPFH matches at 5000; an explicit num_seeds wins for both."""
+    from graphite_features import registration as registration_module
+
+    folder = data_path("scans", "3dmatch_pair")
+    src, ref = np.load(folder / "src.npy"), np.load(folder / "ref.npy")
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def spy(ps, seeds, **kwargs):
+        seen.append(len(seeds))
+        raise Stop
+
+    monkeypatch.setattr(registration_module, "describe_for_matching", spy)
+    for kwargs in (dict(), dict(features="fpfh"), dict(num_seeds=300), dict(features="fpfh", num_seeds=300)):
+        with pytest.raises(Stop):
+            gf.register(src, ref, voxel_size=0.025, **kwargs)
+    assert seen == [2000, 5000, 300, 300]

@@ -162,7 +162,8 @@ def register_stages(src, ref, voxel: float, features: str, num_threads: int, ext
     with limit_threads(num_threads, open3d=True):
         src_d, tgt_d = (timed("downsample + normals", lambda c=c: R.downsample_with_normals(as_point_set(c), voxel, cfg))
                         for c in (src, ref))
-        seeds = [timed("seeds (FPS)", lambda d=d, k=k: select_seeds(d.points, None, default_count=cfg.num_seeds, rng_seed=k))
+        count = cfg.graphite_num_seeds if features == "graphite" else cfg.num_seeds
+        seeds = [timed("seeds (FPS)", lambda d=d, k=k: select_seeds(d.points, None, default_count=count, rng_seed=k))
                  for d, k in ((src_d, 0), (tgt_d, 1))]
         ext = None
         if features == "graphite":
@@ -214,7 +215,7 @@ def _competitor() -> subprocess.Popen:
 
 
 def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print, warm_up: bool = True,
-                 fewer_seeds: tuple[int, ...] = (2000, 1000)) -> dict:
+                 other_seeds: tuple[int, ...] = (5000, 1000)) -> dict:
     """The three ratios of issue 12, measured in one run with Open3D side by side.
 
     1. ``register`` on the 3DMatch pair (defaults, 2.5 cm): FPFH + RANSAC + ICP time / Graphite time.
@@ -223,7 +224,7 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     3. ``register`` with one core kept busy by a process started here, over its quiet time; also
        with every core (torch's own default, what ``register`` did before ``num_threads``).
 
-    Also ``register`` with ``fewer_seeds`` patches per cloud (:mod:`graphite_bench.seed_curve`
+    Also ``register`` with ``other_seeds`` patches per cloud (:mod:`graphite_bench.seed_curve`
     says what they cost in recall), and each stage's seconds for both pipelines. Best of
     ``repeats`` after a warm-up; ``os.getloadavg()`` before and after says how loaded the
     machine was.
@@ -231,6 +232,7 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     import open3d as o3d
 
     import graphite_features as gf
+    from graphite_features.config import RegistrationConfig
     from graphite_features.threads import busy_cores_elsewhere, resolve_num_threads, usable_cores
 
     reg = o3d.pipelines.registration
@@ -238,15 +240,16 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     src, ref = _pair(data)
     out = {"load_before": os.getloadavg(), "cores": usable_cores(), "busy_elsewhere_at_start": busy_cores_elsewhere()}
     quiet_threads = resolve_num_threads(None)
-    g = _best(lambda: gf.register(src, ref, 0.025, extractor=ext), repeats, warm_up)
+    default_seeds = RegistrationConfig().graphite_num_seeds  # what register's default extractor describes
+    g = _best(lambda: gf.register(src, ref, 0.025, extractor=ext, num_seeds=default_seeds), repeats, warm_up)
     f = _best(lambda: gf.register(src, ref, 0.025, features="fpfh"), repeats, warm_up)
     out["register"] = {"graphite_s": g[0], "graphite_median_s": g[1], "fpfh_s": f[0], "fpfh_median_s": f[1],
-                       "ratio": f[0] / g[0], "threads": quiet_threads}
+                       "ratio": f[0] / g[0], "threads": quiet_threads, "seeds": default_seeds}
     log(f"register: graphite {g[0]:.2f} s, fpfh {f[0]:.2f} s, ratio {f[0] / g[0]:.3f} ({quiet_threads} threads)")
-    out["register_fewer_seeds"] = {}
-    for n in fewer_seeds:
+    out["register_other_seeds"] = {}
+    for n in other_seeds:
         t = _best(lambda n=n: gf.register(src, ref, 0.025, extractor=ext, num_seeds=n), repeats, warm_up)
-        out["register_fewer_seeds"][n] = {"graphite_s": t[0], "ratio": f[0] / t[0]}
+        out["register_other_seeds"][n] = {"graphite_s": t[0], "ratio": f[0] / t[0]}
         log(f"register, {n} seeds: graphite {t[0]:.2f} s, ratio {f[0] / t[0]:.3f}")
     out["stages"] = {kind: register_stages(src, ref, 0.025, kind, quiet_threads, ext) for kind in ("graphite", "fpfh")}
 
@@ -264,8 +267,9 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     try:
         time.sleep(0.5)
         busy_threads = resolve_num_threads(None)
-        b = _best(lambda: gf.register(src, ref, 0.025, extractor=ext), repeats, warm_up)
-        every = _best(lambda: gf.register(src, ref, 0.025, extractor=ext, num_threads=usable_cores()), max(1, repeats - 2), warm_up)
+        b = _best(lambda: gf.register(src, ref, 0.025, extractor=ext, num_seeds=default_seeds), repeats, warm_up)
+        every = _best(lambda: gf.register(src, ref, 0.025, extractor=ext, num_seeds=default_seeds, num_threads=usable_cores()),
+                      max(1, repeats - 2), warm_up)
     finally:
         spin.kill()
         spin.wait()
@@ -283,10 +287,10 @@ def ratios_markdown(r: dict) -> str:
     lines = [f"Load average before / after: {r['load_before'][0]:.1f} / {r['load_after'][0]:.1f} on {r['cores']} cores "
              f"({r['busy_elsewhere_at_start']} kept busy by other processes at the start).", "",
              "| measure | Graphite | Open3D / reference | ratio | target |", "| --- | --- | --- | --- | --- |",
-             f"| `register`, 3DMatch pair, defaults ({reg_['threads']} threads) | {reg_['graphite_s']:.2f} s | "
+             f"| `register`, 3DMatch pair, defaults ({reg_['seeds']} seeds, {reg_['threads']} threads) | {reg_['graphite_s']:.2f} s | "
              f"FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s | {reg_['ratio']:.2f} | >= 1.0 |",
              *(f"| `register`, `num_seeds={n}` | {v['graphite_s']:.2f} s | FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s | "
-               f"{v['ratio']:.2f} | — |" for n, v in r.get("register_fewer_seeds", {}).items()),
+               f"{v['ratio']:.2f} | — |" for n, v in r.get("register_other_seeds", {}).items()),
              f"| `compute_graphite_feature`, all {drop['points']} points at 2.5 cm | {drop['graphite_per_s']:.0f} /s | "
              f"`compute_fpfh_feature` {drop['fpfh_per_s']:.0f} /s | {drop['ratio']:.3f} | >= 0.5 |",
              f"| `register`, one core busy (default: {busy['threads']} threads) | {busy['busy_s']:.2f} s | quiet "

@@ -243,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--voxel-size", type=float, default=None, help="voxel in the clouds' units (default: estimated)")
     p.add_argument("--features", choices=("graphite", "fpfh"), default="graphite")
     p.add_argument("--weights", default=None, help="Graphite weights file (default: bundled)")
-    p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default 5000)")
+    p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default: 2000 Graphite, 5000 FPFH)")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")
     p.add_argument("--seed", type=int, default=0)
     _add_threads_option(p)

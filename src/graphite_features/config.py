@@ -118,7 +118,9 @@ class RegistrationConfig:
         patch_radius_factor: Graphite patch radius = factor * voxel (3DMatch: 0.15 / 0.025 = 6;
             10 matched better with the bundled weights: docs/model_card.md).
         fpfh_radius_factor / fpfh_max_nn: FPFH search (Open3D tutorial: 5 v, 100).
-        num_seeds: patches described per cloud (3DMatch convention: 5000).
+        num_seeds: patches described per cloud with FPFH (3DMatch convention: 5000).
+        graphite_num_seeds: patches per cloud of ``register``'s default Graphite extractor: 2000
+            registered as many redkitchen pairs as 5000 in under half the time (docs/benchmarks.md).
         ransac_distance_factor: RANSAC inlier distance = factor * voxel (tutorial: 1.5).
         icp_distance_factor: ICP correspondence distance = factor * voxel.
         max_iteration / confidence: RANSAC stopping criteria (Open3D defaults 100000, 0.999).
@@ -131,6 +133,7 @@ class RegistrationConfig:
     fpfh_radius_factor: float = 5.0
     fpfh_max_nn: int = 100
     num_seeds: int = 5000
+    graphite_num_seeds: int = 2000
     ransac_distance_factor: float = 1.5
     icp_distance_factor: float = 1.0
     max_iteration: int = 100_000

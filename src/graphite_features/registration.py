@@ -146,8 +146,8 @@ def register(
         features: "graphite" or "fpfh".
         extractor: the Graphite extractor to use, honoured as configured: its patch radius, patch
             size, ``num_seeds`` and ``seed_method``. Default: the bundled (or ``weights``) network
-            with a patch radius of ``patch_radius_factor * voxel_size`` (10 voxels), 5000
-            farthest-point seeds. Not used with ``features="fpfh"``.
+            with a patch radius of ``patch_radius_factor * voxel_size`` (10 voxels), 2000
+            farthest-point seeds (``graphite_num_seeds``). Not used with ``features="fpfh"``.
         weights: weights file for the default extractor (not with ``extractor``).
         icp: refine with point-to-plane ICP.
         seed: seeds the seed selection and RANSAC (default: the extractor's ``seed``, else 0).
@@ -203,8 +203,8 @@ def register(
         seed_count, seed_method = cfg.num_seeds, "fps"
         if features == "graphite":
             if extractor is None:
-                extractor = GraphiteExtractor(weights, patch_radius=cfg.patch_radius_factor * voxel, num_seeds=cfg.num_seeds,
-                                              num_threads=threads)
+                extractor = GraphiteExtractor(weights, patch_radius=cfg.patch_radius_factor * voxel,
+                                              num_seeds=cfg.graphite_num_seeds, num_threads=threads)
             elif extractor.num_threads != threads:  # its calls run on the count decided here
                 extractor = extractor.replace(num_threads=threads)
             seed_count, seed_method = extractor.num_seeds, extractor.seed_method
