@@ -6,18 +6,28 @@ the TAG convolution is a single sparse product for the whole batch.
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 from dataclasses import dataclass
 
 import torch
 
-# torch warns once per process that CSR support is "beta"; the operations used here are stable.
-warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
-
 #: Patches whose (chunk, P, P) distance block is built at once (32 x 225^2 floats = 6.5 MB).
 _CHUNK = 32
 #: On a GPU the block is not cache-bound and kernel launches dominate: take whole batches.
 _CHUNK_GPU = 1024
+
+
+@contextlib.contextmanager
+def quiet_sparse_csr():
+    """Hide torch's "Sparse CSR tensor support is in beta state" warning raised inside the block.
+
+    The CSR operations used here are stable; the warning is torch's, not the caller's, so it is
+    silenced locally (a caller's ``warnings.simplefilter("error")`` must not turn it into an error).
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
+        yield
 
 
 @dataclass(frozen=True)
@@ -58,7 +68,8 @@ def normalized_adjacency(edge_index: torch.Tensor, edge_weight: torch.Tensor, nu
     inv_sqrt[~torch.isfinite(inv_sqrt)] = 0.0
     values = inv_sqrt[src] * edge_weight * inv_sqrt[dst]
     adj = torch.sparse_coo_tensor(torch.stack([dst, src]), values, (num_nodes, num_nodes), check_invariants=False).coalesce()
-    return adj.to_sparse_csr()
+    with quiet_sparse_csr():
+        return adj.to_sparse_csr()
 
 
 def _edge_radius(nearest2: torch.Tensor, mask: torch.Tensor, edge_factor: float) -> torch.Tensor:
@@ -97,7 +108,8 @@ def _assemble_graph(row: torch.Tensor, col: torch.Tensor, dist2: torch.Tensor, r
     values = inv_sqrt[row] * weight * inv_sqrt[col]
     crow = torch.zeros(num_nodes + 1, dtype=torch.int64, device=mask.device)
     crow[1:] = torch.cumsum(torch.bincount(row, minlength=num_nodes), 0)
-    adj = torch.sparse_csr_tensor(crow, col, values, (num_nodes, num_nodes), check_invariants=False)
+    with quiet_sparse_csr():
+        adj = torch.sparse_csr_tensor(crow, col, values, (num_nodes, num_nodes), check_invariants=False)
     node_slot = mask.reshape(-1).nonzero(as_tuple=True)[0]
     return PatchGraph(adjacency=adj, batch=node_slot // p, node_slot=node_slot, num_patches=b, slots=p)
 

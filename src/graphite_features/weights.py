@@ -89,8 +89,10 @@ def load_weights(path: str | os.PathLike | None = None) -> tuple[GraphiteNet, di
         raise WeightsError(f"{where} is empty (0 bytes)")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for corrupt or truncated archives
-        raise WeightsError(f"{where} is corrupt or truncated and could not be read: {exc}") from exc
+    except Exception:  # torch raises many types for corrupt or truncated archives
+        # torch's own message is long and may suggest weights_only=False, i.e. running code from the file.
+        raise WeightsError(f"{where} is corrupt or truncated, or not a graphite-features weights file "
+                           "(it does not load as plain tensors)") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT_NAME:
         raise WeightsError(f"{where} is not a graphite-features weights file")
     version = payload.get("format_version")

@@ -2,9 +2,11 @@
 
 Accepted everywhere a cloud is taken: ``open3d.geometry.PointCloud``,
 ``open3d.t.geometry.PointCloud``, numpy arrays or torch tensors of shape (N, 3) or (N, 6)
-(xyz + normals), ``trimesh.Trimesh`` (sampled on its surface), ``trimesh.PointCloud`` and file
-paths (.ply, .pcd, .xyz, .xyzn, .pts, .npy). Every function returns fresh copies: the caller's
-object is never modified.
+(xyz + unit normals), :class:`PointSet` (points with normals of any length), ``trimesh.Trimesh``
+(sampled on its surface), ``trimesh.PointCloud`` and file paths (.ply, .pcd, .xyz, .xyzn,
+.xyzrgb, .pts, .npy; a .ply with faces, .obj, .stl and .off are meshes, sampled on their
+surface like a ``trimesh.Trimesh``). Every function returns fresh copies: the caller's object
+is never modified.
 """
 
 from __future__ import annotations
@@ -18,15 +20,24 @@ import open3d as o3d
 
 from ..errors import InvalidArgumentError, InvalidPointCloudError
 
-#: Points sampled on a ``trimesh.Trimesh`` given as a cloud (seeded, so repeatable).
+#: Points sampled on a mesh (``trimesh.Trimesh`` or mesh file) given as a cloud (seeded, so repeatable).
 MESH_SAMPLE_COUNT = 20_000
-#: File suffixes read by :func:`read_point_cloud`.
-SUPPORTED_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts", ".npy")
+#: File suffixes that always hold a triangle mesh (read with trimesh).
+MESH_SUFFIXES = (".obj", ".stl", ".off")
+#: File suffixes read by :func:`read_point_cloud` (a .ply holds a cloud or a mesh).
+SUPPORTED_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts", ".npy", *MESH_SUFFIXES)
+#: The last three columns of an (N, 6) array are normals only if every row has length 1 within this.
+NORMAL_LENGTH_TOLERANCE = 0.01
 
 
 @dataclass(frozen=True)
 class PointSet:
-    """A validated cloud: ``points`` (N, 3) float64 and optional unit ``normals`` (N, 3) float64."""
+    """A cloud: ``points`` (N, 3) and optional ``normals`` (N, 3).
+
+    Returned by :func:`read_point_cloud` (float64, unit normals) and accepted wherever a cloud is
+    taken. Build one to pass normals explicitly, e.g. ``PointSet(xyz, normals)``: normals of any
+    non-zero length are accepted there and normalised.
+    """
 
     points: np.ndarray
     normals: np.ndarray | None = None
@@ -94,22 +105,82 @@ def _extract_arrays(data, name: str) -> tuple[np.ndarray, np.ndarray | None]:
     except ImportError:  # pragma: no cover - trimesh is a dependency
         trimesh = None
     if trimesh is not None and isinstance(data, trimesh.Trimesh):
-        if len(data.faces) == 0 or data.area <= 0:
-            raise InvalidPointCloudError(f"{name} is a trimesh.Trimesh with no surface area to sample")
-        pts, face_idx = trimesh.sample.sample_surface(data, MESH_SAMPLE_COUNT, seed=0)
-        return np.asarray(pts), np.asarray(data.face_normals)[face_idx]
+        ps = sample_mesh_surface(data, name)
+        return ps.points, ps.normals
     if trimesh is not None and isinstance(data, trimesh.PointCloud):
         return np.asarray(data.vertices), None
     if type(data).__module__.startswith("torch"):
         data = data.detach().cpu().numpy()
     if isinstance(data, np.ndarray):
-        if data.ndim != 2 or data.shape[1] not in (3, 6):
-            raise InvalidPointCloudError(f"{name} must be an (N, 3) or (N, 6) array, got shape {data.shape}")
-        return data[:, :3], (data[:, 3:] if data.shape[1] == 6 else None)
+        return split_columns(data, name)
     raise InvalidPointCloudError(
         f"{name} must be an open3d PointCloud, an (N, 3)/(N, 6) array, a trimesh object or a file path, "
         f"got {type(data).__name__}"
     )
+
+
+def split_columns(arr: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """Split an (N, 3) or (N, 6) array into points (N, 3) and normals (N, 3) or None (views).
+
+    Raises:
+        InvalidPointCloudError: another shape, or an (N, 6) array whose last three columns are
+            not unit-length normals (colours, for instance).
+    """
+    if arr.ndim != 2 or arr.shape[1] not in (3, 6):
+        raise InvalidPointCloudError(f"{what} must be an (N, 3) or (N, 6) array, got shape {arr.shape}")
+    if arr.shape[1] == 3:
+        return arr, None
+    normals = arr[:, 3:]
+    if np.issubdtype(normals.dtype, np.number):  # other dtypes are refused with the points
+        lengths = np.linalg.norm(normals.astype(np.float64), axis=1)
+        off = np.abs(lengths - 1.0) > NORMAL_LENGTH_TOLERANCE  # NaN rows are reported later, as NaN
+        if off.any():
+            first = int(np.flatnonzero(off)[0])
+            raise InvalidPointCloudError(
+                f"{what} is an (N, 6) array but columns 3-5 are not unit normals ({int(off.sum())} rows, e.g. "
+                f"row {first} has length {lengths[first]:.4g}): for xyz + colours pass arr[:, :3] (normals are "
+                "then estimated); for normals of other lengths pass graphite_features.PointSet(xyz, normals)")
+    return arr[:, :3], normals
+
+
+def sample_mesh_surface(mesh, name: str = "mesh") -> PointSet:
+    """``MESH_SAMPLE_COUNT`` points sampled uniformly on a ``trimesh.Trimesh`` (seed 0), with face normals.
+
+    The one sampling rule for meshes, whether given as objects or as files.
+
+    Raises:
+        InvalidPointCloudError: the mesh has no faces or no area.
+    """
+    import trimesh
+
+    if len(mesh.faces) == 0 or mesh.area <= 0:
+        raise InvalidPointCloudError(f"{name} is a triangle mesh with no surface area to sample")
+    pts, face_idx = trimesh.sample.sample_surface(mesh, MESH_SAMPLE_COUNT, seed=0)
+    return PointSet(np.asarray(pts, dtype=np.float64), np.asarray(mesh.face_normals, dtype=np.float64)[face_idx])
+
+
+def _ply_has_faces(path: Path) -> bool:
+    """Whether a PLY file's header declares a non-empty face element (read from the header only)."""
+    with open(path, "rb") as f:
+        header = f.read(65536).split(b"end_header", 1)[0]
+    for line in header.splitlines():
+        words = line.split()
+        if len(words) == 3 and words[0] == b"element" and words[1] == b"face":
+            return words[2].isdigit() and int(words[2]) > 0
+    return False
+
+
+def _read_mesh(path: Path) -> PointSet:
+    """Read a mesh file with trimesh and sample its surface (:func:`sample_mesh_surface`)."""
+    import trimesh
+
+    try:
+        mesh = trimesh.load(path, force="mesh")
+    except Exception as exc:  # trimesh raises many types for malformed files
+        raise InvalidPointCloudError(f"mesh file {str(path)!r} could not be read: {type(exc).__name__}") from exc
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise InvalidPointCloudError(f"mesh file {str(path)!r} holds no triangle mesh")
+    return sample_mesh_surface(mesh, f"mesh file {str(path)!r}")
 
 
 def _clean_array(a: np.ndarray, what: str) -> np.ndarray:
@@ -133,8 +204,13 @@ def _clean_array(a: np.ndarray, what: str) -> np.ndarray:
 def read_point_cloud(path: str | os.PathLike) -> PointSet:
     """Read a cloud file into a :class:`PointSet`, failing loudly where Open3D returns an empty cloud.
 
+    A file holding a triangle mesh (a .ply with faces, .obj, .stl, .off) is sampled on its
+    surface exactly as a ``trimesh.Trimesh`` object is (:func:`sample_mesh_surface`:
+    ``MESH_SAMPLE_COUNT`` points, face normals), not read as its vertices.
+
     Args:
-        path: .ply, .pcd, .xyz, .xyzn, .xyzrgb, .pts (through Open3D) or .npy ((N, 3) or (N, 6)).
+        path: .ply, .pcd, .xyz, .xyzn, .xyzrgb, .pts (through Open3D), .npy ((N, 3) or (N, 6)
+            xyz + unit normals), or a mesh file.
 
     Raises:
         InvalidPointCloudError: missing file, unsupported suffix, unreadable or empty file.
@@ -152,9 +228,9 @@ def read_point_cloud(path: str | os.PathLike) -> PointSet:
             arr = np.load(path, allow_pickle=False)
         except Exception as exc:  # numpy raises several types for malformed files
             raise InvalidPointCloudError(f"point cloud file {str(path)!r} is not a readable .npy array: {exc}") from exc
-        if arr.ndim != 2 or arr.shape[1] not in (3, 6):
-            raise InvalidPointCloudError(f"point cloud file {str(path)!r} must hold an (N, 3) or (N, 6) array, got {arr.shape}")
-        return PointSet(arr[:, :3], arr[:, 3:] if arr.shape[1] == 6 else None)
+        return PointSet(*split_columns(arr, f"point cloud file {str(path)!r}"))
+    if suffix in MESH_SUFFIXES or (suffix == ".ply" and _ply_has_faces(path)):
+        return _read_mesh(path)
     # Open3D prints its own warning for unreadable files; the error raised below says it better.
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         pcd = o3d.io.read_point_cloud(str(path), format="auto", remove_nan_points=False, remove_infinite_points=False)
