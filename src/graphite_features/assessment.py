@@ -14,12 +14,48 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .errors import check_positive
+from .errors import InvalidArgumentError, check_positive
 from .io.conversion import as_point_set, estimate_normals
 
 #: Defaults of :func:`assess_registration`, chosen on the cases in tests/test_assessment.py.
 MIN_FITNESS = 0.1
 MIN_CONDITIONING = 0.02
+#: A motion is "near the identity" below this rotation (degrees) and this translation (in units
+#: of the registration's distance scale, e.g. the voxel size).
+IDENTITY_DEGREES = 1.0
+IDENTITY_TRANSLATION = 1.0
+
+
+def as_transformation(transformation) -> np.ndarray:
+    """A (4, 4) float64 copy of ``transformation`` (an array or an Open3D ``RegistrationResult``).
+
+    Raises:
+        InvalidArgumentError: not a finite 4 x 4 matrix.
+    """
+    T = getattr(transformation, "transformation", transformation)
+    try:
+        T = np.array(T, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidArgumentError(f"transformation must be a (4, 4) matrix, got {type(T).__name__}") from exc
+    if T.shape != (4, 4):
+        raise InvalidArgumentError(f"transformation must be a (4, 4) matrix, got shape {T.shape}")
+    if not np.isfinite(T).all():
+        raise InvalidArgumentError("transformation holds NaN or inf")
+    return T
+
+
+def is_unregistered(transformation, fitness: float, scale: float, *, min_fitness: float = MIN_FITNESS) -> bool:
+    """True for the signature of a registration that found nothing: fitness below ``min_fitness``
+    with a motion near the identity (under ``IDENTITY_DEGREES`` and ``IDENTITY_TRANSLATION * scale``).
+
+    Args:
+        transformation: (4, 4) array or ``RegistrationResult``; fitness: its fitness in [0, 1];
+        scale: distance scale in cloud units (``register``'s voxel size).
+    """
+    T = as_transformation(transformation)
+    cos = np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    near_identity = np.degrees(np.arccos(cos)) < IDENTITY_DEGREES and np.linalg.norm(T[:3, 3]) < IDENTITY_TRANSLATION * scale
+    return bool(fitness < min_fitness and near_identity)
 
 
 @dataclass(frozen=True)
@@ -50,8 +86,16 @@ def assess_registration(source, target, transformation, max_distance: float, *, 
         transformation: (4, 4) array, or an Open3D ``RegistrationResult``.
         max_distance: overlap distance in cloud units (``register``'s ICP distance: 1 voxel).
         min_fitness, min_conditioning: success thresholds.
+
+    Returns:
+        RegistrationAssessment; ``success`` is False for a failed ``register`` (its identity
+        result with fitness near 0, whose ``reason`` then says so).
+
+    Raises:
+        InvalidPointCloudError: a bad cloud. InvalidArgumentError: a transformation that is not
+            a finite (4, 4) matrix, or a bad ``max_distance``.
     """
-    T = np.asarray(getattr(transformation, "transformation", transformation), dtype=np.float64)
+    T = as_transformation(transformation)
     max_distance = check_positive("max_distance", max_distance)
     src = as_point_set(source, name="source").points
     tgt_set = as_point_set(target, name="target")
@@ -62,8 +106,10 @@ def assess_registration(source, target, transformation, max_distance: float, *, 
     count = int(inlier.sum())
     fitness = count / len(src)
     rmse = float(np.sqrt(np.mean(dist[inlier] ** 2))) if count else 0.0
+    unregistered = " with a near-identity motion (nothing was registered: check the units and voxel_size)"
     if count < 6:
-        return RegistrationAssessment(False, fitness, rmse, 0.0, f"only {count} source points overlap the target")
+        return RegistrationAssessment(False, fitness, rmse, 0.0, f"only {count} source points overlap the target"
+                                      + (unregistered if is_unregistered(T, fitness, max_distance, min_fitness=min_fitness) else ""))
     normals = tgt_set.normals if tgt_set.normals is not None else estimate_normals(tgt, radius=3 * max_distance, max_nn=30)
     p = moved[inlier]
     n = normals[nn[inlier]]
@@ -74,7 +120,8 @@ def assess_registration(source, target, transformation, max_distance: float, *, 
     conditioning = float(max(eig[0], 0.0) / eig[-1]) if eig[-1] > 0 else 0.0
     reasons = []
     if fitness < min_fitness:
-        reasons.append(f"fitness {fitness:.3f} < {min_fitness}")
+        reasons.append(f"fitness {fitness:.3f} < {min_fitness}"
+                       + (unregistered if is_unregistered(T, fitness, max_distance, min_fitness=min_fitness) else ""))
     if conditioning < min_conditioning:
         reasons.append(f"conditioning {conditioning:.2e} < {min_conditioning} (the overlap does not pin down every motion: "
                        "a plane, a sphere, a cylinder or another symmetric shape)")

@@ -16,7 +16,7 @@ from .device import resolve_device
 from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudError, check_positive, check_positive_int
 from .io.conversion import PointSet, as_point_set, estimate_normals
 from .model import GraphiteNet
-from .patches import Patches, canonical_node_features, gather_patches, select_seeds
+from .patches import Patches, canonical_node_features, gather_patches, point_spacing, select_seeds
 from .weights import load_weights
 
 #: Fewest points a cloud may have: fewer cannot form a patch graph worth describing.
@@ -25,6 +25,8 @@ MIN_CLOUD_POINTS = 16
 MAX_RADIUS_TO_EXTENT = 10.0
 #: Seeds whose neighbourhoods are gathered per KD-tree query (bounds memory on huge clouds).
 _GATHER_CHUNK = 8192
+#: Warn when most patches are cut at ``patch_size`` points inside this share of the patch radius.
+_CROWDED_REACH = 0.5
 
 
 @dataclass(frozen=True)
@@ -190,10 +192,8 @@ class GraphiteExtractor:
                 chunk = seed_idx[start:start + _GATHER_CHUNK]
                 with record_function("graphite.gather"):
                     patches = gather_patches(tree, points, chunk, self.patch_radius, self.patch.num_points)
-                if start == 0 and np.median(patches.mask.sum(axis=1)) < 4:
-                    warnings.warn(f"patch_radius={self.patch_radius:g} holds fewer than 4 points in most patches; "
-                                  "the point spacing is too coarse for it (raise the radius or densify the cloud)",
-                                  GraphiteWarning, stacklevel=3)
+                if start == 0:
+                    self._check_density(tree, points, patches)
                 # Similar-sized patches share a batch, so the padded width P stays small.
                 order = np.argsort(patches.mask.sum(axis=1), kind="stable")
                 for b0 in range(0, len(chunk), self.batch_size):
@@ -210,6 +210,26 @@ class GraphiteExtractor:
             keypoints=ps.points[kp_idx].copy(), descriptors=desc, scores=scores,
             seeds=seed_idx.copy(), keypoint_indices=kp_idx,
         )
+
+    def _check_density(self, tree: cKDTree, points: np.ndarray, patches: Patches) -> None:
+        """Warn when the patch radius does not suit the cloud's density (first chunk of patches)."""
+        if self.patch_radius is None:
+            return
+        if np.median(patches.mask.sum(axis=1)) < 4:
+            spacing = point_spacing(points, tree)
+            warnings.warn(f"patch_radius={self.patch_radius:g} holds fewer than 4 points in most patches: the points are "
+                          f"about {spacing:.3g} apart, so the radius is too small for this cloud (are the units right, "
+                          f"mm vs m?); use a radius of about {10 * spacing:.3g}", GraphiteWarning, stacklevel=4)
+            return
+        full = patches.mask.all(axis=1)
+        if full.mean() > 0.5:
+            reach = np.linalg.norm(points[patches.index[full, -1]] - points[patches.seeds[full]], axis=1)
+            if np.median(reach) < _CROWDED_REACH * self.patch_radius:
+                warnings.warn(
+                    f"the cloud is too dense for patch_radius={self.patch_radius:g}: most patches reach their "
+                    f"{self.patch.num_points} points within {np.median(reach):.3g} of the seed, so they describe a much "
+                    f"smaller area than the radius; voxel-downsample the cloud first to about patch_radius / 10, e.g. "
+                    f"pcd.voxel_down_sample({self.patch_radius / 10:g})", GraphiteWarning, stacklevel=4)
 
     def _forward(self, points, normals, patches: Patches, sel: np.ndarray, keypoints: bool = True):
         """Run the network on patches ``sel`` of ``patches``; returns numpy (desc, scores, keypoint idx)

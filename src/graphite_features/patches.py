@@ -84,6 +84,23 @@ def select_seeds(points: np.ndarray, seeds, *, default_count: int, method: str =
     return idx.astype(np.int64)
 
 
+def point_spacing(points: np.ndarray, tree: cKDTree | None = None) -> float:
+    """Typical point spacing of a surface sample, in the cloud's units.
+
+    1 / sqrt(surface density), the density taken from the median distance r8 to the 8th
+    neighbour (8 points in a disc of radius r8): spacing = r8 * sqrt(pi / 8). It equals the grid
+    step of a voxelised scan (within about 10 %) and the mean spacing of a randomly sampled
+    surface, where the plain nearest-neighbour distance is only half of it.
+
+    Args:
+        points: (N, 3) float64, N >= 2 (up to 20,000 of them, drawn with a fixed seed, are queried).
+        tree: a KD-tree on ``points``, if one is at hand.
+    """
+    sample = points if len(points) <= 20_000 else points[np.random.default_rng(0).choice(len(points), 20_000, replace=False)]
+    dist, _ = (tree or cKDTree(points)).query(sample, k=min(9, len(points)))
+    return float(np.median(dist[:, -1])) * float(np.sqrt(np.pi / 8.0))
+
+
 @dataclass(frozen=True)
 class Patches:
     """Neighbourhoods of S seeds.

@@ -8,47 +8,83 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import warnings
+from collections.abc import Callable
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
 
+from .assessment import is_unregistered
 from .config import RegistrationConfig
 from .errors import GraphiteWarning, InvalidArgumentError, check_positive
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
 from .io.conversion import PointSet, as_point_set, estimate_normals, to_legacy_point_cloud
 from .matching import match
-from .patches import select_seeds
+from .patches import point_spacing, select_seeds
 
 reg = o3d.pipelines.registration
 
 FEATURE_KINDS = ("graphite", "fpfh")
 #: The estimated voxel size is at least the cloud's extent divided by this (YOHO's 2.5 cm per 3 m rule).
 VOXELS_PER_EXTENT = 120.0
+#: A voxel_size this many times below a cloud's point spacing is refused, and one this many times
+#: above its estimated voxel size draws a warning: both are the signature of a unit mistake.
+UNIT_MISMATCH_FACTOR = 10.0
+
+#: ``progress(stage, done, total)`` of :func:`register`.
+Progress = Callable[[str, int, int], None]
 
 
-def estimate_voxel_size(points: np.ndarray) -> float:
+def _spacing_and_estimate(points: np.ndarray) -> tuple[float, float]:
+    """(point spacing, estimated voxel size) of an (N, 3) cloud, N >= 2, in its units."""
+    spacing = point_spacing(points)
+    extent = float(np.linalg.norm(np.ptp(points, axis=0)))
+    return spacing, max(spacing, extent / VOXELS_PER_EXTENT)
+
+
+def estimate_voxel_size(pcd) -> float:
     """Voxel size for ``register`` from the point spacing: max(spacing, extent / 120).
 
-    The spacing is 1 / sqrt(surface density), with the density taken from the median distance
-    r8 to the 8th neighbour (8 points in a disc of radius r8): spacing = r8 * sqrt(pi / 8). It
-    equals the grid step of an already voxelised scan (within about 10 %) and the mean spacing
-    of a randomly sampled surface, where the plain nearest-neighbour distance is only half of it.
+    The spacing is :func:`~graphite_features.patches.point_spacing` (1 / sqrt(surface density)):
+    it equals the grid step of an already voxelised scan (within about 10 %) and the mean spacing
+    of a randomly sampled surface; the extent term keeps very dense scans from being described
+    at a needlessly fine scale.
 
     Args:
-        points: (N, 3) float64 cloud, N >= 9.
+        pcd: any supported cloud (at least 2 points; not modified).
 
     Returns:
         Voxel size in the cloud's units (> 0).
+
+    Raises:
+        InvalidPointCloudError: a bad cloud. InvalidArgumentError: all points identical.
     """
-    sample = points if len(points) <= 20_000 else points[np.random.default_rng(0).choice(len(points), 20_000, replace=False)]
-    dist, _ = cKDTree(points).query(sample, k=min(9, len(points)))
-    spacing = float(np.median(dist[:, -1])) * np.sqrt(np.pi / 8.0)
-    extent = float(np.linalg.norm(np.ptp(points, axis=0)))
-    voxel = max(spacing, extent / VOXELS_PER_EXTENT)
+    return _estimate_voxel(as_point_set(pcd, min_points=2).points)
+
+
+def _estimate_voxel(points: np.ndarray) -> float:
+    voxel = _spacing_and_estimate(points)[1]
     if not voxel > 0:
         raise InvalidArgumentError("cannot estimate voxel_size: the cloud has all points identical; pass voxel_size")
     return voxel
+
+
+def _check_voxel_units(voxel: float, given: bool, clouds: dict[str, np.ndarray]) -> None:
+    """Refuse a voxel far below a cloud's point spacing; warn for one far above its estimate.
+
+    A voxel under a tenth of the spacing cannot work: downsampling keeps every point, patches
+    and FPFH balls hold only their centre and ICP finds no neighbours.
+    """
+    what = f"voxel_size={voxel:g}" + ("" if given else " (estimated from the source)")
+    for name, points in clouds.items():
+        spacing, estimate = _spacing_and_estimate(points)
+        if voxel * UNIT_MISMATCH_FACTOR < spacing:
+            raise InvalidArgumentError(
+                f"{what} is {spacing / voxel:.3g}x smaller than the {name}'s point spacing {spacing:.3g}: are the clouds "
+                f"in other units (mm vs m)? Use voxel_size=None to estimate it (the {name} suggests {estimate:.3g})")
+        if voxel > UNIT_MISMATCH_FACTOR * estimate:
+            warnings.warn(
+                f"{what} is {voxel / estimate:.3g}x the {name}'s estimated voxel size {estimate:.3g}: are the clouds in "
+                f"the units of voxel_size{'' if given else ' and in the same units'}?", GraphiteWarning, stacklevel=3)
 
 
 @contextlib.contextmanager
@@ -80,15 +116,18 @@ def downsample_with_normals(ps: PointSet, voxel: float, cfg: RegistrationConfig)
 
 
 def _describe(ps: PointSet, seeds: np.ndarray, features: str, extractor: GraphiteExtractor, voxel: float,
-              cfg: RegistrationConfig, min_score: float | None, anchor: str) -> tuple[np.ndarray, np.ndarray]:
+              cfg: RegistrationConfig, min_score: float | None, anchor: str,
+              progress: Callable[[int, int], None]) -> tuple[np.ndarray, np.ndarray]:
     """Descriptors (S', D) and the cloud index (S',) of the point each one stands for."""
     if features == "fpfh":
+        progress(0, len(seeds))
         pcd = to_legacy_point_cloud(ps.points, ps.normals)
         fpfh = reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(
             radius=cfg.fpfh_radius_factor * voxel, max_nn=cfg.fpfh_max_nn))
+        progress(len(seeds), len(seeds))
         return np.asarray(fpfh.data).T[seeds], seeds
     # Seed-anchored matching without a score filter needs no keypoint branch.
-    result = extractor.describe(ps, seeds, keypoints=anchor == "keypoints" or min_score is not None)
+    result = extractor.describe(ps, seeds, keypoints=anchor == "keypoints" or min_score is not None, progress=progress)
     keep = np.ones(len(seeds), dtype=bool) if min_score is None else result.scores > min_score
     where = result.keypoint_indices if anchor == "keypoints" else result.seeds
     return result.descriptors[keep], where[keep]
@@ -114,6 +153,7 @@ def register(
     max_correspondence_distance: float | None = None,
     config: RegistrationConfig | None = None,
     anchor: str = "seeds",
+    progress: Progress | None = None,
 ) -> reg.RegistrationResult:
     """Register ``source`` onto ``target``: the returned transformation maps source into target.
 
@@ -128,6 +168,8 @@ def register(
         voxel_size: downsampling voxel in the clouds' units; None estimates it with
             :func:`estimate_voxel_size` from the source. Patch radius, RANSAC and ICP distances
             are multiples of it (see :class:`~graphite_features.config.RegistrationConfig`).
+            One more than 10x below a cloud's point spacing is refused as a unit mistake (mm vs
+            m); one more than 10x above a cloud's estimated voxel size draws a GraphiteWarning.
         features: "graphite" or "fpfh".
         extractor: Graphite extractor to use (default: bundled weights); its patch radius is
             replaced by ``patch_radius_factor * voxel_size``.
@@ -142,12 +184,15 @@ def register(
         anchor: where a Graphite correspondence is placed: "seeds" (the patch centre the
             descriptor describes; default, the more accurate on our benchmarks) or "keypoints"
             (the node with the largest keypoint value in the patch).
+        progress: optional ``progress(stage, done, total)``, called as each stage advances:
+            "describing source" and "describing target" (patches), "RANSAC" and "ICP" (0/1, 1/1).
 
     Returns:
         ``open3d.pipelines.registration.RegistrationResult``; ``fitness`` is the share of
         downsampled source points with a target point within the ICP distance. A failed
-        registration (too few matches) returns the identity with fitness 0 and a GraphiteWarning,
-        never an exception: check ``result.fitness``.
+        registration returns (near) the identity with fitness near 0 and a GraphiteWarning,
+        never an exception: judge the result with :func:`~graphite_features.assess_registration`
+        (``success`` is False there), or check ``result.fitness``.
 
     Raises:
         InvalidPointCloudError: a cloud is empty, too small, non-finite or malformed.
@@ -158,7 +203,9 @@ def register(
         raise InvalidArgumentError(f"features must be one of {FEATURE_KINDS}, got {features!r}")
     src = as_point_set(source, name="source", min_points=MIN_CLOUD_POINTS)
     tgt = as_point_set(target, name="target", min_points=MIN_CLOUD_POINTS)
-    voxel = estimate_voxel_size(src.points) if voxel_size is None else check_positive("voxel_size", voxel_size)
+    voxel = _estimate_voxel(src.points) if voxel_size is None else check_positive("voxel_size", voxel_size)
+    _check_voxel_units(voxel, voxel_size is not None, {"source": src.points, "target": tgt.points} if voxel_size is not None
+                       else {"target": tgt.points})
     if num_seeds is not None:
         cfg = dataclasses.replace(cfg, num_seeds=num_seeds)
     if anchor not in ("seeds", "keypoints"):
@@ -168,20 +215,26 @@ def register(
     dist = cfg.ransac_distance_factor * voxel if max_correspondence_distance is None else check_positive(
         "max_correspondence_distance", max_correspondence_distance)
     src_d, tgt_d = downsample_with_normals(src, voxel, cfg), downsample_with_normals(tgt, voxel, cfg)
-    for name, d in (("source", src_d), ("target", tgt_d)):
+    for name, d, full in (("source", src_d, src), ("target", tgt_d, tgt)):
         if len(d) < MIN_CLOUD_POINTS:
             raise InvalidArgumentError(
-                f"voxel_size={voxel:g} leaves only {len(d)} points of the {name}; use a smaller voxel_size")
+                f"voxel_size={voxel:g} leaves only {len(d)} of the {name}'s {len(full)} points ({MIN_CLOUD_POINTS} needed); "
+                + ("use a smaller voxel_size" if voxel_size is not None else
+                   "it was estimated from the source: are both clouds in the same units? Else pass a smaller voxel_size"))
     if features == "graphite":
         radius = cfg.patch_radius_factor * voxel
         extractor = GraphiteExtractor(patch_radius=radius) if extractor is None else extractor.replace(patch_radius=radius)
 
     seeds_s = select_seeds(src_d.points, None, default_count=cfg.num_seeds, rng_seed=seed)
     seeds_t = select_seeds(tgt_d.points, None, default_count=cfg.num_seeds, rng_seed=seed + 1)
-    desc_s, kp_s = _describe(src_d, seeds_s, features, extractor, voxel, cfg, min_score, anchor)
-    desc_t, kp_t = _describe(tgt_d, seeds_t, features, extractor, voxel, cfg, min_score, anchor)
+    report = progress or (lambda stage, done, total: None)
+    desc_s, kp_s = _describe(src_d, seeds_s, features, extractor, voxel, cfg, min_score, anchor,
+                             lambda done, total: report("describing source", done, total))
+    desc_t, kp_t = _describe(tgt_d, seeds_t, features, extractor, voxel, cfg, min_score, anchor,
+                             lambda done, total: report("describing target", done, total))
     if len(desc_s) < 3 or len(desc_t) < 3:
-        return _failed_result(f"registration failed: only {len(desc_s)}/{len(desc_t)} patches passed min_score={min_score}")
+        return _failed_result(f"registration failed: {len(desc_s)} source and {len(desc_t)} target patches have a score "
+                              f"above min_score={min_score} (3 needed in each); lower min_score")
     pairs = match(desc_s, desc_t, mutual=mutual_filter)
     if len(pairs) < 3 and mutual_filter:
         warnings.warn(f"only {len(pairs)} mutual matches; using one-way matches instead", GraphiteWarning, stacklevel=2)
@@ -194,14 +247,21 @@ def register(
     tgt_pcd = to_legacy_point_cloud(tgt_d.points, tgt_d.normals)
     checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.edge_length_similarity),
                 reg.CorrespondenceCheckerBasedOnDistance(dist)]
+    report("RANSAC", 0, 1)
     with reproducible_open3d(seed):
         result = reg.registration_ransac_based_on_correspondence(
             src_pcd, tgt_pcd, o3d.utility.Vector2iVector(corres), dist,
             reg.TransformationEstimationPointToPoint(False), 3, checkers,
             reg.RANSACConvergenceCriteria(cfg.max_iteration, cfg.confidence))
+    report("RANSAC", 1, 1)
     if icp:
+        report("ICP", 0, 1)
         with reproducible_open3d(seed):
             result = reg.registration_icp(
                 src_pcd, tgt_pcd, cfg.icp_distance_factor * voxel, result.transformation,
                 reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=50))
+        report("ICP", 1, 1)
+    if is_unregistered(result.transformation, result.fitness, voxel):
+        warnings.warn(f"registration failed: fitness {result.fitness:.4f} with a near-identity motion at voxel_size={voxel:g}; "
+                      "check that the clouds overlap and are in the units of voxel_size", GraphiteWarning, stacklevel=2)
     return result
