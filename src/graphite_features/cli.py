@@ -100,15 +100,45 @@ def _read_seeds_file(path: str) -> np.ndarray:
     return seeds
 
 
+def _npz_path(path) -> Path:
+    """The file ``np.savez`` writes for ``path``: it appends ``.npz`` to any other name."""
+    path = Path(path)
+    return path if path.suffix == ".npz" else path.with_name(path.name + ".npz")
+
+
+def _cmd_describe_many(args, ext) -> int:
+    from .batch import describe_many
+
+    if args.plot or args.plot_descriptors or args.seeds_file:
+        raise InvalidArgumentError("--plot, --plot-descriptors and --seeds-file take a single input cloud")
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # failures are reported below, one line each
+        items = describe_many(args.clouds, args.output, workers=args.workers, client=args.scheduler, extractor=ext,
+                              voxel_size=args.voxel_size, seeds=args.seeds, progress=not args.quiet)
+    failed = [item for item in items if not item.ok]
+    for item in failed:
+        print(f"graphite describe: error: {item.input}: {item.error} (skipped)", file=sys.stderr)
+    if not args.quiet:
+        print(f"described {len(items) - len(failed)} of {len(items)} clouds in {time.perf_counter() - t0:.2f} s "
+              f"-> {args.output}" + (f" ({len(failed)} failed)" if failed else ""))
+    return 1 if failed else 0
+
+
 def _cmd_describe(args) -> int:
     from .extractor import GraphiteExtractor
 
+    if len(args.clouds) == 1 and (args.workers is not None or args.scheduler):
+        raise InvalidArgumentError("--workers and --scheduler describe several clouds: give more than one input")
+    ext = GraphiteExtractor(weights=args.weights, patch_radius=args.radius, patch_size=args.patch_size, seed=args.seed,
+                            batch_size=args.batch_size, device=args.device)
+    if len(args.clouds) > 1:
+        return _cmd_describe_many(args, ext)
+    args.cloud = args.clouds[0]
     _check_pictures(args.plot, args.plot_descriptors)
-    output = _prepare_output(args.output)
+    output = _prepare_output(_npz_path(args.output))
     seeds = _read_seeds_file(args.seeds_file) if args.seeds_file else args.seeds
     cloud = _read_cloud(args.cloud, args.voxel_size)
-    ext = GraphiteExtractor(weights=args.weights, patch_radius=args.radius, patch_size=args.patch_size, seed=args.seed,
-                            batch_size=args.batch_size)
     t0 = time.perf_counter()
     ps, out = describe_with_progress(ext, cloud, seeds, quiet=args.quiet)
     elapsed = time.perf_counter() - t0
@@ -134,47 +164,64 @@ def _cmd_describe(args) -> int:
 
 
 def _cmd_register(args) -> int:
+    from .assessment import is_unregistered
     from .io.conversion import read_point_cloud
-    from .registration import register
+    from .registration import estimate_voxel_size, register
 
     _check_pictures(args.plot)
     output = _prepare_output(args.output) if args.output else None
     extractor = None
-    with _progress(3 if args.plot else 2, "registering", args.quiet, unit="step") as bar:
-        bar.set_postfix_str("reading clouds")
+    with _progress(1, "reading clouds", args.quiet, unit="step") as bar:
         source, target = read_point_cloud(args.source), read_point_cloud(args.target)
+        voxel = args.voxel_size if args.voxel_size is not None else estimate_voxel_size(source)
         if args.features == "graphite":
             from .extractor import GraphiteExtractor
 
-            extractor = GraphiteExtractor(weights=args.weights)
-        bar.update()
-        bar.set_postfix_str(f"{args.features} features, RANSAC{'' if args.no_icp else ', ICP'}")
+            extractor = GraphiteExtractor(weights=args.weights, device=args.device)
+
+        shown = ["reading clouds"]
+
+        def advance(stage: str, done: int, total: int) -> None:
+            if shown[0] != stage:  # a new stage: the bar counts its own units from 0
+                shown[0] = stage
+                bar.set_description_str(stage, refresh=False)
+                bar.unit = "patch" if stage.startswith("describing") else "step"
+                bar.reset(total=total)
+            bar.n = done
+            bar.refresh()
+
         t0 = time.perf_counter()
         result = register(source, target, voxel_size=args.voxel_size, features=args.features, extractor=extractor,
-                          icp=not args.no_icp, seed=args.seed, num_seeds=args.num_seeds)
+                          icp=not args.no_icp, seed=args.seed, num_seeds=args.num_seeds, progress=advance)
         elapsed = time.perf_counter() - t0
-        bar.update()
         T = np.asarray(result.transformation)
         if args.plot:
             from .viz import plot_registration
 
-            bar.set_postfix_str("plotting")
+            advance("plotting", 0, 1)
             plot_registration(source, target, T, args.plot,
                               title=f"{Path(args.source).name} -> {Path(args.target).name} ({args.features}), "
                                     f"fitness {result.fitness:.3f}")
-            bar.update()
+    failed = is_unregistered(T, result.fitness, voxel)
+    voxel_note = "given" if args.voxel_size is not None else "estimated"
     if output:
         np.savetxt(output, T)
     if args.json:
-        print(json.dumps({"transformation": T.tolist(), "fitness": result.fitness,
-                          "inlier_rmse": result.inlier_rmse, "seconds": elapsed}))
+        print(json.dumps({"transformation": T.tolist(), "fitness": result.fitness, "inlier_rmse": result.inlier_rmse,
+                          "voxel_size": voxel, "voxel_size_estimated": args.voxel_size is None, "success": not failed,
+                          "seconds": elapsed}))
     elif not args.quiet:
         print(np.array2string(T, precision=6, suppress_small=True))
-        print(f"fitness {result.fitness:.4f}  inlier_rmse {result.inlier_rmse:.4f}  time {elapsed:.2f} s")
+        print(f"fitness {result.fitness:.4f}  inlier_rmse {result.inlier_rmse:.4g}  voxel_size {voxel:.4g} ({voxel_note})  "
+              f"time {elapsed:.2f} s")
         if args.plot:
             print(f"wrote {args.plot}")
-    if result.fitness == 0:
-        print("graphite register: registration failed (fitness 0, identity returned)", file=sys.stderr)
+    elif not output:  # -q still prints the result when it goes nowhere else
+        print(np.array2string(T, precision=6, suppress_small=True))
+    if failed:
+        print(f"graphite register: registration failed: fitness {result.fitness:.4f} with a near-identity motion "
+              f"at voxel_size {voxel:.4g} ({voxel_note}); check that the clouds overlap and are in the units of "
+              "the voxel size", file=sys.stderr)
         return EXIT_NOT_SUCCESSFUL
     return 0
 
@@ -221,11 +268,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"graphite_features {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("describe", help="keypoints, descriptors and scores of a cloud, saved as .npz")
-    p.add_argument("cloud", help="point cloud file (.ply, .pcd, .xyz, .xyzn, .xyzrgb, .pts, .npy)")
+    p = sub.add_parser("describe", help="keypoints, descriptors and scores of clouds, saved as .npz")
+    p.add_argument("clouds", nargs="+", metavar="cloud",
+                   help="point cloud or mesh file(s) (.ply, .pcd, .xyz, .xyzn, .xyzrgb, .pts, .npy, .obj, .stl, .off)")
     p.add_argument("-o", "--output", required=True,
-                   help="output .npz: keypoints (S,3), descriptors (S,32), scores (S,), seeds (S,), keypoint_indices "
-                        "(S,), and points (N,3) of the downsampled cloud with --voxel-size")
+                   help="one input: the output .npz (the suffix is added if missing): keypoints (S,3), descriptors (S,32), "
+                        "scores (S,), seeds (S,), keypoint_indices (S,), and points (N,3) of the downsampled cloud with "
+                        "--voxel-size; several inputs: the output folder, one NAME.npz per input")
+    p.add_argument("--workers", type=int, default=None,
+                   help="several inputs: worker processes, one thread each (default: one per CPU core)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="several inputs: run on this Dask scheduler (tcp://host:8786; needs graphite-features[dask])")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--seeds", type=int, default=None, help="number of farthest-point seeds (default 5000)")
     g.add_argument("--seeds-file", help="text file of seed indices, one per line")
@@ -235,6 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--patch-size", type=int, default=225, help="points per patch (default 225)")
     p.add_argument("--batch-size", type=int, default=512, help="patches per forward pass (default 512)")
     p.add_argument("--weights", default=None, help="weights file (default: bundled)")
+    p.add_argument("--device", default="cpu", help="where the network runs: cpu (default), cuda, cuda:N or auto")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--plot", metavar="PNG", help="also draw the keypoints coloured by score into this picture")
     p.add_argument("--plot-descriptors", metavar="PNG", help="also draw the descriptors as PCA colours into this picture")
@@ -247,13 +301,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--voxel-size", type=float, default=None, help="voxel in the clouds' units (default: estimated)")
     p.add_argument("--features", choices=("graphite", "fpfh"), default="graphite")
     p.add_argument("--weights", default=None, help="Graphite weights file (default: bundled)")
+    p.add_argument("--device", default="cpu", help="where the Graphite network runs: cpu (default), cuda, cuda:N or auto")
     p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default 5000)")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-o", "--output", help="write the 4x4 transformation to this text file")
-    p.add_argument("--json", action="store_true", help="print a JSON object instead of text")
+    p.add_argument("--json", action="store_true",
+                   help="print a JSON object instead of text: transformation, fitness, inlier_rmse, voxel_size, "
+                        "voxel_size_estimated, success, seconds")
     p.add_argument("--plot", metavar="PNG", help="also draw a before/after picture of the registration")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress bar, no summary: only the transformation, and nothing with -o")
     p.set_defaults(func=_cmd_register)
 
     p = sub.add_parser("demo", help="register the bundled real scan pair and compare with ground truth")

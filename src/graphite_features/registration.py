@@ -80,7 +80,7 @@ def _check_voxel_units(voxel: float, given: bool, clouds: dict[str, np.ndarray])
         if voxel * UNIT_MISMATCH_FACTOR < spacing:
             raise InvalidArgumentError(
                 f"{what} is {spacing / voxel:.3g}x smaller than the {name}'s point spacing {spacing:.3g}: are the clouds "
-                f"in other units (mm vs m)? Use voxel_size=None to estimate it (the {name} suggests {estimate:.3g})")
+                f"in other units (mm vs m)? Use voxel_size=None (no --voxel-size) to estimate it (the {name} suggests {estimate:.3g})")
         if voxel > UNIT_MISMATCH_FACTOR * estimate:
             warnings.warn(
                 f"{what} is {voxel / estimate:.3g}x the {name}'s estimated voxel size {estimate:.3g}: are the clouds in "
