@@ -151,6 +151,25 @@ def run_speed(data: Path, extractor: GraphiteExtractor, quick: bool, log, out_di
     return text, records
 
 
+def machine_load() -> dict:
+    """What slows timings down on this machine: cores, torch threads and the 1-minute load average."""
+    import os
+
+    cores = os.cpu_count() or 1
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return {"cores": cores, "torch_threads": torch.get_num_threads(), "load_average": round(load, 2)}
+
+
+def describe_load(before: dict, after: dict | None = None) -> str:
+    """One sentence on the load during a run, with a warning when other work shared the cores."""
+    text = f"torch on {before['torch_threads']} threads of {before['cores']} cores, load average {before['load_average']:.1f}"
+    if after is not None:
+        text += f" at the start and {after['load_average']:.1f} at the end"
+    if max(before["load_average"], (after or before)["load_average"]) > before["cores"]:
+        text += " (the machine was busy: other processes shared the cores, so every timing is slower than on an idle machine)"
+    return text
+
+
 def run_suite(out_dir: str | Path, *, quick: bool = False, data: str | Path = "../shared/data",
               weights=None, log=print, parts=("objects", "scans", "speed")) -> dict:
     """Run the suite; write ``benchmarks.md`` (tables) and ``results.json`` into ``out_dir``."""
@@ -158,6 +177,8 @@ def run_suite(out_dir: str | Path, *, quick: bool = False, data: str | Path = ".
     out_dir.mkdir(parents=True, exist_ok=True)
     data = Path(data)
     extractor = GraphiteExtractor(weights=weights)
+    load_start = machine_load()
+    log(f"machine: {describe_load(load_start)}")
     t0 = time.perf_counter()
     sections, results = [], {}
     runners = {"objects": run_objects, "scans": run_scans}
@@ -170,8 +191,13 @@ def run_suite(out_dir: str | Path, *, quick: bool = False, data: str | Path = ".
         results[part] = rec
     machine = (f"{platform.machine()} {platform.processor() or ''}, {__import__('os').cpu_count()} cores; Python "
                f"{platform.python_version()}, torch {torch.__version__}, open3d {o3d.__version__}")
+    elapsed = time.perf_counter() - t0
+    load_end = machine_load()
+    load_text = describe_load(load_start, load_end)
+    log(f"done in {elapsed:.0f} s; {load_text}")
     header = (f"# Benchmark results\n\nProduced by `graphite bench{' --quick' if quick else ''} --out {out_dir}` "
-              f"in {time.perf_counter() - t0:.0f} s on {machine}.\n")
+              f"in {elapsed:.0f} s on {machine}; {load_text}.\n")
     (out_dir / "benchmarks.md").write_text(header + "\n" + "\n".join(sections))
-    (out_dir / "results.json").write_text(json.dumps({"machine": machine, "quick": quick, **results}, indent=2, default=float))
+    (out_dir / "results.json").write_text(json.dumps({"machine": machine, "load": {"start": load_start, "end": load_end},
+                                                      "quick": quick, **results}, indent=2, default=float))
     return results

@@ -1,6 +1,7 @@
 """graphite_features: learned Graphite keypoints and descriptors for point-cloud registration."""
 
 from .assessment import RegistrationAssessment, assess_registration
+from .batch import BatchItem, describe_many, register_many
 from .config import GraphConfig, GraphiteConfig, ModelConfig, PatchConfig, RegistrationConfig
 from .errors import (
     GraphiteError,
@@ -12,7 +13,7 @@ from .errors import (
 )
 from .extractor import GraphiteExtractor, GraphiteFeatures
 from .features import compute_graphite_feature
-from .io import read_point_cloud, to_open3d_feature
+from .io import PointSet, read_point_cloud, to_open3d_feature
 from .matching import match
 from .model import GraphiteNet
 from .registration import estimate_voxel_size, register
@@ -21,6 +22,7 @@ from .weights import load_weights, save_weights
 __version__ = "0.1.0"
 
 __all__ = [
+    "BatchItem",
     "GraphConfig",
     "GraphiteConfig",
     "GraphiteError",
@@ -33,15 +35,18 @@ __all__ = [
     "InvalidPointCloudError",
     "ModelConfig",
     "PatchConfig",
+    "PointSet",
     "RegistrationConfig",
     "WeightsError",
     "__version__",
     "assess_registration",
     "RegistrationAssessment",
     "compute_graphite_feature",
+    "describe_many",
     "estimate_voxel_size",
     "match",
     "register",
+    "register_many",
     "load_weights",
     "read_point_cloud",
     "save_weights",
