@@ -139,7 +139,10 @@ def test_describe_seeds_file_and_quiet(capsys, tmp_path, fragment, weights_file)
     status, stdout, err = run(capsys, "describe", fragment, "-o", out, "--seeds-file", seeds_file,
                               "--weights", weights_file, "-q")
     assert status == 0, err
-    assert stdout == "" and err == ""  # -q: no summary, no progress bar
+    # -q: no summary, no progress bar; warnings still show: this full-resolution fragment is too dense
+    assert stdout == ""
+    assert err.splitlines() == [line for line in err.splitlines() if "warning: the cloud is too dense" in line]
+    assert len(err.splitlines()) == 1
     with np.load(out) as z:
         np.testing.assert_array_equal(z["seeds"], keypoints[:12])
         assert z["descriptors"].shape == (12, 32)
@@ -148,7 +151,7 @@ def test_describe_seeds_file_and_quiet(capsys, tmp_path, fragment, weights_file)
 def test_describe_with_progress_equals_one_compute_and_reports_every_batch(random_net):
     pts = np.load(data_path("scans", "3dmatch_pair", "src.npy"))[::20]
     ext = gf.GraphiteExtractor(weights=random_net, num_seeds=45, batch_size=16)  # three batches, the last short
-    _, shown = cli.describe_with_progress(ext, pts, quiet=True)
+    shown = cli.describe_with_progress(ext, pts, quiet=True)
     whole = ext.compute(pts)
     for name in ("seeds", "keypoint_indices"):
         np.testing.assert_array_equal(getattr(shown, name), getattr(whole, name))

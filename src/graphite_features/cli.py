@@ -71,21 +71,13 @@ def _read_cloud(path: str, voxel_size: float | None):
 
 
 def describe_with_progress(extractor, cloud, seeds=None, quiet: bool = False):
-    """``extractor.compute(cloud, seeds)`` with a progress bar; returns (prepared cloud, features)."""
-    from .patches import select_seeds
-
-    ps = extractor.prepare(cloud)
-    seed_idx = select_seeds(ps.points, seeds, default_count=extractor.num_seeds, method=extractor.seed_method,
-                            rng_seed=extractor.seed)
-    with _progress(len(seed_idx), "describing", quiet, unit="patch") as bar:
-        shown = [0]
-
+    """``extractor.compute(cloud, seeds)`` with a progress bar over the patches."""
+    with _progress(None, "describing", quiet, unit="patch") as bar:
         def advance(done: int, total: int) -> None:
-            bar.update(done - shown[0])
-            shown[0] = done
+            bar.total = total
+            bar.update(done - bar.n)
 
-        out = extractor.describe(ps, seed_idx, progress=advance)
-    return ps, out
+        return extractor.compute(cloud, seeds, progress=advance)
 
 
 def _read_seeds_file(path: str) -> np.ndarray:
@@ -136,11 +128,12 @@ def _cmd_describe(args) -> int:
         return _cmd_describe_many(args, ext)
     args.cloud = args.clouds[0]
     _check_pictures(args.plot, args.plot_descriptors)
-    output = _prepare_output(_npz_path(args.output))
+    output = _npz_path(_prepare_output(args.output))
     seeds = _read_seeds_file(args.seeds_file) if args.seeds_file else args.seeds
     cloud = _read_cloud(args.cloud, args.voxel_size)
     t0 = time.perf_counter()
-    ps, out = describe_with_progress(ext, cloud, seeds, quiet=args.quiet)
+    out = describe_with_progress(ext, cloud, seeds, quiet=args.quiet)
+    ps = cloud  # seeds and keypoint indices refer to its points
     elapsed = time.perf_counter() - t0
     arrays = dict(keypoints=out.keypoints, descriptors=out.descriptors, scores=out.scores,
                   seeds=out.seeds, keypoint_indices=out.keypoint_indices)
@@ -170,14 +163,19 @@ def _cmd_register(args) -> int:
 
     _check_pictures(args.plot)
     output = _prepare_output(args.output) if args.output else None
+    if args.weights is not None and args.features != "graphite":
+        raise InvalidArgumentError("--weights applies to --features graphite only")
     extractor = None
     with _progress(1, "reading clouds", args.quiet, unit="step") as bar:
         source, target = read_point_cloud(args.source), read_point_cloud(args.target)
         voxel = args.voxel_size if args.voxel_size is not None else estimate_voxel_size(source)
         if args.features == "graphite":
+            from .config import RegistrationConfig
             from .extractor import GraphiteExtractor
 
-            extractor = GraphiteExtractor(weights=args.weights, device=args.device)
+            cfg = RegistrationConfig()  # register's default extractor, on the chosen device
+            extractor = GraphiteExtractor(args.weights, patch_radius=cfg.patch_radius_factor * voxel,
+                                          num_seeds=cfg.num_seeds, device=args.device)
 
         shown = ["reading clouds"]
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import os
 import warnings
 from dataclasses import dataclass
@@ -16,7 +17,7 @@ from .device import resolve_device
 from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudError, check_positive, check_positive_int
 from .io.conversion import PointSet, as_point_set, estimate_normals
 from .model import GraphiteNet
-from .patches import Patches, canonical_node_features, gather_patches, point_spacing, select_seeds
+from .patches import Patches, canonical_node_features, check_seed_method, gather_patches, point_spacing, select_seeds
 from .weights import load_weights
 
 #: Fewest points a cloud may have: fewer cannot form a patch graph worth describing.
@@ -100,25 +101,41 @@ class GraphiteExtractor:
             self.model, self.metadata = weights, {}
         else:
             self.model, self.metadata = load_weights(weights)
-        radius = None if patch_radius is None else check_positive("patch_radius", patch_radius)
-        self.patch = PatchConfig(radius=radius or 1.0, num_points=check_positive_int("patch_size", patch_size, minimum=2))
-        self.patch_radius = radius
+        self._configure(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
+                        num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn)
+
+    def _configure(self, *, patch_radius, patch_size, device, batch_size, num_seeds, seed_method, seed,
+                   normal_max_nn) -> None:
+        """Validate and set every option but the network (shared by the constructor and :meth:`replace`)."""
+        self.patch = PatchConfig(radius=None if patch_radius is None else check_positive("patch_radius", patch_radius),
+                                 num_points=check_positive_int("patch_size", patch_size, minimum=2))
         self.device = resolve_device(device)
         self.model = self.model.to(self.device).eval()
         self.batch_size = check_positive_int("batch_size", batch_size)
         self.num_seeds = check_positive_int("num_seeds", num_seeds)
-        if seed_method not in ("fps", "random"):
-            raise InvalidArgumentError(f"seed_method must be 'fps' or 'random', got {seed_method!r}")
-        self.seed_method = seed_method
+        self.seed_method = check_seed_method(seed_method)
         self.seed = int(seed)
         self.normal_max_nn = check_positive_int("normal_max_nn", normal_max_nn, minimum=3)
         self._options = dict(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
                              num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn)
 
+    @property
+    def patch_radius(self) -> float | None:
+        """Patch radius in the cloud's units (None: nearest-neighbour patches)."""
+        return self.patch.radius
+
     def replace(self, **changes) -> GraphiteExtractor:
-        """A new extractor sharing this one's network, with some constructor options changed."""
-        new = GraphiteExtractor(self.model, **{**self._options, **changes})
-        new.metadata = self.metadata
+        """A new extractor with the same network and weights metadata, some constructor options changed.
+
+        The network is shared, not copied, unless ``device`` changes (then the copy moves).
+        """
+        unknown = set(changes) - set(self._options)
+        if unknown:
+            raise InvalidArgumentError(f"replace() got unknown options {sorted(unknown)}; known: {sorted(self._options)}")
+        new = copy.copy(self)
+        if "device" in changes and resolve_device(changes["device"]) != self.device:
+            new.model = copy.deepcopy(self.model)
+        new._configure(**{**self._options, **changes})
         return new
 
     def __repr__(self) -> str:
@@ -225,11 +242,13 @@ class GraphiteExtractor:
         if full.mean() > 0.5:
             reach = np.linalg.norm(points[patches.index[full, -1]] - points[patches.seeds[full]], axis=1)
             if np.median(reach) < _CROWDED_REACH * self.patch_radius:
+                # The voxel at which patch_size points fill the radius: R / 10 for the default 225 points.
+                voxel = self.patch_radius * 1.5 / np.sqrt(self.patch.num_points)
                 warnings.warn(
                     f"the cloud is too dense for patch_radius={self.patch_radius:g}: most patches reach their "
                     f"{self.patch.num_points} points within {np.median(reach):.3g} of the seed, so they describe a much "
-                    f"smaller area than the radius; voxel-downsample the cloud first to about patch_radius / 10, e.g. "
-                    f"pcd.voxel_down_sample({self.patch_radius / 10:g})", GraphiteWarning, stacklevel=4)
+                    f"smaller area than the radius; voxel-downsample the cloud to the patches' resolution first, e.g. "
+                    f"pcd.voxel_down_sample({voxel:.3g})", GraphiteWarning, stacklevel=4)
 
     def _forward(self, points, normals, patches: Patches, sel: np.ndarray, keypoints: bool = True):
         """Run the network on patches ``sel`` of ``patches``; returns numpy (desc, scores, keypoint idx)

@@ -133,7 +133,8 @@ def split_columns(arr: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray | 
     normals = arr[:, 3:]
     if np.issubdtype(normals.dtype, np.number):  # other dtypes are refused with the points
         lengths = np.linalg.norm(normals.astype(np.float64), axis=1)
-        off = np.abs(lengths - 1.0) > NORMAL_LENGTH_TOLERANCE  # NaN rows are reported later, as NaN
+        # NaN and zero rows are reported later, as such
+        off = (np.abs(lengths - 1.0) > NORMAL_LENGTH_TOLERANCE) & (lengths > 1e-12)
         if off.any():
             first = int(np.flatnonzero(off)[0])
             raise InvalidPointCloudError(
