@@ -12,6 +12,7 @@ filesystem); results come back to this process, which writes every output.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import sys
@@ -28,6 +29,8 @@ from .errors import GraphiteWarning, InvalidArgumentError, check_positive, check
 
 #: Inputs in flight per worker: enough to keep workers busy, few enough to bound memory.
 IN_FLIGHT_PER_WORKER = 2
+#: Seconds to wait for a Dask scheduler given by address.
+SCHEDULER_TIMEOUT_S = 10
 
 
 @dataclass(frozen=True)
@@ -200,7 +203,7 @@ def _run_dask(tasks, fn, client, done, initial) -> None:
         index[future.key] = i
         return future
 
-    queue = as_completed([submit(i, t) for i, t in (next(todo, None) for _ in range(limit)) if t is not None])
+    queue = as_completed([submit(i, t) for i, t in itertools.islice(todo, limit)])
     for future in queue:
         i = index.pop(future.key)
         try:
@@ -223,7 +226,7 @@ def _dask_client(client):
     except ImportError:
         raise InvalidArgumentError("a Dask scheduler needs dask.distributed: pip install 'graphite-features[dask]'") from None
     try:
-        return Client(str(client), timeout="10s"), True
+        return Client(str(client), timeout=f"{SCHEDULER_TIMEOUT_S}s"), True
     except OSError as exc:
         raise InvalidArgumentError(f"cannot reach the Dask scheduler at {str(client)!r}: {_one_line(exc)}") from exc
 
