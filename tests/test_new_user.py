@@ -320,3 +320,16 @@ def test_bench_reports_the_machine_load(tmp_path):
     assert "busy" in describe_load(busy, busy)
     assert "busy" not in describe_load({**busy, "load_average": 0.5})
     assert set(machine_load()) == {"cores", "torch_threads", "load_average"}
+
+
+def test_docs_give_register_s_patch_radius():
+    """The quickstart's FPFH -> Graphite diff and the example use the radius register uses (10 voxels)."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    factor = gf.RegistrationConfig().patch_radius_factor
+    for page in (root / "docs" / "quickstart.md", root / "examples" / "fpfh_to_graphite.py"):
+        found = re.findall(r"compute_graphite_feature\(.*?radius=voxel_size \* (\d+)", page.read_text())
+        assert found and all(float(f) == factor for f in found), (page.name, found)
+    assert "`patch_radius_factor` × `voxel_size` (10 voxels)" in (root / "docs" / "api.md").read_text()
