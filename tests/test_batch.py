@@ -168,3 +168,65 @@ def test_unreachable_scheduler_is_one_clear_error(tmp_path, clouds, monkeypatch)
     good, _ = clouds
     with pytest.raises(gf.InvalidArgumentError, match="cannot reach the Dask scheduler"):
         gf.describe_many(good, tmp_path, client="tcp://127.0.0.1:1")
+
+
+class _CountingPool:
+    """Stands in for ProcessPoolExecutor (threads, no spawn) and records how many tasks are in flight."""
+
+    peak = 0
+    break_after = None
+
+    def __init__(self, workers, mp_context=None):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(workers)
+        self._in_flight = 0
+        self._submitted = 0
+
+    def submit(self, fn, *args):
+        from concurrent.futures.process import BrokenProcessPool
+
+        if self.break_after is not None and self._submitted >= self.break_after:
+            raise BrokenProcessPool("a child process terminated abruptly")
+        self._submitted += 1
+        self._in_flight += 1
+        type(self).peak = max(type(self).peak, self._in_flight)
+        future = self._pool.submit(fn, *args)
+        future.add_done_callback(lambda _: setattr(self, "_in_flight", self._in_flight - 1))
+        return future
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self._pool.shutdown()
+
+
+def _slow_square(x):
+    import time
+
+    time.sleep(0.01)
+    return x * x
+
+
+def test_local_pool_bounds_the_tasks_in_flight(monkeypatch):
+    from graphite_features import batch
+
+    monkeypatch.setattr(batch, "ProcessPoolExecutor", _CountingPool)
+    _CountingPool.peak, _CountingPool.break_after = 0, None
+    results = {}
+    batch._run_local([(i,) for i in range(40)], _slow_square, 3, lambda i, v: results.setdefault(i, v), ())
+    assert results == {i: i * i for i in range(40)}
+    assert 3 <= _CountingPool.peak <= batch.IN_FLIGHT_PER_WORKER * 3
+
+
+def test_a_broken_pool_reports_every_remaining_task(monkeypatch):
+    from graphite_features import batch
+
+    monkeypatch.setattr(batch, "ProcessPoolExecutor", _CountingPool)
+    _CountingPool.peak, _CountingPool.break_after = 0, 5
+    results = {}
+    batch._run_local([(i,) for i in range(12)], _slow_square, 2, lambda i, v: results.setdefault(i, v), ())
+    assert sorted(results) == list(range(12))  # nothing lost
+    failed = [i for i, v in results.items() if isinstance(v, tuple)]
+    assert len(failed) == 7 and all("terminated abruptly" in results[i][1] for i in failed)

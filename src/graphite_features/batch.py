@@ -7,7 +7,8 @@ report it, and return one :class:`BatchItem` per input in input order.
 Each local worker process runs torch and Open3D on one thread, so ``workers`` processes use
 about ``workers`` cores; at most ``2 * workers`` inputs are in flight (read, described, not yet
 written), which bounds memory. On Dask, the inputs must be paths the workers can read (a shared
-filesystem); results come back to this process, which writes every output.
+filesystem); results come back to this process, which writes every output, and each task sets
+torch and Open3D to one thread in its worker process (run one Dask thread per core).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import time
 import warnings
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -116,23 +118,20 @@ def _register_task(source: str, target: str, options: dict) -> tuple[dict | None
 
 
 def register_record(source, target, *, voxel_size: float | None = None, weights=None, **register_options) -> dict:
-    """Register one pair and return the JSON record ``register_many`` writes (and ``graphite register --json`` prints).
+    """Register one pair and return the JSON record ``register_many`` writes for it.
 
     Keys: transformation (4x4 list), fitness, inlier_rmse, voxel_size (the one used) and
     success (False for the failure signature: near-identity motion with fitness < 0.1).
     """
     from .assessment import is_unregistered
-    from .extractor import GraphiteExtractor
     from .io.conversion import as_point_set
     from .registration import estimate_voxel_size, register
 
     src, tgt = as_point_set(source, name="source"), as_point_set(target, name="target")
     voxel = estimate_voxel_size(src) if voxel_size is None else voxel_size
-    if register_options.get("features", "graphite") == "graphite" and register_options.get("extractor") is None:
-        register_options["extractor"] = GraphiteExtractor(weights=weights)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", GraphiteWarning)  # the outcome is in the record
-        result = register(src, tgt, voxel_size=voxel, **register_options)
+        result = register(src, tgt, voxel_size=voxel_size, weights=weights, **register_options)
     T = np.asarray(result.transformation)
     return {"transformation": T.tolist(), "fitness": result.fitness, "inlier_rmse": result.inlier_rmse,
             "voxel_size": voxel, "success": not is_unregistered(T, result.fitness, voxel)}
@@ -172,7 +171,12 @@ def _run_local(tasks, fn, workers: int | None, done, initial) -> None:
 
         def refill():
             for i, task in todo:
-                pending[pool.submit(fn, *initial, *task)] = i
+                try:
+                    pending[pool.submit(fn, *initial, *task)] = i
+                except BrokenProcessPool as exc:  # a worker died: the pool takes no more work
+                    for j in [i] + [j for j, _ in todo]:
+                        done(j, (None, f"not run: {_one_line(exc)}", 0.0))
+                    return
                 if len(pending) >= limit:
                     return
 
