@@ -103,7 +103,7 @@ def point_spacing(points: np.ndarray, tree: cKDTree | None = None) -> float:
         tree: a KD-tree on ``points``, if one is at hand.
     """
     sample = points if len(points) <= 20_000 else points[np.random.default_rng(0).choice(len(points), 20_000, replace=False)]
-    dist, _ = (tree or cKDTree(points)).query(sample, k=min(9, len(points)))
+    dist, _ = (cKDTree(points) if tree is None else tree).query(sample, k=min(9, len(points)))
     return float(np.median(dist[:, -1])) * float(np.sqrt(np.pi / 8.0))
 
 
