@@ -241,8 +241,12 @@ def test_fuzz_compute_either_works_or_raises_graphite_error(object_extractor, ar
 
 
 @settings(max_examples=60, deadline=None)
-@given(data=st.binary(max_size=600), suffix=st.sampled_from([".ply", ".pcd", ".xyz", ".xyzn", ".pts", ".npy"]),
+@given(data=st.binary(max_size=600),
+       suffix=st.sampled_from([".ply", ".pcd", ".xyz", ".xyzn", ".pts", ".npy", ".obj", ".stl", ".off"]),
        header=st.sampled_from([b"", b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n",
+                               b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                               b"property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n",
+                               b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
                                b"# .PCD v0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA ascii\n",
                                b"\x93NUMPY\x01\x00v\x00{'descr': '<f8', 'fortran_order': False, 'shape': (2, 3), }"]))
 def test_fuzz_file_readers(tmp_path_factory, data, suffix, header):
