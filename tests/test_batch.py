@@ -144,6 +144,10 @@ def test_describe_many_on_a_dask_cluster(tmp_path, clouds, extractor, dask_clust
     assert [item.ok for item in items] == [True, False, True]
     for path in good:
         assert_same_as_alone(tmp_path / f"{path.stem}.npz", extractor, path)
+    # warnings raised on a worker come back, naming the input
+    with pytest.warns(gf.GraphiteWarning, match=rf"{good[0]}: patch_radius=0.01 holds fewer than 4 points"):
+        gf.describe_many(good[:1], tmp_path / "tiny", client=dask_cluster.scheduler_address,
+                         extractor=extractor.replace(patch_radius=0.01), progress=False)
 
 
 def test_cli_and_register_many_reach_a_scheduler_by_address(capsys, tmp_path, clouds, dask_cluster, weights_file,

@@ -96,25 +96,28 @@ def describe_arrays(extractor, path: str, voxel_size: float | None = None, seeds
     return arrays
 
 
-def _describe_task(extractor, path: str, voxel_size: float | None, seeds) -> tuple[dict | None, str | None, float]:
+def _describe_task(extractor, path: str, voxel_size: float | None, seeds) -> tuple[dict | None, str | None, float, list]:
+    """(arrays or None, error or None, seconds, the GraphiteWarning messages raised), for the parent."""
     _single_thread()
     t0 = time.perf_counter()
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", GraphiteWarning)  # the parent warns per input instead
-            return describe_arrays(extractor, path, voxel_size, seeds), None, time.perf_counter() - t0
-    except Exception as exc:  # one bad input must not stop the batch; the parent reports it
-        return None, _one_line(exc), time.perf_counter() - t0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", GraphiteWarning)
+        try:
+            arrays, error = describe_arrays(extractor, path, voxel_size, seeds), None
+        except Exception as exc:  # one bad input must not stop the batch; the parent reports it
+            arrays, error = None, _one_line(exc)
+    notes = list(dict.fromkeys(str(w.message) for w in caught if issubclass(w.category, GraphiteWarning)))
+    return arrays, error, time.perf_counter() - t0, notes
 
 
-def _register_task(source: str, target: str, options: dict) -> tuple[dict | None, str | None, float]:
+def _register_task(source: str, target: str, options: dict) -> tuple[dict | None, str | None, float, list]:
     _single_thread()
     t0 = time.perf_counter()
     try:
         record = register_record(source, target, **options)
-        return record, None, time.perf_counter() - t0
+        return record, None, time.perf_counter() - t0, []
     except Exception as exc:  # one bad pair must not stop the batch; the parent reports it
-        return None, _one_line(exc), time.perf_counter() - t0
+        return None, _one_line(exc), time.perf_counter() - t0, []
 
 
 def register_record(source, target, *, voxel_size: float | None = None, weights=None, **register_options) -> dict:
@@ -175,7 +178,7 @@ def _run_local(tasks, fn, workers: int | None, done, initial) -> None:
                     pending[pool.submit(fn, *initial, *task)] = i
                 except BrokenProcessPool as exc:  # a worker died: the pool takes no more work
                     for j in [i] + [j for j, _ in todo]:
-                        done(j, (None, f"not run: {_one_line(exc)}", 0.0))
+                        done(j, (None, f"not run: {_one_line(exc)}", 0.0, []))
                     return
                 if len(pending) >= limit:
                     return
@@ -188,7 +191,7 @@ def _run_local(tasks, fn, workers: int | None, done, initial) -> None:
                 try:
                     value = future.result()
                 except Exception as exc:  # the worker process died (killed, out of memory)
-                    value = (None, f"worker failed: {_one_line(exc)}", 0.0)
+                    value = (None, f"worker failed: {_one_line(exc)}", 0.0, [])
                 done(i, value)
             refill()
 
@@ -213,7 +216,7 @@ def _run_dask(tasks, fn, client, done, initial) -> None:
         try:
             value = future.result()
         except Exception as exc:  # the worker died or the task could not run there
-            value = (None, f"worker failed: {_one_line(exc)}", 0.0)
+            value = (None, f"worker failed: {_one_line(exc)}", 0.0, [])
         future.release()
         done(i, value)
         nxt = next(todo, None)
@@ -260,7 +263,9 @@ def describe_many(inputs: Iterable[str | os.PathLike], out_dir: str | os.PathLik
     Each output is what ``graphite describe INPUT -o <name>.npz`` writes: keypoints (S, 3),
     descriptors (S, 32), scores (S,), seeds (S,), keypoint_indices (S,), and with
     ``voxel_size`` the described points (N, 3); the arrays equal those of describing the file
-    alone. A failing input gets a GraphiteWarning and an item with ``error`` set; the others go on.
+    alone. A failing input gets a GraphiteWarning ending in "(skipped)" and an item with
+    ``error`` set; the others go on. GraphiteWarnings raised on a worker are re-raised here,
+    prefixed with the input's path.
 
     Args:
         inputs: cloud file paths (any format :func:`~graphite_features.read_point_cloud` reads);
@@ -299,7 +304,9 @@ def describe_many(inputs: Iterable[str | os.PathLike], out_dir: str | os.PathLik
     items: list[BatchItem | None] = [None] * len(inputs)
 
     def on_done(i, value):
-        arrays, error, seconds = value
+        arrays, error, seconds, notes = value
+        for note in notes:  # the extractor's warnings on the worker, e.g. a cloud too dense for the radius
+            warnings.warn(f"{inputs[i]}: {note}", GraphiteWarning, stacklevel=6)
         if error is None:
             np.savez(outputs[i], **arrays)
             summary = {"patches": len(arrays["seeds"]), "points": len(arrays["points"]) if "points" in arrays else None}
@@ -358,7 +365,7 @@ def register_many(pairs: Iterable[tuple[str | os.PathLike, str | os.PathLike]], 
         nxt = [next(written, None)]
 
         def on_done(i, value):
-            record, error, seconds = value
+            record, error, seconds, _ = value
             source, target = pairs[i]
             head = {"source": source, "target": target}
             if error is None:

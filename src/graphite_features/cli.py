@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .errors import GraphiteError, InvalidArgumentError, WeightsError
+from .errors import GraphiteError, GraphiteWarning, InvalidArgumentError, WeightsError
 
 #: Exit status of a registration or demo run that did not succeed (fitness 0 / ground-truth check).
 EXIT_NOT_SUCCESSFUL = 3
@@ -105,7 +105,8 @@ def _cmd_describe_many(args, ext) -> int:
         raise InvalidArgumentError("--plot, --plot-descriptors and --seeds-file take a single input cloud")
     t0 = time.perf_counter()
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # failures are reported below, one line each
+        # failures are reported below as errors, one line each; other warnings show as they are
+        warnings.filterwarnings("ignore", message=r".*\(skipped\)$", category=GraphiteWarning)
         items = describe_many(args.clouds, args.output, workers=args.workers, client=args.scheduler, extractor=ext,
                               voxel_size=args.voxel_size, seeds=args.seeds, progress=not args.quiet)
     failed = [item for item in items if not item.ok]
