@@ -152,7 +152,8 @@ def test_mesh_file_is_sampled_like_the_trimesh_object():
 
 
 def test_small_mesh_by_path_is_described(object_extractor):
-    out = object_extractor.compute(data_path("meshes", "7_8ths_cube.ply"), seeds=10)  # 14 vertices
+    knn = object_extractor.replace(patch_radius=None)  # the cube is about 100 units wide
+    out = knn.compute(data_path("meshes", "7_8ths_cube.ply"), seeds=10)  # 14 vertices, 20 000 samples
     assert out.descriptors.shape == (10, 32)
 
 
