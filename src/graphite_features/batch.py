@@ -137,7 +137,7 @@ def register_record(source, target, *, voxel_size: float | None = None, weights=
         result = register(src, tgt, voxel_size=voxel_size, weights=weights, **register_options)
     T = np.asarray(result.transformation)
     return {"transformation": T.tolist(), "fitness": result.fitness, "inlier_rmse": result.inlier_rmse,
-            "voxel_size": voxel, "success": not is_unregistered(T, result.fitness, voxel)}
+            "voxel_size": voxel, "success": result.fitness > 0 and not is_unregistered(T, result.fitness, voxel)}
 
 
 # --------------------------------------------------------------------------- scheduling

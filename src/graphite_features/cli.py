@@ -201,7 +201,7 @@ def _cmd_register(args) -> int:
             plot_registration(source, target, T, args.plot,
                               title=f"{Path(args.source).name} -> {Path(args.target).name} ({args.features}), "
                                     f"fitness {result.fitness:.3f}")
-    failed = is_unregistered(T, result.fitness, voxel)
+    failed = result.fitness == 0 or is_unregistered(T, result.fitness, voxel)
     voxel_note = "given" if args.voxel_size is not None else "estimated"
     if output:
         np.savetxt(output, T)
