@@ -139,7 +139,10 @@ def test_describe_seeds_file_and_quiet(capsys, tmp_path, fragment, weights_file)
     status, stdout, err = run(capsys, "describe", fragment, "-o", out, "--seeds-file", seeds_file,
                               "--weights", weights_file, "-q")
     assert status == 0, err
-    assert stdout == "" and err == ""  # -q: no summary, no progress bar
+    # -q: no summary, no progress bar; warnings still show: this full-resolution fragment is too dense
+    assert stdout == ""
+    assert err.splitlines() == [line for line in err.splitlines() if "warning: the cloud is too dense" in line]
+    assert len(err.splitlines()) == 1
     with np.load(out) as z:
         np.testing.assert_array_equal(z["seeds"], keypoints[:12])
         assert z["descriptors"].shape == (12, 32)

@@ -7,17 +7,18 @@ from __future__ import annotations
 
 import contextlib
 import warnings
+from collections.abc import Callable
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
 
+from .assessment import is_unregistered
 from .config import RegistrationConfig
 from .errors import GraphiteWarning, InvalidArgumentError, check_positive, check_positive_int
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
 from .io.conversion import PointSet, as_point_set, estimate_normals, to_legacy_point_cloud
 from .matching import match
-from .patches import select_seeds
+from .patches import point_spacing, select_seeds
 from .threads import limit_threads, resolve_num_threads
 
 reg = o3d.pipelines.registration
@@ -25,30 +26,65 @@ reg = o3d.pipelines.registration
 FEATURE_KINDS = ("graphite", "fpfh")
 #: The estimated voxel size is at least the cloud's extent divided by this (YOHO's 2.5 cm per 3 m rule).
 VOXELS_PER_EXTENT = 120.0
+#: A voxel_size this many times below a cloud's point spacing is refused, and one this many times
+#: above its estimated voxel size draws a warning: both are the signature of a unit mistake.
+UNIT_MISMATCH_FACTOR = 10.0
+
+#: ``progress(stage, done, total)`` of :func:`register`.
+Progress = Callable[[str, int, int], None]
 
 
-def estimate_voxel_size(points: np.ndarray) -> float:
+def _spacing_and_estimate(points: np.ndarray) -> tuple[float, float]:
+    """(point spacing, estimated voxel size) of an (N, 3) cloud, N >= 2, in its units."""
+    spacing = point_spacing(points)
+    extent = float(np.linalg.norm(np.ptp(points, axis=0)))
+    return spacing, max(spacing, extent / VOXELS_PER_EXTENT)
+
+
+def estimate_voxel_size(pcd) -> float:
     """Voxel size for ``register`` from the point spacing: max(spacing, extent / 120).
 
-    The spacing is 1 / sqrt(surface density), with the density taken from the median distance
-    r8 to the 8th neighbour (8 points in a disc of radius r8): spacing = r8 * sqrt(pi / 8). It
-    equals the grid step of an already voxelised scan (within about 10 %) and the mean spacing
-    of a randomly sampled surface, where the plain nearest-neighbour distance is only half of it.
+    The spacing is :func:`~graphite_features.patches.point_spacing` (1 / sqrt(surface density)):
+    it equals the grid step of an already voxelised scan (within about 10 %) and the mean spacing
+    of a randomly sampled surface; the extent term keeps very dense scans from being described
+    at a needlessly fine scale.
 
     Args:
-        points: (N, 3) float64 cloud, N >= 9.
+        pcd: any supported cloud (at least 2 points; not modified).
 
     Returns:
         Voxel size in the cloud's units (> 0).
+
+    Raises:
+        InvalidPointCloudError: a bad cloud. InvalidArgumentError: all points identical.
     """
-    sample = points if len(points) <= 20_000 else points[np.random.default_rng(0).choice(len(points), 20_000, replace=False)]
-    dist, _ = cKDTree(points).query(sample, k=min(9, len(points)))
-    spacing = float(np.median(dist[:, -1])) * np.sqrt(np.pi / 8.0)
-    extent = float(np.linalg.norm(np.ptp(points, axis=0)))
-    voxel = max(spacing, extent / VOXELS_PER_EXTENT)
+    return _estimate_voxel(as_point_set(pcd, min_points=2).points)
+
+
+def _estimate_voxel(points: np.ndarray) -> float:
+    voxel = _spacing_and_estimate(points)[1]
     if not voxel > 0:
         raise InvalidArgumentError("cannot estimate voxel_size: the cloud has all points identical; pass voxel_size")
     return voxel
+
+
+def _check_voxel_units(voxel: float, given: bool, clouds: dict[str, np.ndarray]) -> None:
+    """Refuse a voxel far below a cloud's point spacing; warn for one far above its estimate.
+
+    A voxel under a tenth of the spacing cannot work: downsampling keeps every point, patches
+    and FPFH balls hold only their centre and ICP finds no neighbours.
+    """
+    what = f"voxel_size={voxel:g}" + ("" if given else " (estimated from the source)")
+    for name, points in clouds.items():
+        spacing, estimate = _spacing_and_estimate(points)
+        if voxel * UNIT_MISMATCH_FACTOR < spacing:
+            raise InvalidArgumentError(
+                f"{what} is {spacing / voxel:.3g}x smaller than the {name}'s point spacing {spacing:.3g}: are the clouds "
+                f"in other units (mm vs m)? Use voxel_size=None (no --voxel-size) to estimate it (the {name} suggests {estimate:.3g})")
+        if voxel > UNIT_MISMATCH_FACTOR * estimate:
+            warnings.warn(
+                f"{what} is {voxel / estimate:.3g}x the {name}'s estimated voxel size {estimate:.3g}: are the clouds in "
+                f"the units of voxel_size{'' if given else ' and in the same units'}?", GraphiteWarning, stacklevel=3)
 
 
 @contextlib.contextmanager
@@ -81,7 +117,8 @@ def downsample_with_normals(ps: PointSet, voxel: float, cfg: RegistrationConfig)
 
 def describe_for_matching(ps: PointSet, seeds: np.ndarray, *, features: str, extractor: GraphiteExtractor | None,
                           voxel: float, config: RegistrationConfig | None = None, min_score: float | None = None,
-                          anchor: str = "seeds") -> tuple[np.ndarray, np.ndarray]:
+                          anchor: str = "seeds", progress: Callable[[int, int], None] | None = None,
+                          ) -> tuple[np.ndarray, np.ndarray]:
     """The description step of :func:`register`, for code that scores matches without RANSAC.
 
     Args:
@@ -90,18 +127,23 @@ def describe_for_matching(ps: PointSet, seeds: np.ndarray, *, features: str, ext
         features: "graphite" (with ``extractor``) or "fpfh" (radius ``fpfh_radius_factor * voxel``).
         voxel: the voxel size in the cloud's units. config: the factors (default RegistrationConfig()).
         min_score: keep only Graphite patches whose score exceeds it. anchor: "seeds" or "keypoints".
+        progress: optional ``progress(done, total)``, called as patches are described.
 
     Returns:
         Descriptors (S', D) float and the cloud index (S',) int64 of the point each one stands for.
     """
     cfg = config or RegistrationConfig()
     if features == "fpfh":
+        if progress is not None:
+            progress(0, len(seeds))
         pcd = to_legacy_point_cloud(ps.points, ps.normals)
         fpfh = reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(
             radius=cfg.fpfh_radius_factor * voxel, max_nn=cfg.fpfh_max_nn))
+        if progress is not None:
+            progress(len(seeds), len(seeds))
         return np.asarray(fpfh.data).T[seeds], seeds
     # Seed-anchored matching without a score filter needs no keypoint branch.
-    result = extractor.describe(ps, seeds, keypoints=anchor == "keypoints" or min_score is not None)
+    result = extractor.describe(ps, seeds, keypoints=anchor == "keypoints" or min_score is not None, progress=progress)
     keep = np.ones(len(seeds), dtype=bool) if min_score is None else result.scores > min_score
     where = result.keypoint_indices if anchor == "keypoints" else result.seeds
     return result.descriptors[keep], where[keep]
@@ -128,6 +170,7 @@ def register(
     max_correspondence_distance: float | None = None,
     config: RegistrationConfig | None = None,
     anchor: str = "seeds",
+    progress: Progress | None = None,
     num_threads: int | None = None,
 ) -> reg.RegistrationResult:
     """Register ``source`` onto ``target``: the returned transformation maps source into target.
@@ -142,7 +185,9 @@ def register(
         voxel_size: downsampling voxel in the clouds' units; None estimates it with
             :func:`estimate_voxel_size` from the source. RANSAC and ICP distances (and the
             default extractor's patch radius) are multiples of it (see
-            :class:`~graphite_features.config.RegistrationConfig`).
+            :class:`~graphite_features.config.RegistrationConfig`). One more than 10x below a
+            cloud's point spacing is refused as a unit mistake (mm vs m); one more than 10x above
+            a cloud's estimated voxel size draws a GraphiteWarning.
         features: "graphite" or "fpfh".
         extractor: the Graphite extractor to use, honoured as configured: its patch radius, patch
             size, ``num_seeds`` and ``seed_method``. Default: the bundled (or ``weights``) network
@@ -162,6 +207,8 @@ def register(
         anchor: where a Graphite correspondence is placed: "seeds" (the patch centre the
             descriptor describes; default, the more accurate on our benchmarks) or "keypoints"
             (the node with the largest keypoint value in the patch).
+        progress: optional ``progress(stage, done, total)``, called as each stage advances:
+            "describing source" and "describing target" (patches), "RANSAC" and "ICP" (0/1, 1/1).
         num_threads: CPU threads for torch and Open3D during the call; None (default) takes the
             extractor's ``num_threads`` if it has one, else the cores not kept busy by other
             processes when the call starts (at most ``torch.get_num_threads()``). The caller's
@@ -170,8 +217,9 @@ def register(
     Returns:
         ``open3d.pipelines.registration.RegistrationResult``; ``fitness`` is the share of
         downsampled source points with a target point within the ICP distance. A failed
-        registration (too few matches) returns the identity with fitness 0 and a GraphiteWarning,
-        never an exception: check ``result.fitness``.
+        registration returns (near) the identity with fitness near 0 and a GraphiteWarning,
+        never an exception: judge the result with :func:`~graphite_features.assess_registration`
+        (``success`` is False there), or check ``result.fitness``.
 
     Raises:
         InvalidPointCloudError: a cloud is empty, too small, non-finite or malformed.
@@ -188,7 +236,9 @@ def register(
         raise InvalidArgumentError(f"min_score must lie in [0, 1), got {min_score}")
     src = as_point_set(source, name="source", min_points=MIN_CLOUD_POINTS)
     tgt = as_point_set(target, name="target", min_points=MIN_CLOUD_POINTS)
-    voxel = estimate_voxel_size(src.points) if voxel_size is None else check_positive("voxel_size", voxel_size)
+    voxel = _estimate_voxel(src.points) if voxel_size is None else check_positive("voxel_size", voxel_size)
+    _check_voxel_units(voxel, voxel_size is not None, {"source": src.points, "target": tgt.points} if voxel_size is not None
+                       else {"target": tgt.points})
     dist = cfg.ransac_distance_factor * voxel if max_correspondence_distance is None else check_positive(
         "max_correspondence_distance", max_correspondence_distance)
     if num_threads is None and extractor is not None:
@@ -196,10 +246,12 @@ def register(
     threads = resolve_num_threads(num_threads)
     with limit_threads(threads, open3d=True):
         src_d, tgt_d = downsample_with_normals(src, voxel, cfg), downsample_with_normals(tgt, voxel, cfg)
-        for name, d in (("source", src_d), ("target", tgt_d)):
+        for name, d, full in (("source", src_d, src), ("target", tgt_d, tgt)):
             if len(d) < MIN_CLOUD_POINTS:
                 raise InvalidArgumentError(
-                    f"voxel_size={voxel:g} leaves only {len(d)} points of the {name}; use a smaller voxel_size")
+                    f"voxel_size={voxel:g} leaves only {len(d)} of the {name}'s {len(full)} points ({MIN_CLOUD_POINTS} needed); "
+                    + ("use a smaller voxel_size" if voxel_size is not None else
+                       "it was estimated from the source: are both clouds in the same units? Else pass a smaller voxel_size"))
         seed_count, seed_method = cfg.num_seeds, "fps"
         if features == "graphite":
             if extractor is None:
@@ -216,10 +268,14 @@ def register(
         seeds_s = select_seeds(src_d.points, None, default_count=seed_count, method=seed_method, rng_seed=seed)
         seeds_t = select_seeds(tgt_d.points, None, default_count=seed_count, method=seed_method, rng_seed=seed + 1)
         common = dict(features=features, extractor=extractor, voxel=voxel, config=cfg, min_score=min_score, anchor=anchor)
-        desc_s, kp_s = describe_for_matching(src_d, seeds_s, **common)
-        desc_t, kp_t = describe_for_matching(tgt_d, seeds_t, **common)
+        report = progress or (lambda stage, done, total: None)
+        desc_s, kp_s = describe_for_matching(src_d, seeds_s, **common,
+                                             progress=lambda done, total: report("describing source", done, total))
+        desc_t, kp_t = describe_for_matching(tgt_d, seeds_t, **common,
+                                             progress=lambda done, total: report("describing target", done, total))
         if len(desc_s) < 3 or len(desc_t) < 3:
-            return _failed_result(f"registration failed: only {len(desc_s)}/{len(desc_t)} patches passed min_score={min_score}")
+            return _failed_result(f"registration failed: {len(desc_s)} source and {len(desc_t)} target patches have a score "
+                                  f"above min_score={min_score} (3 needed in each); lower min_score")
         pairs = match(desc_s, desc_t, mutual=mutual_filter)
         if len(pairs) < 3 and mutual_filter:
             warnings.warn(f"only {len(pairs)} mutual matches; using one-way matches instead", GraphiteWarning, stacklevel=2)
@@ -232,14 +288,21 @@ def register(
         tgt_pcd = to_legacy_point_cloud(tgt_d.points, tgt_d.normals)
         checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.edge_length_similarity),
                     reg.CorrespondenceCheckerBasedOnDistance(dist)]
+        report("RANSAC", 0, 1)
         with reproducible_open3d(seed):
             result = reg.registration_ransac_based_on_correspondence(
                 src_pcd, tgt_pcd, o3d.utility.Vector2iVector(corres), dist,
                 reg.TransformationEstimationPointToPoint(False), 3, checkers,
                 reg.RANSACConvergenceCriteria(cfg.max_iteration, cfg.confidence))
+        report("RANSAC", 1, 1)
         if icp:
+            report("ICP", 0, 1)
             with reproducible_open3d(seed):
                 result = reg.registration_icp(
                     src_pcd, tgt_pcd, cfg.icp_distance_factor * voxel, result.transformation,
                     reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=50))
+            report("ICP", 1, 1)
+        if is_unregistered(result.transformation, result.fitness, voxel):
+            warnings.warn(f"registration failed: fitness {result.fitness:.4f} with a near-identity motion at voxel_size={voxel:g}; "
+                          "check that the clouds overlap and are in the units of voxel_size", GraphiteWarning, stacklevel=2)
         return result
