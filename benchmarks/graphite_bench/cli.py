@@ -8,7 +8,9 @@ from pathlib import Path
 
 from graphite_features.errors import InvalidArgumentError
 
-PARTS = ("objects", "scans", "speed")
+PARTS = ("objects", "scans", "speed", "3dmatch", "dragon")
+#: Parts run when --parts is not given.
+DEFAULT_PARTS = ("objects", "scans", "speed")
 
 
 def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
@@ -18,7 +20,14 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="a small run (a few minutes) for CI")
     p.add_argument("--out", default="bench_results", help="output folder for benchmarks.md, results.json, speed.png")
     p.add_argument("--weights", default=None, help="weights file (default: bundled)")
-    p.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS))
+    p.add_argument("--parts", nargs="+", choices=PARTS, default=list(DEFAULT_PARTS),
+                   help="sections to run (default: objects scans speed; 3dmatch and dragon are the real-scan benchmarks)")
+    p.add_argument("--patch-radius", type=float, default=None,
+                   help="3dmatch: Graphite patch radius in metres (default: the extractor's, 0.25)")
+    p.add_argument("--keypoints", type=int, default=5000, help="3dmatch: random keypoints per fragment (default 5000)")
+    p.add_argument("--cache", default=None, help="3dmatch/dragon: descriptor cache folder (default: OUT/cache)")
+    p.add_argument("--no-cache", action="store_true", help="3dmatch/dragon: compute every descriptor afresh, store nothing")
+    p.add_argument("--workers", type=int, default=2, help="3dmatch/dragon: processes for matching and RANSAC (default 2)")
     p.add_argument("-q", "--quiet", action="store_true")
     return p
 
@@ -30,8 +39,15 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
     args = build_parser(prog).parse_args(argv)
     if not Path(args.data).is_dir():
         raise InvalidArgumentError(f"--data {args.data!r} is not a folder (it should hold meshes/ and scans/)")
+    if args.keypoints < 3 or args.workers < 1:
+        raise InvalidArgumentError(f"--keypoints must be >= 3 and --workers >= 1, got {args.keypoints} and {args.workers}")
+    if args.patch_radius is not None and not args.patch_radius > 0:
+        raise InvalidArgumentError(f"--patch-radius must be > 0, got {args.patch_radius}")
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
-    run_suite(args.out, quick=args.quick, data=args.data, weights=args.weights, log=log, parts=tuple(args.parts))
+    cache = None if args.no_cache else (args.cache or "default")
+    run_suite(args.out, quick=args.quick, data=args.data, weights=args.weights, log=log, parts=tuple(args.parts),
+              scan_options=dict(patch_radius=args.patch_radius, num_keypoints=args.keypoints, cache=cache, workers=args.workers,
+                                progress=not args.quiet))
     if not args.quiet:
         print(f"wrote {Path(args.out) / 'benchmarks.md'} and results.json")
     return 0

@@ -151,9 +151,35 @@ def run_speed(data: Path, extractor: GraphiteExtractor, quick: bool, log, out_di
     return text, records
 
 
+def run_3dmatch(data: Path, weights, quick: bool, log, out_dir: Path, options: dict) -> tuple[str, dict]:
+    """The redkitchen 3DMatch / 3DLoMatch benchmark (:func:`graphite_bench.threedmatch.evaluate`)."""
+    from . import threedmatch
+
+    r = threedmatch.evaluate(weights=weights, data=data, out=out_dir, quick=quick, log=log, **options)
+    return threedmatch.markdown(r), {k: r[k] for k in ("summary", "sweep", "fpfh_best_radius", "seconds", "wall_s")}
+
+
+def run_dragon(data: Path, weights, quick: bool, log, out_dir: Path, options: dict) -> tuple[str, dict]:
+    """The dragon range-scan pairs (:func:`graphite_bench.dragon.evaluate`)."""
+    from . import dragon
+
+    opts = {k: v for k, v in options.items() if k in ("cache", "workers", "progress")}
+    r = dragon.evaluate(weights=weights, data=data, out=out_dir, quick=quick, log=log, **opts)
+    return dragon.markdown(r), {k: r[k] for k in ("summary", "sweep", "fpfh_best_radius", "seconds", "wall_s")}
+
+
+def _json_value(v):
+    return v.item() if isinstance(v, np.generic) else float(v)
+
+
 def run_suite(out_dir: str | Path, *, quick: bool = False, data: str | Path = "../shared/data",
-              weights=None, log=print, parts=("objects", "scans", "speed")) -> dict:
-    """Run the suite; write ``benchmarks.md`` (tables) and ``results.json`` into ``out_dir``."""
+              weights=None, log=print, parts=("objects", "scans", "speed"), scan_options: dict | None = None) -> dict:
+    """Run the suite; write ``benchmarks.md`` (tables) and ``results.json`` into ``out_dir``.
+
+    ``scan_options`` go to the real-scan parts (3dmatch: patch_radius, num_keypoints, cache, workers,
+    progress; dragon: cache, workers, progress); those parts also write their per-pair CSV, JSON and
+    Markdown files into ``out_dir``.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     data = Path(data)
@@ -161,9 +187,12 @@ def run_suite(out_dir: str | Path, *, quick: bool = False, data: str | Path = ".
     t0 = time.perf_counter()
     sections, results = [], {}
     runners = {"objects": run_objects, "scans": run_scans}
+    real_scan = {"3dmatch": run_3dmatch, "dragon": run_dragon}
     for part in parts:
         if part == "speed":
             text, rec = run_speed(data, extractor, quick, log, out_dir)
+        elif part in real_scan:
+            text, rec = real_scan[part](data, weights, quick, log, out_dir, dict(scan_options or {}))
         else:
             text, rec = runners[part](data, extractor, quick, log)
         sections.append(f"## {part}\n\n{text}\n")
@@ -173,5 +202,5 @@ def run_suite(out_dir: str | Path, *, quick: bool = False, data: str | Path = ".
     header = (f"# Benchmark results\n\nProduced by `graphite bench{' --quick' if quick else ''} --out {out_dir}` "
               f"in {time.perf_counter() - t0:.0f} s on {machine}.\n")
     (out_dir / "benchmarks.md").write_text(header + "\n" + "\n".join(sections))
-    (out_dir / "results.json").write_text(json.dumps({"machine": machine, "quick": quick, **results}, indent=2, default=float))
+    (out_dir / "results.json").write_text(json.dumps({"machine": machine, "quick": quick, **results}, indent=2, default=_json_value))
     return results

@@ -1,0 +1,160 @@
+"""The pair protocol shared by the real-scan benchmarks (3DMatch and the dragon scans).
+
+For a source/target pair with keypoints and their descriptors: nearest-neighbour matching in
+descriptor space (plain and mutual), inlier ratios under the ground truth, and Open3D
+correspondence RANSAC on the same keypoints and plain matches; then per-benchmark summaries
+(feature-match recall, mean inlier ratio, registration recall).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+import torch
+
+from graphite_features.io.conversion import to_legacy_point_cloud
+from graphite_features.metrics import feature_match_recall, inlier_ratio, registration_success, relative_pose_errors
+from graphite_features.registration import reproducible_open3d
+
+reg = o3d.pipelines.registration
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """Distances of the protocol, in the clouds' units.
+
+    Attributes:
+        tau1: a match is an inlier when the ground truth brings it within tau1 (3DMatch: 0.1 m).
+        tau2: a pair passes feature matching when its inlier ratio is >= tau2 (0.05).
+        ransac_distance: RANSAC inlier distance and distance-checker threshold (Predator: 0.05 m).
+        rre_deg, rte: registration success when RRE < rre_deg and RTE < rte (15 deg, 0.3 m).
+    """
+
+    tau1: float = 0.1
+    tau2: float = 0.05
+    ransac_distance: float = 0.05
+    rre_deg: float = 15.0
+    rte: float = 0.3
+
+
+@dataclass(frozen=True)
+class RansacSettings:
+    """Open3D ``registration_ransac_based_on_correspondence`` settings (3DMatch/Predator style).
+
+    Point-to-point estimation without scaling, ``ransac_n`` = 3, edge-length (0.9) and distance
+    checkers, at most ``max_iteration`` iterations with ``confidence``; seeded and single-threaded
+    through ``reproducible_open3d`` so every run gives the same poses.
+    """
+
+    max_iteration: int = 50_000
+    confidence: float = 0.999
+    edge_length: float = 0.9
+    ransac_n: int = 3
+    seed: int = 0
+
+
+#: Source rows per block of the distance matrix (a block is this x T float32 distances).
+_MATCH_BLOCK = 2048
+
+
+def nearest_matches(src_desc: np.ndarray, tgt_desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest neighbours in descriptor space, both ways, from one brute-force distance matrix.
+
+    The same matches as ``graphite_features.matching.match`` (its KD-tree takes about a second
+    per 5000 x 5000 pair in 32-33 dimensions; one float32 matrix product takes a fraction of it).
+
+    Args:
+        src_desc: (S, D) source descriptors; tgt_desc: (T, D) target descriptors.
+
+    Returns:
+        ``(plain, mutual)``: (S, 2) int32 rows (source index, nearest target index) and the
+        (K, 2) int32 subset whose target's nearest source is that source, sorted by source index.
+    """
+    a = torch.from_numpy(np.ascontiguousarray(src_desc, dtype=np.float32))
+    b = torch.from_numpy(np.ascontiguousarray(tgt_desc, dtype=np.float32))
+    b_sq = (b * b).sum(1)
+    ab = torch.empty(len(a), dtype=torch.int64)
+    col_best = torch.full((len(b),), float("inf"))
+    col_arg = torch.zeros(len(b), dtype=torch.int64)
+    with torch.inference_mode():
+        for s in range(0, len(a), _MATCH_BLOCK):
+            blk = a[s:s + _MATCH_BLOCK]
+            d = torch.addmm(b_sq.expand(len(blk), -1), blk, b.T, alpha=-2.0)  # squared distances less |a|^2
+            ab[s:s + len(blk)] = d.argmin(1)
+            v, i = d.add_((blk * blk).sum(1, keepdim=True)).min(0)
+            better = v < col_best
+            col_best[better], col_arg[better] = v[better], i[better] + s
+    rows = np.arange(len(a))
+    ab_np, ba_np = ab.numpy(), col_arg.numpy()
+    plain = np.stack([rows, ab_np], axis=1).astype(np.int32)
+    keep = ba_np[ab_np] == rows
+    return plain, np.ascontiguousarray(plain[keep])
+
+
+def match_pair(src_kp: np.ndarray, tgt_kp: np.ndarray, src_desc: np.ndarray, tgt_desc: np.ndarray,
+               T_gt: np.ndarray, tau1: float) -> dict:
+    """Match source to target descriptors and measure the matches against the ground truth.
+
+    Args:
+        src_kp, tgt_kp: (S, 3) and (T, 3) keypoint coordinates.
+        src_desc, tgt_desc: (S, D) and (T, D) descriptors, row-aligned with the keypoints.
+        T_gt: (4, 4) maps source into the target frame.
+        tau1: inlier distance.
+
+    Returns:
+        ``inlier_ratio`` and ``inlier_ratio_mutual`` (floats), ``matches`` and ``matches_mutual``
+        (counts) and ``corres`` ((S, 2) int32 plain matches, for RANSAC).
+    """
+    plain, mutual = nearest_matches(src_desc, tgt_desc)
+    ir = lambda m: inlier_ratio(src_kp[m[:, 0]], tgt_kp[m[:, 1]], T_gt, tau1) if len(m) else 0.0  # noqa: E731
+    return {"inlier_ratio": ir(plain), "inlier_ratio_mutual": ir(mutual), "matches": len(plain),
+            "matches_mutual": len(mutual), "corres": plain}
+
+
+def ransac_pose(src_kp: np.ndarray, tgt_kp: np.ndarray, corres: np.ndarray, distance: float,
+                settings: RansacSettings) -> np.ndarray:
+    """(4, 4) pose mapping source into target from Open3D correspondence RANSAC.
+
+    ``corres`` is (K, 2) int (source row, target row) into ``src_kp`` / ``tgt_kp``.
+    """
+    src = to_legacy_point_cloud(src_kp)
+    tgt = to_legacy_point_cloud(tgt_kp)
+    checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(settings.edge_length),
+                reg.CorrespondenceCheckerBasedOnDistance(distance)]
+    with reproducible_open3d(settings.seed):
+        result = reg.registration_ransac_based_on_correspondence(
+            src, tgt, o3d.utility.Vector2iVector(np.ascontiguousarray(corres, dtype=np.int32)), distance,
+            reg.TransformationEstimationPointToPoint(False), settings.ransac_n, checkers,
+            reg.RANSACConvergenceCriteria(settings.max_iteration, settings.confidence))
+    return np.asarray(result.transformation).copy()
+
+
+def pose_errors(T_est: np.ndarray, T_gt: np.ndarray, th: Thresholds) -> dict:
+    """``rre`` (degrees), ``rte`` (units) and ``success`` of an estimated pose."""
+    rre, rte = relative_pose_errors(T_est, T_gt)
+    return {"rre": float(rre), "rte": float(rte), "success": bool(registration_success(T_est, T_gt, th.rre_deg, th.rte))}
+
+
+def summarize(records: Sequence[dict], th: Thresholds) -> dict:
+    """Benchmark figures from per-pair records of one method (see :func:`match_pair`, :func:`pose_errors`).
+
+    Returns:
+        ``pairs``, ``fmr`` / ``fmr_mutual`` (share of pairs with inlier ratio >= tau2),
+        ``inlier_ratio`` / ``inlier_ratio_mutual`` (means over pairs), ``matches_mutual`` (mean),
+        and when poses were estimated ``rr`` (registration recall) with ``median_rre`` /
+        ``median_rte`` over the successful pairs (None if there are none).
+    """
+    ir = np.array([r["inlier_ratio"] for r in records])
+    irm = np.array([r["inlier_ratio_mutual"] for r in records])
+    out = {"pairs": len(records), "fmr": feature_match_recall(ir, th.tau2), "fmr_mutual": feature_match_recall(irm, th.tau2),
+           "inlier_ratio": float(ir.mean()), "inlier_ratio_mutual": float(irm.mean()),
+           "matches_mutual": float(np.mean([r["matches_mutual"] for r in records]))}
+    if all(r.get("success") is not None for r in records):
+        ok = [r for r in records if r["success"]]
+        out["rr"] = len(ok) / len(records)
+        out["median_rre"] = float(np.median([r["rre"] for r in ok])) if ok else None
+        out["median_rte"] = float(np.median([r["rte"] for r in ok])) if ok else None
+    return out

@@ -1,0 +1,240 @@
+"""Run the pair protocol over a real-scan benchmark and write its tables.
+
+A benchmark is a set of clouds (each with its keypoint indices) and named pair lists whose
+records say which cloud is the source, which the target, and the ground-truth pose. Every
+method describes the keypoints of every cloud once (cached); every pair is matched with every
+method; FPFH's radius is chosen by the feature-match recall on the first pair list; RANSAC runs
+for Graphite and the chosen FPFH.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import multiprocessing
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import torch
+from tqdm import tqdm
+
+from .descriptors import DescriptorCache, FpfhMethod, GraphiteMethod
+from .pair_protocol import RansacSettings, Thresholds, match_pair, pose_errors, ransac_pose, summarize
+
+
+@dataclass(frozen=True)
+class Pair:
+    """One registration problem: ``source`` and ``target`` cloud ids; ``T_gt`` (4, 4) maps source into target."""
+
+    name: str
+    source: str
+    target: str
+    T_gt: np.ndarray
+    overlap: float | None = None
+
+
+def draw_keypoints(num_points: int, count: int, seed: int, cloud_number: int) -> np.ndarray:
+    """``min(count, num_points)`` distinct random indices, sorted, from ``default_rng((seed, cloud_number))``."""
+    rng = np.random.default_rng((seed, cloud_number))
+    return np.sort(rng.choice(num_points, size=min(count, num_points), replace=False)).astype(np.int64)
+
+
+def machine_line() -> str:
+    """CPU count, torch threads and load average: the context every timing needs."""
+    load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
+    return (f"{platform.machine()}, {os.cpu_count()} CPU cores, torch {torch.__version__} with {torch.get_num_threads()} threads, "
+            f"open3d {o3d.__version__}, load average {load}")
+
+
+def run_benchmark(clouds: dict[str, np.ndarray], keypoints: dict[str, np.ndarray], pair_lists: dict[str, Sequence[Pair]],
+                  methods: Sequence, th: Thresholds, ransac: RansacSettings, *, cache: DescriptorCache, workers: int = 2,
+                  show_progress: bool = True, log: Callable[[str], None] = print) -> dict:
+    """Describe, match, choose the FPFH radius, register; returns the per-pair records and summaries.
+
+    Args:
+        clouds: cloud id -> (N, 3) float64 points.
+        keypoints: cloud id -> (K,) sorted int64 indices into that cloud.
+        pair_lists: list name (e.g. "3DMatch") -> pairs; the first list chooses FPFH's radius.
+        methods: :class:`GraphiteMethod` and/or :class:`FpfhMethod` objects (several radii allowed).
+        th, ransac: protocol thresholds and RANSAC settings.
+        cache: descriptor cache; workers: processes for matching and RANSAC.
+
+    Returns:
+        ``records`` (per pair and method), ``summary`` (list -> method label -> figures),
+        ``sweep`` (list -> FPFH name -> figures without RANSAC), ``fpfh_best`` (name or None),
+        ``describe_seconds`` (method name -> seconds, as first computed) and ``seconds`` (stage -> wall time).
+    """
+    stage, t_start = {}, time.perf_counter()
+    needed = sorted({c for pairs in pair_lists.values() for p in pairs for c in (p.source, p.target)}, key=str)
+    desc: dict[tuple[str, str], np.ndarray] = {}
+    describe_seconds: dict[str, float] = {}
+    bar = tqdm(total=len(needed) * len(methods), desc="descriptors", unit="cloud", disable=not show_progress, file=sys.stderr)
+    for m in methods:
+        describe_seconds[m.name] = 0.0
+        for cid in needed:
+            d, sec = cache.get(m, clouds[cid], keypoints[cid])
+            desc[m.name, cid] = d
+            describe_seconds[m.name] += sec
+            bar.update()
+    bar.close()
+    stage["describe"] = time.perf_counter() - t_start
+
+    t0 = time.perf_counter()
+    names = [m.name for m in methods]
+    graphite = [m.name for m in methods if isinstance(m, GraphiteMethod)]
+    fpfh = [m for m in methods if isinstance(m, FpfhMethod)]
+    context = ({c: clouds[c][keypoints[c]] for c in needed}, desc, th, ransac)
+    jobs = [(name, p, names, graphite) for name, pairs in pair_lists.items() for p in pairs]
+    with _job_runner(context, workers) as run:
+        rows = _run_jobs(run, jobs, "match" + (" + RANSAC (Graphite)" if graphite else ""), show_progress)
+        matched: dict[str, dict[str, list[dict]]] = {name: {n: [] for n in names} for name in pair_lists}
+        for job_rows in rows:
+            for r in job_rows:
+                matched[r["benchmark"]][r["method"]].append(r)
+        first = next(iter(pair_lists))
+        sweep = {name: {m.name: summarize(matched[name][m.name], th) for m in fpfh} for name in pair_lists}
+        # Highest FMR on the first list; ties go to the higher mean inlier ratio.
+        best = max(fpfh, key=lambda m: (sweep[first][m.name]["fmr"], sweep[first][m.name]["inlier_ratio"])) if fpfh else None
+        jobs = [] if best is None else [(name, p, [best.name], [best.name]) for name, pairs in pair_lists.items() for p in pairs]
+        poses = _run_jobs(run, jobs, f"RANSAC ({best.name})" if best else "RANSAC", show_progress) if jobs else []
+    if best is not None:
+        rows_of = {(r["benchmark"], r["pair"]): r for name in pair_lists for r in matched[name][best.name]}
+        for (r,) in poses:
+            rows_of[r["benchmark"], r["pair"]].update(rre=r["rre"], rte=r["rte"], success=r["success"])
+    registered = [m for m in methods if isinstance(m, GraphiteMethod)] + ([best] if best else [])
+    stage["match_and_ransac"] = time.perf_counter() - t0
+
+    def label(m) -> str:
+        return "fpfh" if m is best else m.name
+
+    summary = {name: {label(m): {**summarize(matched[name][m.name], th), "method": m.name} for m in registered}
+               for name in pair_lists}
+    records = [row for name in pair_lists for m in methods for row in matched[name][m.name]]
+    stage["total"] = time.perf_counter() - t_start
+    log(f"describe {stage['describe']:.1f} s (cache: {cache.hits} read, {cache.misses} computed), matching and RANSAC "
+        f"{stage['match_and_ransac']:.1f} s ({workers} workers); {machine_line()}")
+    return {"records": records, "summary": summary, "sweep": sweep, "fpfh_best": best.name if best else None,
+            "fpfh_best_radius": best.radius if best else None, "describe_seconds": describe_seconds, "seconds": stage}
+
+
+_CONTEXT: tuple = ()
+
+
+def _init_worker(context: tuple, threads: int | None) -> None:
+    global _CONTEXT
+    _CONTEXT = context
+    if threads is not None:
+        torch.set_num_threads(threads)
+
+
+def _pair_job(job: tuple) -> list[dict]:
+    """Match one pair with the named methods; RANSAC for those in ``register``. Reads the worker's context."""
+    list_name, p, names, register = job
+    kp, desc, th, ransac = _CONTEXT
+    rows = []
+    for name in names:
+        r = match_pair(kp[p.source], kp[p.target], desc[name, p.source], desc[name, p.target], p.T_gt, th.tau1)
+        corres = r.pop("corres")
+        if name in register:
+            r.update(pose_errors(ransac_pose(kp[p.source], kp[p.target], corres, th.ransac_distance, ransac), p.T_gt, th))
+        rows.append({"benchmark": list_name, "pair": p.name, "overlap": p.overlap, "method": name, **r})
+    return rows
+
+
+@contextlib.contextmanager
+def _job_runner(context: tuple, workers: int):
+    """A ``map(jobs)`` running :func:`_pair_job` in order: here, or in ``workers`` spawned processes.
+
+    Each runs one torch thread: under load one thread per process does more than two threads in
+    one (the brute-force matching ran 2x faster with 1 thread than with 2 on the busy 2-core machine).
+    """
+    if workers <= 1:
+        previous = torch.get_num_threads()
+        _init_worker(context, 1)
+        try:
+            yield lambda jobs: map(_pair_job, jobs)
+        finally:
+            torch.set_num_threads(previous)
+            _init_worker((), None)
+    else:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_init_worker, initargs=(context, 1)) as pool:
+            yield lambda jobs: pool.map(_pair_job, jobs, chunksize=8)
+
+
+def _run_jobs(run, jobs: list[tuple], what: str, show_progress: bool) -> list[list[dict]]:
+    out = []
+    with tqdm(total=len(jobs), desc=what, unit="pair", disable=not show_progress, file=sys.stderr) as bar:
+        for rows in run(jobs):
+            out.append(rows)
+            bar.update()
+    return out
+
+
+CSV_FIELDS = ("benchmark", "pair", "overlap", "method", "inlier_ratio", "inlier_ratio_mutual", "matches", "matches_mutual",
+              "rre", "rte", "success")
+
+
+def write_outputs(out: Path, stem: str, result: dict, markdown: str, settings: dict) -> None:
+    """``{stem}_pairs.csv`` (one row per pair and method), ``{stem}.json`` and ``{stem}.md`` in ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / f"{stem}_pairs.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
+        w.writeheader()
+        for r in result["records"]:
+            w.writerow({k: ("" if r.get(k) is None else (f"{r[k]:.6g}" if isinstance(r.get(k), float) else r.get(k))) for k in CSV_FIELDS})
+    payload = {k: v for k, v in result.items() if k != "records"}
+    (out / f"{stem}.json").write_text(json.dumps({**payload, "settings": settings}, indent=2, default=_json_default))
+    (out / f"{stem}.md").write_text(markdown)
+
+
+def _json_default(v):
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if hasattr(v, "__dataclass_fields__"):
+        return asdict(v)
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
+
+
+def pct(v) -> str:
+    return "—" if v is None else f"{100 * v:.1f}"
+
+
+def summary_table(result: dict) -> str:
+    """Markdown: one row per pair list and method (Graphite beside the chosen FPFH)."""
+    lines = ["| benchmark | method | pairs | FMR % | FMR mutual % | IR % | IR mutual % | mutual matches | RR % | median RRE deg | median RTE |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, methods in result["summary"].items():
+        for label, s in methods.items():
+            shown = label if label != "fpfh" else f"FPFH (best: {s['method'].split('=')[1]})"
+            rre = "—" if s.get("median_rre") is None else f"{s['median_rre']:.2f}"
+            rte = "—" if s.get("median_rte") is None else f"{s['median_rte']:.3g}"
+            lines.append(f"| {name} | {shown} | {s['pairs']} | {pct(s['fmr'])} | {pct(s['fmr_mutual'])} | {pct(s['inlier_ratio'])} | "
+                         f"{pct(s['inlier_ratio_mutual'])} | {s['matches_mutual']:.0f} | {pct(s.get('rr'))} | {rre} | {rte} |")
+    return "\n".join(lines)
+
+
+def sweep_table(result: dict) -> str:
+    """Markdown: FPFH feature-matching figures per radius and pair list."""
+    names = list(result["sweep"])
+    header = "| FPFH radius | " + " | ".join(f"{n} FMR % | {n} FMR mutual % | {n} IR %" for n in names) + " |"
+    lines = [header, "|---|" + "---|---|---|" * len(names)]
+    for fp in result["sweep"][names[0]]:
+        cells = []
+        for n in names:
+            s = result["sweep"][n][fp]
+            cells += [pct(s["fmr"]), pct(s["fmr_mutual"]), pct(s["inlier_ratio"])]
+        mark = " (chosen)" if fp == result["fpfh_best"] else ""
+        lines.append(f"| {fp.split('=')[1]}{mark} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
