@@ -24,6 +24,8 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
                    help="sections to run (default: objects scans speed; 3dmatch and dragon are the real-scan benchmarks)")
     p.add_argument("--patch-radius", type=float, default=None,
                    help="3dmatch: Graphite patch radius in metres (default: the extractor's, 0.25)")
+    p.add_argument("--fpfh-radii", type=float, nargs="+", default=None, metavar="R",
+                   help="3dmatch: FPFH radii swept, metres (default 0.10 0.15 0.20 0.25 0.30)")
     p.add_argument("--keypoints", type=int, default=5000, help="3dmatch: random keypoints per fragment (default 5000)")
     p.add_argument("--cache", default=None, help="3dmatch/dragon: descriptor cache folder (default: OUT/cache)")
     p.add_argument("--no-cache", action="store_true", help="3dmatch/dragon: compute every descriptor afresh, store nothing")
@@ -43,11 +45,13 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
         raise InvalidArgumentError(f"--keypoints must be >= 3 and --workers >= 1, got {args.keypoints} and {args.workers}")
     if args.patch_radius is not None and not args.patch_radius > 0:
         raise InvalidArgumentError(f"--patch-radius must be > 0, got {args.patch_radius}")
+    if args.fpfh_radii is not None and not all(r > 0 for r in args.fpfh_radii):
+        raise InvalidArgumentError(f"--fpfh-radii must all be > 0, got {args.fpfh_radii}")
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     cache = None if args.no_cache else (args.cache or "default")
     run_suite(args.out, quick=args.quick, data=args.data, weights=args.weights, log=log, parts=tuple(args.parts),
               scan_options=dict(patch_radius=args.patch_radius, num_keypoints=args.keypoints, cache=cache, workers=args.workers,
-                                progress=not args.quiet))
+                                progress=not args.quiet, **({} if args.fpfh_radii is None else {"fpfh_radii": tuple(args.fpfh_radii)})))
     if not args.quiet:
         print(f"wrote {Path(args.out) / 'benchmarks.md'} and results.json")
     return 0

@@ -2,9 +2,9 @@
 
 A benchmark is a set of clouds (each with its keypoint indices) and named pair lists whose
 records say which cloud is the source, which the target, and the ground-truth pose. Every
-method describes the keypoints of every cloud once (cached); every pair is matched with every
-method; FPFH's radius is chosen by the feature-match recall on the first pair list; RANSAC runs
-for Graphite and the chosen FPFH.
+method describes the keypoints of every cloud once (cached); the pairs of the first list are
+matched with every method and FPFH's radius is chosen by their feature-match recall; RANSAC
+runs for Graphite and the chosen FPFH, which alone are matched on the other lists.
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ def run_benchmark(clouds: dict[str, np.ndarray], keypoints: dict[str, np.ndarray
 
     Returns:
         ``records`` (per pair and method), ``summary`` (list -> method label -> figures),
-        ``sweep`` (list -> FPFH name -> figures without RANSAC), ``fpfh_best`` (name or None),
+        ``sweep`` (first list -> FPFH name -> figures without RANSAC), ``fpfh_best`` (name or None),
         ``describe_seconds`` (method name -> seconds, as first computed) and ``seconds`` (stage -> wall time).
     """
     stage, t_start = {}, time.perf_counter()
@@ -93,32 +93,35 @@ def run_benchmark(clouds: dict[str, np.ndarray], keypoints: dict[str, np.ndarray
     graphite = [m.name for m in methods if isinstance(m, GraphiteMethod)]
     fpfh = [m for m in methods if isinstance(m, FpfhMethod)]
     context = ({c: clouds[c][keypoints[c]] for c in needed}, desc, th, ransac)
-    jobs = [(name, p, names, graphite) for name, pairs in pair_lists.items() for p in pairs]
-    with _job_runner(context, workers) as run:
-        rows = _run_jobs(run, jobs, "match" + (" + RANSAC (Graphite)" if graphite else ""), show_progress)
-        matched: dict[str, dict[str, list[dict]]] = {name: {n: [] for n in names} for name in pair_lists}
+    first, *others = pair_lists
+    matched: dict[str, dict[str, list[dict]]] = {name: {} for name in pair_lists}
+
+    def collect(rows: list[list[dict]]) -> None:
         for job_rows in rows:
             for r in job_rows:
-                matched[r["benchmark"]][r["method"]].append(r)
-        first = next(iter(pair_lists))
-        sweep = {name: {m.name: summarize(matched[name][m.name], th) for m in fpfh} for name in pair_lists}
+                matched[r["benchmark"]].setdefault(r["method"], []).append(r)
+
+    with _job_runner(context, workers) as run:
+        # 1. The first list with every method (the FPFH sweep), RANSAC for Graphite.
+        collect(_run_jobs(run, [(first, p, names, graphite) for p in pair_lists[first]], f"{first}: match all", show_progress))
+        sweep = {first: {m.name: summarize(matched[first][m.name], th) for m in fpfh}}
         # Highest FMR on the first list; ties go to the higher mean inlier ratio.
         best = max(fpfh, key=lambda m: (sweep[first][m.name]["fmr"], sweep[first][m.name]["inlier_ratio"])) if fpfh else None
-        jobs = [] if best is None else [(name, p, [best.name], [best.name]) for name, pairs in pair_lists.items() for p in pairs]
-        poses = _run_jobs(run, jobs, f"RANSAC ({best.name})" if best else "RANSAC", show_progress) if jobs else []
-    if best is not None:
-        rows_of = {(r["benchmark"], r["pair"]): r for name in pair_lists for r in matched[name][best.name]}
-        for (r,) in poses:
-            rows_of[r["benchmark"], r["pair"]].update(rre=r["rre"], rte=r["rte"], success=r["success"])
-    registered = [m for m in methods if isinstance(m, GraphiteMethod)] + ([best] if best else [])
+        registered = graphite + ([best.name] if best else [])
+        # 2. RANSAC for the chosen FPFH on the first list; Graphite and the chosen FPFH on the others.
+        if best is not None:
+            poses = _run_jobs(run, [(first, p, [best.name], [best.name]) for p in pair_lists[first]], f"{first}: RANSAC {best.name}",
+                              show_progress)
+            rows_of = {r["pair"]: r for r in matched[first][best.name]}
+            for (r,) in poses:
+                rows_of[r["pair"]].update(rre=r["rre"], rte=r["rte"], success=r["success"])
+        for name in others:
+            collect(_run_jobs(run, [(name, p, registered, registered) for p in pair_lists[name]], f"{name}: match + RANSAC", show_progress))
     stage["match_and_ransac"] = time.perf_counter() - t0
 
-    def label(m) -> str:
-        return "fpfh" if m is best else m.name
-
-    summary = {name: {label(m): {**summarize(matched[name][m.name], th), "method": m.name} for m in registered}
-               for name in pair_lists}
-    records = [row for name in pair_lists for m in methods for row in matched[name][m.name]]
+    summary = {name: {("fpfh" if best is not None and n == best.name else n): {**summarize(matched[name][n], th), "method": n}
+                      for n in registered} for name in pair_lists}
+    records = [row for name in pair_lists for n in names if n in matched[name] for row in matched[name][n]]
     stage["total"] = time.perf_counter() - t_start
     log(f"describe {stage['describe']:.1f} s (cache: {cache.hits} read, {cache.misses} computed), matching and RANSAC "
         f"{stage['match_and_ransac']:.1f} s ({workers} workers); {machine_line()}")

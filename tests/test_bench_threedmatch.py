@@ -1,0 +1,217 @@
+"""The real-scan benchmark (graphite_bench.threedmatch / dragon): gt.log convention, the pair
+metrics on hand-made pairs with known answers, the descriptor cache, and a --quick CLI run."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import open3d as o3d
+import pytest
+from conftest import DATA, data_path, rigid
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+import graphite_features as gf
+from graphite_bench.descriptors import DescriptorCache, FpfhMethod, GraphiteMethod
+from graphite_bench.dragon import read_poses
+from graphite_bench.pair_protocol import RansacSettings, Thresholds, match_pair, nearest_matches, pose_errors, ransac_pose, summarize
+from graphite_bench.realscan import draw_keypoints
+from graphite_bench.threedmatch import load_pairs, read_gt_log
+from graphite_features.cli import main
+from graphite_features.errors import InvalidArgumentError
+from graphite_features.matching import match
+
+TH = Thresholds()
+
+
+def _apply(T, pts):
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+# --------------------------------------------------------------------------- gt.log
+def test_read_gt_log_parses_records(tmp_path):
+    T = rigid(5)
+    text = "3\t 7\t 60\n" + "\n".join(" ".join(f"{v:.9e}" for v in row) for row in T) + "\n"
+    (tmp_path / "gt.log").write_text(text + text.replace("3\t 7", "4\t 9"))
+    (i, j, A), (k, m, B) = read_gt_log(tmp_path / "gt.log")
+    assert (i, j, k, m) == (3, 7, 4, 9)
+    np.testing.assert_allclose(A, T, atol=1e-8)
+    np.testing.assert_allclose(B, T, atol=1e-8)
+
+
+def test_read_gt_log_rejects_malformed(tmp_path):
+    (tmp_path / "gt.log").write_text("0 1 60\n1 0 0 0\n0 1 0 0\n")
+    with pytest.raises(InvalidArgumentError, match="5 lines"):
+        read_gt_log(tmp_path / "gt.log")
+    with pytest.raises(InvalidArgumentError, match="does not exist"):
+        read_gt_log(tmp_path / "missing.log")
+
+
+def test_gt_log_maps_fragment_j_into_fragment_i():
+    """On the real data the stated convention overlaps far better than its inverse."""
+    scene = data_path("scans", "3dmatch_redkitchen")
+    pairs = load_pairs(scene, "3DMatch")
+    assert len(pairs) == 506 and len(load_pairs(scene, "3DLoMatch")) == 525
+    p = pairs[0]
+    assert (p.source, p.target, p.name) == ("cloud_bin_1", "cloud_bin_0", "0_1")
+    src = np.load(scene / f"{p.source}.npy").astype(np.float64)
+    tree = cKDTree(np.load(scene / f"{p.target}.npy"))
+    near = lambda T: float(np.mean(tree.query(_apply(T, src))[0] < 0.05))  # noqa: E731
+    assert near(p.T_gt) > 0.6 and near(np.linalg.inv(p.T_gt)) < 0.3
+
+
+# --------------------------------------------------------------------------- hand-made pair
+def _hand_made_pair():
+    """10 target points 1 m apart; the source is the same points moved by inv(T).
+
+    Sources 0-5 carry their target's descriptor; sources 6-9 a descriptor next to target 0's,
+    so their nearest target is 0 (wrong, more than tau1 away) and target 0 prefers source 0.
+    """
+    tgt = np.stack(np.meshgrid(np.arange(5.0), np.arange(2.0), [0.0]), -1).reshape(-1, 3)
+    T = rigid(2, translation=(0.5, 0.2, -0.3))
+    src = _apply(np.linalg.inv(T), tgt)
+    tgt_desc = np.eye(10, dtype=np.float32)
+    src_desc = tgt_desc.copy()
+    src_desc[6:] = tgt_desc[0] + 0.1 * np.eye(10, dtype=np.float32)[6:]
+    return src, tgt, src_desc, tgt_desc, T
+
+
+def test_inlier_ratio_plain_and_mutual_on_hand_made_pair():
+    src, tgt, src_desc, tgt_desc, T = _hand_made_pair()
+    r = match_pair(src, tgt, src_desc, tgt_desc, T, TH.tau1)
+    assert r["matches"] == 10 and r["inlier_ratio"] == pytest.approx(0.6)
+    assert r["matches_mutual"] == 6 and r["inlier_ratio_mutual"] == pytest.approx(1.0)
+    np.testing.assert_array_equal(r["corres"][:, 1], [0, 1, 2, 3, 4, 5, 0, 0, 0, 0])
+
+
+def test_nearest_matches_equal_the_sdk_matcher():
+    rng = np.random.default_rng(0)
+    a, b = rng.random((700, 33)).astype(np.float32), rng.random((500, 33)).astype(np.float32)
+    plain, mutual = nearest_matches(a, b)
+    np.testing.assert_array_equal(plain, match(a, b, mutual=False))
+    np.testing.assert_array_equal(mutual, match(a, b, mutual=True))
+
+
+def test_feature_match_recall_and_means():
+    records = [{"inlier_ratio": v, "inlier_ratio_mutual": v / 2, "matches_mutual": 10} for v in (0.6, 0.04, 0.05, 0.0)]
+    s = summarize(records, TH)
+    assert s["pairs"] == 4 and s["fmr"] == 0.5 and s["fmr_mutual"] == 0.25  # plain: 0.6 and 0.05 pass; mutual: only 0.3
+    assert s["inlier_ratio"] == pytest.approx(0.1725)
+    assert "rr" not in s  # no poses estimated
+
+
+def test_registration_success_thresholds():
+    T = rigid(4)
+    turn = lambda deg: np.vstack([np.hstack([Rotation.from_euler("z", deg, degrees=True).as_matrix(), np.zeros((3, 1))]), [0, 0, 0, 1]])  # noqa: E731
+    shift = lambda d: np.vstack([np.hstack([np.eye(3), [[d], [0], [0]]]), [0, 0, 0, 1]])  # noqa: E731
+    assert pose_errors(T, T, TH)["success"]
+    e = pose_errors(T @ turn(14.0), T, TH)
+    assert e["success"] and e["rre"] == pytest.approx(14.0)
+    assert not pose_errors(T @ turn(16.0), T, TH)["success"]
+    assert pose_errors(shift(0.29) @ T, T, TH)["success"]
+    e = pose_errors(shift(0.31) @ T, T, TH)
+    assert not e["success"] and e["rte"] == pytest.approx(0.31)
+    records = [{"inlier_ratio": 0.1, "inlier_ratio_mutual": 0.1, "matches_mutual": 1, **pose_errors(M, T, TH)}
+               for M in (T, T @ turn(20.0), shift(0.1) @ T, shift(1.0) @ T)]
+    s = summarize(records, TH)
+    assert s["rr"] == 0.5 and s["median_rte"] == pytest.approx(0.05)
+
+
+def test_ransac_recovers_the_pose_from_70_percent_correct_matches():
+    rng = np.random.default_rng(3)
+    tgt = rng.uniform(-1, 1, (200, 3))
+    T = rigid(7, translation=(0.4, -0.2, 0.1))
+    src = _apply(np.linalg.inv(T), tgt)
+    corres = np.stack([np.arange(200), np.arange(200)], 1)
+    wrong = rng.choice(200, 60, replace=False)
+    corres[wrong, 1] = rng.integers(0, 200, 60)
+    est = ransac_pose(src, tgt, corres, 0.05, RansacSettings(max_iteration=5000))
+    e = pose_errors(est, T, TH)
+    assert e["rre"] < 0.5 and e["rte"] < 0.01
+    np.testing.assert_array_equal(est, ransac_pose(src, tgt, corres, 0.05, RansacSettings(max_iteration=5000)))  # seeded
+
+
+# --------------------------------------------------------------------------- keypoints, methods, cache
+def test_keypoint_draw_is_fixed_sorted_and_distinct():
+    a = draw_keypoints(20_000, 5000, 0, 7)
+    np.testing.assert_array_equal(a, draw_keypoints(20_000, 5000, 0, 7))
+    assert len(a) == 5000 and np.all(np.diff(a) > 0)
+    assert not np.array_equal(a, draw_keypoints(20_000, 5000, 0, 8))
+    assert len(draw_keypoints(300, 5000, 0, 7)) == 300
+
+
+@pytest.fixture(scope="module")
+def box_cloud(duck_cloud) -> np.ndarray:
+    return np.ascontiguousarray(duck_cloud[:, :3])
+
+
+def test_fpfh_rows_follow_the_keypoints(box_cloud):
+    """Open3D returns indexed FPFH rows in ascending index order; sorted keypoints keep them aligned."""
+    kp = draw_keypoints(len(box_cloud), 200, 0, 1)
+    m = FpfhMethod(radius=0.15, normal_radius=0.06)
+    desc = m.describe(box_cloud, kp)
+    pcd = gf.io.conversion.to_legacy_point_cloud(box_cloud, gf.io.conversion.estimate_normals(box_cloud, radius=0.06, max_nn=30))
+    full = np.asarray(o3d.pipelines.registration.compute_fpfh_feature(
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=0.15, max_nn=100)).data).T
+    np.testing.assert_allclose(desc, full[kp], rtol=1e-5, atol=1e-4)
+
+
+def test_cache_second_run_reads(tmp_path, box_cloud):
+    kp = draw_keypoints(len(box_cloud), 100, 0, 1)
+    m = FpfhMethod(radius=0.15, normal_radius=0.06)
+    first = DescriptorCache(tmp_path)
+    d1, s1 = first.get(m, box_cloud, kp)
+    assert (first.hits, first.misses) == (0, 1) and len(list(tmp_path.rglob("*.npz"))) == 1
+    second = DescriptorCache(tmp_path)
+    d2, s2 = second.get(m, box_cloud, kp)
+    assert (second.hits, second.misses) == (1, 0)
+    np.testing.assert_array_equal(d1, d2)
+    assert s2 == s1  # the time of the original computation travels with the descriptors
+    second.get(FpfhMethod(radius=0.2, normal_radius=0.06), box_cloud, kp)
+    second.get(m, box_cloud, kp[:50])
+    assert second.misses == 2  # another parameter or other keypoints: computed afresh
+
+
+def test_graphite_cache_key_follows_the_weights(random_net):
+    import torch
+
+    torch.manual_seed(99)
+    other = gf.GraphiteNet().eval()
+    a = GraphiteMethod(gf.GraphiteExtractor(weights=random_net)).key()
+    assert a == GraphiteMethod(gf.GraphiteExtractor(weights=random_net)).key()
+    assert a["weights_sha256"] != GraphiteMethod(gf.GraphiteExtractor(weights=other)).key()["weights_sha256"]
+    assert a != GraphiteMethod(gf.GraphiteExtractor(weights=random_net, patch_radius=0.2)).key()
+
+
+def test_dragon_poses_parse():
+    poses = read_poses(data_path("scans", "dragon_range", "poses.txt"))
+    assert len(poses) == 15
+    for T in poses.values():
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5)
+
+
+# --------------------------------------------------------------------------- CLI
+@pytest.mark.slow
+def test_quick_3dmatch_cli_run(tmp_path):
+    """`graphite bench --parts 3dmatch --quick` on the real fragments writes the tables, CSV and JSON."""
+    data_path("scans", "3dmatch_redkitchen")
+    args = ["bench", "--data", str(DATA), "--parts", "3dmatch", "--quick", "--keypoints", "500", "--fpfh-radii", "0.1", "0.15",
+            "--workers", "1", "-q", "--out", str(tmp_path)]
+    assert main(args) == 0
+    rows = list(csv.DictReader(open(tmp_path / "3dmatch_pairs.csv")))
+    assert len(rows) == 5 * 3 + 1 * 2  # 3DMatch: Graphite + 2 FPFH radii; 3DLoMatch: Graphite + the chosen FPFH
+    assert {r["method"] for r in rows if r["benchmark"] == "3DLoMatch"} == {"graphite", json.loads(
+        (tmp_path / "3dmatch.json").read_text())["fpfh_best"]}
+    summary = json.loads((tmp_path / "3dmatch.json").read_text())["summary"]
+    for name in ("3DMatch", "3DLoMatch"):
+        for method in ("graphite", "fpfh"):
+            s = summary[name][method]
+            assert 0 <= s["fmr"] <= 1 and 0 <= s["inlier_ratio"] <= 1 and 0 <= s["rr"] <= 1
+    text = (tmp_path / "benchmarks.md").read_text()
+    assert "## 3dmatch" in text and "FPFH radius sweep" in text
+    assert len(list((tmp_path / "cache").rglob("*.npz"))) == 4 * 3
+    assert main(args) == 0  # the second run reads every descriptor from the cache
+    assert len(list((tmp_path / "cache").rglob("*.npz"))) == 4 * 3
+    assert list(csv.DictReader(open(tmp_path / "3dmatch_pairs.csv"))) == rows
