@@ -62,6 +62,15 @@ def test_gt_log_maps_fragment_j_into_fragment_i():
     assert near(p.T_gt) > 0.6 and near(np.linalg.inv(p.T_gt)) < 0.3
 
 
+def test_pair_subset_is_seeded_and_in_file_order():
+    scene = data_path("scans", "3dmatch_redkitchen")
+    every = [p.name for p in load_pairs(scene, "3DLoMatch")]
+    some = [p.name for p in load_pairs(scene, "3DLoMatch", max_pairs=40)]
+    assert len(some) == 40 and len(set(some)) == 40
+    assert some == [p.name for p in load_pairs(scene, "3DLoMatch", max_pairs=40)]
+    assert some == [n for n in every if n in set(some)]
+
+
 # --------------------------------------------------------------------------- hand-made pair
 def _hand_made_pair():
     """10 target points 1 m apart; the source is the same points moved by inv(T).

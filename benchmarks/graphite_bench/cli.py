@@ -27,6 +27,8 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
     p.add_argument("--fpfh-radii", type=float, nargs="+", default=None, metavar="R",
                    help="3dmatch: FPFH radii swept, metres (default 0.10 0.15 0.20 0.25 0.30)")
     p.add_argument("--keypoints", type=int, default=5000, help="3dmatch: random keypoints per fragment (default 5000)")
+    p.add_argument("--max-pairs", type=int, default=None, metavar="N",
+                   help="3dmatch: score at most N pairs per list, a seeded random subset (default: all)")
     p.add_argument("--cache", default=None, help="3dmatch/dragon: descriptor cache folder (default: OUT/cache)")
     p.add_argument("--no-cache", action="store_true", help="3dmatch/dragon: compute every descriptor afresh, store nothing")
     p.add_argument("--workers", type=int, default=2, help="3dmatch/dragon: processes for matching and RANSAC (default 2)")
@@ -50,7 +52,7 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     cache = None if args.no_cache else (args.cache or "default")
     run_suite(args.out, quick=args.quick, data=args.data, weights=args.weights, log=log, parts=tuple(args.parts),
-              scan_options=dict(patch_radius=args.patch_radius, num_keypoints=args.keypoints, cache=cache, workers=args.workers,
+              scan_options=dict(patch_radius=args.patch_radius, num_keypoints=args.keypoints, max_pairs=args.max_pairs, cache=cache, workers=args.workers,
                                 progress=not args.quiet, **({} if args.fpfh_radii is None else {"fpfh_radii": tuple(args.fpfh_radii)})))
     if not args.quiet:
         print(f"wrote {Path(args.out) / 'benchmarks.md'} and results.json")

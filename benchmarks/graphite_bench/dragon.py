@@ -32,7 +32,9 @@ from .realscan import Pair, draw_keypoints, machine_line, run_benchmark, summary
 
 FOLDER = Path("scans") / "dragon_range"
 VOXEL = 0.002
-NUM_KEYPOINTS = 5000
+#: Up to this many keypoints per scan: the 2 mm scans hold 2.8k-7.6k points, so 5000 would take nearly every
+#: point of the smaller ones.
+NUM_KEYPOINTS = 2000
 KEYPOINT_SEED = 0
 ROTATION_SEED = 0
 PATCH_RADIUS_VOXELS = 10.0

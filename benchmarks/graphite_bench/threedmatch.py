@@ -48,6 +48,8 @@ FPFH_MAX_NN = 500
 #: Fragments of ``--quick``: 5 3DMatch pairs and 1 3DLoMatch pair among them.
 QUICK_FRAGMENTS = (0, 1, 2, 5)
 METHODS = ("graphite", "fpfh")
+#: Seed of the pair subset drawn by ``max_pairs``.
+PAIR_SEED = 0
 
 
 def read_gt_log(path: str | Path) -> list[tuple[int, int, np.ndarray]]:
@@ -89,20 +91,25 @@ def read_overlaps(path: str | Path) -> dict[tuple[int, int], float]:
     return out
 
 
-def load_pairs(scene: Path, list_name: str, fragments: Sequence[int] | None = None) -> list[Pair]:
+def load_pairs(scene: Path, list_name: str, fragments: Sequence[int] | None = None, max_pairs: int | None = None) -> list[Pair]:
     """Pairs of ``scene/list_name/gt.log`` (source = fragment j, target = fragment i), optionally
-    only those whose two fragments are in ``fragments``."""
+    only those whose two fragments are in ``fragments``, and at most ``max_pairs`` of them (a
+    random subset drawn with ``default_rng(PAIR_SEED)``, kept in file order)."""
     overlaps = read_overlaps(scene / list_name / "gt_overlap.log")
     keep = None if fragments is None else set(fragments)
-    return [Pair(f"{i}_{j}", f"cloud_bin_{j}", f"cloud_bin_{i}", T, overlaps.get((i, j)))
-            for i, j, T in read_gt_log(scene / list_name / "gt.log") if keep is None or {i, j} <= keep]
+    pairs = [Pair(f"{i}_{j}", f"cloud_bin_{j}", f"cloud_bin_{i}", T, overlaps.get((i, j)))
+             for i, j, T in read_gt_log(scene / list_name / "gt.log") if keep is None or {i, j} <= keep]
+    if max_pairs is not None and len(pairs) > max_pairs:
+        chosen = np.sort(np.random.default_rng(PAIR_SEED).choice(len(pairs), max_pairs, replace=False))
+        pairs = [pairs[k] for k in chosen]
+    return pairs
 
 
 def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike = "../shared/data", out: str | os.PathLike | None = None,
              methods: Sequence[str] = METHODS, quick: bool = False, *, patch_radius: float | None = None,
              fpfh_radii: Sequence[float] = FPFH_RADII, fpfh_max_nn: int = FPFH_MAX_NN,
              num_keypoints: int = NUM_KEYPOINTS, keypoint_seed: int = KEYPOINT_SEED,
-             cache: str | os.PathLike | None = "default", workers: int = 2, progress: bool = True,
+             max_pairs: int | None = None, cache: str | os.PathLike | None = "default", workers: int = 2, progress: bool = True,
              log: Callable[[str], None] = print) -> dict:
     """Score Graphite (a weights file) and the FPFH radius sweep on redkitchen 3DMatch and 3DLoMatch.
 
@@ -116,6 +123,7 @@ def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike =
         fpfh_radii: FPFH radii in metres; the highest 3DMatch FMR is reported as "fpfh".
         fpfh_max_nn: FPFH neighbour cap (500: the radius bounds the search).
         num_keypoints, keypoint_seed: the keypoint draw (5000, seed 0 by default).
+        max_pairs: score at most this many pairs per list (a seeded random subset; None: all).
         cache: descriptor cache folder; "default" is ``<out>/cache`` (or no cache without ``out``), None disables it.
         workers: processes for RANSAC.
         progress: tqdm bars on stderr; log: where progress lines go.
@@ -139,7 +147,9 @@ def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike =
     if not scene.is_dir():
         raise InvalidArgumentError(f"{str(scene)!r} is not a folder: pass the shared data folder as data")
     fragments = QUICK_FRAGMENTS if quick else None
-    pair_lists = {name: load_pairs(scene, name, fragments) for name in PAIR_LISTS}
+    if max_pairs is not None and max_pairs < 1:
+        raise InvalidArgumentError(f"max_pairs must be >= 1, got {max_pairs}")
+    pair_lists = {name: load_pairs(scene, name, fragments, max_pairs) for name in PAIR_LISTS}
     ids = sorted({c for pairs in pair_lists.values() for p in pairs for c in (p.source, p.target)})
     clouds = {c: np.load(scene / f"{c}.npy").astype(np.float64) for c in ids}
     keypoints = {c: draw_keypoints(len(clouds[c]), num_keypoints, keypoint_seed, int(c.rsplit("_", 1)[1])) for c in ids}
@@ -157,7 +167,8 @@ def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike =
         f"{num_keypoints} keypoints (seed {keypoint_seed}); {machine_line()}")
     result = run_benchmark(clouds, keypoints, pair_lists, chosen, th, ransac, cache=DescriptorCache(cache_dir),
                            workers=workers, show_progress=progress, log=log)
-    settings = {"data": str(scene), "quick": quick, "fragments": len(ids), "num_keypoints": num_keypoints, "keypoint_seed": keypoint_seed,
+    settings = {"data": str(scene), "quick": quick, "max_pairs": max_pairs, "fragments": len(ids), "num_keypoints": num_keypoints,
+                "keypoint_seed": keypoint_seed,
                 "weights": "bundled" if weights is None else str(weights), "patch_radius": None if extractor is None else extractor.patch_radius,
                 "fpfh_radii": list(fpfh_radii), "fpfh_max_nn": fpfh_max_nn, "normal_radius": 2 * VOXEL, "thresholds": th, "ransac": ransac}
     result.update(settings=settings, machine=machine_line(), wall_s=time.perf_counter() - t0)
@@ -171,7 +182,8 @@ def markdown(result: dict) -> str:
     s = result["settings"]
     th, rs = s["thresholds"], s["ransac"]
     radius = "—" if s["patch_radius"] is None else f"{s['patch_radius']:g} m"
-    text = (f"Redkitchen test fragments at 2.5 cm ({s['fragments']} fragments{', quick subset' if s['quick'] else ''}), "
+    subset = f", at most {s['max_pairs']} random pairs per list (seed {PAIR_SEED})" if s.get("max_pairs") else ""
+    text = (f"Redkitchen test fragments at 2.5 cm ({s['fragments']} fragments{', quick subset' if s['quick'] else ''}{subset}), "
             f"{s['num_keypoints']} random keypoints per fragment (seed {s['keypoint_seed']}), Graphite weights: {s['weights']} "
             f"(patch radius {radius}); FPFH max_nn {s['fpfh_max_nn']}, normals radius {s['normal_radius']:g} m / 30 neighbours, "
             f"radius chosen by 3DMatch FMR. Inlier: tau1 = {th.tau1:g} m; FMR: inlier ratio >= tau2 = {th.tau2:g}; "
