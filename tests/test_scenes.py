@@ -1,0 +1,169 @@
+"""The scan-like generator: poses and overlap, the sensor noise model, determinism, the cache, the stage."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from conftest import data_path
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from graphite_train.scenes import ScanDataConfig, ScanStage, dataset, load_or_build_scan_set
+from graphite_train.scenes.camera import Intrinsics, look_at
+from graphite_train.scenes.fragments import relative_pose, room_fragments
+from graphite_train.scenes.layout import make_room
+from graphite_train.scenes.noise import DepthNoise
+from graphite_train.scenes.pairs import overlap_ratio, pair_patches, transform
+from graphite_train.scenes.render import DepthRenderer
+from graphite_train.scenes.stage import not_negative_mask
+
+TINY = Intrinsics(width=80, height=60)
+
+
+@pytest.fixture(scope="module")
+def clean_room():
+    """A room and noise-free fragments of it (ideal depth, TSDF, 2.5 cm voxels)."""
+    rng = np.random.default_rng(5)
+    room = make_room(rng, furniture=(3, 5), clutter=(4, 8))
+    frags = room_fragments(room, rng, num_fragments=5, frames=3, intrinsics=TINY, noise=None)
+    return room, frags
+
+
+def test_render_gives_z_depth_of_a_wall():
+    wall = trimesh.creation.box(extents=(20, 0.1, 20)).apply_translation((0, 3.05, 0))
+    E = look_at(np.zeros(3), np.array([0.0, 1.0, 0.0]))
+    depth, cos = DepthRenderer(wall).render(Intrinsics(80, 60, 70.0), E)
+    # z-depth (not range along the ray) is the same everywhere on a fronto-parallel wall
+    assert np.allclose(depth, 3.0, atol=1e-4)
+    assert cos.min() < 0.85 and np.isclose(cos.max(), 1.0, atol=0.01)  # rays at the image border are oblique
+
+
+def test_fragments_lie_on_the_scene_at_their_poses(clean_room):
+    room, frags = clean_room
+    renderer = DepthRenderer(room.mesh)
+    assert len(frags) >= 3
+    for f in frags:
+        d = renderer.distance(transform(f.pose, f.points))
+        assert np.median(d) < 0.005 and np.quantile(d, 0.95) < 0.015
+        assert np.allclose(np.linalg.norm(f.normals, axis=1), 1.0)
+
+
+def test_overlap_from_poses_matches_the_points(clean_room):
+    _, frags = clean_room
+    checked = 0
+    for i in range(len(frags)):
+        for j in range(i + 1, len(frags)):
+            ref, src = frags[i], frags[j]
+            r = overlap_ratio(ref, src)
+            # the same share computed in the room's frame, from each fragment's own pose
+            d, _ = cKDTree(transform(ref.pose, ref.points)).query(transform(src.pose, src.points))
+            assert r == pytest.approx(float((d <= 0.0375).mean()), abs=2e-3)
+            if r > 0.2:
+                checked += 1
+                # overlapping points coincide with the other fragment's surface, not merely within the radius
+                assert np.median(d[d <= 0.0375]) < 0.012
+                wrong = np.eye(4)
+                wrong[:3, :3] = Rotation.from_euler("z", 10, degrees=True).as_matrix()
+                assert overlap_ratio(ref, src, relative_pose(ref, src) @ wrong) < 0.7 * r
+    assert checked >= 1
+
+
+def test_pair_patches_are_centred_on_true_correspondences(clean_room):
+    _, frags = clean_room
+    ref, src = frags[0], frags[1]
+    if overlap_ratio(ref, src) < 0.1:
+        ref, src = frags[1], frags[2]
+    pp = pair_patches(ref, src, np.random.default_rng(0), count=16, radius=0.2, patch_size=64)
+    assert pp is not None
+    # the anchor's own seed (slot 0) maps within a voxel of the positive's seed
+    assert np.linalg.norm(pp.anchor_xyz[:, 0] * 0.2, axis=1).max() < 0.025
+    assert np.all(pp.positive_xyz[:, 0] == 0)
+
+
+def test_noise_std_grows_with_depth_as_specified():
+    model = DepthNoise(subpixel=0, random_drop=0.0)
+    rng = np.random.default_rng(0)
+    for z in (0.8, 2.0, 3.5):
+        depth = np.full((200, 200), z, dtype=np.float32)
+        out = model.apply(depth, np.ones_like(depth), rng)
+        kept = out[out > 0]
+        assert len(kept) > 0.99 * depth.size
+        assert kept.std() == pytest.approx(model.sigma(z), rel=0.05)
+        assert abs(kept.mean() - z) < 3 * model.sigma(z) / np.sqrt(len(kept)) + 1e-6
+    assert model.sigma(3.5) > 5 * model.sigma(0.8)
+
+
+def test_noise_quantises_in_disparity_steps():
+    model = DepthNoise(sigma_a=0.0, sigma_b=0.0, random_drop=0.0, edge_drop=0.0)
+    depth = np.linspace(1.0, 3.0, 4000, dtype=np.float32).reshape(40, 100)
+    out = model.apply(depth, np.ones_like(depth), np.random.default_rng(0)).astype(np.float64)
+    c = model.disparity_constant * model.subpixel
+    steps = c / out
+    assert np.allclose(steps, np.round(steps), atol=1e-3)
+    levels = np.unique(out[(out > 1.95) & (out < 2.05)])
+    assert np.allclose(np.diff(levels), 2.0**2 / c, rtol=0.1)  # the depth step grows as z^2
+    assert np.abs(out - depth).max() <= 3.0**2 / c  # never more than one step away
+
+
+def test_noise_drops_grazing_returns_and_depth_edges():
+    model = DepthNoise(random_drop=0.0, edge_drop=1.0)
+    rng = np.random.default_rng(0)
+    depth = np.full((100, 100), 2.0, dtype=np.float32)
+    for angle, expected in ((50, 0.0), (79, 0.5), (86, 0.89)):
+        cos = np.full_like(depth, np.cos(np.radians(angle)))
+        dropped = (model.apply(depth, cos, rng) == 0).mean()
+        assert dropped == pytest.approx(expected, abs=0.03)
+    step = depth.copy()
+    step[:, 50:] = 3.0
+    out = model.apply(step, np.ones_like(step), rng)
+    assert (out[:, 48:52] == 0).all()  # within one pixel of the edge, on both sides
+    assert (out[:, :47] > 0).all() and (out[:, 53:] > 0).all()
+
+
+def test_generator_is_deterministic_and_seeded():
+    cfg = ScanDataConfig.tiny()
+    mesh_dir = data_path("meshes")
+    a = dataset.build_scan_set(cfg, 3, mesh_dir)
+    b = dataset.build_scan_set(cfg, 3, mesh_dir)
+    c = dataset.build_scan_set(cfg, 4, mesh_dir)
+    assert len(a) >= 8
+    for name, arr in a.arrays().items():
+        assert arr.tobytes() == getattr(b, name).tobytes(), name
+    assert len(a) != len(c) or a.anchor_feats.tobytes() != c.anchor_feats.tobytes()
+
+
+def test_cache_is_used(tmp_path, monkeypatch):
+    cfg = ScanDataConfig.tiny(num_scenes=1)
+    first = load_or_build_scan_set(cfg, 0, tmp_path)
+    assert len(list(tmp_path.glob("scan-*.npz"))) == 1
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("the cached set was rebuilt")
+
+    monkeypatch.setattr(dataset, "build_scan_set", no_build)
+    again = load_or_build_scan_set(cfg, 0, tmp_path)
+    assert again.anchor_feats.tobytes() == first.anchor_feats.tobytes()
+    with pytest.raises(AssertionError, match="rebuilt"):
+        load_or_build_scan_set(cfg, 1, tmp_path)  # another seed is another cache entry
+
+
+def test_not_negative_mask_excludes_near_positives_of_the_same_room():
+    scene = np.array([0, 0, 0, 1])
+    seeds = np.array([[0, 0, 0], [0.1, 0, 0], [2, 0, 0], [0, 0, 0]], dtype=np.float32)
+    m = not_negative_mask(scene, seeds, np.full(4, 0.2, dtype=np.float32), 1.5)
+    assert m[0, 1] and m[1, 0] and not m[0, 2] and not m[0, 3] and m.diagonal().all()
+    assert not not_negative_mask(scene, seeds, np.full(4, 0.2, dtype=np.float32), 0.0)[0, 1]
+
+
+def test_scan_stage_loss_trains_descriptors_and_values(tmp_path, random_net):
+    stage = ScanStage(steps=2, data=ScanDataConfig.tiny(num_scenes=1), batch_size=8)
+    stage.prepare(0, tmp_path, progress=False)
+    model = type(random_net)(random_net.config, random_net.graph_config)
+    model.load_state_dict(random_net.state_dict())
+    loss, parts = stage.loss(model.train(), np.random.default_rng(0), torch.device("cpu"))
+    assert torch.isfinite(loss) and set(parts) == {"L_D", "L_Vt"}
+    loss.backward()
+    assert model.trunk[0].lins[0].weight.grad.abs().sum() > 0
+    assert model.keypoint[-1].lins[0].weight.grad.abs().sum() > 0

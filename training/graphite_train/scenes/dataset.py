@@ -1,0 +1,166 @@
+"""The scan-like training set: rooms -> fragments -> pairs -> matched patches, cached on disk."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from tqdm.auto import tqdm
+
+from graphite_bench.protocols import load_unit_mesh, split_meshes
+
+from .camera import Intrinsics
+from .fragments import room_fragments
+from .layout import make_room
+from .noise import DepthNoise
+from .pairs import pair_patches, select_pairs, transform
+
+#: Bumped whenever the generator's output changes for the same configuration (invalidates caches).
+GENERATOR_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ScanDataConfig:
+    """What the generator makes (lengths in metres).
+
+    Attributes:
+        num_scenes: rooms. fragments_per_scene / frames_per_fragment: trajectory stretches per room
+            and depth frames fused into each. width / height: depth image size (pixels).
+        overlap: pairs are kept when their overlap (src into ref) lies in this range.
+        max_pairs_per_scene: at most this many pairs per room (drawn at random).
+        patches_per_pair: random anchor points per pair. patch_size: n.
+        radius: the patch radius of each pair is drawn uniformly in this range (m).
+        noise_scale: the axial noise of each room is the sensor model's times a factor drawn here.
+        held_out_fraction: share of the mesh folder kept out of the clutter (the held-out objects).
+    """
+
+    num_scenes: int = 48
+    fragments_per_scene: int = 10
+    frames_per_fragment: int = 6
+    width: int = 160
+    height: int = 120
+    overlap: tuple[float, float] = (0.1, 0.9)
+    max_pairs_per_scene: int = 16
+    patches_per_pair: int = 32
+    patch_size: int = 225
+    radius: tuple[float, float] = (0.15, 0.30)
+    noise_scale: tuple[float, float] = (0.7, 1.5)
+    held_out_fraction: float = 0.25
+
+    @classmethod
+    def tiny(cls, **changes) -> ScanDataConfig:
+        """A few small rooms at 80x60: for tests."""
+        base = dict(num_scenes=2, fragments_per_scene=6, frames_per_fragment=3, width=80, height=60,
+                    max_pairs_per_scene=4, patches_per_pair=8, patch_size=64)
+        return cls(**{**base, **changes})
+
+
+@dataclass
+class ScanPatchSet:
+    """S matched patch pairs, padded to width P (geometry stored as float16 to halve the cache).
+
+    Attributes:
+        anchor_feats / pos_feats: (S, P, 6) canonical features of the src and ref patches.
+        anchor_mask / pos_mask: (S, P) bool validity.
+        anchor_xyz: (S, P, 3) anchor members mapped into ref's frame, relative to the positive's
+            seed, in patch radii. pos_xyz: (S, P, 3) positive members, same frame and units.
+        pos_axis: (S, 3) float32 z axis of each positive's LRF (ref frame).
+        seeds_world: (S, 3) float32 positive seeds in the room's frame (m).
+        scene: (S,) int32 room index. radius: (S,) float32 patch radius (m).
+    """
+
+    anchor_feats: np.ndarray
+    anchor_mask: np.ndarray
+    anchor_xyz: np.ndarray
+    pos_feats: np.ndarray
+    pos_mask: np.ndarray
+    pos_xyz: np.ndarray
+    pos_axis: np.ndarray
+    seeds_world: np.ndarray
+    scene: np.ndarray
+    radius: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.scene)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+def _pad(arr: np.ndarray, width: int) -> np.ndarray:
+    out = np.zeros((arr.shape[0], width) + arr.shape[2:], dtype=arr.dtype)
+    out[:, : min(width, arr.shape[1])] = arr[:, :width]
+    return out
+
+
+def clutter_meshes(mesh_dir: Path | None, held_out_fraction: float) -> list[trimesh.Trimesh]:
+    """The training share of the shared meshes (``split_meshes`` seed 0), unit-normalised."""
+    if mesh_dir is None:
+        return []
+    train, _ = split_meshes(mesh_dir, held_out_fraction=held_out_fraction, seed=0)
+    return [load_unit_mesh(p) for p in train]
+
+
+def build_scan_set(cfg: ScanDataConfig, seed: int, mesh_dir: Path | None = None, progress: bool = False) -> ScanPatchSet:
+    """Generate the set (deterministic from ``seed``): one generator per room, seeded by (seed, room)."""
+    meshes = clutter_meshes(mesh_dir, cfg.held_out_fraction)
+    intr = Intrinsics(width=cfg.width, height=cfg.height)
+    w = cfg.patch_size
+    parts: dict[str, list[np.ndarray]] = {f.name: [] for f in dataclasses.fields(ScanPatchSet)}
+    for s in tqdm(range(cfg.num_scenes), desc="scan scenes", disable=not progress, leave=False):
+        rng = np.random.default_rng([seed, s])
+        room = make_room(rng, meshes)
+        k = rng.uniform(*cfg.noise_scale)
+        noise = DepthNoise(sigma_a=DepthNoise.sigma_a * k, sigma_b=DepthNoise.sigma_b * k)
+        frags = room_fragments(room, rng, num_fragments=cfg.fragments_per_scene, frames=cfg.frames_per_fragment,
+                               intrinsics=intr, noise=noise)
+        pairs = select_pairs(frags, cfg.overlap)
+        if len(pairs) > cfg.max_pairs_per_scene:
+            pairs = [pairs[i] for i in np.sort(rng.choice(len(pairs), cfg.max_pairs_per_scene, replace=False))]
+        for i, j, _ in pairs:
+            radius = float(rng.uniform(*cfg.radius))
+            pp = pair_patches(frags[i], frags[j], rng, count=cfg.patches_per_pair, radius=radius, patch_size=w)
+            if pp is None:
+                continue
+            n = len(pp.seeds_ref)
+            parts["anchor_feats"].append(_pad(pp.anchor.feats, w).astype(np.float16))
+            parts["anchor_mask"].append(_pad(pp.anchor.mask, w))
+            parts["anchor_xyz"].append(_pad(pp.anchor_xyz, w).astype(np.float16))
+            parts["pos_feats"].append(_pad(pp.positive.feats, w).astype(np.float16))
+            parts["pos_mask"].append(_pad(pp.positive.mask, w))
+            parts["pos_xyz"].append(_pad(pp.positive_xyz, w).astype(np.float16))
+            parts["pos_axis"].append(pp.positive.frames[:, :, 2].astype(np.float32))
+            parts["seeds_world"].append(transform(frags[i].pose, pp.seeds_ref).astype(np.float32))
+            parts["scene"].append(np.full(n, s, dtype=np.int32))
+            parts["radius"].append(np.full(n, radius, dtype=np.float32))
+    if not parts["scene"]:
+        raise RuntimeError("the scan generator produced no patch pairs; enlarge the configuration")
+    return ScanPatchSet(**{k: np.concatenate(v) for k, v in parts.items()})
+
+
+def cache_path(cfg: ScanDataConfig, seed: int, cache_dir: Path, mesh_names: list[str]) -> Path:
+    """Cache file name: a hash of everything that determines the set."""
+    key = json.dumps({"cfg": dataclasses.asdict(cfg), "seed": seed, "meshes": mesh_names, "v": GENERATOR_VERSION},
+                     sort_keys=True)
+    return Path(cache_dir) / f"scan-{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
+
+
+def load_or_build_scan_set(cfg: ScanDataConfig, seed: int, cache_dir: Path, mesh_dir: Path | None = None,
+                           progress: bool = False) -> ScanPatchSet:
+    """The set from ``cache_dir`` if built before with the same settings, else build and cache it."""
+    names = [] if mesh_dir is None else [p.name for p in split_meshes(mesh_dir, cfg.held_out_fraction, 0)[0]]
+    path = cache_path(cfg, seed, cache_dir, names)
+    if path.is_file():
+        with np.load(path) as z:
+            return ScanPatchSet(**{f.name: z[f.name] for f in dataclasses.fields(ScanPatchSet)})
+    data = build_scan_set(cfg, seed, mesh_dir, progress)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **data.arrays())
+    tmp.replace(path)
+    return data

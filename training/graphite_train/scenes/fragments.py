@@ -1,0 +1,65 @@
+"""Fragments of a room: short stretches of a trajectory, rendered, noised and fused, with exact poses."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Intrinsics, room_trajectory
+from .fusion import FRAGMENT_VOXEL, fuse_frames, voxelise
+from .layout import Room
+from .noise import DepthNoise
+from .render import DepthRenderer
+
+
+@dataclass
+class Fragment:
+    """One fused fragment.
+
+    Attributes:
+        points: (N, 3) float64 points (m) in the fragment frame (the first frame's camera).
+        normals: (N, 3) float64 unit normals estimated on ``points`` (signs arbitrary).
+        pose: (4, 4) float64 fragment-to-world transform.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    pose: np.ndarray
+
+
+def relative_pose(ref: Fragment, src: Fragment) -> np.ndarray:
+    """(4, 4) transform mapping ``src``'s points into ``ref``'s frame (3DMatch's gt.log convention)."""
+    return np.linalg.inv(ref.pose) @ src.pose
+
+
+def room_fragments(room: Room, rng: np.random.Generator, *, num_fragments: int = 8, frames: int = 6,
+                   span: tuple[float, float] = (0.25, 0.55), intrinsics: Intrinsics | None = None,
+                   noise: DepthNoise | None = None, voxel: float = FRAGMENT_VOXEL,
+                   min_points: int = 500) -> list[Fragment]:
+    """Fragments along one loop of a hand-held trajectory around ``room``.
+
+    Each fragment starts at a random phase of the loop and fuses ``frames`` frames spread over a
+    phase span drawn in ``span`` (radians of the loop). ``noise=None`` renders ideal depth.
+    Fragments with fewer than ``min_points`` points after voxelisation are dropped.
+    """
+    intrinsics = intrinsics or Intrinsics()
+    renderer = DepthRenderer(room.mesh)
+    starts = np.sort(rng.uniform(0, 2 * np.pi, num_fragments))
+    spans = rng.uniform(*span, num_fragments)
+    phases = (starts[:, None] + spans[:, None] * np.linspace(0, 1, frames)[None]).reshape(-1)
+    extrinsics = room_trajectory(rng, room.size, phases).reshape(num_fragments, frames, 4, 4)
+    out = []
+    for E in extrinsics:
+        depths = []
+        for e in E:
+            depth, incidence = renderer.render(intrinsics, e)
+            depths.append(depth if noise is None else noise.apply(depth, incidence, rng))
+        max_depth = noise.max_depth if noise is not None else 4.0
+        dense = fuse_frames(depths, E, intrinsics, max_depth=max_depth)
+        if len(dense) < min_points:
+            continue
+        points, normals = voxelise(dense, voxel)
+        if len(points) >= min_points:
+            out.append(Fragment(points=points, normals=normals, pose=np.linalg.inv(E[0])))
+    return out
