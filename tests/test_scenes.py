@@ -167,3 +167,15 @@ def test_scan_stage_loss_trains_descriptors_and_values(tmp_path, random_net):
     loss.backward()
     assert model.trunk[0].lins[0].weight.grad.abs().sum() > 0
     assert model.keypoint[-1].lins[0].weight.grad.abs().sum() > 0
+
+
+def test_scan_stage_runs_in_the_trainer(tmp_path):
+    from graphite_features.weights import load_weights
+    from graphite_train import TrainConfig, Trainer
+
+    stage = ScanStage(steps=3, data=ScanDataConfig.tiny(num_scenes=1), batch_size=8)
+    out = tmp_path / "scan.pt"
+    Trainer([stage], TrainConfig.quick(seed=0), device="cpu", progress=False).run(out, cache_dir=tmp_path)
+    _, metadata = load_weights(out)
+    assert metadata["scan_data"]["patch_pairs"] == len(stage.dataset)
+    assert set(metadata["final_losses"]) == {"L_D", "L_Vt"}

@@ -2,28 +2,18 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from graphite_features.model import GraphiteNet
+from graphite_train.batches import pad, to_device, trim
 from graphite_train.losses import descriptor_triplet, value_triplet
+from graphite_train.stage1 import CornerStage
 
 from .dataset import ScanDataConfig, ScanPatchSet, load_or_build_scan_set
-
-
-def _trim(mask: np.ndarray, *arrays: np.ndarray) -> list[np.ndarray]:
-    """Cut padded arrays (B, P, ...) to the widest valid patch in ``mask`` (B, P)."""
-    width = max(int(mask.sum(axis=1).max()), 1)
-    return [a[:, :width] for a in (mask, *arrays)]
-
-
-def _pad(arr: np.ndarray, width: int) -> np.ndarray:
-    out = np.zeros((arr.shape[0], width) + arr.shape[2:], dtype=arr.dtype)
-    out[:, : arr.shape[1]] = arr
-    return out
 
 
 def not_negative_mask(scene: np.ndarray, seeds_world: np.ndarray, radius: np.ndarray, exclude: float) -> np.ndarray:
@@ -42,13 +32,16 @@ class ScanStage:
 
     Loss: L_D (ratio triplet, hardest in-batch negative among non-near-positives) + value_weight *
     the stage-2 value triplet (values carried across the true pose against a wrong rotation), so
-    the keypoint branch keeps learning repeatable maxima without direct supervision.
+    the keypoint branch keeps learning repeatable maxima without direct supervision. Scans have no
+    score target; with ``replay`` (the run's corner stage) its score loss on ``batch_size // 2``
+    corner pairs is added with weight ``replay_weight``, as the pose-pair stage does.
 
     Attributes:
         steps: optimiser steps. mesh_dir: shared meshes for the clutter (training share only).
         data: generator configuration. batch_size: patch pairs per step. margin: triplet m.
         exclude_radius: near-positive exclusion, in patch radii (0 keeps only the diagonal out).
         value_weight: weight of the value triplet (0 trains descriptors only).
+        replay / replay_weight: corner stage whose score loss is replayed, and its weight.
     """
 
     steps: int
@@ -58,12 +51,19 @@ class ScanStage:
     margin: float = 1.0
     exclude_radius: float = 1.5
     value_weight: float = 1.0
+    replay: CornerStage | None = field(default=None, repr=False)
+    replay_weight: float = 0.0
     name: str = "scan"
     dataset: ScanPatchSet | None = field(default=None, repr=False)
+    metadata: dict = field(default_factory=dict)
 
     def prepare(self, seed: int, cache_dir: Path, progress: bool) -> None:
-        """Build the set for ``seed`` (or load it from ``cache_dir``)."""
-        self.dataset = load_or_build_scan_set(self.data, seed, Path(cache_dir), self.mesh_dir, progress)
+        """Build the set for ``seed`` (or load it from ``cache_dir``), and the replayed corners."""
+        if self.replay is not None and self.replay_weight > 0:
+            self.replay.prepare(seed, cache_dir, progress)
+        if self.dataset is None:
+            self.dataset = load_or_build_scan_set(self.data, seed, Path(cache_dir), self.mesh_dir, progress)
+            self.metadata = {"scan_data": {**asdict(self.data), "seed": seed, "patch_pairs": len(self.dataset)}}
 
     def loss(self, model: GraphiteNet, rng: np.random.Generator, device: torch.device) -> tuple[torch.Tensor, dict[str, float]]:
         """Loss of one batch drawn with ``rng``; returns (total, parts)."""
@@ -72,20 +72,22 @@ class ScanStage:
             raise RuntimeError("ScanStage.loss called before prepare")
         b = min(self.batch_size, len(data))
         idx = np.sort(rng.choice(len(data), size=b, replace=False))
-        am, af, ax = _trim(data.anchor_mask[idx], data.anchor_feats[idx], data.anchor_xyz[idx])
-        pm, pf, px = _trim(data.pos_mask[idx], data.pos_feats[idx], data.pos_xyz[idx])
+        am, af, ax = trim(data.anchor_mask[idx], data.anchor_feats[idx], data.anchor_xyz[idx])
+        pm, pf, px = trim(data.pos_mask[idx], data.pos_feats[idx], data.pos_xyz[idx])
         width = max(am.shape[1], pm.shape[1])
-        feats = np.concatenate([_pad(af, width), _pad(pf, width)]).astype(np.float32)
-        mask = np.concatenate([_pad(am, width), _pad(pm, width)])
-        to = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(device)  # noqa: E731
-        out = model.forward_patches(to(feats), to(mask), keypoints=self.value_weight > 0)
+        feats = np.concatenate([pad(af, width), pad(pf, width)]).astype(np.float32)
+        mask = np.concatenate([pad(am, width), pad(pm, width)])
+        feats_t, mask_t = to_device(device, feats, mask)
+        out = model.forward_patches(feats_t, mask_t, keypoints=self.value_weight > 0)
         not_neg = not_negative_mask(data.scene[idx], data.seeds_world[idx], data.radius[idx], self.exclude_radius)
-        l_d = descriptor_triplet(out.descriptors[:b], out.descriptors[b:], to(not_neg), self.margin)
-        parts = {"L_D": float(l_d.item())}
-        if self.value_weight <= 0:
-            return l_d, parts
-        angle = to(rng.uniform(np.pi / 3, 5 * np.pi / 3, b).astype(np.float32))
-        l_v = value_triplet(out.values[:b, : am.shape[1]], out.values[b:, : pm.shape[1]], to(ax.astype(np.float32)),
-                            to(px.astype(np.float32)), to(am), to(pm), to(data.pos_axis[idx]), angle, self.margin)
-        parts["L_Vt"] = float(l_v.item())
-        return l_d + self.value_weight * l_v, parts
+        l_d = descriptor_triplet(out.descriptors[:b], out.descriptors[b:], *to_device(device, not_neg), self.margin)
+        loss, parts = l_d, {"L_D": float(l_d.item())}
+        if self.value_weight > 0:
+            angle = rng.uniform(np.pi / 3, 5 * np.pi / 3, b).astype(np.float32)
+            tensors = to_device(device, ax.astype(np.float32), px.astype(np.float32), am, pm, data.pos_axis[idx], angle)
+            l_v = value_triplet(out.values[:b, : am.shape[1]], out.values[b:, : pm.shape[1]], *tensors, self.margin)
+            loss, parts["L_Vt"] = loss + self.value_weight * l_v, float(l_v.item())
+        if self.replay is not None and self.replay_weight > 0:
+            l_s = self.replay.score_replay(model, rng, device, self.batch_size // 2)
+            loss, parts["L_S"] = loss + self.replay_weight * l_s, float(l_s.item())
+        return loss, parts
