@@ -179,3 +179,15 @@ def test_scan_stage_runs_in_the_trainer(tmp_path):
     _, metadata = load_weights(out)
     assert metadata["scan_data"]["patch_pairs"] == len(stage.dataset)
     assert set(metadata["final_losses"]) == {"L_D", "L_Vt"}
+
+
+def test_voxelise_keeps_one_input_point_per_voxel():
+    from graphite_train.scenes.fusion import voxelise
+
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(0, 1, (5000, 2)), np.zeros(5000)]
+    down, normals = voxelise(pts, np.random.default_rng(1), 0.1)
+    cells = np.floor(down / 0.1).astype(int)
+    assert len(np.unique(cells, axis=0)) == len(down) == 100
+    assert cKDTree(pts).query(down)[0].max() == 0.0  # members of the input, not centroids
+    assert np.allclose(np.abs(normals[:, 2]), 1.0)

@@ -21,7 +21,7 @@ from .noise import DepthNoise
 from .pairs import pair_patches, select_pairs, transform
 
 #: Bumped whenever the generator's output changes for the same configuration (invalidates caches).
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 
 
 @dataclass(frozen=True)

@@ -59,7 +59,7 @@ def room_fragments(room: Room, rng: np.random.Generator, *, num_fragments: int =
         dense = fuse_frames(depths, E, intrinsics, max_depth=max_depth)
         if len(dense) < min_points:
             continue
-        points, normals = voxelise(dense, voxel)
+        points, normals = voxelise(dense, rng, voxel)
         if len(points) >= min_points:
             out.append(Fragment(points=points, normals=normals, pose=np.linalg.inv(E[0])))
     return out

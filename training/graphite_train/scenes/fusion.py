@@ -1,8 +1,8 @@
 """Fusing depth frames into a fragment, as 3DMatch did: a TSDF volume, its surface points, 2.5 cm voxels.
 
 3DMatch fused 50 depth frames per fragment into a TSDF and expressed the fragment in the frame
-of a reference camera; here Open3D's tensor ``VoxelBlockGrid`` does the fusion and the first
-frame's camera is the fragment frame.
+of a reference camera; here Open3D's tensor ``VoxelBlockGrid`` does the fusion (1 cm voxels) and
+the first frame's camera is the fragment frame.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
-from graphite_features.io.conversion import estimate_normals, to_legacy_point_cloud
+from graphite_features.io.conversion import estimate_normals
 
 from .camera import Intrinsics
 
@@ -58,11 +58,21 @@ def _sorted(points: np.ndarray) -> np.ndarray:
     return points[np.lexsort(points.T[::-1])]
 
 
-def voxelise(points: np.ndarray, voxel: float = FRAGMENT_VOXEL, normal_max_nn: int = 30) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel-downsample a fragment and estimate its normals the way the extractor does for a bare cloud.
+def voxelise(points: np.ndarray, rng: np.random.Generator, voxel: float = FRAGMENT_VOXEL,
+             normal_max_nn: int = 30) -> tuple[np.ndarray, np.ndarray]:
+    """Keep one fused point per voxel, as the 2.5 cm 3DMatch fragments distributed with
+    Predator/GeoTransformer do (MinkowskiEngine's ``sparse_quantize``: a member of each occupied
+    voxel of a grid anchored at the origin, not the voxel's centroid), and estimate normals the way
+    the extractor does for a bare cloud.
+
+    Args:
+        points: (N, 3) float64 fused points (m). rng: picks the member kept in each voxel.
+        voxel: grid step (m). normal_max_nn: neighbours for the normals.
 
     Returns:
         points (M, 3) float64 and unit normals (M, 3) float64 (signs arbitrary).
     """
-    down = _sorted(np.asarray(to_legacy_point_cloud(points).voxel_down_sample(voxel).points))
+    order = rng.permutation(len(points))
+    _, first = np.unique(np.floor(points[order] / voxel).astype(np.int64), axis=0, return_index=True)
+    down = _sorted(points[order[first]])
     return down, estimate_normals(down, max_nn=normal_max_nn)
