@@ -99,7 +99,7 @@ def cabinet(rng: np.random.Generator) -> tuple[list[trimesh.Trimesh], float, np.
     w, d, h = rng.uniform(0.5, 1.8), rng.uniform(0.3, 0.6), rng.uniform(0.5, 2.0)
     if rng.random() < 0.5:
         parts = [_box((w, d, h), (0, 0, h / 2))]
-        for k in range(int(rng.integers(1, 4))):  # door or drawer gaps as shallow grooves (small boxes)
+        for k in range(int(rng.integers(1, 4))):  # drawer edges and handles as thin strips on the front
             z = h * (k + 1) / 4
             parts.append(_box((w * 0.9, 0.01, 0.015), (0, d / 2 + 0.005, z)))
         return parts, h, np.array([w, d])
