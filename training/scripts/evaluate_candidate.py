@@ -1,0 +1,58 @@
+"""Graphite's figures for one weights file, for the experiment table of docs/model_card.md.
+
+Runs the harness's own benchmarks with Graphite only (FPFH's rows do not depend on the weights:
+they come from one full ``graphite bench --parts 3dmatch dragon`` run): redkitchen 3DMatch and
+3DLoMatch (``graphite_bench.threedmatch``), the dragon range scans (``graphite_bench.dragon``)
+and the held-out objects (``graphite_bench.tasks.object_registration``, 5 poses per mesh as in
+the model card). Example::
+
+    OMP_NUM_THREADS=1 python training/scripts/evaluate_candidate.py runs/mixed.pt --out runs/bench/mixed
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import graphite_features as gf
+from graphite_bench import dragon, threedmatch
+from graphite_bench.protocols import split_meshes
+from graphite_bench.tasks import object_registration
+
+KEYS = ("fmr", "fmr_mutual", "inlier_ratio", "inlier_ratio_mutual", "rr", "pairs")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("weights", help="weights file, or 'bundled'")
+    p.add_argument("--out", required=True)
+    p.add_argument("--data", default="../shared/data")
+    p.add_argument("--cache", default="runs/bench/cache")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--quick", action="store_true", help="the harness's quick subsets (a smoke test)")
+    args = p.parse_args()
+    weights = None if args.weights == "bundled" else args.weights
+    out = Path(args.out)
+    row: dict = {"weights": args.weights}
+    t0 = time.perf_counter()
+    r = threedmatch.evaluate(weights, args.data, out, methods=("graphite",), quick=args.quick, cache=args.cache,
+                             workers=args.workers, progress=False, log=lambda m: None)
+    for name in ("3DMatch", "3DLoMatch"):
+        row[name] = {k: r["summary"][name]["graphite"][k] for k in KEYS}
+    d = dragon.evaluate(weights, args.data, out, methods=("graphite",), quick=args.quick, cache=args.cache,
+                        workers=args.workers, progress=False, log=lambda m: None)
+    row["dragon"] = {k: v for k, v in d["summary"]["dragon"]["graphite"].items() if k in KEYS}
+    _, held_out = split_meshes(Path(args.data) / "meshes", held_out_fraction=0.25, seed=0)
+    obj = object_registration(held_out, features="graphite", extractor=gf.GraphiteExtractor(weights=weights),
+                              pairs_per_mesh=1 if args.quick else 5, seed=0, noise_sigma=0.01, resample_target=True)
+    row["objects"] = {k: obj[k] for k in ("success_rate", "adds_success_rate", "rot_mae")}
+    row["eval_s"] = time.perf_counter() - t0
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "row.json").write_text(json.dumps(row, indent=2))
+    print(json.dumps(row))
+
+
+if __name__ == "__main__":
+    main()
