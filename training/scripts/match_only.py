@@ -1,0 +1,67 @@
+"""Redkitchen FMR and inlier ratios from cached descriptors only (no RANSAC, so no registration recall).
+
+The same pairs, keypoints, descriptors (``graphite_bench``'s cache), matching and summaries as
+``graphite_bench.threedmatch.evaluate``; for when the machine is too loaded for the RANSAC part.
+A method whose descriptors are not all cached is skipped. Example::
+
+    python training/scripts/match_only.py runs/mixed.pt bundled --cache runs/bench/cache
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from graphite_bench import threedmatch
+from graphite_bench.descriptors import DescriptorCache, FpfhMethod, GraphiteMethod
+from graphite_bench.pair_protocol import Thresholds, match_pair, summarize
+from graphite_bench.realscan import draw_keypoints
+from graphite_features import GraphiteExtractor
+
+KEYS = ("fmr", "fmr_mutual", "inlier_ratio", "inlier_ratio_mutual", "pairs")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("weights", nargs="+", help="weights files, or 'bundled'")
+    p.add_argument("--data", default="../shared/data")
+    p.add_argument("--cache", default="runs/bench/cache")
+    p.add_argument("--json", default=None)
+    args = p.parse_args()
+    scene = Path(args.data) / threedmatch.SCENE
+    lists = {name: threedmatch.load_pairs(scene, name) for name in threedmatch.PAIR_LISTS}
+    ids = sorted({c for pairs in lists.values() for q in pairs for c in (q.source, q.target)})
+    clouds = {c: np.load(scene / f"{c}.npy").astype(np.float64) for c in ids}
+    kps = {c: draw_keypoints(len(clouds[c]), threedmatch.NUM_KEYPOINTS, threedmatch.KEYPOINT_SEED, int(c.rsplit("_", 1)[1]))
+           for c in ids}
+    methods = {w: GraphiteMethod(GraphiteExtractor(weights=None if w == "bundled" else w)) for w in args.weights}
+    methods.update({f"fpfh {r:.2f} m": FpfhMethod(radius=float(r), normal_radius=2 * threedmatch.VOXEL,
+                                                   max_nn=threedmatch.FPFH_MAX_NN) for r in threedmatch.FPFH_RADII})
+    cache, th, out = DescriptorCache(args.cache), Thresholds(), {}
+    for label, m in methods.items():
+        folder = Path(args.cache) / m.key()["method"]
+        paths = [folder / f"{cache.cache_key(m, clouds[c], kps[c])[:32]}.npz" for c in ids]
+        if not all(q.is_file() for q in paths):
+            print(f"{label}: {sum(q.is_file() for q in paths)}/{len(ids)} fragments cached, skipped")
+            continue
+        desc = {c: cache.get(m, clouds[c], kps[c])[0] for c in ids}
+        out[label] = {}
+        for name, pairs in lists.items():
+            rows = []
+            for q in pairs:
+                r = match_pair(clouds[q.source][kps[q.source]], clouds[q.target][kps[q.target]], desc[q.source],
+                               desc[q.target], q.T_gt, th.tau1)
+                r.pop("corres")
+                rows.append(r)
+            s = summarize(rows, th)
+            out[label][name] = {k: s[k] for k in KEYS}
+        print(label, json.dumps(out[label]))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
