@@ -26,7 +26,9 @@ KEYS = ("fmr", "fmr_mutual", "inlier_ratio", "inlier_ratio_mutual", "pairs")
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("weights", nargs="+", help="weights files, or 'bundled'")
+    p.add_argument("weights", nargs="*", help="weights files, or 'bundled'")
+    p.add_argument("--fpfh-radii", type=float, nargs="*", default=list(threedmatch.FPFH_RADII),
+                   help="FPFH radii (m) to score, among the harness's sweep")
     p.add_argument("--data", default="../shared/data")
     p.add_argument("--cache", default="runs/bench/cache")
     p.add_argument("--json", default=None)
@@ -39,7 +41,7 @@ def main() -> None:
            for c in ids}
     methods = {w: GraphiteMethod(GraphiteExtractor(weights=None if w == "bundled" else w)) for w in args.weights}
     methods.update({f"fpfh {r:.2f} m": FpfhMethod(radius=float(r), normal_radius=2 * threedmatch.VOXEL,
-                                                   max_nn=threedmatch.FPFH_MAX_NN) for r in threedmatch.FPFH_RADII})
+                                                   max_nn=threedmatch.FPFH_MAX_NN) for r in args.fpfh_radii})
     cache, th, out = DescriptorCache(args.cache), Thresholds(), {}
     for label, m in methods.items():
         folder = Path(args.cache) / m.key()["method"]
