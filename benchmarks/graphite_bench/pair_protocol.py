@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-import torch
 
 from graphite_features.io.conversion import to_legacy_point_cloud
+from graphite_features.matching import match
 from graphite_features.metrics import feature_match_recall, inlier_ratio, registration_success, relative_pose_errors
 from graphite_features.registration import reproducible_open3d
 
@@ -56,15 +56,8 @@ class RansacSettings:
     seed: int = 0
 
 
-#: Source rows per block of the distance matrix (a block is this x T float32 distances).
-_MATCH_BLOCK = 2048
-
-
 def nearest_matches(src_desc: np.ndarray, tgt_desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest neighbours in descriptor space, both ways, from one brute-force distance matrix.
-
-    The same matches as ``graphite_features.matching.match`` (its KD-tree takes about a second
-    per 5000 x 5000 pair in 32-33 dimensions; one float32 matrix product takes a fraction of it).
+    """Nearest neighbours in descriptor space with :func:`graphite_features.match`, plain and mutual.
 
     Args:
         src_desc: (S, D) source descriptors; tgt_desc: (T, D) target descriptors.
@@ -73,25 +66,7 @@ def nearest_matches(src_desc: np.ndarray, tgt_desc: np.ndarray) -> tuple[np.ndar
         ``(plain, mutual)``: (S, 2) int32 rows (source index, nearest target index) and the
         (K, 2) int32 subset whose target's nearest source is that source, sorted by source index.
     """
-    a = torch.from_numpy(np.ascontiguousarray(src_desc, dtype=np.float32))
-    b = torch.from_numpy(np.ascontiguousarray(tgt_desc, dtype=np.float32))
-    b_sq = (b * b).sum(1)
-    ab = torch.empty(len(a), dtype=torch.int64)
-    col_best = torch.full((len(b),), float("inf"))
-    col_arg = torch.zeros(len(b), dtype=torch.int64)
-    with torch.inference_mode():
-        for s in range(0, len(a), _MATCH_BLOCK):
-            blk = a[s:s + _MATCH_BLOCK]
-            d = torch.addmm(b_sq.expand(len(blk), -1), blk, b.T, alpha=-2.0)  # squared distances less |a|^2
-            ab[s:s + len(blk)] = d.argmin(1)
-            v, i = d.add_((blk * blk).sum(1, keepdim=True)).min(0)
-            better = v < col_best
-            col_best[better], col_arg[better] = v[better], i[better] + s
-    rows = np.arange(len(a))
-    ab_np, ba_np = ab.numpy(), col_arg.numpy()
-    plain = np.stack([rows, ab_np], axis=1).astype(np.int32)
-    keep = ba_np[ab_np] == rows
-    return plain, np.ascontiguousarray(plain[keep])
+    return match(src_desc, tgt_desc, mutual=False), match(src_desc, tgt_desc, mutual=True)
 
 
 def match_pair(src_kp: np.ndarray, tgt_kp: np.ndarray, src_desc: np.ndarray, tgt_desc: np.ndarray,

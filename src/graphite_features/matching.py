@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
 
 from .errors import InvalidArgumentError
+
+#: Bytes of one block of the distance matrix (rows of A x all of B, float64).
+BLOCK_BYTES = 64 * 2**20
 
 
 def _as_descriptor_array(features, name: str) -> np.ndarray:
@@ -46,12 +48,40 @@ def match(features_a, features_b, *, mutual: bool = True) -> np.ndarray:
     b = _as_descriptor_array(features_b, "features_b")
     if a.shape[1] != b.shape[1]:
         raise InvalidArgumentError(f"descriptor dimensions differ: features_a has {a.shape[1]}, features_b has {b.shape[1]}")
-    a = a.astype(np.float32, copy=False)
-    b = b.astype(np.float32, copy=False)
-    _, ab = cKDTree(b).query(a, k=1, workers=-1)
+    ab, ba = _nearest(a.astype(np.float32, copy=False), b.astype(np.float32, copy=False), both=mutual)
     rows = np.arange(len(a))
     if mutual:
-        _, ba = cKDTree(a).query(b, k=1, workers=-1)
         keep = ba[ab] == rows
         rows, ab = rows[keep], ab[keep]
     return np.ascontiguousarray(np.stack([rows, ab], axis=1), dtype=np.int32)
+
+
+def _nearest(a: np.ndarray, b: np.ndarray, both: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Exact nearest neighbours by brute force: (N,) index into B of each A row, and with ``both``
+    the (M,) index into A of each B row; ties go to the lower index.
+
+    Squared distances ||a||^2 - 2 a.b + ||b||^2 come from float64 matrix products over blocks of A
+    rows (at most ``BLOCK_BYTES`` each): a float32 product of 32-D unit vectors rounds distances
+    near 1e-7 and would break near-ties differently from an exact search. A KD-tree is slow in
+    32 dimensions; the products run on BLAS.
+    """
+    a64, b64 = a.astype(np.float64), b.astype(np.float64)
+    a_sq, b_sq = np.einsum("ij,ij->i", a64, a64), np.einsum("ij,ij->i", b64, b64)
+    step = max(1, BLOCK_BYTES // (8 * len(b64)))
+    ab = np.empty(len(a64), dtype=np.int64)
+    col_best = np.full(len(b64), np.inf) if both else None
+    col_arg = np.zeros(len(b64), dtype=np.int64) if both else None
+    bt = np.ascontiguousarray(b64.T)
+    buf = np.empty((min(step, len(a64)), len(b64)))  # one block, reused
+    for s in range(0, len(a64), step):
+        d = np.matmul(a64[s:s + step], bt, out=buf[:len(a64[s:s + step])])
+        d *= -2.0
+        d += b_sq
+        d += a_sq[s:s + step, None]
+        ab[s:s + len(d)] = d.argmin(1)
+        if both:
+            v = d.min(0)
+            i = (d == v).argmax(0)  # the first row at the minimum; d.argmin(0) would copy the block
+            better = v < col_best  # strict: an earlier block keeps a tie
+            col_best[better], col_arg[better] = v[better], i[better] + s
+    return ab, col_arg
