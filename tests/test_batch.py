@@ -234,3 +234,45 @@ def test_a_broken_pool_reports_every_remaining_task(monkeypatch):
     assert sorted(results) == list(range(12))  # nothing lost
     failed = [i for i, v in results.items() if isinstance(v, tuple)]
     assert len(failed) == 7 and all("terminated abruptly" in results[i][1] for i in failed)
+
+
+def test_cli_registers_the_pairs_of_a_file(capsys, tmp_path, clouds):
+    good, broken = clouds
+    pairs_file = tmp_path / "pairs.txt"
+    # relative paths are relative to the file's folder; comments and blank lines are skipped
+    pairs_file.write_text(f"# source target\n{good[0]} {good[1]}\n\n{good[0]} {broken}  # unreadable\n"
+                          f"{good[1]} {good[0]}\n")
+    output = tmp_path / "out" / "poses.jsonl"
+    status = cli.main(["register", "--pairs", str(pairs_file), "-o", str(output), "--workers", "2",
+                       "--features", "fpfh", "--num-seeds", "300", "--no-icp", "-q"])
+    err = capsys.readouterr().err
+    assert status == 1  # one pair failed
+    assert err.count("\n") == 1 and "broken.ply" in err and "(skipped)" in err
+    lines = [json.loads(line) for line in output.read_text().splitlines()]
+    assert [(r["source"], r["target"]) for r in lines] == [(str(good[0]), str(good[1])), (str(good[0]), str(broken)),
+                                                           (str(good[1]), str(good[0]))]
+    assert set(lines[1]) == {"source", "target", "error", "seconds"}
+    for r in (lines[0], lines[2]):
+        assert {"transformation", "fitness", "inlier_rmse", "voxel_size", "voxel_size_estimated", "success",
+                "seconds"} <= set(r)
+        assert r["voxel_size_estimated"] is True and np.array(r["transformation"]).shape == (4, 4)
+    alone = gf.register(good[1], good[0], features="fpfh", num_seeds=300, icp=False)
+    np.testing.assert_allclose(lines[2]["transformation"], np.asarray(alone.transformation), atol=1e-9)
+
+
+def test_pairs_file_paths_are_relative_to_its_folder_and_bad_lines_are_one_error(capsys, tmp_path, clouds):
+    good, _ = clouds
+    pairs_file = good[0].parent / "pairs.txt"
+    pairs_file.write_text(f"{good[0].name} {good[1].name}\n")
+    assert cli.read_pairs_file(pairs_file) == [(str(good[0]), str(good[1]))]
+    bad = tmp_path / "bad.txt"
+    bad.write_text("a.ply b.ply\nonly_one.ply\n")
+    assert cli.main(["register", "--pairs", str(bad)]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "line 2" in err
+    assert cli.main(["register", "--pairs", str(tmp_path / "missing.txt")]) == 1
+    assert "does not exist" in capsys.readouterr().err
+    assert cli.main(["register", str(good[0]), str(good[1]), "--workers", "2"]) == 1
+    assert "--pairs" in capsys.readouterr().err
+    assert cli.main(["register", str(good[0])]) == 1
+    assert "SRC and TGT" in capsys.readouterr().err

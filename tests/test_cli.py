@@ -275,3 +275,26 @@ def test_missing_bundled_weights_error_says_what_to_do(capsys, monkeypatch, tmp_
     status, _, err = run(capsys, "describe", pair[0], "-o", tmp_path / "x.npz")
     assert status == 1
     assert_one_line_error(err, "does not exist; pass --weights PATH")
+
+
+def test_register_passes_the_device_and_builds_no_extractor(capsys, monkeypatch, pair, weights_file):
+    import open3d as o3d
+
+    from graphite_features import extractor, registration
+
+    calls = []
+    monkeypatch.setattr(registration, "register", lambda *a, **kw: calls.append(kw) or
+                        o3d.pipelines.registration.RegistrationResult())
+    monkeypatch.setattr(extractor.GraphiteExtractor, "__init__", lambda *a, **kw: pytest.fail("the CLI built an extractor"))
+    src, ref, _ = pair
+    status, _, _ = run(capsys, "register", src, ref, "--weights", weights_file, "--device", "cpu", "-q")
+    assert status == cli.EXIT_NOT_SUCCESSFUL  # the stand-in result has fitness 0
+    assert calls[0]["device"] == "cpu" and calls[0]["weights"] == str(weights_file) and "extractor" not in calls[0]
+
+
+def test_register_unsupported_device_is_one_clear_line(capsys, pair):
+    src, ref, _ = pair
+    status, stdout, err = run(capsys, "register", src, ref, "--device", "mps")
+    assert status == 1 and err.count("\n") == 1 and "'mps' is not supported" in err and "Traceback" not in err
+    with pytest.raises(gf.InvalidArgumentError, match="not supported"):
+        gf.register(src, ref, device="mps")

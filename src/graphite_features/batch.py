@@ -123,8 +123,8 @@ def _register_task(source: str, target: str, options: dict) -> tuple[dict | None
 def register_record(source, target, *, voxel_size: float | None = None, weights=None, **register_options) -> dict:
     """Register one pair and return the JSON record ``register_many`` writes for it.
 
-    Keys: transformation (4x4 list), fitness, inlier_rmse, voxel_size (the one used) and
-    success (False for the failure signature: near-identity motion with fitness < 0.1).
+    Keys: transformation (4x4 list), fitness, inlier_rmse, voxel_size (the one used),
+    voxel_size_estimated and success (False for the failure signature: near-identity motion with fitness < 0.1).
     """
     from .assessment import is_unregistered
     from .io.conversion import as_point_set
@@ -137,7 +137,8 @@ def register_record(source, target, *, voxel_size: float | None = None, weights=
         result = register(src, tgt, voxel_size=voxel_size, weights=weights, **register_options)
     T = np.asarray(result.transformation)
     return {"transformation": T.tolist(), "fitness": result.fitness, "inlier_rmse": result.inlier_rmse,
-            "voxel_size": voxel, "success": result.fitness > 0 and not is_unregistered(T, result.fitness, voxel)}
+            "voxel_size": voxel, "voxel_size_estimated": voxel_size is None,
+            "success": result.fitness > 0 and not is_unregistered(T, result.fitness, voxel)}
 
 
 # --------------------------------------------------------------------------- scheduling

@@ -157,26 +157,74 @@ def _cmd_describe(args) -> int:
     return 0
 
 
+def read_pairs_file(path) -> list[tuple[str, str]]:
+    """(source, target) paths from a text file of "SOURCE TARGET" lines.
+
+    Relative paths are relative to the file's folder; blank lines and ``#`` comments are skipped.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InvalidArgumentError(f"pairs file {str(path)!r} does not exist")
+    pairs = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        fields = line.split("#", 1)[0].split()
+        if not fields:
+            continue
+        if len(fields) != 2:
+            raise InvalidArgumentError(f"pairs file {str(path)!r}, line {number}: expected 'SOURCE TARGET', "
+                                       f"got {len(fields)} field(s)")
+        pairs.append(tuple(str(path.parent / f) for f in fields))
+    if not pairs:
+        raise InvalidArgumentError(f"pairs file {str(path)!r} holds no 'SOURCE TARGET' line")
+    return pairs
+
+
+def _cmd_register_many(args) -> int:
+    from .batch import register_many
+
+    if args.source is not None or args.plot or args.json:
+        raise InvalidArgumentError("--pairs takes no SRC/TGT, --plot or --json (every line of the output is JSON)")
+    pairs = read_pairs_file(args.pairs)
+    output = Path(args.output) if args.output else Path(args.pairs).with_suffix(".jsonl")
+    if output.resolve() == Path(args.pairs).resolve():
+        raise InvalidArgumentError(f"output {str(output)!r} would replace the pairs file; give -o OUT.jsonl")
+    _prepare_output(output)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        # failures are reported below as errors, one line each
+        warnings.filterwarnings("ignore", message=r".*\(skipped\)$", category=GraphiteWarning)
+        items = register_many(pairs, output, workers=args.workers, client=args.scheduler, voxel_size=args.voxel_size,
+                              weights=args.weights, progress=not args.quiet, features=args.features,
+                              device=args.device, icp=not args.no_icp, seed=args.seed, num_seeds=args.num_seeds,
+                              num_threads=args.threads)
+    failed = [item for item in items if not item.ok]
+    unsuccessful = [item for item in items if item.ok and not item.summary["success"]]
+    for item in failed:
+        print(f"graphite register: error: {item.input}: {item.error} (skipped)", file=sys.stderr)
+    if not args.quiet:
+        print(f"registered {len(items) - len(failed)} of {len(items)} pairs in {time.perf_counter() - t0:.2f} s "
+              f"({len(unsuccessful)} not successful, {len(failed)} failed) -> {output}")
+    return 1 if failed else EXIT_NOT_SUCCESSFUL if unsuccessful else 0
+
+
 def _cmd_register(args) -> int:
     from .assessment import is_unregistered
     from .io.conversion import read_point_cloud
     from .registration import estimate_voxel_size, register
 
-    _check_pictures(args.plot)
-    output = _prepare_output(args.output) if args.output else None
     if args.weights is not None and args.features != "graphite":
         raise InvalidArgumentError("--weights applies to --features graphite only")
-    extractor = None
+    if args.pairs:
+        return _cmd_register_many(args)
+    if args.source is None or args.target is None:
+        raise InvalidArgumentError("give SRC and TGT, or --pairs FILE")
+    if args.workers is not None or args.scheduler:
+        raise InvalidArgumentError("--workers and --scheduler register many pairs: give --pairs FILE")
+    _check_pictures(args.plot)
+    output = _prepare_output(args.output) if args.output else None
     with _progress(1, "reading clouds", args.quiet, unit="step") as bar:
         source, target = read_point_cloud(args.source), read_point_cloud(args.target)
         voxel = args.voxel_size if args.voxel_size is not None else estimate_voxel_size(source)
-        if args.features == "graphite":
-            from .config import RegistrationConfig
-            from .extractor import GraphiteExtractor
-
-            cfg = RegistrationConfig()  # register's default extractor, on the chosen device
-            extractor = GraphiteExtractor(args.weights, patch_radius=cfg.patch_radius_factor * voxel,
-                                          num_seeds=cfg.graphite_num_seeds, device=args.device)
 
         shown = ["reading clouds"]
 
@@ -190,9 +238,9 @@ def _cmd_register(args) -> int:
             bar.refresh()
 
         t0 = time.perf_counter()
-        result = register(source, target, voxel_size=args.voxel_size, features=args.features, extractor=extractor,
-                          icp=not args.no_icp, seed=args.seed, num_seeds=args.num_seeds, progress=advance,
-                          num_threads=args.threads)
+        result = register(source, target, voxel_size=args.voxel_size, features=args.features, weights=args.weights,
+                          device=args.device, icp=not args.no_icp, seed=args.seed, num_seeds=args.num_seeds,
+                          progress=advance, num_threads=args.threads)
         elapsed = time.perf_counter() - t0
         T = np.asarray(result.transformation)
         if args.plot:
@@ -302,8 +350,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_describe)
 
     p = sub.add_parser("register", help="register SRC onto TGT; prints the 4x4 transformation")
-    p.add_argument("source")
-    p.add_argument("target")
+    p.add_argument("source", nargs="?", help="source cloud file (the transformation maps it into TGT)")
+    p.add_argument("target", nargs="?", help="target cloud file")
+    p.add_argument("--pairs", metavar="FILE", default=None,
+                   help="register many pairs instead: a text file of 'SOURCE TARGET' lines (paths relative to its folder; "
+                        "# comments); writes one JSON line per pair to -o (default FILE with suffix .jsonl)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="with --pairs: worker processes, one thread each (default: one per CPU core)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="with --pairs: run on this Dask scheduler (tcp://host:8786; needs graphite-features[dask])")
     p.add_argument("--voxel-size", type=float, default=None, help="voxel in the clouds' units (default: estimated)")
     p.add_argument("--features", choices=("graphite", "fpfh"), default="graphite")
     p.add_argument("--weights", default=None, help="Graphite weights file (default: bundled)")
@@ -312,7 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")
     p.add_argument("--seed", type=int, default=0)
     _add_threads_option(p)
-    p.add_argument("-o", "--output", help="write the 4x4 transformation to this text file")
+    p.add_argument("-o", "--output", help="write the 4x4 transformation to this text file (--pairs: the JSON-lines file)")
     p.add_argument("--json", action="store_true",
                    help="print a JSON object instead of text: transformation, fitness, inlier_rmse, voxel_size, "
                         "voxel_size_estimated, success, seconds")

@@ -14,6 +14,7 @@ import open3d as o3d
 
 from .assessment import is_unregistered
 from .config import RegistrationConfig
+from .device import resolve_device
 from .errors import GraphiteWarning, InvalidArgumentError, check_positive, check_positive_int
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
 from .io.conversion import PointSet, as_point_set, estimate_normals, to_legacy_point_cloud
@@ -172,6 +173,7 @@ def register(
     anchor: str = "seeds",
     progress: Progress | None = None,
     num_threads: int | None = None,
+    device: str | None = None,
 ) -> reg.RegistrationResult:
     """Register ``source`` onto ``target``: the returned transformation maps source into target.
 
@@ -213,6 +215,9 @@ def register(
             extractor's ``num_threads`` if it has one, else the cores not kept busy by other
             processes when the call starts (at most ``torch.get_num_threads()``). The caller's
             torch and Open3D settings are restored afterwards; the result does not depend on it.
+        device: where the default extractor's network runs: "cpu" (None, the default), "cuda",
+            "cuda:N" or "auto". Ignored when ``extractor`` is given (it has its own device) and
+            with ``features="fpfh"``.
 
     Returns:
         ``open3d.pipelines.registration.RegistrationResult``; ``fitness`` is the share of
@@ -234,6 +239,9 @@ def register(
         raise InvalidArgumentError(f"anchor must be 'seeds' or 'keypoints', got {anchor!r}")
     if min_score is not None and not 0 <= min_score < 1:
         raise InvalidArgumentError(f"min_score must lie in [0, 1), got {min_score}")
+    device = "cpu" if device is None else device
+    if features == "graphite" and extractor is None:
+        resolve_device(device)  # a bad device fails here, before any work
     src = as_point_set(source, name="source", min_points=MIN_CLOUD_POINTS)
     tgt = as_point_set(target, name="target", min_points=MIN_CLOUD_POINTS)
     voxel = _estimate_voxel(src.points) if voxel_size is None else check_positive("voxel_size", voxel_size)
@@ -256,7 +264,7 @@ def register(
         if features == "graphite":
             if extractor is None:
                 extractor = GraphiteExtractor(weights, patch_radius=cfg.patch_radius_factor * voxel,
-                                              num_seeds=cfg.graphite_num_seeds, num_threads=threads)
+                                              num_seeds=cfg.graphite_num_seeds, num_threads=threads, device=device)
             elif extractor.num_threads != threads:  # its calls run on the count decided here
                 extractor = extractor.replace(num_threads=threads)
             seed_count, seed_method = extractor.num_seeds, extractor.seed_method
