@@ -165,3 +165,23 @@ def test_default_seed_counts_graphite_2000_fpfh_5000(monkeypatch):
         with pytest.raises(Stop):
             gf.register(src, ref, voxel_size=0.025, **kwargs)
     assert seen == [2000, 5000, 300, 300]
+
+
+def test_device_goes_to_the_default_extractor_and_is_ignored_with_one(monkeypatch, object_pair, object_extractor, random_net):
+    from graphite_features import registration
+
+    built = []
+    real = registration.GraphiteExtractor
+
+    def recording(*args, **kwargs):
+        built.append(kwargs.get("device"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(registration, "GraphiteExtractor", recording)
+    src, tgt, _ = object_pair
+    gf.register(src, tgt, weights=random_net, device="cpu", num_seeds=20, icp=False)
+    assert built == ["cpu"]
+    gf.register(src, tgt, extractor=object_extractor, device="mps", num_seeds=20, icp=False)  # its own device
+    assert built == ["cpu"]
+    with pytest.raises(gf.InvalidArgumentError, match="'mps' is not supported"):
+        gf.register(src, tgt, device="mps")
