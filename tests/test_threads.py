@@ -148,3 +148,26 @@ def test_cli_threads_option(capsys, tmp_path, caller_threads):
     status = cli.main(["describe", str(folder / "src.npy"), "-o", str(tmp_path / "d.npz"), "--threads", "0"])
     _, err = capsys.readouterr()
     assert status == 1 and "num_threads" in err and len(err.strip().splitlines()) == 1
+
+
+def test_overlapping_calls_from_python_threads_share_one_setting_and_restore_it():
+    import threading
+
+    from graphite_features.threads import limit_threads
+
+    before = torch.get_num_threads()
+    inside, go = [], threading.Barrier(3)
+
+    def work(n):
+        with limit_threads(n, open3d=True) as in_force:
+            go.wait()  # all three blocks overlap here
+            inside.append((in_force, torch.get_num_threads()))
+            go.wait()
+
+    threads = [threading.Thread(target=work, args=(n,)) for n in (1, 2, 3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len({count for pair in inside for count in pair}) == 1  # one count in force for all of them
+    assert torch.get_num_threads() == before

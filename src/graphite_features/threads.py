@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import threading
 import time
 
 import open3d as o3d
@@ -73,20 +74,42 @@ def resolve_num_threads(num_threads: int | None) -> int:
     return max(1, min(torch.get_num_threads(), idle))
 
 
+_lock = threading.Lock()
+_active = 0
+_saved: tuple[int, int] = (0, 0)
+
+
 @contextlib.contextmanager
 def limit_threads(num_threads: int, *, open3d: bool = False):
     """Run the block with torch (and optionally Open3D) on ``num_threads`` threads, restoring
-    the caller's settings afterwards, also when the block raises."""
-    previous = torch.get_num_threads()
-    previous_o3d = o3d.utility.get_max_threads() if open3d else None
-    if num_threads != previous:
-        torch.set_num_threads(num_threads)
-    if open3d:
-        o3d.utility.set_max_threads(num_threads)
+    the caller's settings afterwards, also when the block raises.
+
+    Thread counts are process-wide, so calls that overlap (nested, or from several Python threads
+    at once) share the setting of the first of them, and the caller's settings come back when the
+    last one ends: changing the count while another call computes would change that call's
+    arithmetic, and interleaved restores would leave a wrong count behind.
+
+    Yields:
+        The torch thread count in force for the block.
+    """
+    global _active, _saved
+    with _lock:
+        if _active == 0:
+            _saved = (torch.get_num_threads(), o3d.utility.get_max_threads())
+            if num_threads != _saved[0]:
+                torch.set_num_threads(num_threads)
+            if open3d:
+                o3d.utility.set_max_threads(num_threads)
+        in_force = torch.get_num_threads()
+        _active += 1
     try:
-        yield num_threads
+        yield in_force
     finally:
-        if torch.get_num_threads() != previous:
-            torch.set_num_threads(previous)
-        if open3d:
-            o3d.utility.set_max_threads(previous_o3d)
+        with _lock:
+            _active -= 1
+            if _active == 0:
+                previous, previous_o3d = _saved
+                if torch.get_num_threads() != previous:
+                    torch.set_num_threads(previous)
+                if o3d.utility.get_max_threads() != previous_o3d:
+                    o3d.utility.set_max_threads(previous_o3d)
