@@ -46,7 +46,7 @@ def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, feature
         raise InvalidArgumentError(f"features must be 'graphite', 'fpfh' or 'both', got {features!r}")
     src, tgt, gt = load_sample_pair()
     kinds = ("graphite", "fpfh") if features == "both" else (features,)
-    extractor = GraphiteExtractor(weights=weights) if "graphite" in kinds else None
+    network = GraphiteExtractor(weights=weights).model if "graphite" in kinds else None  # a bad file fails here, before any work
     if plot:
         from . import viz
 
@@ -64,7 +64,7 @@ def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, feature
     for i, kind in enumerate(bar):
         bar.set_postfix_str(kind)
         t0 = time.perf_counter()
-        result = register(src, tgt, voxel_size=0.025, features=kind, extractor=extractor, seed=0)
+        result = register(src, tgt, voxel_size=0.025, features=kind, weights=network if kind == "graphite" else None, seed=0)
         seconds = time.perf_counter() - t0
         T = np.asarray(result.transformation)
         rre, rte = relative_pose_errors(T, gt)

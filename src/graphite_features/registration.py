@@ -195,7 +195,7 @@ def register(
             size, ``num_seeds`` and ``seed_method``. Default: the bundled (or ``weights``) network
             with a patch radius of ``patch_radius_factor * voxel_size`` (10 voxels), 2000
             farthest-point seeds (``graphite_num_seeds``). Not used with ``features="fpfh"``.
-        weights: weights file for the default extractor (not with ``extractor``).
+        weights: weights file (or a GraphiteNet) for the default extractor (not with ``extractor``).
         icp: refine with point-to-plane ICP.
         seed: seeds the seed selection and RANSAC (default: the extractor's ``seed``, else 0).
             Results are repeatable for a given seed: RANSAC runs single-threaded with Open3D's
