@@ -185,10 +185,7 @@ class GraphiteExtractor:
         Raises:
             InvalidPointCloudError: bad cloud. InvalidArgumentError: bad seeds.
         """
-        with self._threads() as workers:
-            ps = self.prepare(pcd)
-            seed_idx = select_seeds(ps.points, seeds, default_count=self.num_seeds, method=self.seed_method, rng_seed=self.seed)
-            return self._describe(ps, seed_idx, progress, True, workers)
+        return self._compute(pcd, seeds, progress, keypoints=True)
 
     def compute_descriptors(self, pcd, seeds=None, *, progress=None) -> np.ndarray:
         """Descriptors only, (S, 32) float32; 10-25 % faster than :meth:`compute` (measured).
@@ -197,10 +194,14 @@ class GraphiteExtractor:
         :meth:`compute` for the same ``pcd`` and ``seeds`` (arguments as there). Row i
         describes the patch around seed i, e.g. ``seeds=idx`` gives one row per index.
         """
+        return self._compute(pcd, seeds, progress, keypoints=False).descriptors
+
+    def _compute(self, pcd, seeds, progress, *, keypoints: bool) -> GraphiteFeatures:
+        """:meth:`prepare`, seed selection and :meth:`describe` under one thread setting."""
         with self._threads() as workers:
             ps = self.prepare(pcd)
             seed_idx = select_seeds(ps.points, seeds, default_count=self.num_seeds, method=self.seed_method, rng_seed=self.seed)
-            return self._describe(ps, seed_idx, progress, False, workers).descriptors
+            return self._describe(ps, seed_idx, progress, keypoints, workers)
 
     def _threads(self):
         """Context running a call on this extractor's thread count (see ``num_threads``)."""
