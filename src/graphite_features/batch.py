@@ -126,7 +126,6 @@ def register_record(source, target, *, voxel_size: float | None = None, weights=
     Keys: transformation (4x4 list), fitness, inlier_rmse, voxel_size (the one used),
     voxel_size_estimated and success (False for the failure signature: near-identity motion with fitness < 0.1).
     """
-    from .assessment import is_unregistered
     from .io.conversion import as_point_set
     from .registration import estimate_voxel_size, register
 
@@ -135,9 +134,20 @@ def register_record(source, target, *, voxel_size: float | None = None, weights=
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", GraphiteWarning)  # the outcome is in the record
         result = register(src, tgt, voxel_size=voxel_size, weights=weights, **register_options)
+    return result_record(result, voxel, estimated=voxel_size is None)
+
+
+def result_record(result, voxel: float, *, estimated: bool) -> dict:
+    """The JSON record of one registration (``graphite register --json``, ``register_many``).
+
+    Keys: transformation (4x4 list), fitness, inlier_rmse, voxel_size (the one used),
+    voxel_size_estimated and success (False for fitness 0 or the near-identity signature).
+    """
+    from .assessment import is_unregistered
+
     T = np.asarray(result.transformation)
     return {"transformation": T.tolist(), "fitness": result.fitness, "inlier_rmse": result.inlier_rmse,
-            "voxel_size": voxel, "voxel_size_estimated": voxel_size is None,
+            "voxel_size": voxel, "voxel_size_estimated": estimated,
             "success": result.fitness > 0 and not is_unregistered(T, result.fitness, voxel)}
 
 

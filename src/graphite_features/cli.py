@@ -208,7 +208,7 @@ def _cmd_register_many(args) -> int:
 
 
 def _cmd_register(args) -> int:
-    from .assessment import is_unregistered
+    from .batch import result_record
     from .io.conversion import read_point_cloud
     from .registration import estimate_voxel_size, register
 
@@ -250,14 +250,12 @@ def _cmd_register(args) -> int:
             plot_registration(source, target, T, args.plot,
                               title=f"{Path(args.source).name} -> {Path(args.target).name} ({args.features}), "
                                     f"fitness {result.fitness:.3f}")
-    failed = result.fitness == 0 or is_unregistered(T, result.fitness, voxel)
+    record = result_record(result, voxel, estimated=args.voxel_size is None)
     voxel_note = "given" if args.voxel_size is not None else "estimated"
     if output:
         np.savetxt(output, T)
     if args.json:
-        print(json.dumps({"transformation": T.tolist(), "fitness": result.fitness, "inlier_rmse": result.inlier_rmse,
-                          "voxel_size": voxel, "voxel_size_estimated": args.voxel_size is None, "success": not failed,
-                          "seconds": elapsed}))
+        print(json.dumps({**record, "seconds": elapsed}))
     elif not args.quiet:
         print(np.array2string(T, precision=6, suppress_small=True))
         print(f"fitness {result.fitness:.4f}  inlier_rmse {result.inlier_rmse:.4g}  voxel_size {voxel:.4g} ({voxel_note})  "
@@ -266,7 +264,7 @@ def _cmd_register(args) -> int:
             print(f"wrote {args.plot}")
     elif not output:  # -q still prints the result when it goes nowhere else
         print(np.array2string(T, precision=6, suppress_small=True))
-    if failed:
+    if not record["success"]:
         print(f"graphite register: registration failed: fitness {result.fitness:.4f} with a near-identity motion "
               f"at voxel_size {voxel:.4g} ({voxel_note}); check that the clouds overlap and are in the units of "
               "the voxel size", file=sys.stderr)
