@@ -224,3 +224,30 @@ def test_quick_3dmatch_cli_run(tmp_path):
     assert main(args) == 0  # the second run reads every descriptor from the cache
     assert len(list((tmp_path / "cache").rglob("*.npz"))) == 4 * 3
     assert list(csv.DictReader(open(tmp_path / "3dmatch_pairs.csv"))) == rows
+    # --no-ransac: the same feature-matching figures from the cache, no registration recall
+    assert main(args + ["--no-ransac"]) == 0
+    quick = json.loads((tmp_path / "3dmatch.json").read_text())["summary"]
+    for name in ("3DMatch", "3DLoMatch"):
+        for method in ("graphite", "fpfh"):
+            assert "rr" not in quick[name][method]
+            assert quick[name][method]["fmr"] == summary[name][method]["fmr"]
+    assert len(list((tmp_path / "cache").rglob("*.npz"))) == 4 * 3
+
+
+def test_fpfh_with_a_viewpoint_orients_normals_towards_it(box_cloud, monkeypatch):
+    kp = draw_keypoints(len(box_cloud), 100, 0, 1)
+    seen = []
+    real = o3d.pipelines.registration.compute_fpfh_feature
+
+    def spy(pcd, param, **kw):
+        seen.append(np.asarray(pcd.normals).copy())
+        return real(pcd, param, **kw)
+
+    monkeypatch.setattr(o3d.pipelines.registration, "compute_fpfh_feature", spy)
+    viewpoint = (0.1, 0.2, 3.0)
+    plain = FpfhMethod(radius=0.15, normal_radius=0.06)
+    facing = FpfhMethod(radius=0.15, normal_radius=0.06, viewpoint=viewpoint)
+    plain.describe(box_cloud, kp), facing.describe(box_cloud, kp)
+    assert (np.einsum("ij,ij->i", np.asarray(viewpoint) - box_cloud, seen[1]) >= 0).all()
+    np.testing.assert_allclose(np.abs(seen[0]), np.abs(seen[1]))  # only signs change
+    assert plain.key() != facing.key()  # cached apart

@@ -162,3 +162,19 @@ def test_replace_keeps_the_network_and_validates_like_the_constructor(random_net
         ext.replace(seed_method="grid")
     with pytest.raises(gf.InvalidArgumentError, match="patch_radius"):
         ext.replace(patch_radius=-1.0)
+
+
+def test_viewpoint_moves_with_the_cloud_and_bad_viewpoints_are_refused(duck_cloud):
+    torch.manual_seed(0)
+    net = gf.GraphiteNet(graph=gf.GraphConfig(frame="toldi"))
+    viewpoint = np.array([0.5, -2.0, 1.0])
+    T = rigid()
+    moved = np.hstack([duck_cloud[:, :3] @ T[:3, :3].T + T[:3, 3], duck_cloud[:, 3:] @ T[:3, :3].T])
+    a = gf.GraphiteExtractor(weights=net, patch_radius=0.3, num_seeds=40, viewpoint=viewpoint).compute(duck_cloud)
+    b = gf.GraphiteExtractor(weights=net, patch_radius=0.3, viewpoint=viewpoint @ T[:3, :3].T + T[:3, 3]).compute(moved, seeds=a.seeds)
+    np.testing.assert_allclose(b.descriptors, a.descriptors, atol=1e-5)
+    c = gf.GraphiteExtractor(weights=net, patch_radius=0.3, viewpoint=-viewpoint).compute(duck_cloud, seeds=a.seeds)
+    assert np.abs(c.descriptors - a.descriptors).max() > 1e-3  # the sensor's side changes the frames
+    for bad in ((0, 0), (0, 0, np.nan), "origin", [[0, 0, 0]]):
+        with pytest.raises(gf.InvalidArgumentError, match="viewpoint"):
+            gf.GraphiteExtractor(weights=net, viewpoint=bad)

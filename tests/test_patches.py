@@ -5,6 +5,7 @@ import pytest
 from conftest import rigid
 from scipy.spatial import cKDTree
 
+from graphite_features.config import FRAMES
 from graphite_features.errors import InvalidArgumentError
 from graphite_features.patches import (
     canonical_node_features,
@@ -84,3 +85,52 @@ def test_features_ignore_normal_signs(duck_cloud):
     flips = np.where(np.random.default_rng(0).random(len(pts)) < 0.5, -1.0, 1.0)[:, None]
     p = gather_patches(cKDTree(pts), pts, np.arange(0, 3000, 100), 0.3, 64)
     np.testing.assert_array_equal(canonical_node_features(pts, nrm, p)[0], canonical_node_features(pts, nrm * flips, p)[0])
+
+
+@pytest.mark.parametrize("frame", FRAMES)
+def test_both_frames_are_rotations_and_equivariant_with_the_viewpoint(duck_cloud, frame):
+    pts, nrm = duck_cloud[:, :3], duck_cloud[:, 3:]
+    seeds = np.arange(0, 3000, 37)
+    p = gather_patches(cKDTree(pts), pts, seeds, 0.3, 128)
+    rel = pts[p.index] - pts[p.seeds][:, None]
+    viewpoint = np.array([0.2, -3.0, 1.5])
+    frames = local_reference_frames(rel, p.mask, p.radius, frame, viewpoint[None] - pts[seeds])
+    np.testing.assert_allclose(np.einsum("sji,sjk->sik", frames, frames), np.broadcast_to(np.eye(3), frames.shape), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(frames), 1.0, atol=1e-9)
+    assert (np.einsum("si,si->s", frames[:, :, 2], viewpoint[None] - pts[seeds]) >= 0).all()  # z faces the sensor
+    T = rigid()
+    moved = pts @ T[:3, :3].T + T[:3, 3]
+    q = gather_patches(cKDTree(moved), moved, seeds, 0.3, 128)
+    for vp, vp_moved in ((None, None), (viewpoint, viewpoint @ T[:3, :3].T + T[:3, 3])):
+        f1, _ = canonical_node_features(pts, nrm, p, frame, vp)
+        f2, _ = canonical_node_features(moved, nrm @ T[:3, :3].T, q, frame, vp_moved)
+        np.testing.assert_allclose(f1, f2, atol=1e-5)
+
+
+def test_toldi_x_axis_survives_resampling_of_a_near_planar_patch():
+    """A plane with one bump: SHOT's largest-variance x is arbitrary there, TOLDI's points at the bump."""
+    def patch(seed):
+        rng = np.random.default_rng(seed)
+        xy = rng.uniform(-0.3, 0.3, (4000, 2))
+        h = 0.03 * np.exp(-((xy[:, 0] - 0.12) ** 2 + (xy[:, 1] - 0.05) ** 2) / 0.003) + rng.normal(0, 0.001, 4000)
+        pts = np.column_stack([xy, h])
+        pts = np.vstack([[0.0, 0.0, 0.0], pts])
+        p = gather_patches(cKDTree(pts), pts, np.array([0]), 0.25, 400)
+        rel = pts[p.index] - pts[p.seeds][:, None]
+        return {f: local_reference_frames(rel, p.mask, p.radius, f, np.array([[0.0, 0.0, 1.0]]))[0] for f in FRAMES}
+
+    toward_bump = np.array([0.12, 0.05, 0.0]) / np.linalg.norm([0.12, 0.05])
+    for seed in range(5):
+        frames = patch(seed)
+        assert frames["toldi"][:, 0] @ toward_bump > np.cos(np.radians(10))
+        assert frames["toldi"][2, 2] > 0.99
+
+
+def test_exactly_flat_patches_get_a_frame_without_nan():
+    g = np.stack(np.meshgrid(np.linspace(-1, 1, 21), np.linspace(-1, 1, 21)), -1).reshape(-1, 2)
+    pts = np.column_stack([g, np.zeros(len(g))])
+    p = gather_patches(cKDTree(pts), pts, np.array([220, 0]), 0.5, 64)
+    rel = pts[p.index] - pts[p.seeds][:, None]
+    frames = local_reference_frames(rel, p.mask, p.radius, "toldi")
+    assert np.isfinite(frames).all()
+    np.testing.assert_allclose(np.linalg.det(frames), 1.0, atol=1e-9)

@@ -185,3 +185,27 @@ def test_device_goes_to_the_default_extractor_and_is_ignored_with_one(monkeypatc
     assert built == ["cpu"]
     with pytest.raises(gf.InvalidArgumentError, match="'mps' is not supported"):
         gf.register(src, tgt, device="mps")
+
+
+def test_viewpoint_reaches_graphite_frames_and_fpfh_normals(monkeypatch, object_pair, object_extractor, random_net):
+    from graphite_features import registration
+
+    used = []
+    real_describe = registration.describe_for_matching
+
+    def recording(ps, seeds, **kw):
+        used.append((kw["features"], None if kw["extractor"] is None else kw["extractor"].viewpoint, ps.points, ps.normals))
+        return real_describe(ps, seeds, **kw)
+
+    monkeypatch.setattr(registration, "describe_for_matching", recording)
+    src, tgt, _ = object_pair
+    viewpoint = (0.0, 0.0, 5.0)
+    gf.register(src, tgt, weights=random_net, num_seeds=20, icp=False, viewpoint=viewpoint)
+    gf.register(src, tgt, extractor=object_extractor, num_seeds=20, icp=False, viewpoint=viewpoint)
+    assert all(v is not None and np.allclose(v, viewpoint) for _, v, _, _ in used)
+    used.clear()
+    gf.register(src, tgt, features="fpfh", num_seeds=50, icp=False, viewpoint=viewpoint)
+    for _, _, pts, nrm in used:
+        assert (np.einsum("ij,ij->i", np.asarray(viewpoint) - pts, nrm) >= 0).all()
+    with pytest.raises(gf.InvalidArgumentError, match="viewpoint"):
+        gf.register(src, tgt, viewpoint=(0, 0))

@@ -191,3 +191,22 @@ def test_voxelise_keeps_one_input_point_per_voxel():
     assert len(np.unique(cells, axis=0)) == len(down) == 100
     assert cKDTree(pts).query(down)[0].max() == 0.0  # members of the input, not centroids
     assert np.allclose(np.abs(normals[:, 2]), 1.0)
+
+
+def test_toldi_pair_patches_face_the_first_camera(clean_room):
+    """Fragments are in their first camera's frame: with the "toldi" rule every patch's z faces the origin."""
+    _, frags = clean_room
+    ref, src = frags[0], frags[1]
+    if overlap_ratio(ref, src) < 0.1:
+        ref, src = frags[1], frags[2]
+    pp = pair_patches(ref, src, np.random.default_rng(0), count=16, radius=0.2, patch_size=64, frame="toldi")
+    for arrays, frag in ((pp.anchor, src), (pp.positive, ref)):
+        seeds = frag.points[arrays.index[:, 0]]
+        assert (np.einsum("si,si->s", arrays.frames[:, :, 2], -seeds) >= 0).all()
+
+
+def test_scan_stage_refuses_a_network_with_another_frame(tmp_path, random_net):
+    stage = ScanStage(steps=1, data=ScanDataConfig.tiny(num_scenes=1, frame="toldi"), batch_size=8)
+    stage.prepare(0, tmp_path, progress=False)
+    with pytest.raises(RuntimeError, match="frame"):
+        stage.loss(random_net, np.random.default_rng(0), torch.device("cpu"))

@@ -112,3 +112,15 @@ def test_format_1_files_keep_their_graph_rule_in_metadata(saved):
 def test_bundled_weights_load_with_their_graph_rule():
     model, meta = load_weights()
     assert model.graph_config == gf.GraphConfig() and "train" in meta
+
+
+def test_frame_rule_travels_with_the_weights_and_old_files_read_as_shot(tmp_path, saved):
+    torch.manual_seed(0)
+    save_weights(gf.GraphiteNet(graph=gf.GraphConfig(frame="toldi")), tmp_path / "t.pt")
+    assert gf.GraphiteExtractor(weights=tmp_path / "t.pt").model.graph_config.frame == "toldi"
+    payload = torch.load(saved, weights_only=True)
+    payload["graph_config"].pop("frame", None)  # a file written before the field existed
+    torch.save(payload, saved)
+    assert load_weights(saved)[0].graph_config.frame == "shot"
+    with pytest.raises(gf.InvalidArgumentError, match="frame"):
+        gf.GraphConfig(frame="pca")

@@ -26,6 +26,9 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
                    help="3dmatch: Graphite patch radius in metres (default: the extractor's, 0.25)")
     p.add_argument("--fpfh-radii", type=float, nargs="+", default=None, metavar="R",
                    help="3dmatch: FPFH radii swept, metres (default 0.10 0.15 0.20 0.25 0.30)")
+    p.add_argument("--viewpoint", action="store_true",
+                   help="3dmatch: tell both methods the sensor is at each fragment's origin (frames / normals face it)")
+    p.add_argument("--no-ransac", action="store_true", help="3dmatch: feature matching only (FMR, inlier ratio), no registration recall")
     p.add_argument("--keypoints", type=int, default=5000, help="3dmatch: random keypoints per fragment (default 5000)")
     p.add_argument("--max-pairs", type=int, default=None, metavar="N",
                    help="3dmatch: score at most N pairs per list, a seeded random subset (default: all)")
@@ -52,7 +55,9 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     cache = None if args.no_cache else (args.cache or "default")
     run_suite(args.out, quick=args.quick, data=args.data, weights=args.weights, log=log, parts=tuple(args.parts),
-              scan_options=dict(patch_radius=args.patch_radius, num_keypoints=args.keypoints, max_pairs=args.max_pairs, cache=cache, workers=args.workers,
+              scan_options=dict(patch_radius=args.patch_radius, num_keypoints=args.keypoints, max_pairs=args.max_pairs,
+                                viewpoint=args.viewpoint, register=not args.no_ransac,
+                                cache=cache, workers=args.workers,
                                 progress=not args.quiet, **({} if args.fpfh_radii is None else {"fpfh_radii": tuple(args.fpfh_radii)})))
     if not args.quiet:
         print(f"wrote {Path(args.out) / 'benchmarks.md'} and results.json")

@@ -32,20 +32,24 @@ class FpfhMethod:
         max_nn: neighbour cap of the FPFH search (Open3D tutorial: 100).
         normal_radius: normal search radius (the SDK's ``register`` uses 2 voxels).
         normal_max_nn: neighbour cap of the normal search (30, as the SDK).
+        viewpoint: None (normals' signs as Open3D leaves them) or the sensor (x, y, z): normals
+            are flipped to face it, as PCL and Open3D's ``orient_normals_towards_camera_location`` do.
     """
 
     radius: float
     normal_radius: float
     max_nn: int = 100
     normal_max_nn: int = 30
+    viewpoint: tuple[float, float, float] | None = None
 
     @property
     def name(self) -> str:
         return f"fpfh r={self.radius:g}"
 
     def key(self) -> dict:
-        return {"method": "fpfh", "radius": self.radius, "max_nn": self.max_nn,
-                "normal_radius": self.normal_radius, "normal_max_nn": self.normal_max_nn, "open3d": o3d.__version__}
+        key = {"method": "fpfh", "radius": self.radius, "max_nn": self.max_nn,
+               "normal_radius": self.normal_radius, "normal_max_nn": self.normal_max_nn, "open3d": o3d.__version__}
+        return key if self.viewpoint is None else {**key, "viewpoint": list(self.viewpoint)}
 
     def describe(self, points: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
         """(K, 33) float32 FPFH of ``points`` (N, 3) at the sorted indices ``keypoints`` (K,)."""
@@ -53,6 +57,9 @@ class FpfhMethod:
         # order, whatever order the indices came in; sorted keypoints keep rows aligned.
         assert np.all(np.diff(keypoints) > 0), "keypoints must be sorted and unique"
         normals = estimate_normals(points, radius=self.normal_radius, max_nn=self.normal_max_nn)
+        if self.viewpoint is not None:
+            away = np.einsum("ij,ij->i", np.asarray(self.viewpoint)[None, :] - points, normals) < 0
+            normals[away] *= -1.0
         pcd = to_legacy_point_cloud(points, normals)
         param = o3d.geometry.KDTreeSearchParamHybrid(radius=self.radius, max_nn=self.max_nn)
         feature = o3d.pipelines.registration.compute_fpfh_feature(pcd, param, indices=keypoints.tolist())
@@ -68,6 +75,8 @@ class GraphiteMethod:
                      "model_config": extractor.model.config.to_dict(), "graph_config": extractor.model.graph_config.to_dict(),
                      "patch_radius": extractor.patch_radius, "patch_size": extractor.patch.num_points,
                      "normal_max_nn": extractor.normal_max_nn}
+        if extractor.viewpoint is not None:
+            self._key["viewpoint"] = extractor.viewpoint.tolist()
 
     @property
     def name(self) -> str:

@@ -57,7 +57,7 @@ def machine_line() -> str:
 
 def run_benchmark(clouds: dict[str, np.ndarray], keypoints: dict[str, np.ndarray], pair_lists: dict[str, Sequence[Pair]],
                   methods: Sequence, th: Thresholds, ransac: RansacSettings, *, cache: DescriptorCache, workers: int = 2,
-                  show_progress: bool = True, log: Callable[[str], None] = print) -> dict:
+                  register: bool = True, show_progress: bool = True, log: Callable[[str], None] = print) -> dict:
     """Describe, match, choose the FPFH radius, register; returns the per-pair records and summaries.
 
     Args:
@@ -67,6 +67,7 @@ def run_benchmark(clouds: dict[str, np.ndarray], keypoints: dict[str, np.ndarray
         methods: :class:`GraphiteMethod` and/or :class:`FpfhMethod` objects (several radii allowed).
         th, ransac: protocol thresholds and RANSAC settings.
         cache: descriptor cache; workers: processes for matching and RANSAC.
+        register: run RANSAC (False: feature-matching figures only, no ``rr``; minutes faster).
 
     Returns:
         ``records`` (per pair and method), ``summary`` (list -> method label -> figures),
@@ -91,6 +92,7 @@ def run_benchmark(clouds: dict[str, np.ndarray], keypoints: dict[str, np.ndarray
     t0 = time.perf_counter()
     names = [m.name for m in methods]
     graphite = [m.name for m in methods if isinstance(m, GraphiteMethod)]
+    ransac_for = graphite if register else []
     fpfh = [m for m in methods if isinstance(m, FpfhMethod)]
     context = ({c: clouds[c][keypoints[c]] for c in needed}, desc, th, ransac)
     first, *others = pair_lists
@@ -103,20 +105,21 @@ def run_benchmark(clouds: dict[str, np.ndarray], keypoints: dict[str, np.ndarray
 
     with _job_runner(context, workers) as run:
         # 1. The first list with every method (the FPFH sweep), RANSAC for Graphite.
-        collect(_run_jobs(run, [(first, p, names, graphite) for p in pair_lists[first]], f"{first}: match all", show_progress))
+        collect(_run_jobs(run, [(first, p, names, ransac_for) for p in pair_lists[first]], f"{first}: match all", show_progress))
         sweep = {first: {m.name: summarize(matched[first][m.name], th) for m in fpfh}}
         # Highest FMR on the first list; ties go to the higher mean inlier ratio.
         best = max(fpfh, key=lambda m: (sweep[first][m.name]["fmr"], sweep[first][m.name]["inlier_ratio"])) if fpfh else None
         registered = graphite + ([best.name] if best else [])
         # 2. RANSAC for the chosen FPFH on the first list; Graphite and the chosen FPFH on the others.
-        if best is not None:
+        if best is not None and register:
             poses = _run_jobs(run, [(first, p, [best.name], [best.name]) for p in pair_lists[first]], f"{first}: RANSAC {best.name}",
                               show_progress)
             rows_of = {r["pair"]: r for r in matched[first][best.name]}
             for (r,) in poses:
                 rows_of[r["pair"]].update(rre=r["rre"], rte=r["rte"], success=r["success"])
         for name in others:
-            collect(_run_jobs(run, [(name, p, registered, registered) for p in pair_lists[name]], f"{name}: match + RANSAC", show_progress))
+            collect(_run_jobs(run, [(name, p, registered, registered if register else []) for p in pair_lists[name]],
+                              f"{name}: match{' + RANSAC' if register else ''}", show_progress))
     stage["match_and_ransac"] = time.perf_counter() - t0
 
     summary = {name: {("fpfh" if best is not None and n == best.name else n): {**summarize(matched[name][n], th), "method": n}

@@ -11,7 +11,8 @@ an inlier when the ground truth brings it within tau1 = 0.1 m; feature-match rec
 pairs with an inlier ratio >= tau2 = 0.05; registration recall is the share of pairs that Open3D
 correspondence RANSAC on the same keypoints and plain matches registers with RRE < 15 deg and
 RTE < 0.3 m. FPFH's radius is swept and the radius with the highest 3DMatch FMR is reported
-beside Graphite.
+beside Graphite. With ``viewpoint=True`` both methods are told where the sensor is: each fragment
+is in its first camera's frame, so at the origin; Graphite's frames and FPFH's normals face it.
 
 ``evaluate`` is the Python entry point (used by the training experiments to score weights files).
 """
@@ -109,7 +110,8 @@ def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike =
              methods: Sequence[str] = METHODS, quick: bool = False, *, patch_radius: float | None = None,
              fpfh_radii: Sequence[float] = FPFH_RADII, fpfh_max_nn: int = FPFH_MAX_NN,
              num_keypoints: int = NUM_KEYPOINTS, keypoint_seed: int = KEYPOINT_SEED,
-             max_pairs: int | None = None, cache: str | os.PathLike | None = "default", workers: int = 2, progress: bool = True,
+             max_pairs: int | None = None, viewpoint: bool = False, register: bool = True,
+             cache: str | os.PathLike | None = "default", workers: int = 2, progress: bool = True,
              log: Callable[[str], None] = print) -> dict:
     """Score Graphite (a weights file) and the FPFH radius sweep on redkitchen 3DMatch and 3DLoMatch.
 
@@ -124,6 +126,8 @@ def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike =
         fpfh_max_nn: FPFH neighbour cap (500: the radius bounds the search).
         num_keypoints, keypoint_seed: the keypoint draw (5000, seed 0 by default).
         max_pairs: score at most this many pairs per list (a seeded random subset; None: all).
+        viewpoint: give both methods the sensor position (the origin of each fragment's frame).
+        register: run RANSAC for registration recall (False: FMR and inlier ratios only).
         cache: descriptor cache folder; "default" is ``<out>/cache`` (or no cache without ``out``), None disables it.
         workers: processes for RANSAC.
         progress: tqdm bars on stderr; log: where progress lines go.
@@ -156,20 +160,23 @@ def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike =
 
     chosen = []
     extractor = None
+    sensor = (0.0, 0.0, 0.0) if viewpoint else None
     if "graphite" in methods:
-        extractor = GraphiteExtractor(weights=weights) if patch_radius is None else GraphiteExtractor(weights=weights, patch_radius=patch_radius)
+        options = {} if patch_radius is None else {"patch_radius": patch_radius}
+        extractor = GraphiteExtractor(weights=weights, viewpoint=sensor, **options)
         chosen.append(GraphiteMethod(extractor))
     if "fpfh" in methods:
-        chosen += [FpfhMethod(radius=float(r), normal_radius=2 * VOXEL, max_nn=fpfh_max_nn) for r in fpfh_radii]
+        chosen += [FpfhMethod(radius=float(r), normal_radius=2 * VOXEL, max_nn=fpfh_max_nn, viewpoint=sensor) for r in fpfh_radii]
     cache_dir = (None if out is None else Path(out) / "cache") if cache == "default" else cache
     th, ransac = Thresholds(), RansacSettings()
     log(f"3DMatch redkitchen: {len(ids)} fragments, {', '.join(f'{n} {len(p)} pairs' for n, p in pair_lists.items())}, "
         f"{num_keypoints} keypoints (seed {keypoint_seed}); {machine_line()}")
     result = run_benchmark(clouds, keypoints, pair_lists, chosen, th, ransac, cache=DescriptorCache(cache_dir),
-                           workers=workers, show_progress=progress, log=log)
+                           workers=workers, register=register, show_progress=progress, log=log)
     settings = {"data": str(scene), "quick": quick, "max_pairs": max_pairs, "fragments": len(ids), "num_keypoints": num_keypoints,
                 "keypoint_seed": keypoint_seed,
                 "weights": "bundled" if weights is None else str(weights), "patch_radius": None if extractor is None else extractor.patch_radius,
+                "viewpoint": sensor, "register": register,
                 "fpfh_radii": list(fpfh_radii), "fpfh_max_nn": fpfh_max_nn, "normal_radius": 2 * VOXEL, "thresholds": th, "ransac": ransac}
     result.update(settings=settings, machine=machine_line(), wall_s=time.perf_counter() - t0)
     if out is not None:
@@ -185,7 +192,8 @@ def markdown(result: dict) -> str:
     subset = f", at most {s['max_pairs']} random pairs per list (seed {PAIR_SEED})" if s.get("max_pairs") else ""
     text = (f"Redkitchen test fragments at 2.5 cm ({s['fragments']} fragments{', quick subset' if s['quick'] else ''}{subset}), "
             f"{s['num_keypoints']} random keypoints per fragment (seed {s['keypoint_seed']}), Graphite weights: {s['weights']} "
-            f"(patch radius {radius}); FPFH max_nn {s['fpfh_max_nn']}, normals radius {s['normal_radius']:g} m / 30 neighbours, "
+            f"(patch radius {radius}); sensor position {'given (origin)' if s.get('viewpoint') else 'not given'}; "
+            f"FPFH max_nn {s['fpfh_max_nn']}, normals radius {s['normal_radius']:g} m / 30 neighbours, "
             f"radius chosen by 3DMatch FMR. Inlier: tau1 = {th.tau1:g} m; FMR: inlier ratio >= tau2 = {th.tau2:g}; "
             f"RR: Open3D correspondence RANSAC on the plain matches (distance {th.ransac_distance:g} m, ransac_n {rs.ransac_n}, "
             f"edge length {rs.edge_length:g}, {rs.max_iteration} iterations, confidence {rs.confidence:g}, seed {rs.seed}), "

@@ -124,7 +124,7 @@ def _cmd_describe(args) -> int:
     if len(args.clouds) == 1 and (args.workers is not None or args.scheduler):
         raise InvalidArgumentError("--workers and --scheduler describe several clouds: give more than one input")
     ext = GraphiteExtractor(weights=args.weights, patch_radius=args.radius, patch_size=args.patch_size, seed=args.seed,
-                            batch_size=args.batch_size, device=args.device, num_threads=args.threads)
+                            batch_size=args.batch_size, device=args.device, num_threads=args.threads, viewpoint=args.viewpoint)
     if len(args.clouds) > 1:
         return _cmd_describe_many(args, ext)
     args.cloud = args.clouds[0]
@@ -196,7 +196,7 @@ def _cmd_register_many(args) -> int:
         items = register_many(pairs, output, workers=args.workers, client=args.scheduler, voxel_size=args.voxel_size,
                               weights=args.weights, progress=not args.quiet, features=args.features,
                               device=args.device, icp=not args.no_icp, seed=args.seed, num_seeds=args.num_seeds,
-                              num_threads=args.threads)
+                              num_threads=args.threads, viewpoint=args.viewpoint)
     failed = [item for item in items if not item.ok]
     unsuccessful = [item for item in items if item.ok and not item.summary["success"]]
     for item in failed:
@@ -240,7 +240,7 @@ def _cmd_register(args) -> int:
         t0 = time.perf_counter()
         result = register(source, target, voxel_size=args.voxel_size, features=args.features, weights=args.weights,
                           device=args.device, icp=not args.no_icp, seed=args.seed, num_seeds=args.num_seeds,
-                          progress=advance, num_threads=args.threads)
+                          progress=advance, num_threads=args.threads, viewpoint=args.viewpoint)
         elapsed = time.perf_counter() - t0
         T = np.asarray(result.transformation)
         if args.plot:
@@ -337,6 +337,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="voxel-downsample the cloud first (cloud units; 3DMatch: 0.025); indices then refer to it")
     p.add_argument("--radius", type=float, default=0.25, help="patch radius in the cloud's units (default 0.25)")
     p.add_argument("--patch-size", type=int, default=225, help="points per patch (default 225)")
+    p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="sensor position in the clouds' coordinates (0 0 0 for scans in their sensor's frame): patch frames face it")
     p.add_argument("--batch-size", type=int, default=512, help="patches per forward pass (default 512)")
     p.add_argument("--weights", default=None, help="weights file (default: bundled)")
     p.add_argument("--device", default="cpu", help="where the network runs: cpu (default), cuda, cuda:N or auto")
@@ -363,6 +365,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="where the Graphite network runs: cpu (default), cuda, cuda:N or auto")
     p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default: 2000 Graphite, 5000 FPFH)")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")
+    p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="sensor position in the clouds' coordinates (0 0 0 for scans in their sensor's frame): patch frames face it")
     p.add_argument("--seed", type=int, default=0)
     _add_threads_option(p)
     p.add_argument("-o", "--output", help="write the 4x4 transformation to this text file (--pairs: the JSON-lines file)")

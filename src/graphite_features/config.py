@@ -7,6 +7,9 @@ from dataclasses import dataclass, field
 
 from .errors import InvalidArgumentError, check_positive, check_positive_int
 
+#: Local-reference-frame rules (see :func:`graphite_features.patches.local_reference_frames`).
+FRAMES = ("shot", "toldi")
+
 
 @dataclass(frozen=True)
 class PatchConfig:
@@ -36,12 +39,18 @@ class GraphConfig:
     Attributes:
         edge_factor: graph edges join points closer than ``edge_factor`` times the patch's
             median nearest-neighbour spacing ("r follows the point resolution").
+        frame: the patches' local reference frame, one of :data:`FRAMES`: ``"shot"`` (both
+            axes from the weighted covariance, signs by majority vote; files without the field)
+            or ``"toldi"`` (z from the covariance, x from the height-weighted projections).
     """
 
     edge_factor: float = 2.0
+    frame: str = "shot"
 
     def __post_init__(self) -> None:
         check_positive("GraphConfig.edge_factor", self.edge_factor)
+        if self.frame not in FRAMES:
+            raise InvalidArgumentError(f"GraphConfig.frame must be one of {FRAMES}, got {self.frame!r}")
 
     def to_dict(self) -> dict:
         """Plain-Python form for saving in a weights file."""

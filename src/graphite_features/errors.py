@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numbers
 
+import numpy as np
+
 
 class GraphiteError(Exception):
     """Root of every error raised by graphite_features."""
@@ -53,3 +55,14 @@ def check_positive_int(name: str, value: object, *, minimum: int = 1) -> int:
     if int(value) < minimum:
         raise InvalidArgumentError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
+
+
+def check_viewpoint(value: object) -> np.ndarray:
+    """Return ``value`` as a (3,) float64 array if it is three finite numbers, else raise InvalidArgumentError."""
+    try:
+        v = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidArgumentError(f"viewpoint must be three numbers (x, y, z), got {value!r}") from None
+    if v.shape != (3,) or not np.isfinite(v).all():
+        raise InvalidArgumentError(f"viewpoint must be three finite numbers (x, y, z), got {value!r}")
+    return v

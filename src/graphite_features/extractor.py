@@ -14,7 +14,7 @@ from torch.profiler import record_function
 
 from .config import PatchConfig
 from .device import resolve_device
-from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudError, check_positive, check_positive_int
+from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudError, check_positive, check_positive_int, check_viewpoint
 from .io.conversion import PointSet, as_point_set, estimate_normals
 from .model import GraphiteNet
 from .patches import Patches, canonical_node_features, check_seed_method, gather_patches, point_spacing, select_seeds
@@ -79,6 +79,12 @@ class GraphiteExtractor:
             the cores not kept busy by other processes when the call starts, at most
             ``torch.get_num_threads()``. The caller's torch and Open3D settings are restored
             afterwards, and the results do not depend on it.
+        viewpoint: the sensor position (3,) in the cloud's coordinates, e.g. ``(0, 0, 0)`` for a
+            depth or lidar scan in its sensor's frame (3DMatch fragments are in their first
+            camera's frame). Each patch's frame then faces the sensor, which makes it repeatable
+            on the near-planar patches that fill indoor scans. None (default) signs the frame
+            from the patch's shape alone; needed for clouds with no single sensor (objects,
+            merged maps). Move it with the cloud if you transform the cloud.
 
     Example:
         >>> import numpy as np, graphite_features as gf
@@ -102,6 +108,7 @@ class GraphiteExtractor:
         seed: int = 0,
         normal_max_nn: int = 30,
         num_threads: int | None = None,
+        viewpoint=None,
     ) -> None:
         if isinstance(weights, GraphiteNet):
             self.model, self.metadata = weights, {}
@@ -109,10 +116,10 @@ class GraphiteExtractor:
             self.model, self.metadata = load_weights(weights)
         self._configure(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
                         num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn,
-                        num_threads=num_threads)
+                        num_threads=num_threads, viewpoint=viewpoint)
 
     def _configure(self, *, patch_radius, patch_size, device, batch_size, num_seeds, seed_method, seed,
-                   normal_max_nn, num_threads) -> None:
+                   normal_max_nn, num_threads, viewpoint) -> None:
         """Validate and set every option but the network (shared by the constructor and :meth:`replace`)."""
         self.patch = PatchConfig(radius=None if patch_radius is None else check_positive("patch_radius", patch_radius),
                                  num_points=check_positive_int("patch_size", patch_size, minimum=2))
@@ -124,9 +131,10 @@ class GraphiteExtractor:
         self.seed = int(seed)
         self.normal_max_nn = check_positive_int("normal_max_nn", normal_max_nn, minimum=3)
         self.num_threads = None if num_threads is None else check_positive_int("num_threads", num_threads)
+        self.viewpoint = None if viewpoint is None else check_viewpoint(viewpoint)
         self._options = dict(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
                              num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn,
-                             num_threads=num_threads)
+                             num_threads=num_threads, viewpoint=viewpoint)
 
     @property
     def patch_radius(self) -> float | None:
@@ -219,6 +227,7 @@ class GraphiteExtractor:
     def _describe(self, ps: PointSet, seed_idx: np.ndarray, progress, keypoints: bool, workers: int) -> GraphiteFeatures:
         centre = ps.points.mean(axis=0)
         points = ps.points - centre  # keeps float32 precision for far-from-origin scans
+        viewpoint = None if self.viewpoint is None else self.viewpoint - centre
         tree = cKDTree(points)
         s = len(seed_idx)
         desc = np.empty((s, self.model.config.descriptor_dim), dtype=np.float32)
@@ -235,7 +244,7 @@ class GraphiteExtractor:
                 order = np.argsort(patches.mask.sum(axis=1), kind="stable")
                 for b0 in range(0, len(chunk), self.batch_size):
                     sel = order[b0:b0 + self.batch_size]
-                    d, sc, kp = self._forward(points, ps.normals, patches, sel, keypoints)
+                    d, sc, kp = self._forward(points, ps.normals, patches, sel, keypoints, viewpoint)
                     desc[start + sel] = d
                     if keypoints:
                         scores[start + sel], kp_idx[start + sel] = sc, kp
@@ -270,12 +279,12 @@ class GraphiteExtractor:
                     f"smaller area than the radius; voxel-downsample the cloud to the patches' resolution first, e.g. "
                     f"pcd.voxel_down_sample({voxel:.3g})", GraphiteWarning, stacklevel=4)
 
-    def _forward(self, points, normals, patches: Patches, sel: np.ndarray, keypoints: bool = True):
+    def _forward(self, points, normals, patches: Patches, sel: np.ndarray, keypoints: bool = True, viewpoint=None):
         """Run the network on patches ``sel`` of ``patches``; returns numpy (desc, scores, keypoint idx)
         (the last two None without ``keypoints``)."""
         sub = patches.take(sel)
         with record_function("graphite.frames"):
-            feats, _ = canonical_node_features(points, normals, sub)
+            feats, _ = canonical_node_features(points, normals, sub, self.model.graph_config.frame, viewpoint)
         feats_t = torch.from_numpy(feats).to(self.device)
         mask_t = torch.from_numpy(sub.mask).to(self.device)
         out = self.model.forward_patches(feats_t, mask_t, keypoints)

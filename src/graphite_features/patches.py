@@ -164,16 +164,25 @@ def gather_patches(tree: cKDTree, points: np.ndarray, seeds: np.ndarray, radius:
     return Patches(seeds=seeds, index=index, mask=mask, radius=patch_radius)
 
 
-def local_reference_frames(rel: np.ndarray, mask: np.ndarray, radius: np.ndarray) -> np.ndarray:
-    """SHOT-style LRF of each patch: weighted covariance eigenvectors with sign disambiguation.
+def local_reference_frames(rel: np.ndarray, mask: np.ndarray, radius: np.ndarray, frame: str = "shot",
+                           towards: np.ndarray | None = None) -> np.ndarray:
+    """Local reference frame of each patch, by one of two rules.
 
-    Weights are (R - d_i); x is the largest-variance axis, z the smallest, y = z x x. Each axis
-    is flipped so that the weighted majority of points lie on its positive side (SHOT).
+    Both weight the members by (R - d_i) and take z as the smallest-variance axis of the weighted
+    covariance. ``"shot"`` takes x as the largest-variance axis and signs each axis so that the
+    weighted majority of points lie on its positive side (SHOT). ``"toldi"`` takes x as the sum of
+    the members' projections on the tangent plane weighted by (R - d_i)^2 h_i^2 (h: height over
+    the plane; TOLDI, Yang et al. 2017), which stays put on the near-planar patches where the two
+    largest variances are close; its x falls back to the largest-variance axis on exactly flat
+    patches. With ``towards`` z points to that side; without it, ``"shot"`` votes and ``"toldi"``
+    points z away from the patch's bulk (the outside of a convex patch, as a sensor sees it).
 
     Args:
         rel: (S, P, 3) float64 member positions relative to their seed.
         mask: (S, P) bool validity.
         radius: (S,) patch radii.
+        frame: ``"shot"`` or ``"toldi"``.
+        towards: optional (S, 3) vectors from each seed to the sensor (viewpoint - seed).
 
     Returns:
         (S, 3, 3) float64 rotation matrices whose columns are the x, y, z axes (world frame),
@@ -184,8 +193,21 @@ def local_reference_frames(rel: np.ndarray, mask: np.ndarray, radius: np.ndarray
     cov = np.matmul((rel * w[..., None]).transpose(0, 2, 1), rel) / w.sum(axis=1)[:, None, None]
     _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
     x, z = vecs[..., 2], vecs[..., 0]
-    x = x * _majority_sign(rel, w, x)[:, None]
-    z = z * _majority_sign(rel, w, z)[:, None]
+    if towards is not None:
+        z = z * np.where(np.einsum("si,si->s", z, towards) < 0, -1.0, 1.0)[:, None]
+    elif frame == "shot":
+        z = z * _majority_sign(rel, w, z)[:, None]
+    else:
+        z = z * np.where((w * np.matmul(rel, z[:, :, None])[..., 0]).sum(axis=1) > 0, -1.0, 1.0)[:, None]
+    if frame == "shot":
+        x = x * _majority_sign(rel, w, x)[:, None]
+    else:
+        h = np.matmul(rel, z[:, :, None])[..., 0]  # (S, P)
+        weight = (w * h) ** 2
+        tangent = (rel * weight[..., None]).sum(axis=1) - (weight * h).sum(axis=1)[:, None] * z
+        size = np.linalg.norm(tangent, axis=1)
+        flat = size <= 1e-9 * radius * weight.sum(axis=1)  # exactly planar (or symmetric) patches
+        x = np.where(flat[:, None], x * _majority_sign(rel, w, x)[:, None], tangent / np.maximum(size, 1e-300)[:, None])
     y = np.cross(z, x)
     return np.stack([x, y, z], axis=2)
 
@@ -201,7 +223,8 @@ def _majority_sign(rel: np.ndarray, w: np.ndarray, axis: np.ndarray) -> np.ndarr
     return np.where(vote < 0, -1.0, 1.0)
 
 
-def canonical_node_features(points: np.ndarray, normals: np.ndarray, patches: Patches) -> tuple[np.ndarray, np.ndarray]:
+def canonical_node_features(points: np.ndarray, normals: np.ndarray, patches: Patches, frame: str = "shot",
+                            viewpoint: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Node features (x, y, z, a, b, c) of every patch in its canonical frame.
 
     Positions are centred on the seed, rotated into the LRF and divided by the patch radius
@@ -210,13 +233,17 @@ def canonical_node_features(points: np.ndarray, normals: np.ndarray, patches: Pa
 
     Args:
         points: (N, 3) float64; normals: (N, 3) float64 unit; patches: from :func:`gather_patches`.
+        frame: the LRF rule (:func:`local_reference_frames`).
+        viewpoint: optional (3,) sensor position in the points' coordinates; z then faces it.
 
     Returns:
         features (S, P, 6) float32 (zeros in masked slots) and frames (S, 3, 3) float64.
     """
     rel = points[patches.index] - points[patches.seeds][:, None, :]  # (S, P, 3)
     rel[~patches.mask] = 0.0
-    frames = local_reference_frames(rel, patches.mask, patches.radius)
+    seeds = points[patches.seeds]
+    towards = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)[None, :] - seeds
+    frames = local_reference_frames(rel, patches.mask, patches.radius, frame, towards)
     xyz = np.matmul(rel, frames) / patches.radius[:, None, None]
     nrm = np.matmul(normals[patches.index], frames)
     nrm *= np.where(nrm[..., 2:3] < 0, -1.0, 1.0)

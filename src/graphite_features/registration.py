@@ -15,7 +15,7 @@ import open3d as o3d
 from .assessment import is_unregistered
 from .config import RegistrationConfig
 from .device import resolve_device
-from .errors import GraphiteWarning, InvalidArgumentError, check_positive, check_positive_int
+from .errors import GraphiteWarning, InvalidArgumentError, check_positive, check_positive_int, check_viewpoint
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
 from .io.conversion import PointSet, as_point_set, estimate_normals, to_legacy_point_cloud
 from .matching import match
@@ -116,6 +116,12 @@ def downsample_with_normals(ps: PointSet, voxel: float, cfg: RegistrationConfig)
     return PointSet(points, estimate_normals(points, radius=cfg.normal_radius_factor * voxel, max_nn=cfg.normal_max_nn))
 
 
+def orient_normals(ps: PointSet, viewpoint: np.ndarray) -> PointSet:
+    """A copy of ``ps`` whose normals are flipped to face ``viewpoint`` (3,)."""
+    away = np.einsum("ij,ij->i", viewpoint[None, :] - ps.points, ps.normals) < 0
+    return PointSet(ps.points, np.where(away[:, None], -ps.normals, ps.normals))
+
+
 def describe_for_matching(ps: PointSet, seeds: np.ndarray, *, features: str, extractor: GraphiteExtractor | None,
                           voxel: float, config: RegistrationConfig | None = None, min_score: float | None = None,
                           anchor: str = "seeds", progress: Callable[[int, int], None] | None = None,
@@ -174,6 +180,7 @@ def register(
     progress: Progress | None = None,
     num_threads: int | None = None,
     device: str | None = None,
+    viewpoint=None,
 ) -> reg.RegistrationResult:
     """Register ``source`` onto ``target``: the returned transformation maps source into target.
 
@@ -218,6 +225,9 @@ def register(
         device: where the default extractor's network runs: "cpu" (None, the default), "cuda",
             "cuda:N" or "auto". Ignored when ``extractor`` is given (it has its own device) and
             with ``features="fpfh"``.
+        viewpoint: the sensor position (3,) shared by both clouds' coordinates, e.g. ``(0, 0, 0)``
+            when each scan is in its own sensor's frame. Graphite's patch frames (the extractor's
+            ``viewpoint``, which this overrides) and FPFH's normals then face it. Default None.
 
     Returns:
         ``open3d.pipelines.registration.RegistrationResult``; ``fitness`` is the share of
@@ -242,6 +252,7 @@ def register(
     device = "cpu" if device is None else device
     if features == "graphite" and extractor is None:
         resolve_device(device)  # a bad device fails here, before any work
+    viewpoint = None if viewpoint is None else check_viewpoint(viewpoint)
     src = as_point_set(source, name="source", min_points=MIN_CLOUD_POINTS)
     tgt = as_point_set(target, name="target", min_points=MIN_CLOUD_POINTS)
     voxel = _estimate_voxel(src.points) if voxel_size is None else check_positive("voxel_size", voxel_size)
@@ -254,6 +265,8 @@ def register(
     threads = resolve_num_threads(num_threads)
     with limit_threads(threads, open3d=True):
         src_d, tgt_d = downsample_with_normals(src, voxel, cfg), downsample_with_normals(tgt, voxel, cfg)
+        if viewpoint is not None and features == "fpfh":
+            src_d, tgt_d = orient_normals(src_d, viewpoint), orient_normals(tgt_d, viewpoint)
         for name, d, full in (("source", src_d, src), ("target", tgt_d, tgt)):
             if len(d) < MIN_CLOUD_POINTS:
                 raise InvalidArgumentError(
@@ -264,9 +277,10 @@ def register(
         if features == "graphite":
             if extractor is None:
                 extractor = GraphiteExtractor(weights, patch_radius=cfg.patch_radius_factor * voxel,
-                                              num_seeds=cfg.graphite_num_seeds, num_threads=threads, device=device)
-            elif extractor.num_threads != threads:  # its calls run on the count decided here
-                extractor = extractor.replace(num_threads=threads)
+                                              num_seeds=cfg.graphite_num_seeds, num_threads=threads, device=device,
+                                              viewpoint=viewpoint)
+            else:  # its calls run on the thread count decided here
+                extractor = extractor.replace(num_threads=threads, **({} if viewpoint is None else {"viewpoint": viewpoint}))
             seed_count, seed_method = extractor.num_seeds, extractor.seed_method
             seed = extractor.seed if seed is None else seed
         seed = 0 if seed is None else int(seed)

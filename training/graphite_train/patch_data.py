@@ -36,11 +36,15 @@ class PatchArrays:
 
 
 def cut_patches(points: np.ndarray, normals: np.ndarray, seeds: np.ndarray, radius: float, num_points: int,
-                tree: cKDTree | None = None) -> PatchArrays:
-    """Patches around ``seeds`` of a cloud (N, 3) with unit normals (N, 3), trimmed to their widest member count."""
+                tree: cKDTree | None = None, *, frame: str = "shot", viewpoint: np.ndarray | None = None) -> PatchArrays:
+    """Patches around ``seeds`` of a cloud (N, 3) with unit normals (N, 3), trimmed to their widest member count.
+
+    ``frame`` and ``viewpoint`` (the sensor, (3,) in the cloud's frame) as in
+    :func:`graphite_features.patches.canonical_node_features`.
+    """
     tree = tree if tree is not None else cKDTree(points)
     p = gather_patches(tree, points, seeds, radius, num_points).take()
-    feats, frames = canonical_node_features(points, normals, p)
+    feats, frames = canonical_node_features(points, normals, p, frame, viewpoint)
     return PatchArrays(feats=feats, mask=p.mask, index=p.index, frames=frames)
 
 

@@ -7,6 +7,11 @@ and the held-out objects (``graphite_bench.tasks.object_registration``, 5 poses 
 the model card). Example::
 
     OMP_NUM_THREADS=1 python training/scripts/evaluate_candidate.py runs/mixed.pt --out runs/bench/mixed
+
+``--viewpoint`` tells the extractor the redkitchen sensor position (each fragment's origin), as
+``graphite bench --viewpoint`` does; the dragon and the objects have no single sensor and are
+described without one. ``--screen`` scores redkitchen feature matching only (no RANSAC, no
+dragon, no objects): the quick look used to choose among variants.
 """
 
 from __future__ import annotations
@@ -32,15 +37,22 @@ def main() -> None:
     p.add_argument("--cache", default="runs/bench/cache")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--quick", action="store_true", help="the harness's quick subsets (a smoke test)")
+    p.add_argument("--viewpoint", action="store_true", help="redkitchen: the sensor is at each fragment's origin")
+    p.add_argument("--screen", action="store_true", help="redkitchen FMR and inlier ratios only")
     args = p.parse_args()
     weights = None if args.weights == "bundled" else args.weights
     out = Path(args.out)
     row: dict = {"weights": args.weights}
     t0 = time.perf_counter()
     r = threedmatch.evaluate(weights, args.data, out, methods=("graphite",), quick=args.quick, cache=args.cache,
-                             workers=args.workers, progress=False, log=lambda m: None)
+                             viewpoint=args.viewpoint, register=not args.screen, workers=args.workers, progress=False,
+                             log=lambda m: None)
     for name in ("3DMatch", "3DLoMatch"):
-        row[name] = {k: r["summary"][name]["graphite"][k] for k in KEYS}
+        row[name] = {k: r["summary"][name]["graphite"][k] for k in KEYS if k in r["summary"][name]["graphite"]}
+    if args.screen:
+        row["eval_s"] = time.perf_counter() - t0
+        print(json.dumps(row))
+        return
     d = dragon.evaluate(weights, args.data, out, methods=("graphite",), quick=args.quick, cache=args.cache,
                         workers=args.workers, progress=False, log=lambda m: None)
     row["dragon"] = {k: v for k, v in d["summary"]["dragon"]["graphite"].items() if k in KEYS}

@@ -8,6 +8,7 @@ initialisation. Example (from the repository root)::
 
 Variants:
     scan          fresh network, scan stage only (no score target).
+    scan-score    fresh network, scan stage with the corner score replayed (``--frame`` picks the LRF).
     mixed         bundled weights (corners + pose pairs), then the scan stage with the corner
                   score replayed.
     mixed-hard    as mixed, near-positive exclusion off (hardest negative over all other patches).
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import torch
 
+from graphite_features.config import FRAMES, GraphConfig, ModelConfig
 from graphite_features.model import GraphiteNet
 from graphite_features.weights import load_weights, save_weights
 from graphite_train import CornerStage, TrainConfig, Trainer
@@ -31,6 +33,7 @@ from graphite_train.scenes import ScanDataConfig, ScanStage
 
 VARIANTS = {
     "scan": dict(init=False, replay=False),
+    "scan-score": dict(init=False, replay=True),
     "mixed": dict(init=True, replay=True),
     "mixed-hard": dict(init=True, replay=True, exclude_radius=0.0),
     "mixed-wide": dict(init=True, replay=True, batch_size=128),
@@ -62,23 +65,39 @@ def main() -> None:
     p.add_argument("--mesh-dir", default="../shared/data/meshes")
     p.add_argument("--cache-dir", default="runs/cache")
     p.add_argument("--init", default=None, help="weights to start from (default: the bundled ones, for mixed*)")
+    p.add_argument("--frame", choices=FRAMES, default="shot", help="LRF rule of a fresh network (mixed*: the bundled one's)")
     p.add_argument("--replay-corners", type=int, default=2000, help="corner pairs generated for the score replay")
+    p.add_argument("--corner-steps", type=int, default=0,
+                   help="fresh variants: train this many steps on the corners first (stage 1: values, score, descriptors)")
+    p.add_argument("--batch-size", type=int, default=None, help="patch pairs per scan step (default: the variant's, 64)")
+    p.add_argument("--scenes", type=int, default=ScanDataConfig.num_scenes, help="rooms of scan data (default 48)")
+    p.add_argument("--width", type=int, default=1, help="multiply every hidden width of the paper's network by this")
     args = p.parse_args()
     v = dict(VARIANTS[args.variant])
     init, replay = v.pop("init"), v.pop("replay")
-    cfg = TrainConfig(seed=args.seed)
-    corners = CornerStage(steps=0, num_corners=args.replay_corners, batch_size=cfg.batch_size, graph=cfg.graph)
-    stage = ScanStage(steps=args.steps, mesh_dir=Path(args.mesh_dir), data=ScanDataConfig(),
+    if args.batch_size is not None:
+        v["batch_size"] = args.batch_size
+    base = ModelConfig()
+    model = ModelConfig(trunk=tuple((w * args.width, k) for w, k in base.trunk),
+                        keypoint=tuple((w * args.width if i < len(base.keypoint) - 1 else w, k) for i, (w, k) in enumerate(base.keypoint)),
+                        descriptor_hidden=base.descriptor_hidden * args.width)
+    cfg = TrainConfig(seed=args.seed, graph=GraphConfig(frame=args.frame), model=model)
+    corners = CornerStage(steps=0 if init else args.corner_steps, num_corners=args.replay_corners, batch_size=cfg.batch_size,
+                          graph=cfg.graph)
+    stage = ScanStage(steps=args.steps, mesh_dir=Path(args.mesh_dir), data=ScanDataConfig(frame=args.frame, num_scenes=args.scenes),
                       replay=corners if replay else None, replay_weight=cfg.stage2_score_replay if replay else 0.0,
                       **{"batch_size": cfg.batch_size, **v})
+    stages = [corners, stage] if corners.steps > 0 else [stage]
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     if init:
-        trainer = _FromWeights([stage], cfg, device="cpu", init=Path(args.init) if args.init else None)
+        trainer = _FromWeights(stages, cfg, device="cpu", init=Path(args.init) if args.init else None)
     else:
-        trainer = Trainer([stage], cfg, device="cpu")
+        trainer = Trainer(stages, cfg, device="cpu")
     history = trainer.run(args.output, cache_dir=args.cache_dir)
-    summary = {"variant": args.variant, "steps": args.steps, "seed": args.seed, "init": args.init or ("bundled" if init else None),
+    summary = {"variant": args.variant, "frame": args.frame, "steps": args.steps, "corner_steps": corners.steps,
+               "batch_size": stage.batch_size, "scenes": args.scenes, "width": args.width, "seed": args.seed,
+               "init": args.init or ("bundled" if init else None),
                "seconds": history["seconds"], "wall_s": time.perf_counter() - t0,
                "final_losses": history["final_running_losses"]}
     model, metadata = load_weights(args.output)

@@ -37,6 +37,8 @@ class ScanDataConfig:
         radius: the patch radius of each pair is drawn uniformly in this range (m).
         noise_scale: the axial noise of each room is the sensor model's times a factor drawn here.
         held_out_fraction: share of the mesh folder kept out of the clutter (the held-out objects).
+        frame: the LRF rule of the patches (``GraphConfig.frame`` of the network trained on them);
+            ``"toldi"`` patches face their fragment's first camera, as 3DMatch fragments are described.
     """
 
     num_scenes: int = 48
@@ -51,6 +53,7 @@ class ScanDataConfig:
     radius: tuple[float, float] = (0.15, 0.30)
     noise_scale: tuple[float, float] = (0.7, 1.5)
     held_out_fraction: float = 0.25
+    frame: str = "shot"
 
     @classmethod
     def tiny(cls, **changes) -> ScanDataConfig:
@@ -124,7 +127,8 @@ def build_scan_set(cfg: ScanDataConfig, seed: int, mesh_dir: Path | None = None,
             pairs = [pairs[i] for i in np.sort(rng.choice(len(pairs), cfg.max_pairs_per_scene, replace=False))]
         for i, j, _ in pairs:
             radius = float(rng.uniform(*cfg.radius))
-            pp = pair_patches(frags[i], frags[j], rng, count=cfg.patches_per_pair, radius=radius, patch_size=w)
+            pp = pair_patches(frags[i], frags[j], rng, count=cfg.patches_per_pair, radius=radius, patch_size=w,
+                              frame=cfg.frame)
             if pp is None:
                 continue
             n = len(pp.seeds_ref)

@@ -70,6 +70,8 @@ class ScanStage:
         data = self.dataset
         if data is None:
             raise RuntimeError("ScanStage.loss called before prepare")
+        if model.graph_config.frame != self.data.frame:
+            raise RuntimeError(f"the network uses the {model.graph_config.frame!r} frame but the scan patches the {self.data.frame!r} one")
         b = min(self.batch_size, len(data))
         idx = np.sort(rng.choice(len(data), size=b, replace=False))
         am, af, ax = trim(data.anchor_mask[idx], data.anchor_feats[idx], data.anchor_xyz[idx])
