@@ -134,3 +134,24 @@ def test_exactly_flat_patches_get_a_frame_without_nan():
     frames = local_reference_frames(rel, p.mask, p.radius, "toldi")
     assert np.isfinite(frames).all()
     np.testing.assert_allclose(np.linalg.det(frames), 1.0, atol=1e-9)
+
+
+def test_spread_patches_cover_the_ball_on_a_dense_cloud():
+    """225 nearest points of a 2.5 cm grid reach 0.21 m; spread members reach the 0.4 m radius, evenly."""
+    g = np.stack(np.meshgrid(np.arange(-40, 41), np.arange(-40, 41)), -1).reshape(-1, 2) * 0.025
+    pts = np.column_stack([g, np.zeros(len(g))])
+    seeds = np.array([len(pts) // 2, 0])  # the centre, and a corner of the grid (a quarter disc)
+    tree = cKDTree(pts)
+    near = gather_patches(tree, pts, seeds, 0.4, 225)
+    spread = gather_patches(tree, pts, seeds, 0.4, 225, sampling="spread")
+    reach = lambda p: np.linalg.norm(pts[p.index] - pts[p.seeds][:, None], axis=2).max(axis=1)  # noqa: E731
+    assert reach(near)[0] < 0.22 and reach(spread)[0] > 0.39
+    assert spread.mask[0].all() and (spread.index[:, 0] == seeds).all()
+    assert len(np.unique(spread.index[0])) == 225
+    assert spread.mask[1].sum() == near.mask[1].sum() < 225  # a quarter disc holds fewer: all kept, rest masked
+    d = np.linalg.norm(pts[spread.index[0]] - pts[seeds[0]], axis=1)
+    # evenly spread over the disc: about a quarter of the members in the inner half of the radius
+    assert 0.2 < (d < 0.2).mean() < 0.3
+    # balls with fewer points than the patch size are the same under both rules
+    small = gather_patches(tree, pts, seeds, 0.1, 225, sampling="spread")
+    np.testing.assert_array_equal(small.index, gather_patches(tree, pts, seeds, 0.1, 225).index)

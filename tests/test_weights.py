@@ -114,13 +114,18 @@ def test_bundled_weights_load_with_their_graph_rule():
     assert model.graph_config == gf.GraphConfig() and "train" in meta
 
 
-def test_frame_rule_travels_with_the_weights_and_old_files_read_as_shot(tmp_path, saved):
+def test_frame_and_sampling_rules_travel_with_the_weights_and_old_files_read_as_before(tmp_path, saved):
     torch.manual_seed(0)
-    save_weights(gf.GraphiteNet(graph=gf.GraphConfig(frame="toldi")), tmp_path / "t.pt")
-    assert gf.GraphiteExtractor(weights=tmp_path / "t.pt").model.graph_config.frame == "toldi"
+    save_weights(gf.GraphiteNet(graph=gf.GraphConfig(frame="toldi", sampling="spread")), tmp_path / "t.pt")
+    g = gf.GraphiteExtractor(weights=tmp_path / "t.pt").model.graph_config
+    assert (g.frame, g.sampling) == ("toldi", "spread")
     payload = torch.load(saved, weights_only=True)
-    payload["graph_config"].pop("frame", None)  # a file written before the field existed
+    for name in ("frame", "sampling"):  # a file written before the fields existed
+        payload["graph_config"].pop(name, None)
     torch.save(payload, saved)
-    assert load_weights(saved)[0].graph_config.frame == "shot"
+    g = load_weights(saved)[0].graph_config
+    assert (g.frame, g.sampling) == ("shot", "nearest")
     with pytest.raises(gf.InvalidArgumentError, match="frame"):
         gf.GraphConfig(frame="pca")
+    with pytest.raises(gf.InvalidArgumentError, match="sampling"):
+        gf.GraphConfig(sampling="random")

@@ -9,6 +9,8 @@ from .errors import InvalidArgumentError, check_positive, check_positive_int
 
 #: Local-reference-frame rules (see :func:`graphite_features.patches.local_reference_frames`).
 FRAMES = ("shot", "toldi")
+#: Patch-member rules (see :func:`graphite_features.patches.gather_patches`).
+SAMPLINGS = ("nearest", "spread")
 
 
 @dataclass(frozen=True)
@@ -34,7 +36,7 @@ class PatchConfig:
 
 @dataclass(frozen=True)
 class GraphConfig:
-    """The patch-graph rule the network was trained with; saved inside weights files.
+    """The input rules the network was trained with (patch members, frame, graph); saved inside weights files.
 
     Attributes:
         edge_factor: graph edges join points closer than ``edge_factor`` times the patch's
@@ -42,15 +44,21 @@ class GraphConfig:
         frame: the patches' local reference frame, one of :data:`FRAMES`: ``"shot"`` (both
             axes from the weighted covariance, signs by majority vote; files without the field)
             or ``"toldi"`` (z from the covariance, x from the height-weighted projections).
+        sampling: how a patch's ``num_points`` members are chosen, one of :data:`SAMPLINGS`:
+            ``"nearest"`` (the nearest inside the radius; files without the field) or ``"spread"``
+            (spread over the whole ball, so dense clouds keep the radius's support).
     """
 
     edge_factor: float = 2.0
     frame: str = "shot"
+    sampling: str = "nearest"
 
     def __post_init__(self) -> None:
         check_positive("GraphConfig.edge_factor", self.edge_factor)
         if self.frame not in FRAMES:
             raise InvalidArgumentError(f"GraphConfig.frame must be one of {FRAMES}, got {self.frame!r}")
+        if self.sampling not in SAMPLINGS:
+            raise InvalidArgumentError(f"GraphConfig.sampling must be one of {SAMPLINGS}, got {self.sampling!r}")
 
     def to_dict(self) -> dict:
         """Plain-Python form for saving in a weights file."""

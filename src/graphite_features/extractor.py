@@ -237,7 +237,8 @@ class GraphiteExtractor:
             for start in range(0, s, _GATHER_CHUNK):
                 chunk = seed_idx[start:start + _GATHER_CHUNK]
                 with record_function("graphite.gather"):
-                    patches = gather_patches(tree, points, chunk, self.patch_radius, self.patch.num_points, workers=workers)
+                    patches = gather_patches(tree, points, chunk, self.patch_radius, self.patch.num_points, workers=workers,
+                                             sampling=self.model.graph_config.sampling)
                 if start == 0:
                     self._check_density(tree, points, patches)
                 # Similar-sized patches share a batch, so the padded width P stays small.

@@ -131,13 +131,22 @@ class Patches:
         return Patches(self.seeds[rows], self.index[rows, :width], self.mask[rows, :width], self.radius[rows])
 
 
-def gather_patches(tree: cKDTree, points: np.ndarray, seeds: np.ndarray, radius: float | None, num_points: int,
-                   *, workers: int = -1) -> Patches:
-    """Cut a patch of at most ``num_points`` nearest points within ``radius`` around each seed.
+#: "spread" patches choose their members among at most this many times ``num_points`` nearest points.
+SPREAD_POOL = 4
 
+
+def gather_patches(tree: cKDTree, points: np.ndarray, seeds: np.ndarray, radius: float | None, num_points: int,
+                   *, workers: int = -1, sampling: str = "nearest") -> Patches:
+    """Cut a patch of at most ``num_points`` points within ``radius`` around each seed.
+
+    ``sampling="nearest"`` keeps the nearest points. ``"spread"`` keeps points spread over the
+    ball: of the c points inside it (at most ``SPREAD_POOL * num_points`` nearest are considered),
+    the members are those of distance ranks round(j (c - 1) / (n - 1)), j = 0..n-1, so the seed
+    and the farthest point are always in and, on a surface, the members cover the whole disc as
+    evenly as the cloud does (the paper's "n points inside the radius", without randomness).
     Short patches are masked, never filled with points from outside the ball. With
-    ``radius=None`` the patch is the ``num_points`` nearest neighbours and its radius is the
-    distance to the farthest of them.
+    ``radius=None`` the patch is the ``num_points`` nearest neighbours (either sampling) and its
+    radius is the distance to the farthest of them.
 
     Args:
         tree: KD-tree built on ``points``.
@@ -147,11 +156,17 @@ def gather_patches(tree: cKDTree, points: np.ndarray, seeds: np.ndarray, radius:
         num_points: P.
         workers: threads of the KD-tree query (-1: every core).
     """
-    k = min(num_points, len(points))
+    spread = sampling == "spread" and radius is not None
+    k = min(num_points * (SPREAD_POOL if spread else 1), len(points))
     bound = np.inf if radius is None else radius * (1 + 1e-9)
     dist, index = tree.query(points[seeds], k=k, distance_upper_bound=bound, workers=workers)
     dist = np.asarray(dist, dtype=np.float64).reshape(len(seeds), k)
     index = np.asarray(index, dtype=np.int64).reshape(len(seeds), k)
+    if spread and k > num_points:
+        count = np.isfinite(dist).sum(axis=1)
+        ranks = np.floor(np.arange(num_points)[None, :] * ((count - 1) / (num_points - 1))[:, None] + 0.5).astype(np.int64)
+        ranks = np.where((count > num_points)[:, None], ranks, np.arange(num_points)[None, :])
+        dist, index = np.take_along_axis(dist, ranks, axis=1), np.take_along_axis(index, ranks, axis=1)
     # The seed must be the patch's centre node; duplicated coordinates could put another index first.
     index[:, 0] = seeds
     dist[:, 0] = 0.0

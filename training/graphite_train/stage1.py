@@ -112,7 +112,8 @@ class CornerStage:
         """Load the corner set from ``cache_dir`` or build it (once per object)."""
         if self.data is None:
             self.data = load_or_build_stage1(self.num_corners, seed, cache_dir, self.patch_size,
-                                             edge_factor=self.graph.edge_factor, frame=self.graph.frame, progress=progress)
+                                             edge_factor=self.graph.edge_factor, frame=self.graph.frame,
+                                             sampling=self.graph.sampling, progress=progress)
 
     def _draw(self, rng: np.random.Generator, size: int) -> np.ndarray:
         return rng.choice(len(self.data), size=min(size, len(self.data)), replace=False)
@@ -127,19 +128,20 @@ class CornerStage:
         return score_loss(model.forward_patches(batch.feats, batch.mask).scores, batch.scores)
 
 
-def _view_patch(points, normals, apex, rng, radius, patch_size, frame="shot", viewpoint=None):
+def _view_patch(points, normals, apex, rng, radius, patch_size, frame="shot", viewpoint=None, sampling="nearest"):
     near = np.flatnonzero(np.linalg.norm(points - apex, axis=1) <= SEED_JITTER * radius)
     if len(near) == 0:
         near = np.array([int(np.argmin(np.linalg.norm(points - apex, axis=1)))])
     seed = np.array([rng.choice(near)], dtype=np.int64)
-    patch = cut_patches(points, normals, seed, radius, patch_size, frame=frame, viewpoint=viewpoint)
+    patch = cut_patches(points, normals, seed, radius, patch_size, frame=frame, viewpoint=viewpoint, sampling=sampling)
     members = patch.index[0][patch.mask[0]]
     key = int(np.argmin(np.linalg.norm(points[members] - apex, axis=1)))  # sampled point nearest the corner
     return patch.feats[0], patch.mask[0], key
 
 
 def corner_patches(views: list[CornerViews], seed: int, patch_size: int = 225,
-                   edge_factor: float = GraphConfig.edge_factor, frame: str = GraphConfig.frame) -> CornerPatchSet:
+                   edge_factor: float = GraphConfig.edge_factor, frame: str = GraphConfig.frame,
+                   sampling: str = GraphConfig.sampling) -> CornerPatchSet:
     """Cut one patch per view near each corner and label it.
 
     With ``frame="toldi"`` each patch's frame faces its camera (the viewpoint a scan is described
@@ -154,7 +156,7 @@ def corner_patches(views: list[CornerViews], seed: int, patch_size: int = 225,
         radius = rng.uniform(*RADIUS_VOXELS) * VOXEL_SIZE
         for k, (pts, nrm, cam) in enumerate(((v.points1, v.normals1, v.cam1), (v.points2, v.normals2, v.cam2))):
             viewpoint = None if frame == "shot" else cam[:3, 3]
-            f, m, key = _view_patch(pts, nrm, v.apex, rng, radius, patch_size, frame, viewpoint)
+            f, m, key = _view_patch(pts, nrm, v.apex, rng, radius, patch_size, frame, viewpoint, sampling)
             feats[i, k, : f.shape[0]], mask[i, k, : m.shape[0]], keys[i, k] = f, m, key
     values = np.zeros((c, 2, patch_size), dtype=np.float32)
     flat_f, flat_m, flat_k = feats.reshape(2 * c, patch_size, 6), mask.reshape(2 * c, patch_size), keys.reshape(-1)
@@ -166,10 +168,11 @@ def corner_patches(views: list[CornerViews], seed: int, patch_size: int = 225,
 
 def load_or_build_stage1(num_corners: int, seed: int, cache_dir: Path, patch_size: int = 225, *,
                          edge_factor: float = GraphConfig.edge_factor, frame: str = GraphConfig.frame,
-                         progress: bool = False) -> CornerPatchSet:
+                         sampling: str = GraphConfig.sampling, progress: bool = False) -> CornerPatchSet:
     """Stage-1 set from ``cache_dir`` if built before with the same settings, else build and cache it."""
     key = json.dumps({"n": num_corners, "seed": seed, "p": patch_size, "voxel": VOXEL_SIZE, "r": RADIUS_VOXELS,
-                      "jitter": SEED_JITTER, "edge": edge_factor, "frame": frame, "v": _CACHE_VERSION})
+                      "jitter": SEED_JITTER, "edge": edge_factor, "frame": frame, "sampling": sampling,
+                      "v": _CACHE_VERSION})
     path = Path(cache_dir) / f"stage1-{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
     if path.is_file():
         with np.load(path) as z:
@@ -180,7 +183,7 @@ def load_or_build_stage1(num_corners: int, seed: int, cache_dir: Path, patch_siz
             n = min(_CHUNK, num_corners - start)
             views += generate_corner_views(n, seed=seed * 100003 + start, voxel_size=VOXEL_SIZE)
             bar.update(n)
-    data = corner_patches(views, seed, patch_size, edge_factor, frame)
+    data = corner_patches(views, seed, patch_size, edge_factor, frame, sampling)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, feats=data.feats, mask=data.mask, values=data.values, scores=data.scores)

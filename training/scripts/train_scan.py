@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from graphite_features.config import FRAMES, GraphConfig, ModelConfig
+from graphite_features.config import FRAMES, SAMPLINGS, GraphConfig, ModelConfig
 from graphite_features.model import GraphiteNet
 from graphite_features.weights import load_weights, save_weights
 from graphite_train import CornerStage, TrainConfig, Trainer
@@ -66,6 +66,9 @@ def main() -> None:
     p.add_argument("--cache-dir", default="runs/cache")
     p.add_argument("--init", default=None, help="weights to start from (default: the bundled ones, for mixed*)")
     p.add_argument("--frame", choices=FRAMES, default="shot", help="LRF rule of a fresh network (mixed*: the bundled one's)")
+    p.add_argument("--sampling", choices=SAMPLINGS, default="nearest", help="patch-member rule of a fresh network")
+    p.add_argument("--radius", type=float, nargs=2, default=ScanDataConfig.radius, metavar=("MIN", "MAX"),
+                   help="patch radius range of the scan pairs, metres (default 0.15 0.30)")
     p.add_argument("--replay-corners", type=int, default=2000, help="corner pairs generated for the score replay")
     p.add_argument("--corner-steps", type=int, default=0,
                    help="fresh variants: train this many steps on the corners first (stage 1: values, score, descriptors)")
@@ -81,10 +84,11 @@ def main() -> None:
     model = ModelConfig(trunk=tuple((w * args.width, k) for w, k in base.trunk),
                         keypoint=tuple((w * args.width if i < len(base.keypoint) - 1 else w, k) for i, (w, k) in enumerate(base.keypoint)),
                         descriptor_hidden=base.descriptor_hidden * args.width)
-    cfg = TrainConfig(seed=args.seed, graph=GraphConfig(frame=args.frame), model=model)
+    cfg = TrainConfig(seed=args.seed, graph=GraphConfig(frame=args.frame, sampling=args.sampling), model=model)
     corners = CornerStage(steps=0 if init else args.corner_steps, num_corners=args.replay_corners, batch_size=cfg.batch_size,
                           graph=cfg.graph)
-    stage = ScanStage(steps=args.steps, mesh_dir=Path(args.mesh_dir), data=ScanDataConfig(frame=args.frame, num_scenes=args.scenes),
+    stage = ScanStage(steps=args.steps, mesh_dir=Path(args.mesh_dir), data=ScanDataConfig(frame=args.frame, sampling=args.sampling,
+                                                                               num_scenes=args.scenes, radius=tuple(args.radius)),
                       replay=corners if replay else None, replay_weight=cfg.stage2_score_replay if replay else 0.0,
                       **{"batch_size": cfg.batch_size, **v})
     stages = [corners, stage] if corners.steps > 0 else [stage]
@@ -95,7 +99,8 @@ def main() -> None:
     else:
         trainer = Trainer(stages, cfg, device="cpu")
     history = trainer.run(args.output, cache_dir=args.cache_dir)
-    summary = {"variant": args.variant, "frame": args.frame, "steps": args.steps, "corner_steps": corners.steps,
+    summary = {"variant": args.variant, "frame": args.frame, "sampling": args.sampling, "radius": list(args.radius),
+               "steps": args.steps, "corner_steps": corners.steps,
                "batch_size": stage.batch_size, "scenes": args.scenes, "width": args.width, "seed": args.seed,
                "init": args.init or ("bundled" if init else None),
                "seconds": history["seconds"], "wall_s": time.perf_counter() - t0,

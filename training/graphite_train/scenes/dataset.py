@@ -39,6 +39,7 @@ class ScanDataConfig:
         held_out_fraction: share of the mesh folder kept out of the clutter (the held-out objects).
         frame: the LRF rule of the patches (``GraphConfig.frame`` of the network trained on them);
             ``"toldi"`` patches face their fragment's first camera, as 3DMatch fragments are described.
+        sampling: the patch-member rule (``GraphConfig.sampling``).
     """
 
     num_scenes: int = 48
@@ -54,6 +55,7 @@ class ScanDataConfig:
     noise_scale: tuple[float, float] = (0.7, 1.5)
     held_out_fraction: float = 0.25
     frame: str = "shot"
+    sampling: str = "nearest"
 
     @classmethod
     def tiny(cls, **changes) -> ScanDataConfig:
@@ -128,7 +130,7 @@ def build_scan_set(cfg: ScanDataConfig, seed: int, mesh_dir: Path | None = None,
         for i, j, _ in pairs:
             radius = float(rng.uniform(*cfg.radius))
             pp = pair_patches(frags[i], frags[j], rng, count=cfg.patches_per_pair, radius=radius, patch_size=w,
-                              frame=cfg.frame)
+                              frame=cfg.frame, sampling=cfg.sampling)
             if pp is None:
                 continue
             n = len(pp.seeds_ref)

@@ -70,11 +70,13 @@ class PairPatches:
 
 
 def pair_patches(ref: Fragment, src: Fragment, rng: np.random.Generator, *, count: int, radius: float,
-                 patch_size: int = 225, voxel: float = FRAGMENT_VOXEL, frame: str = "shot") -> PairPatches | None:
+                 patch_size: int = 225, voxel: float = FRAGMENT_VOXEL, frame: str = "shot",
+                 sampling: str = "nearest") -> PairPatches | None:
     """Patches at ``count`` random overlapping points of ``src`` and at their true images in ``ref``.
 
     ``frame`` is the LRF rule; with ``"toldi"`` each patch faces its fragment's first camera (the
-    origin of the fragment's frame), the viewpoint 3DMatch fragments are described with.
+    origin of the fragment's frame), the viewpoint 3DMatch fragments are described with;
+    ``sampling`` is the patch-member rule.
 
     A random point of src is kept when ref has a point within one voxel of its image under the
     true pose; that nearest ref point is the positive's seed. Returns None when fewer than 4
@@ -90,8 +92,9 @@ def pair_patches(ref: Fragment, src: Fragment, rng: np.random.Generator, *, coun
     seeds_src = np.sort(rng.choice(candidates, size=min(count, len(candidates)), replace=False))
     seeds_ref = nearest[seeds_src]
     viewpoint = None if frame == "shot" else np.zeros(3)
-    anchor = cut_patches(src.points, src.normals, seeds_src, radius, patch_size, frame=frame, viewpoint=viewpoint)
-    positive = cut_patches(ref.points, ref.normals, seeds_ref, radius, patch_size, tree=tree, frame=frame, viewpoint=viewpoint)
+    rules = dict(frame=frame, viewpoint=viewpoint, sampling=sampling)
+    anchor = cut_patches(src.points, src.normals, seeds_src, radius, patch_size, **rules)
+    positive = cut_patches(ref.points, ref.normals, seeds_ref, radius, patch_size, tree=tree, **rules)
     centre = ref.points[seeds_ref][:, None, :]
     anchor_xyz = (warped[anchor.index] - centre) / radius
     positive_xyz = (ref.points[positive.index] - centre) / radius

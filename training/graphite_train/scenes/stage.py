@@ -70,8 +70,10 @@ class ScanStage:
         data = self.dataset
         if data is None:
             raise RuntimeError("ScanStage.loss called before prepare")
-        if model.graph_config.frame != self.data.frame:
-            raise RuntimeError(f"the network uses the {model.graph_config.frame!r} frame but the scan patches the {self.data.frame!r} one")
+        g = model.graph_config
+        if (g.frame, g.sampling) != (self.data.frame, self.data.sampling):
+            raise RuntimeError(f"the network uses the {g.frame!r} frame and {g.sampling!r} patches, the scan data "
+                               f"the {self.data.frame!r} frame and {self.data.sampling!r} patches")
         b = min(self.batch_size, len(data))
         idx = np.sort(rng.choice(len(data), size=b, replace=False))
         am, af, ax = trim(data.anchor_mask[idx], data.anchor_feats[idx], data.anchor_xyz[idx])
