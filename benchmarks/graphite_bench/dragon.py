@@ -88,9 +88,11 @@ def load_dragon_pairs(folder: Path, quick: bool = False) -> tuple[dict[str, np.n
 
 def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike = "../shared/data", out: str | os.PathLike | None = None,
              methods: Sequence[str] = ("graphite", "fpfh"), quick: bool = False, *, cache: str | os.PathLike | None = "default",
-             workers: int = 2, progress: bool = True, log: Callable[[str], None] = print) -> dict:
+             workers: int = 2, progress: bool = True, log: Callable[[str], None] = print,
+             patch_radius_voxels: float = PATCH_RADIUS_VOXELS) -> dict:
     """Score Graphite (a weights file) and the FPFH sweep on the dragon pairs; arguments as
-    :func:`graphite_bench.threedmatch.evaluate` (``quick``: the first 2 pairs).
+    :func:`graphite_bench.threedmatch.evaluate` (``quick``: the first 2 pairs), with Graphite's
+    patch radius in voxels (10 by default, ``register``'s).
 
     Returns:
         dict with ``summary`` ({"dragon": {"graphite": {...}, "fpfh": {...}}}), ``sweep``, ``fpfh_best_radius``
@@ -107,7 +109,7 @@ def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike =
     keypoints = {c: draw_keypoints(len(pts), NUM_KEYPOINTS, KEYPOINT_SEED, zlib.crc32(c.encode())) for c, pts in clouds.items()}
     chosen = []
     if "graphite" in methods:
-        chosen.append(GraphiteMethod(GraphiteExtractor(weights=weights, patch_radius=PATCH_RADIUS_VOXELS * VOXEL)))
+        chosen.append(GraphiteMethod(GraphiteExtractor(weights=weights, patch_radius=patch_radius_voxels * VOXEL)))
     if "fpfh" in methods:
         chosen += [FpfhMethod(radius=f * VOXEL, normal_radius=2 * VOXEL, max_nn=FPFH_MAX_NN) for f in FPFH_RADII_VOXELS]
     cache_dir = (None if out is None else Path(out) / "cache") if cache == "default" else cache
@@ -117,7 +119,7 @@ def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike =
                            workers=workers, show_progress=progress, log=log)
     settings = {"data": str(folder), "quick": quick, "pairs": len(pairs), "voxel": VOXEL, "num_keypoints": NUM_KEYPOINTS,
                 "keypoint_seed": KEYPOINT_SEED, "rotation_seed": ROTATION_SEED, "weights": "bundled" if weights is None else str(weights),
-                "patch_radius": PATCH_RADIUS_VOXELS * VOXEL, "fpfh_radii_voxels": list(FPFH_RADII_VOXELS), "fpfh_max_nn": FPFH_MAX_NN,
+                "patch_radius": patch_radius_voxels * VOXEL, "fpfh_radii_voxels": list(FPFH_RADII_VOXELS), "fpfh_max_nn": FPFH_MAX_NN,
                 "thresholds": THRESHOLDS, "ransac": ransac}
     result.update(settings=settings, machine=machine_line(), wall_s=time.perf_counter() - t0)
     if out is not None:
