@@ -298,3 +298,17 @@ def test_register_unsupported_device_is_one_clear_line(capsys, pair):
     assert status == 1 and err.count("\n") == 1 and "'mps' is not supported" in err and "Traceback" not in err
     with pytest.raises(gf.InvalidArgumentError, match="not supported"):
         gf.register(src, ref, device="mps")
+
+
+def test_describe_viewpoint_reaches_the_frames(capsys, tmp_path, pair, weights_file):
+    src, _, _ = pair
+    outs = []
+    for extra in ([], ["--viewpoint", 0, 0, 5]):
+        outs.append(tmp_path / f"d{len(extra)}.npz")
+        status, _, err = run(capsys, "describe", src, "-o", outs[-1], "--seeds", 32, "--weights", weights_file, "-q", *extra)
+        assert status == 0, err
+    with np.load(outs[0]) as a, np.load(outs[1]) as b:
+        np.testing.assert_array_equal(a["seeds"], b["seeds"])
+        assert np.abs(a["descriptors"] - b["descriptors"]).max() > 1e-4  # some frames turned to face the sensor
+    status, _, err = run(capsys, "describe", src, "-o", tmp_path / "x.npz", "--viewpoint", 0, "nan", 0, "-q")
+    assert status != 0 and "viewpoint" in err

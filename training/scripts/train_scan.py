@@ -74,12 +74,16 @@ def main() -> None:
                    help="fresh variants: train this many steps on the corners first (stage 1: values, score, descriptors)")
     p.add_argument("--batch-size", type=int, default=None, help="patch pairs per scan step (default: the variant's, 64)")
     p.add_argument("--scenes", type=int, default=ScanDataConfig.num_scenes, help="rooms of scan data (default 48)")
+    p.add_argument("--exclude-radius", type=float, default=None,
+                   help="near-positive exclusion in patch radii (default: the variant's, 1.5; 0: hardest over all other patches)")
     p.add_argument("--width", type=int, default=1, help="multiply every hidden width of the paper's network by this")
     args = p.parse_args()
     v = dict(VARIANTS[args.variant])
     init, replay = v.pop("init"), v.pop("replay")
     if args.batch_size is not None:
         v["batch_size"] = args.batch_size
+    if args.exclude_radius is not None:
+        v["exclude_radius"] = args.exclude_radius
     base = ModelConfig()
     model = ModelConfig(trunk=tuple((w * args.width, k) for w, k in base.trunk),
                         keypoint=tuple((w * args.width if i < len(base.keypoint) - 1 else w, k) for i, (w, k) in enumerate(base.keypoint)),
@@ -101,7 +105,7 @@ def main() -> None:
     history = trainer.run(args.output, cache_dir=args.cache_dir)
     summary = {"variant": args.variant, "frame": args.frame, "sampling": args.sampling, "radius": list(args.radius),
                "steps": args.steps, "corner_steps": corners.steps,
-               "batch_size": stage.batch_size, "scenes": args.scenes, "width": args.width, "seed": args.seed,
+               "batch_size": stage.batch_size, "exclude_radius": stage.exclude_radius, "scenes": args.scenes, "width": args.width, "seed": args.seed,
                "init": args.init or ("bundled" if init else None),
                "seconds": history["seconds"], "wall_s": time.perf_counter() - t0,
                "final_losses": history["final_running_losses"]}
