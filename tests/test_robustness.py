@@ -197,11 +197,14 @@ def test_error_hierarchy():
 
 
 def test_thread_safety(object_extractor, cloud):
-    serial = [object_extractor.compute(cloud, seeds=SEEDS[i::4]).descriptors for i in range(4)]
+    # A fixed thread count: with the default the count follows the machine's load, and float
+    # sums over another count differ in the last bits (test_threads bounds that by 1e-6).
+    extractor = object_extractor.replace(num_threads=2)
+    serial = [extractor.compute(cloud, seeds=SEEDS[i::4]).descriptors for i in range(4)]
     results = [None] * 4
 
     def work(i):
-        results[i] = object_extractor.compute(cloud, seeds=SEEDS[i::4]).descriptors
+        results[i] = extractor.compute(cloud, seeds=SEEDS[i::4]).descriptors
 
     threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
     for t in threads:

@@ -309,7 +309,7 @@ def _cmd_dump_config(args) -> int:
 
 def _add_threads_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, metavar="N",
-                   help="CPU threads (default: the cores other processes leave idle; results do not depend on it)")
+                   help="CPU threads (default: the cores other processes leave idle; results change with it only by float rounding (under 1e-6))")
 
 
 def build_parser() -> argparse.ArgumentParser:

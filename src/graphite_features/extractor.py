@@ -78,7 +78,7 @@ class GraphiteExtractor:
         num_threads: CPU threads for a call (torch, Open3D and the KD-tree); None (default) takes
             the cores not kept busy by other processes when the call starts, at most
             ``torch.get_num_threads()``. The caller's torch and Open3D settings are restored
-            afterwards, and the results do not depend on it.
+            afterwards, and the results change with it only by float rounding (under 1e-6).
         viewpoint: the sensor position (3,) in the cloud's coordinates, e.g. ``(0, 0, 0)`` for a
             depth or lidar scan in its sensor's frame (3DMatch fragments are in their first
             camera's frame). Each patch's frame then faces the sensor, which makes it repeatable

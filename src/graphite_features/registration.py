@@ -221,7 +221,7 @@ def register(
         num_threads: CPU threads for torch and Open3D during the call; None (default) takes the
             extractor's ``num_threads`` if it has one, else the cores not kept busy by other
             processes when the call starts (at most ``torch.get_num_threads()``). The caller's
-            torch and Open3D settings are restored afterwards; the result does not depend on it.
+            torch and Open3D settings are restored afterwards; the result changes with it only by float rounding.
         device: where the default extractor's network runs: "cpu" (None, the default), "cuda",
             "cuda:N" or "auto". Ignored when ``extractor`` is given (it has its own device) and
             with ``features="fpfh"``.
