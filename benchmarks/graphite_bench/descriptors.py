@@ -19,7 +19,7 @@ import numpy as np
 import open3d as o3d
 
 from graphite_features.extractor import GraphiteExtractor
-from graphite_features.io.conversion import estimate_normals, to_legacy_point_cloud
+from graphite_features.io.conversion import estimate_normals, orient_normals, to_legacy_point_cloud
 from graphite_features.weights import state_dict_checksum
 
 
@@ -58,8 +58,7 @@ class FpfhMethod:
         assert np.all(np.diff(keypoints) > 0), "keypoints must be sorted and unique"
         normals = estimate_normals(points, radius=self.normal_radius, max_nn=self.normal_max_nn)
         if self.viewpoint is not None:
-            away = np.einsum("ij,ij->i", np.asarray(self.viewpoint)[None, :] - points, normals) < 0
-            normals[away] *= -1.0
+            normals = orient_normals(points, normals, self.viewpoint)
         pcd = to_legacy_point_cloud(points, normals)
         param = o3d.geometry.KDTreeSearchParamHybrid(radius=self.radius, max_nn=self.max_nn)
         feature = o3d.pipelines.registration.compute_fpfh_feature(pcd, param, indices=keypoints.tolist())

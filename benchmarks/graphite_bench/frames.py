@@ -57,10 +57,9 @@ def frame_agreement(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, *, frame: s
     if len(candidates) < 20:
         return None
     i = np.sort(np.random.default_rng(seed).choice(candidates, min(count, len(candidates)), replace=False))
-    sensor_src = np.zeros(3) if viewpoint else None
-    sensor_tgt = np.zeros(3) if viewpoint else None
-    fs = np.matmul(T[:3, :3][None], patch_frames(src, i, radius, num_points, frame, sensor_src))
-    ft = patch_frames(tgt, nearest[i], radius, num_points, frame, sensor_tgt)
+    sensor = np.zeros(3) if viewpoint else None  # each fragment's own origin
+    fs = np.matmul(T[:3, :3][None], patch_frames(src, i, radius, num_points, frame, sensor))
+    ft = patch_frames(tgt, nearest[i], radius, num_points, frame, sensor)
     cos = np.einsum("sik,sik->sk", fs, ft)[:, [0, 2]]
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 

@@ -254,9 +254,9 @@ def canonical_node_features(points: np.ndarray, normals: np.ndarray, patches: Pa
     Returns:
         features (S, P, 6) float32 (zeros in masked slots) and frames (S, 3, 3) float64.
     """
-    rel = points[patches.index] - points[patches.seeds][:, None, :]  # (S, P, 3)
-    rel[~patches.mask] = 0.0
     seeds = points[patches.seeds]
+    rel = points[patches.index] - seeds[:, None, :]  # (S, P, 3)
+    rel[~patches.mask] = 0.0
     towards = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)[None, :] - seeds
     frames = local_reference_frames(rel, patches.mask, patches.radius, frame, towards)
     xyz = np.matmul(rel, frames) / patches.radius[:, None, None]

@@ -17,7 +17,7 @@ from .config import RegistrationConfig
 from .device import resolve_device
 from .errors import GraphiteWarning, InvalidArgumentError, check_positive, check_positive_int, check_viewpoint
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
-from .io.conversion import PointSet, as_point_set, estimate_normals, to_legacy_point_cloud
+from .io.conversion import PointSet, as_point_set, estimate_normals, orient_normals, to_legacy_point_cloud
 from .matching import match
 from .patches import point_spacing, select_seeds
 from .threads import limit_threads, resolve_num_threads
@@ -114,12 +114,6 @@ def downsample_with_normals(ps: PointSet, voxel: float, cfg: RegistrationConfig)
         if (length > 1e-6).all():
             return PointSet(points, normals / length[:, None])
     return PointSet(points, estimate_normals(points, radius=cfg.normal_radius_factor * voxel, max_nn=cfg.normal_max_nn))
-
-
-def orient_normals(ps: PointSet, viewpoint: np.ndarray) -> PointSet:
-    """A copy of ``ps`` whose normals are flipped to face ``viewpoint`` (3,)."""
-    away = np.einsum("ij,ij->i", viewpoint[None, :] - ps.points, ps.normals) < 0
-    return PointSet(ps.points, np.where(away[:, None], -ps.normals, ps.normals))
 
 
 def describe_for_matching(ps: PointSet, seeds: np.ndarray, *, features: str, extractor: GraphiteExtractor | None,
@@ -266,7 +260,7 @@ def register(
     with limit_threads(threads, open3d=True):
         src_d, tgt_d = downsample_with_normals(src, voxel, cfg), downsample_with_normals(tgt, voxel, cfg)
         if viewpoint is not None and features == "fpfh":
-            src_d, tgt_d = orient_normals(src_d, viewpoint), orient_normals(tgt_d, viewpoint)
+            src_d, tgt_d = (PointSet(d.points, orient_normals(d.points, d.normals, viewpoint)) for d in (src_d, tgt_d))
         for name, d, full in (("source", src_d, src), ("target", tgt_d, tgt)):
             if len(d) < MIN_CLOUD_POINTS:
                 raise InvalidArgumentError(
@@ -279,8 +273,12 @@ def register(
                 extractor = GraphiteExtractor(weights, patch_radius=cfg.patch_radius_factor * voxel,
                                               num_seeds=cfg.graphite_num_seeds, num_threads=threads, device=device,
                                               viewpoint=viewpoint)
-            else:  # its calls run on the thread count decided here
-                extractor = extractor.replace(num_threads=threads, **({} if viewpoint is None else {"viewpoint": viewpoint}))
+            else:  # its calls run on the thread count decided here, and face the viewpoint given here
+                changes = {"num_threads": threads} if extractor.num_threads != threads else {}
+                if viewpoint is not None:
+                    changes["viewpoint"] = viewpoint
+                if changes:
+                    extractor = extractor.replace(**changes)
             seed_count, seed_method = extractor.num_seeds, extractor.seed_method
             seed = extractor.seed if seed is None else seed
         seed = 0 if seed is None else int(seed)

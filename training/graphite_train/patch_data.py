@@ -36,16 +36,18 @@ class PatchArrays:
 
 
 def cut_patches(points: np.ndarray, normals: np.ndarray, seeds: np.ndarray, radius: float, num_points: int,
-                tree: cKDTree | None = None, *, frame: str = "shot", viewpoint: np.ndarray | None = None,
+                tree: cKDTree | None = None, *, frame: str = "shot", sensor: np.ndarray | None = None,
                 sampling: str = "nearest") -> PatchArrays:
     """Patches around ``seeds`` of a cloud (N, 3) with unit normals (N, 3), trimmed to their widest member count.
 
-    ``frame`` and ``viewpoint`` (the sensor, (3,) in the cloud's frame) as in
-    :func:`graphite_features.patches.canonical_node_features`; ``sampling`` as in ``gather_patches``.
+    ``frame`` as in :func:`graphite_features.patches.canonical_node_features` and ``sampling`` as in
+    ``gather_patches``. ``sensor`` (3,) is where the cloud was seen from, in its frame: ``"toldi"``
+    patches face it (the viewpoint users give on scans); ``"shot"`` patches ignore it, as the
+    bundled weights were trained.
     """
     tree = tree if tree is not None else cKDTree(points)
     p = gather_patches(tree, points, seeds, radius, num_points, sampling=sampling).take()
-    feats, frames = canonical_node_features(points, normals, p, frame, viewpoint)
+    feats, frames = canonical_node_features(points, normals, p, frame, None if frame == "shot" else sensor)
     return PatchArrays(feats=feats, mask=p.mask, index=p.index, frames=frames)
 
 

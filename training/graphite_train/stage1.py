@@ -128,12 +128,12 @@ class CornerStage:
         return score_loss(model.forward_patches(batch.feats, batch.mask).scores, batch.scores)
 
 
-def _view_patch(points, normals, apex, rng, radius, patch_size, frame="shot", viewpoint=None, sampling="nearest"):
+def _view_patch(points, normals, apex, rng, radius, patch_size, frame="shot", sensor=None, sampling="nearest"):
     near = np.flatnonzero(np.linalg.norm(points - apex, axis=1) <= SEED_JITTER * radius)
     if len(near) == 0:
         near = np.array([int(np.argmin(np.linalg.norm(points - apex, axis=1)))])
     seed = np.array([rng.choice(near)], dtype=np.int64)
-    patch = cut_patches(points, normals, seed, radius, patch_size, frame=frame, viewpoint=viewpoint, sampling=sampling)
+    patch = cut_patches(points, normals, seed, radius, patch_size, frame=frame, sensor=sensor, sampling=sampling)
     members = patch.index[0][patch.mask[0]]
     key = int(np.argmin(np.linalg.norm(points[members] - apex, axis=1)))  # sampled point nearest the corner
     return patch.feats[0], patch.mask[0], key
@@ -155,8 +155,7 @@ def corner_patches(views: list[CornerViews], seed: int, patch_size: int = 225,
     for i, v in enumerate(views):
         radius = rng.uniform(*RADIUS_VOXELS) * VOXEL_SIZE
         for k, (pts, nrm, cam) in enumerate(((v.points1, v.normals1, v.cam1), (v.points2, v.normals2, v.cam2))):
-            viewpoint = None if frame == "shot" else cam[:3, 3]
-            f, m, key = _view_patch(pts, nrm, v.apex, rng, radius, patch_size, frame, viewpoint, sampling)
+            f, m, key = _view_patch(pts, nrm, v.apex, rng, radius, patch_size, frame, cam[:3, 3], sampling)
             feats[i, k, : f.shape[0]], mask[i, k, : m.shape[0]], keys[i, k] = f, m, key
     values = np.zeros((c, 2, patch_size), dtype=np.float32)
     flat_f, flat_m, flat_k = feats.reshape(2 * c, patch_size, 6), mask.reshape(2 * c, patch_size), keys.reshape(-1)

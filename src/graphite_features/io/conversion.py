@@ -262,6 +262,12 @@ def estimate_normals(points: np.ndarray, radius: float | None = None, max_nn: in
     return normals / np.linalg.norm(normals, axis=1, keepdims=True)
 
 
+def orient_normals(points: np.ndarray, normals: np.ndarray, viewpoint) -> np.ndarray:
+    """A copy of ``normals`` (N, 3) with each one flipped to face ``viewpoint`` (3,) from its point (N, 3)."""
+    away = np.einsum("ij,ij->i", np.asarray(viewpoint, dtype=np.float64)[None, :] - points, normals) < 0
+    return np.where(away[:, None], -normals, normals)
+
+
 def to_legacy_point_cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
     """Build a new legacy Open3D cloud from (N, 3) float64 arrays."""
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))

@@ -91,8 +91,7 @@ def pair_patches(ref: Fragment, src: Fragment, rng: np.random.Generator, *, coun
         return None
     seeds_src = np.sort(rng.choice(candidates, size=min(count, len(candidates)), replace=False))
     seeds_ref = nearest[seeds_src]
-    viewpoint = None if frame == "shot" else np.zeros(3)
-    rules = dict(frame=frame, viewpoint=viewpoint, sampling=sampling)
+    rules = dict(frame=frame, sensor=np.zeros(3), sampling=sampling)
     anchor = cut_patches(src.points, src.normals, seeds_src, radius, patch_size, **rules)
     positive = cut_patches(ref.points, ref.normals, seeds_ref, radius, patch_size, tree=tree, **rules)
     centre = ref.points[seeds_ref][:, None, :]
