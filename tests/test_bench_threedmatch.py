@@ -251,3 +251,16 @@ def test_fpfh_with_a_viewpoint_orients_normals_towards_it(box_cloud, monkeypatch
     assert (np.einsum("ij,ij->i", np.asarray(viewpoint) - box_cloud, seen[1]) >= 0).all()
     np.testing.assert_allclose(np.abs(seen[0]), np.abs(seen[1]))  # only signs change
     assert plain.key() != facing.key()  # cached apart
+
+
+def test_frame_repeatability_counts_x_except_for_axial_frames():
+    from graphite_bench.frames import frame_agreement, summarise
+
+    angles = np.array([[5.0, 3.0], [40.0, 2.0], [3.0, 170.0], [60.0, 30.0]])  # (x, z) degrees
+    shot, axial = summarise(angles, "shot"), summarise(angles, "axial")
+    assert (shot["frame_ok"], axial["frame_ok"]) == (0.25, 0.5)
+    assert shot["z_flipped"] == axial["z_flipped"] == 0.25 and shot["x_ok"] == 0.5
+    pts = np.random.default_rng(0).normal(size=(3000, 3)) * [1.0, 0.6, 0.3]
+    T = rigid()
+    a = frame_agreement(pts, pts @ T[:3, :3].T + T[:3, 3], T, frame="shot", viewpoint=False, radius=0.8, count=50)
+    assert a.shape == (50, 2) and a.max() < 1e-3  # a rigid copy gives the same frames

@@ -6,8 +6,10 @@ import pytest
 import torch
 import trimesh
 from conftest import rigid
+from scipy.spatial import cKDTree
 
 import graphite_features as gf
+from graphite_features.patches import canonical_node_features, gather_patches
 
 
 def test_shapes_dtypes_and_ranges(object_extractor, duck_cloud):
@@ -162,6 +164,33 @@ def test_replace_keeps_the_network_and_validates_like_the_constructor(random_net
         ext.replace(seed_method="grid")
     with pytest.raises(gf.InvalidArgumentError, match="patch_radius"):
         ext.replace(patch_radius=-1.0)
+
+
+def test_axial_networks_ignore_the_frames_x_axis(duck_cloud):
+    """An "axial" network's outputs do not change when every patch frame turns about its z axis."""
+    from graphite_features.model import azimuth_invariant_features
+
+    torch.manual_seed(0)
+    axial = gf.GraphiteNet(graph=gf.GraphConfig(frame="axial", sampling="spread")).eval()
+    toldi = gf.GraphiteNet(graph=gf.GraphConfig(frame="toldi", sampling="spread")).eval()
+    toldi.load_state_dict(axial.state_dict())
+    ext = gf.GraphiteExtractor(weights=axial, patch_radius=0.3, num_seeds=30, viewpoint=(0.5, -2.0, 1.0))
+    pts, nrm = duck_cloud[:, :3], duck_cloud[:, 3:]
+    patches = gather_patches(cKDTree(pts), pts, np.arange(0, 3000, 100), 0.3, 225, sampling="spread")
+    feats = torch.from_numpy(canonical_node_features(pts, nrm, patches, "axial", np.array([0.5, -2.0, 1.0]))[0])
+    mask = torch.from_numpy(patches.mask)
+    turn = torch.linalg.matrix_exp(torch.tensor([[0.0, -1.0], [1.0, 0.0]]) * torch.rand(len(feats), 1, 1) * 6.3)
+    turned = feats.clone()
+    turned[..., 0:2] = torch.einsum("sij,spj->spi", turn, feats[..., 0:2])
+    turned[..., 3:5] = torch.einsum("sij,spj->spi", turn, feats[..., 3:5])
+    np.testing.assert_allclose(azimuth_invariant_features(turned), azimuth_invariant_features(feats), atol=1e-5)
+    a, b = axial.forward_patches(feats, mask), axial.forward_patches(turned, mask)
+    np.testing.assert_allclose(b.descriptors.detach(), a.descriptors.detach(), atol=1e-5)
+    np.testing.assert_allclose(b.values.detach(), a.values.detach(), atol=1e-5)
+    c, d = toldi.forward_patches(feats, mask), toldi.forward_patches(turned, mask)
+    assert (c.descriptors - d.descriptors).abs().max() > 1e-3  # a "toldi" network reads x
+    k, desc, s = ext.compute(duck_cloud)
+    assert desc.shape == (30, 32) and np.isfinite(desc).all()
 
 
 def test_viewpoint_moves_with_the_cloud_and_bad_viewpoints_are_refused(duck_cloud):

@@ -88,7 +88,7 @@ def test_features_ignore_normal_signs(duck_cloud):
 
 
 @pytest.mark.parametrize("frame", FRAMES)
-def test_both_frames_are_rotations_and_equivariant_with_the_viewpoint(duck_cloud, frame):
+def test_every_frame_rule_is_a_rotation_and_equivariant_with_the_viewpoint(duck_cloud, frame):
     pts, nrm = duck_cloud[:, :3], duck_cloud[:, 3:]
     seeds = np.arange(0, 3000, 37)
     p = gather_patches(cKDTree(pts), pts, seeds, 0.3, 128)

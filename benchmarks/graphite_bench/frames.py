@@ -4,6 +4,7 @@ For points of a source fragment that have a target point within half a voxel und
 truth, the frame of the source patch (rotated by the true pose) is compared with the frame of the
 target patch at that point. A frame is repeatable when both its x and its z axis agree within
 15 degrees: only then does a descriptor computed in the frame see the same coordinates twice.
+The ``"axial"`` rule's networks never read x, so its frame is repeatable when z agrees.
 No network is involved, so this isolates the frame rule from the learned part.
 
 Example::
@@ -68,7 +69,7 @@ def evaluate(data: str | Path, *, pairs: int = 40, radius: float = 0.25) -> dict
     """Repeatability of every frame rule, with and without the viewpoint, on ``pairs`` 3DMatch pairs."""
     scene = Path(data) / threedmatch.SCENE
     chosen = threedmatch.load_pairs(scene, "3DMatch", max_pairs=pairs)
-    angles: dict[str, list[np.ndarray]] = {}
+    angles: dict[tuple[str, bool], list[np.ndarray]] = {}
     for q in chosen:
         src = np.load(scene / f"{q.source}.npy").astype(np.float64)
         tgt = np.load(scene / f"{q.target}.npy").astype(np.float64)
@@ -76,14 +77,21 @@ def evaluate(data: str | Path, *, pairs: int = 40, radius: float = 0.25) -> dict
             for viewpoint in (False, True):
                 a = frame_agreement(src, tgt, q.T_gt, frame=frame, viewpoint=viewpoint, radius=radius)
                 if a is not None:
-                    angles.setdefault(f"{frame}{' + viewpoint' if viewpoint else ''}", []).append(a)
-    out = {}
-    for name, parts in angles.items():
-        a = np.concatenate(parts)
-        out[name] = {"patches": len(a), "z_flipped": float((a[:, 1] > 90).mean()), "z_ok": float((a[:, 1] < TOLERANCE_DEG).mean()),
-                     "x_ok": float((a[:, 0] < TOLERANCE_DEG).mean()),
-                     "frame_ok": float(((a[:, 0] < TOLERANCE_DEG) & (a[:, 1] < TOLERANCE_DEG)).mean())}
+                    angles.setdefault((frame, viewpoint), []).append(a)
+    out = {f"{frame}{' + viewpoint' if viewpoint else ''}": summarise(np.concatenate(parts), frame)
+           for (frame, viewpoint), parts in angles.items()}
     return {"pairs": len(chosen), "radius": radius, "tolerance_deg": TOLERANCE_DEG, "rules": out}
+
+
+def summarise(angles: np.ndarray, frame: str) -> dict:
+    """Shares of (K, 2) x and z angles (degrees) that are flipped or within the tolerance.
+
+    A frame is repeatable when both axes agree, or z alone for ``"axial"`` (its networks never read x).
+    """
+    x_ok, z_ok = angles[:, 0] < TOLERANCE_DEG, angles[:, 1] < TOLERANCE_DEG
+    frame_ok = z_ok if frame == "axial" else x_ok & z_ok
+    return {"patches": len(angles), "z_flipped": float((angles[:, 1] > 90).mean()), "z_ok": float(z_ok.mean()),
+            "x_ok": float(x_ok.mean()), "frame_ok": float(frame_ok.mean())}
 
 
 def markdown(result: dict) -> str:

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from .errors import InvalidArgumentError, check_positive, check_positive_int
 
 #: Local-reference-frame rules (see :func:`graphite_features.patches.local_reference_frames`).
-FRAMES = ("shot", "toldi")
+FRAMES = ("shot", "toldi", "axial")
 #: Patch-member rules (see :func:`graphite_features.patches.gather_patches`).
 SAMPLINGS = ("nearest", "spread")
 
@@ -43,7 +43,9 @@ class GraphConfig:
             median nearest-neighbour spacing ("r follows the point resolution").
         frame: the patches' local reference frame, one of :data:`FRAMES`: ``"shot"`` (both
             axes from the weighted covariance, signs by majority vote; files without the field)
-            or ``"toldi"`` (z from the covariance, x from the height-weighted projections).
+            or ``"toldi"`` (z from the covariance, x from the height-weighted projections), or
+            ``"axial"`` (z as ``"toldi"``, no x: the network sees only features that no rotation
+            about z changes, see :func:`~graphite_features.model.azimuth_invariant_features`).
         sampling: how a patch's ``num_points`` members are chosen, one of :data:`SAMPLINGS`:
             ``"nearest"`` (the nearest inside the radius; files without the field) or ``"spread"``
             (spread over the whole ball, so dense clouds keep the radius's support).

@@ -38,6 +38,22 @@ def scatter_max(h: torch.Tensor, batch: torch.Tensor, num_groups: int) -> torch.
     return out.scatter_reduce(0, batch[:, None].expand_as(h), h, reduce="amax", include_self=False)
 
 
+def azimuth_invariant_features(feats: torch.Tensor) -> torch.Tensor:
+    """The network inputs of ``"axial"`` frames: functions of the canonical features that no rotation about z changes.
+
+    Shape: feats (..., 6) canonical node features (x, y, z, a, b, c): position in patch radii and
+    unit normal, in the patch frame. Returns (..., 6): radial distance from the z axis rho,
+    height z, distance |p|, the normal's radial component (a x + b y) / rho, its azimuthal
+    component (x b - y a) / rho, and its z component c. Points on the axis get 0 for the two
+    normal components; zero rows (masked slots) stay zero.
+    """
+    x, y, z, a, b, c = feats.unbind(-1)
+    rho = torch.sqrt(x * x + y * y)
+    safe = rho.clamp_min(1e-6)
+    dist = torch.sqrt(rho * rho + z * z)
+    return torch.stack([rho, z, dist, (a * x + b * y) / safe, (x * b - y * a) / safe, c], dim=-1)
+
+
 class GraphiteNet(nn.Module):
     """TAG layers 1-3 (trunk) -> descriptor head; layers 4-6 -> keypoint values; layer 5 -> score.
 
@@ -106,6 +122,8 @@ class GraphiteNet(nn.Module):
         # Labels for torch.profiler (python -m graphite_bench.speed --profile); free otherwise.
         with record_function("graphite.graph"):
             graph = build_patch_graph(feats[..., :3], mask, self.graph_config.edge_factor)
+        if self.graph_config.frame == "axial":
+            feats = azimuth_invariant_features(feats)
         with record_function("graphite.network"):
             out = self(feats.reshape(b * p, f)[graph.node_slot], graph, keypoints)
         if not keypoints:

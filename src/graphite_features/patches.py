@@ -189,14 +189,16 @@ def local_reference_frames(rel: np.ndarray, mask: np.ndarray, radius: np.ndarray
     the members' projections on the tangent plane weighted by (R - d_i)^2 h_i^2 (h: height over
     the plane; TOLDI, Yang et al. 2017), which stays put on the near-planar patches where the two
     largest variances are close; its x falls back to the largest-variance axis on exactly flat
-    patches. With ``towards`` z points to that side; without it, ``"shot"`` votes and ``"toldi"``
-    points z away from the patch's bulk (the outside of a convex patch, as a sensor sees it).
+    patches. ``"axial"`` has the z of ``"toldi"`` and the x of ``"shot"`` (its networks never see
+    x: :func:`graphite_features.model.azimuth_invariant_features`). With ``towards`` z points to
+    that side; without it, ``"shot"`` votes and the others point z away from the patch's bulk (the
+    outside of a convex patch, as a sensor sees it).
 
     Args:
         rel: (S, P, 3) float64 member positions relative to their seed.
         mask: (S, P) bool validity.
         radius: (S,) patch radii.
-        frame: ``"shot"`` or ``"toldi"``.
+        frame: ``"shot"``, ``"toldi"`` or ``"axial"``.
         towards: optional (S, 3) vectors from each seed to the sensor (viewpoint - seed).
 
     Returns:
@@ -214,7 +216,7 @@ def local_reference_frames(rel: np.ndarray, mask: np.ndarray, radius: np.ndarray
         z = z * _majority_sign(rel, w, z)[:, None]
     else:
         z = z * np.where((w * np.matmul(rel, z[:, :, None])[..., 0]).sum(axis=1) > 0, -1.0, 1.0)[:, None]
-    if frame == "shot":
+    if frame != "toldi":
         x = x * _majority_sign(rel, w, x)[:, None]
     else:
         h = np.matmul(rel, z[:, :, None])[..., 0]  # (S, P)

@@ -41,8 +41,8 @@ def cut_patches(points: np.ndarray, normals: np.ndarray, seeds: np.ndarray, radi
     """Patches around ``seeds`` of a cloud (N, 3) with unit normals (N, 3), trimmed to their widest member count.
 
     ``frame`` as in :func:`graphite_features.patches.canonical_node_features` and ``sampling`` as in
-    ``gather_patches``. ``sensor`` (3,) is where the cloud was seen from, in its frame: ``"toldi"``
-    patches face it (the viewpoint users give on scans); ``"shot"`` patches ignore it, as the
+    ``gather_patches``. ``sensor`` (3,) is where the cloud was seen from, in its frame: ``"toldi"`` and
+    ``"axial"`` patches face it (the viewpoint users give on scans); ``"shot"`` patches ignore it, as the
     bundled weights were trained.
     """
     tree = tree if tree is not None else cKDTree(points)

@@ -144,7 +144,7 @@ def corner_patches(views: list[CornerViews], seed: int, patch_size: int = 225,
                    sampling: str = GraphConfig.sampling) -> CornerPatchSet:
     """Cut one patch per view near each corner and label it.
 
-    With ``frame="toldi"`` each patch's frame faces its camera (the viewpoint a scan is described
+    With ``frame="toldi"`` or ``"axial"`` each patch's frame faces its camera (the viewpoint a scan is described
     with); ``"shot"`` patches ignore the cameras, as the bundled weights were trained.
     """
     rng = np.random.default_rng(seed)

@@ -38,7 +38,7 @@ class ScanDataConfig:
         noise_scale: the axial noise of each room is the sensor model's times a factor drawn here.
         held_out_fraction: share of the mesh folder kept out of the clutter (the held-out objects).
         frame: the LRF rule of the patches (``GraphConfig.frame`` of the network trained on them);
-            ``"toldi"`` patches face their fragment's first camera, as 3DMatch fragments are described.
+            ``"toldi"`` and ``"axial"`` patches face their fragment's first camera, as 3DMatch fragments are described.
         sampling: the patch-member rule (``GraphConfig.sampling``).
     """
 

@@ -74,7 +74,7 @@ def pair_patches(ref: Fragment, src: Fragment, rng: np.random.Generator, *, coun
                  sampling: str = "nearest") -> PairPatches | None:
     """Patches at ``count`` random overlapping points of ``src`` and at their true images in ``ref``.
 
-    ``frame`` is the LRF rule; with ``"toldi"`` each patch faces its fragment's first camera (the
+    ``frame`` is the LRF rule; with ``"toldi"`` or ``"axial"`` each patch faces its fragment's first camera (the
     origin of the fragment's frame), the viewpoint 3DMatch fragments are described with;
     ``sampling`` is the patch-member rule.
 
