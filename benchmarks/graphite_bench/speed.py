@@ -14,11 +14,14 @@ radius 0.125 m (5 voxels) and max_nn 100 at the same 5000 points. Normals are es
 before timing, for both. Each method runs in its own process so its peak memory is its own.
 Graphite is timed twice at 10 voxels: with keypoints and scores (``describe``) and descriptors
 only (``describe(keypoints=False)``, what ``compute_graphite_feature`` and seed-anchored
-``register`` run). Speed does not depend on the weight values, so a seeded random network is
-timed unless --weights is given. ``--profile`` also prints where Graphite's time goes (the
+``register`` run). Speed depends on the weights' patch rules (their ``GraphConfig``: spread
+patches search 4x more neighbours) but not on their values, so a seeded random network with the
+bundled rules is timed unless --weights is given. ``--radius-voxels`` picks the radii timed with
+keypoints. ``--profile`` also prints where Graphite's time goes (the
 extractor's torch.profiler labels: neighbour gather, LRF + features, graph building, network).
 
-    python -m graphite_bench.speed [--cloud PLY] [--voxel 0.025] [--seeds 5000] [--repeats 3] [--profile] [--ratios]
+    python -m graphite_bench.speed [--cloud PLY] [--voxel 0.025] [--seeds 5000] [--repeats 3] [--weights FILE] [--radius-voxels R ...]
+        [--profile] [--ratios]
 """
 
 from __future__ import annotations
@@ -311,6 +314,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--weights", default=None, help="weights file (default: seeded random network; speed is the same)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--radius-voxels", type=float, nargs="+", default=[6.0, 10.0], metavar="R",
+                    help="Graphite patch radii timed with keypoints, in voxels (default 6 10)")
     ap.add_argument("--profile", action="store_true", help="also print where Graphite's time goes (10 voxels)")
     ap.add_argument("--ratios", action="store_true", help="only the ratios of issue 12 and the register stages")
     args = ap.parse_args(argv)
@@ -327,7 +332,7 @@ def main(argv=None) -> int:
           f"({torch.get_num_threads()} threads), open3d {o3d.__version__}")
     rows = [measure("fpfh", args.cloud, args.voxel, args.seeds, args.repeats, args.weights)]
     rows += [measure("graphite", args.cloud, args.voxel, args.seeds, args.repeats, args.weights, radius_voxels=rv)
-             for rv in (6.0, 10.0)]
+             for rv in args.radius_voxels]
     rows.append(measure("graphite", args.cloud, args.voxel, args.seeds, args.repeats, args.weights, keypoints=False))
     print(f"cloud {Path(args.cloud).name} at {args.voxel} m: {rows[0]['points']} points, {rows[0]['seeds']} seeds")
     print(f"{'method':18s} {'best s':>8s} {'median s':>9s} {'desc/s':>10s} {'peak RSS MiB':>13s} {'+RSS MiB':>9s}")
