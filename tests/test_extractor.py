@@ -174,7 +174,6 @@ def test_axial_networks_ignore_the_frames_x_axis(duck_cloud):
     axial = gf.GraphiteNet(graph=gf.GraphConfig(frame="axial", sampling="spread")).eval()
     toldi = gf.GraphiteNet(graph=gf.GraphConfig(frame="toldi", sampling="spread")).eval()
     toldi.load_state_dict(axial.state_dict())
-    ext = gf.GraphiteExtractor(weights=axial, patch_radius=0.3, num_seeds=30, viewpoint=(0.5, -2.0, 1.0))
     pts, nrm = duck_cloud[:, :3], duck_cloud[:, 3:]
     patches = gather_patches(cKDTree(pts), pts, np.arange(0, 3000, 100), 0.3, 225, sampling="spread")
     feats = torch.from_numpy(canonical_node_features(pts, nrm, patches, "axial", np.array([0.5, -2.0, 1.0]))[0])
@@ -189,7 +188,8 @@ def test_axial_networks_ignore_the_frames_x_axis(duck_cloud):
     np.testing.assert_allclose(b.values.detach(), a.values.detach(), atol=1e-5)
     c, d = toldi.forward_patches(feats, mask), toldi.forward_patches(turned, mask)
     assert (c.descriptors - d.descriptors).abs().max() > 1e-3  # a "toldi" network reads x
-    k, desc, s = ext.compute(duck_cloud)
+    ext = gf.GraphiteExtractor(weights=axial, patch_radius=0.3, num_seeds=30, viewpoint=(0.5, -2.0, 1.0))
+    _, desc, _ = ext.compute(duck_cloud)
     assert desc.shape == (30, 32) and np.isfinite(desc).all()
 
 

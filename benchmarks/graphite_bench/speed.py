@@ -312,7 +312,7 @@ def main(argv=None) -> int:
     ap.add_argument("--voxel", type=float, default=0.025)
     ap.add_argument("--seeds", type=int, default=5000)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--weights", default=None, help="weights file (default: seeded random network; speed is the same)")
+    ap.add_argument("--weights", default=None, help="weights file (default: a seeded random network with the bundled patch rules)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--radius-voxels", type=float, nargs="+", default=[6.0, 10.0], metavar="R",
                     help="Graphite patch radii timed with keypoints, in voxels (default 6 10)")

@@ -65,8 +65,8 @@ def main() -> None:
     p.add_argument("--mesh-dir", default="../shared/data/meshes")
     p.add_argument("--cache-dir", default="runs/cache")
     p.add_argument("--init", default=None, help="weights to start from (default: the bundled ones, for mixed*)")
-    p.add_argument("--frame", choices=FRAMES, default="shot", help="LRF rule of a fresh network (mixed*: the bundled one's)")
-    p.add_argument("--sampling", choices=SAMPLINGS, default="nearest", help="patch-member rule of a fresh network")
+    p.add_argument("--frame", choices=FRAMES, default="shot", help="LRF rule of the network (mixed*: must be the --init weights')")
+    p.add_argument("--sampling", choices=SAMPLINGS, default="nearest", help="patch-member rule of the network (mixed*: must be the --init weights')")
     p.add_argument("--radius", type=float, nargs=2, default=ScanDataConfig.radius, metavar=("MIN", "MAX"),
                    help="patch radius range of the scan pairs, metres (default 0.15 0.30)")
     p.add_argument("--replay-corners", type=int, default=2000, help="corner pairs generated for the score replay")
