@@ -160,3 +160,32 @@ def test_train_without_the_trainer_package_names_what_to_install(monkeypatch, ca
     assert status != 0
     assert "graphite_train package, which is not installed" in err and "pip install -e ./training" in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_cache_entries_written_side_by_side_both_land(tmp_path):
+    # Two training runs sharing runs/cache may build the same entry at once.
+    from concurrent.futures import ThreadPoolExecutor
+
+    from graphite_train.cache import save_npz_atomic
+
+    path = tmp_path / "cache" / "entry.npz"
+    arrays = {"a": np.arange(200_000, dtype=np.float32), "b": np.ones((3, 4))}
+    with ThreadPoolExecutor(4) as pool:
+        for f in [pool.submit(save_npz_atomic, path, **arrays) for _ in range(8)]:
+            f.result()
+    with np.load(path) as z:
+        np.testing.assert_array_equal(z["a"], arrays["a"])
+        np.testing.assert_array_equal(z["b"], arrays["b"])
+    assert sorted(p.name for p in path.parent.iterdir()) == ["entry.npz"]
+
+
+def test_train_scan_refuses_init_for_a_fresh_variant(tmp_path):
+    import subprocess
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "training" / "scripts" / "train_scan.py"
+    run = subprocess.run([sys.executable, str(script), "--variant", "scan-score", "--init", str(tmp_path / "w.pt"),
+                          "-o", str(tmp_path / "out.pt")], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2
+    assert "--init is read by the mixed variants only" in run.stderr
+    assert not (tmp_path / "out.pt").exists()

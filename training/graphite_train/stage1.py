@@ -15,6 +15,7 @@ from graphite_features.config import GraphConfig
 from graphite_features.model import GraphiteNet
 
 from .batches import to_device, trim
+from .cache import save_npz_atomic
 from .corners import CornerViews, generate_corner_views
 from .losses import descriptor_triplet, masked_mse, score_loss
 from .patch_data import cut_patches, hop_targets
@@ -183,8 +184,5 @@ def load_or_build_stage1(num_corners: int, seed: int, cache_dir: Path, patch_siz
             views += generate_corner_views(n, seed=seed * 100003 + start, voxel_size=VOXEL_SIZE)
             bar.update(n)
     data = corner_patches(views, seed, patch_size, edge_factor, frame, sampling)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, feats=data.feats, mask=data.mask, values=data.values, scores=data.scores)
-    tmp.replace(path)
+    save_npz_atomic(path, feats=data.feats, mask=data.mask, values=data.values, scores=data.scores)
     return data

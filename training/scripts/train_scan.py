@@ -64,7 +64,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mesh-dir", default="../shared/data/meshes")
     p.add_argument("--cache-dir", default="runs/cache")
-    p.add_argument("--init", default=None, help="weights to start from (default: the bundled ones, for mixed*)")
+    p.add_argument("--init", default=None, help="mixed*: weights to start from (default: the bundled ones); refused by the fresh variants")
     p.add_argument("--frame", choices=FRAMES, default="shot", help="LRF rule of the network (mixed*: must be the --init weights')")
     p.add_argument("--sampling", choices=SAMPLINGS, default="nearest", help="patch-member rule of the network (mixed*: must be the --init weights')")
     p.add_argument("--radius", type=float, nargs=2, default=ScanDataConfig.radius, metavar=("MIN", "MAX"),
@@ -80,6 +80,8 @@ def main() -> None:
     args = p.parse_args()
     v = dict(VARIANTS[args.variant])
     init, replay = v.pop("init"), v.pop("replay")
+    if args.init and not init:
+        p.error(f"--init is read by the mixed variants only; --variant {args.variant} starts from a fresh network")
     if args.batch_size is not None:
         v["batch_size"] = args.batch_size
     if args.exclude_radius is not None:

@@ -14,6 +14,7 @@ from tqdm.auto import tqdm
 
 from graphite_bench.protocols import load_unit_mesh, split_meshes
 
+from ..cache import save_npz_atomic
 from .camera import Intrinsics
 from .fragments import room_fragments
 from .layout import make_room
@@ -165,8 +166,5 @@ def load_or_build_scan_set(cfg: ScanDataConfig, seed: int, cache_dir: Path, mesh
         with np.load(path) as z:
             return ScanPatchSet(**{f.name: z[f.name] for f in dataclasses.fields(ScanPatchSet)})
     data = build_scan_set(cfg, seed, mesh_dir, progress)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **data.arrays())
-    tmp.replace(path)
+    save_npz_atomic(path, **data.arrays())
     return data
