@@ -17,7 +17,7 @@ from graphite_train.scenes.layout import make_room
 from graphite_train.scenes.noise import DepthNoise
 from graphite_train.scenes.pairs import overlap_ratio, pair_patches, transform
 from graphite_train.scenes.render import DepthRenderer
-from graphite_train.scenes.stage import not_negative_mask
+from graphite_train.scenes.stage import not_negative_mask, turn_about_z
 
 TINY = Intrinsics(width=80, height=60)
 
@@ -210,3 +210,29 @@ def test_scan_stage_refuses_a_network_with_another_frame(tmp_path, random_net):
     stage.prepare(0, tmp_path, progress=False)
     with pytest.raises(RuntimeError, match="frame"):
         stage.loss(random_net, np.random.default_rng(0), torch.device("cpu"))
+
+
+def test_turn_about_z_is_the_feature_change_of_a_frame_turned_about_z():
+    rng = np.random.default_rng(0)
+    xyz, nrm = rng.normal(size=(3, 20, 3)), rng.normal(size=(3, 20, 3))
+    feats = np.concatenate([xyz, nrm], axis=2).astype(np.float32)
+    feats[:, 15:] = 0.0  # masked slots
+    angles = np.array([0.3, -2.0, np.pi])
+    turned = turn_about_z(feats, angles)
+    for k, a in enumerate(angles):
+        r = Rotation.from_rotvec([0.0, 0.0, a]).as_matrix()
+        expected = np.concatenate([xyz[k] @ r.T, nrm[k] @ r.T], axis=1)
+        np.testing.assert_allclose(turned[k, :15], expected[:15], atol=1e-5)
+    assert not turned[:, 15:].any()
+    np.testing.assert_array_equal(turned[..., [2, 5]], feats[..., [2, 5]])
+    np.testing.assert_allclose(turn_about_z(feats, np.zeros(3)), feats)
+
+
+def test_scan_stage_frame_jitter_changes_the_loss_repeatably(tmp_path, random_net):
+    plain = ScanStage(steps=1, data=ScanDataConfig.tiny(num_scenes=1), batch_size=8)
+    plain.prepare(0, tmp_path, progress=False)
+    jittered = ScanStage(steps=1, data=plain.data, batch_size=8, frame_jitter_deg=30.0, dataset=plain.dataset)
+    losses = [float(s.loss(random_net, np.random.default_rng(0), torch.device("cpu"))[1]["L_D"]) for s in (plain, jittered)]
+    assert losses[0] != pytest.approx(losses[1], abs=1e-6)
+    again = float(jittered.loss(random_net, np.random.default_rng(0), torch.device("cpu"))[1]["L_D"])
+    assert again == pytest.approx(losses[1], abs=1e-7)  # repeatable for a seed

@@ -77,6 +77,8 @@ def main() -> None:
     p.add_argument("--exclude-radius", type=float, default=None,
                    help="near-positive exclusion in patch radii (default: the variant's, 1.5; 0: hardest over all other patches)")
     p.add_argument("--width", type=int, default=1, help="multiply every hidden width of the paper's network by this")
+    p.add_argument("--frame-jitter", type=float, default=0.0, metavar="DEG",
+                   help="turn every training patch's frame about z by a random angle of this standard deviation (degrees)")
     args = p.parse_args()
     v = dict(VARIANTS[args.variant])
     init, replay = v.pop("init"), v.pop("replay")
@@ -96,6 +98,7 @@ def main() -> None:
     stage = ScanStage(steps=args.steps, mesh_dir=Path(args.mesh_dir), data=ScanDataConfig(frame=args.frame, sampling=args.sampling,
                                                                                num_scenes=args.scenes, radius=tuple(args.radius)),
                       replay=corners if replay else None, replay_weight=cfg.stage2_score_replay if replay else 0.0,
+                      frame_jitter_deg=args.frame_jitter,
                       **{"batch_size": cfg.batch_size, **v})
     stages = [corners, stage] if corners.steps > 0 else [stage]
     torch.set_num_threads(1)
@@ -107,7 +110,8 @@ def main() -> None:
     history = trainer.run(args.output, cache_dir=args.cache_dir)
     summary = {"variant": args.variant, "frame": args.frame, "sampling": args.sampling, "radius": list(args.radius),
                "steps": args.steps, "corner_steps": corners.steps,
-               "batch_size": stage.batch_size, "exclude_radius": stage.exclude_radius, "scenes": args.scenes, "width": args.width, "seed": args.seed,
+               "batch_size": stage.batch_size, "exclude_radius": stage.exclude_radius, "scenes": args.scenes, "width": args.width,
+               "frame_jitter_deg": args.frame_jitter, "seed": args.seed,
                "init": args.init or ("bundled" if init else None),
                "seconds": history["seconds"], "wall_s": time.perf_counter() - t0,
                "final_losses": history["final_running_losses"]}

@@ -26,6 +26,25 @@ def not_negative_mask(scene: np.ndarray, seeds_world: np.ndarray, radius: np.nda
     return ((scene[:, None] == scene[None]) & close) | np.eye(len(scene), dtype=bool)
 
 
+def turn_about_z(feats: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Canonical node features with every patch's frame turned about its z axis.
+
+    Args:
+        feats: (B, P, 6) features (x, y, z, a, b, c): positions and normals in the patch frame.
+        angles: (B,) radians, one per patch.
+
+    Returns:
+        (B, P, 6) float32: (x, y) and (a, b) rotated by each patch's angle; z, c and zero
+        (masked) slots unchanged. This is the feature change an x axis wrong by that angle causes.
+    """
+    c, s = np.cos(angles)[:, None], np.sin(angles)[:, None]
+    out = np.array(feats, dtype=np.float32, copy=True)
+    for i, j in ((0, 1), (3, 4)):
+        u, v = feats[..., i], feats[..., j]
+        out[..., i], out[..., j] = c * u - s * v, s * u + c * v
+    return out
+
+
 @dataclass
 class ScanStage:
     """Stage over the scan-like set, for the Trainer (``prepare`` then ``loss`` per step).
@@ -42,6 +61,9 @@ class ScanStage:
         exclude_radius: near-positive exclusion, in patch radii (0 keeps only the diagonal out).
         value_weight: weight of the value triplet (0 trains descriptors only).
         replay / replay_weight: corner stage whose score loss is replayed, and its weight.
+        frame_jitter_deg: standard deviation (degrees) of a random turn about z given to every
+            anchor and positive patch frame at each step, independently (0: none): teaches the
+            descriptors to tolerate the x-axis errors the frame rule makes on real scans.
     """
 
     steps: int
@@ -53,6 +75,7 @@ class ScanStage:
     value_weight: float = 1.0
     replay: CornerStage | None = field(default=None, repr=False)
     replay_weight: float = 0.0
+    frame_jitter_deg: float = 0.0
     name: str = "scan"
     dataset: ScanPatchSet | None = field(default=None, repr=False)
     metadata: dict = field(default_factory=dict)
@@ -78,6 +101,8 @@ class ScanStage:
         idx = np.sort(rng.choice(len(data), size=b, replace=False))
         am, af, ax = trim(data.anchor_mask[idx], data.anchor_feats[idx], data.anchor_xyz[idx])
         pm, pf, px = trim(data.pos_mask[idx], data.pos_feats[idx], data.pos_xyz[idx])
+        if self.frame_jitter_deg > 0:
+            af, pf = (turn_about_z(f, rng.normal(0.0, np.radians(self.frame_jitter_deg), b)) for f in (af, pf))
         width = max(am.shape[1], pm.shape[1])
         feats = np.concatenate([pad(af, width), pad(pf, width)]).astype(np.float32)
         mask = np.concatenate([pad(am, width), pad(pm, width)])
