@@ -10,6 +10,7 @@ from conftest import data_path
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from graphite_features.errors import InvalidArgumentError
 from graphite_train.scenes import ScanDataConfig, ScanStage, dataset, load_or_build_scan_set
 from graphite_train.scenes.camera import Intrinsics, look_at
 from graphite_train.scenes.fragments import relative_pose, room_fragments
@@ -236,3 +237,5 @@ def test_scan_stage_frame_jitter_changes_the_loss_repeatably(tmp_path, random_ne
     assert losses[0] != pytest.approx(losses[1], abs=1e-6)
     again = float(jittered.loss(random_net, np.random.default_rng(0), torch.device("cpu"))[1]["L_D"])
     assert again == pytest.approx(losses[1], abs=1e-7)  # repeatable for a seed
+    with pytest.raises(InvalidArgumentError, match="frame_jitter_deg"):
+        ScanStage(steps=1, frame_jitter_deg=-5.0)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from graphite_features.errors import InvalidArgumentError
 from graphite_features.model import GraphiteNet
 from graphite_train.batches import pad, to_device, trim
 from graphite_train.losses import descriptor_triplet, value_triplet
@@ -79,6 +80,10 @@ class ScanStage:
     name: str = "scan"
     dataset: ScanPatchSet | None = field(default=None, repr=False)
     metadata: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.frame_jitter_deg >= 0:
+            raise InvalidArgumentError(f"frame_jitter_deg must be >= 0 degrees, got {self.frame_jitter_deg}")
 
     def prepare(self, seed: int, cache_dir: Path, progress: bool) -> None:
         """Build the set for ``seed`` (or load it from ``cache_dir``), and the replayed corners."""
