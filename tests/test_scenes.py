@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from graphite_features.errors import InvalidArgumentError
+from graphite_train.flatness import patch_thickness
 from graphite_train.scenes import ScanDataConfig, ScanStage, dataset, load_or_build_scan_set
 from graphite_train.scenes.camera import Intrinsics, look_at
 from graphite_train.scenes.fragments import relative_pose, room_fragments
@@ -239,3 +240,22 @@ def test_scan_stage_frame_jitter_changes_the_loss_repeatably(tmp_path, random_ne
     assert again == pytest.approx(losses[1], abs=1e-7)  # repeatable for a seed
     with pytest.raises(InvalidArgumentError, match="frame_jitter_deg"):
         ScanStage(steps=1, frame_jitter_deg=-5.0)
+
+
+def test_scan_stage_flat_rule_leaves_flat_pairs_out_as_anchors(tmp_path, random_net):
+    plain = ScanStage(steps=1, data=ScanDataConfig.tiny(num_scenes=1), batch_size=8)
+    plain.prepare(0, tmp_path, progress=False)
+    d = plain.dataset
+    thick = np.minimum(patch_thickness(d.anchor_feats, d.anchor_mask), patch_thickness(d.pos_feats, d.pos_mask))
+    cut = float(np.median(thick))
+    flat = ScanStage(steps=1, data=plain.data, batch_size=8, flat_thickness=cut, dataset=d)
+    flat.prepare(0, tmp_path, progress=False)
+    np.testing.assert_array_equal(flat.flat_pairs(), thick < cut)
+    assert 0 < flat.metadata["flat_pair_fraction"] < 1
+    cpu, seed = torch.device("cpu"), np.random.default_rng
+    assert flat.loss(random_net, seed(0), cpu)[1]["L_D"] != pytest.approx(plain.loss(random_net, seed(0), cpu)[1]["L_D"], abs=1e-6)
+    everything = ScanStage(steps=1, data=plain.data, batch_size=8, flat_thickness=0.999, dataset=d)
+    assert everything.loss(random_net, seed(0), cpu)[1]["L_D"] == 0.0  # every tiny patch is thinner than a radius
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(InvalidArgumentError, match="flat_thickness"):
+            ScanStage(steps=1, flat_thickness=bad)

@@ -8,6 +8,7 @@ from conftest import data_path
 import graphite_features as gf
 from graphite_train.config import TrainConfig
 from graphite_train.corners import generate_corner_views
+from graphite_train.flatness import patch_thickness
 from graphite_train.losses import carried_values, descriptor_triplet, ratio_triplet, value_triplet
 from graphite_train.patch_data import hop_targets
 from graphite_train.stage1 import corner_loss, corner_patches, load_or_build_stage1
@@ -145,3 +146,44 @@ def test_both_stages_resumed_between_stages_equal_an_uninterrupted_run(tmp_path)
     for k, v in a.state_dict().items():
         torch.testing.assert_close(b.state_dict()[k], v, rtol=0, atol=0)
     assert meta_a["final_losses"] == meta_b["final_losses"] and meta_b["training_meshes"] == meta_a["training_meshes"]
+
+
+def test_descriptor_triplet_skips_unused_anchors_but_keeps_their_positives_as_negatives():
+    a = torch.nn.functional.normalize(torch.randn(6, 8, generator=torch.Generator().manual_seed(1)), dim=1)
+    p = torch.nn.functional.normalize(a + 0.3 * torch.randn(6, 8, generator=torch.Generator().manual_seed(2)), dim=1)
+    eye = torch.eye(6, dtype=torch.bool)
+    use = torch.tensor([False, True, True, True, True, True])
+    d_pos = (a - p).norm(dim=1)
+    d_neg = torch.cdist(a, p).masked_fill(eye, float("inf")).min(dim=1).values
+    expected = (d_pos / (d_pos + d_neg))[1:].mean()
+    assert descriptor_triplet(a, p, eye, use_anchor=use).item() == pytest.approx(expected.item(), rel=1e-6)
+    assert descriptor_triplet(a, p, eye).item() != pytest.approx(expected.item(), rel=1e-4)
+    # positive 0 as the hardest negative of anchor 1: it must still count
+    near = p.clone()
+    near[0] = a[1]
+    harder = descriptor_triplet(a, near, eye, use_anchor=use).item()
+    assert harder > descriptor_triplet(a, p, eye, use_anchor=use).item()
+    assert descriptor_triplet(a, p, eye, use_anchor=torch.zeros(6, dtype=torch.bool)).item() == 0.0
+
+
+def test_patch_thickness_of_planes_corners_and_masked_slots():
+    rng = np.random.default_rng(0)
+    plane = np.zeros((200, 6), np.float32)
+    plane[:, :2] = rng.uniform(-1, 1, (200, 2))
+    plane[:, 2] = rng.normal(0.0, 0.01, 200)
+    corner = plane.copy()
+    corner[100:, [1, 2]] = corner[100:, [2, 1]]  # half the points on a perpendicular plane
+    corner[100:, 2] = np.abs(corner[100:, 2])
+    feats = np.stack([plane, corner, plane.copy()])
+    mask = np.ones((3, 200), dtype=bool)
+    mask[2, 150:] = False
+    feats[2, 150:, :3] = 50.0  # garbage in masked slots must not count
+    t = patch_thickness(feats, mask)
+    assert t[0] == pytest.approx(0.01, rel=0.2)
+    assert t[1] > 0.2
+    assert t[2] == pytest.approx(patch_thickness(feats[2:, :150], mask[2:, :150])[0], rel=1e-5)
+    assert t[2] < 0.02
+    np.testing.assert_allclose(patch_thickness(feats.astype(np.float16), mask, chunk=1), t, rtol=0.05, atol=1e-3)
+    few = np.zeros_like(mask)
+    few[:, :2] = True
+    np.testing.assert_array_equal(patch_thickness(feats, few), 0.0)

@@ -13,18 +13,22 @@ def ratio_triplet(d_pos: torch.Tensor, d_neg: torch.Tensor, margin: float = 1.0)
 
 
 def descriptor_triplet(anchor: torch.Tensor, positive: torch.Tensor, not_negative: torch.Tensor,
-                       margin: float = 1.0) -> torch.Tensor:
+                       margin: float = 1.0, use_anchor: torch.Tensor | None = None) -> torch.Tensor:
     """Descriptor loss L_D with the hardest in-batch negative.
 
     Args:
         anchor, positive: (B, D) unit descriptors of matching patches.
         not_negative: (B, B) bool, True where positive j must not serve as anchor i's negative
             (the diagonal, and patches that overlap i's).
+        use_anchor: optional (B,) bool; pairs marked False add no term of their own but their
+            positives still serve as negatives of the others.
     """
     d_pos = (anchor - positive).norm(dim=1)
     dist = torch.cdist(anchor, positive)  # (B, B)
     d_neg = dist.masked_fill(not_negative, float("inf")).min(dim=1).values
     ok = torch.isfinite(d_neg)
+    if use_anchor is not None:
+        ok = ok & use_anchor
     return ratio_triplet(d_pos[ok], d_neg[ok], margin) if ok.any() else anchor.sum() * 0.0
 
 

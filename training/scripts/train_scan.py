@@ -79,6 +79,8 @@ def main() -> None:
     p.add_argument("--width", type=int, default=1, help="multiply every hidden width of the paper's network by this")
     p.add_argument("--frame-jitter", type=float, default=0.0, metavar="DEG",
                    help="turn every training patch's frame about z by a random angle of this standard deviation (degrees)")
+    p.add_argument("--flat-thickness", type=float, default=0.0, metavar="T",
+                   help="pairs with a patch thinner than T patch radii are no L_D anchors, only negatives (0: off)")
     args = p.parse_args()
     v = dict(VARIANTS[args.variant])
     init, replay = v.pop("init"), v.pop("replay")
@@ -98,7 +100,7 @@ def main() -> None:
     stage = ScanStage(steps=args.steps, mesh_dir=Path(args.mesh_dir), data=ScanDataConfig(frame=args.frame, sampling=args.sampling,
                                                                                num_scenes=args.scenes, radius=tuple(args.radius)),
                       replay=corners if replay else None, replay_weight=cfg.stage2_score_replay if replay else 0.0,
-                      frame_jitter_deg=args.frame_jitter,
+                      frame_jitter_deg=args.frame_jitter, flat_thickness=args.flat_thickness,
                       **{"batch_size": cfg.batch_size, **v})
     stages = [corners, stage] if corners.steps > 0 else [stage]
     torch.set_num_threads(1)
@@ -111,7 +113,7 @@ def main() -> None:
     summary = {"variant": args.variant, "frame": args.frame, "sampling": args.sampling, "radius": list(args.radius),
                "steps": args.steps, "corner_steps": corners.steps,
                "batch_size": stage.batch_size, "exclude_radius": stage.exclude_radius, "scenes": args.scenes, "width": args.width,
-               "frame_jitter_deg": args.frame_jitter, "seed": args.seed,
+               "frame_jitter_deg": args.frame_jitter, "flat_thickness": args.flat_thickness, "seed": args.seed,
                "init": args.init or ("bundled" if init else None),
                "seconds": history["seconds"], "wall_s": time.perf_counter() - t0,
                "final_losses": history["final_running_losses"]}

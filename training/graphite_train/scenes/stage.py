@@ -11,6 +11,7 @@ import torch
 from graphite_features.errors import InvalidArgumentError
 from graphite_features.model import GraphiteNet
 from graphite_train.batches import pad, to_device, trim
+from graphite_train.flatness import patch_thickness
 from graphite_train.losses import descriptor_triplet, value_triplet
 from graphite_train.stage1 import CornerStage
 
@@ -65,6 +66,11 @@ class ScanStage:
         frame_jitter_deg: standard deviation (degrees) of a random turn about z given to every
             anchor and positive patch frame at each step, independently (0: none): teaches the
             descriptors to tolerate the x-axis errors the frame rule makes on real scans.
+        flat_thickness: pairs whose anchor or positive patch is thinner than this
+            (:func:`~graphite_train.flatness.patch_thickness`, patch radii) add no L_D term as
+            anchors but still serve as negatives (0: every pair is an anchor). Flat patches have
+            no distinctive geometry, so their hardest negatives are other flat patches and the
+            term would only teach sensor noise.
     """
 
     steps: int
@@ -77,13 +83,27 @@ class ScanStage:
     replay: CornerStage | None = field(default=None, repr=False)
     replay_weight: float = 0.0
     frame_jitter_deg: float = 0.0
+    flat_thickness: float = 0.0
     name: str = "scan"
     dataset: ScanPatchSet | None = field(default=None, repr=False)
     metadata: dict = field(default_factory=dict)
+    _flat: np.ndarray | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.frame_jitter_deg >= 0:
             raise InvalidArgumentError(f"frame_jitter_deg must be >= 0 degrees, got {self.frame_jitter_deg}")
+        if not 0 <= self.flat_thickness < 1:
+            raise InvalidArgumentError(f"flat_thickness must be in [0, 1) patch radii, got {self.flat_thickness}")
+
+    def flat_pairs(self) -> np.ndarray:
+        """(S,) bool: pairs whose anchor or positive is thinner than ``flat_thickness`` (computed once)."""
+        if self.dataset is None:
+            raise RuntimeError("ScanStage.flat_pairs called before prepare")
+        if self._flat is None:
+            d = self.dataset
+            self._flat = ((patch_thickness(d.anchor_feats, d.anchor_mask) < self.flat_thickness)
+                          | (patch_thickness(d.pos_feats, d.pos_mask) < self.flat_thickness))
+        return self._flat
 
     def prepare(self, seed: int, cache_dir: Path, progress: bool) -> None:
         """Build the set for ``seed`` (or load it from ``cache_dir``), and the replayed corners."""
@@ -92,6 +112,9 @@ class ScanStage:
         if self.dataset is None:
             self.dataset = load_or_build_scan_set(self.data, seed, Path(cache_dir), self.mesh_dir, progress)
             self.metadata = {"scan_data": {**asdict(self.data), "seed": seed, "patch_pairs": len(self.dataset)}}
+        if self.flat_thickness > 0:
+            self.metadata["flat_thickness"] = self.flat_thickness
+            self.metadata["flat_pair_fraction"] = float(self.flat_pairs().mean())
 
     def loss(self, model: GraphiteNet, rng: np.random.Generator, device: torch.device) -> tuple[torch.Tensor, dict[str, float]]:
         """Loss of one batch drawn with ``rng``; returns (total, parts)."""
@@ -114,7 +137,9 @@ class ScanStage:
         feats_t, mask_t = to_device(device, feats, mask)
         out = model.forward_patches(feats_t, mask_t, keypoints=self.value_weight > 0)
         not_neg = not_negative_mask(data.scene[idx], data.seeds_world[idx], data.radius[idx], self.exclude_radius)
-        l_d = descriptor_triplet(out.descriptors[:b], out.descriptors[b:], *to_device(device, not_neg), self.margin)
+        use = ~self.flat_pairs()[idx] if self.flat_thickness > 0 else None
+        l_d = descriptor_triplet(out.descriptors[:b], out.descriptors[b:], *to_device(device, not_neg), self.margin,
+                                 use_anchor=None if use is None else to_device(device, use)[0])
         loss, parts = l_d, {"L_D": float(l_d.item())}
         if self.value_weight > 0:
             angle = rng.uniform(np.pi / 3, 5 * np.pi / 3, b).astype(np.float32)
