@@ -187,3 +187,24 @@ def test_patch_thickness_of_planes_corners_and_masked_slots():
     few = np.zeros_like(mask)
     few[:, :2] = True
     np.testing.assert_array_equal(patch_thickness(feats, few), 0.0)
+
+
+def test_flat_share_cuts_real_patches_as_the_network_does(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "training" / "scripts" / "flat_share.py"
+    spec = importlib.util.spec_from_file_location("flat_share", script)
+    flat_share = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(flat_share)
+    grid = np.stack(np.meshgrid(np.arange(0, 2, 0.025), np.arange(0, 2, 0.025)), -1).reshape(-1, 2)
+    floor = np.c_[grid, np.zeros(len(grid))]
+    wall = np.c_[grid[:, :1], np.zeros(len(grid)), grid[:, 1:]]  # x-z plane at y = 0: an edge with the floor
+    np.save(tmp_path / "floor.npy", floor.astype(np.float32))
+    np.save(tmp_path / "room.npy", np.r_[floor, wall[wall[:, 2] > 0]].astype(np.float32))
+    flat = flat_share.real_thickness([tmp_path / "floor.npy"], radius=0.3, seeds=50, patch_size=64)
+    assert flat.shape == (50,) and (flat < 1e-3).all()
+    edge = flat_share.real_thickness([tmp_path / "room.npy"], radius=0.3, seeds=400, patch_size=64)
+    # patches reaching the floor-wall edge are thick (a tenth of them here), those away from it flat
+    assert 0.05 < (edge > 0.05).mean() < 0.3
+    assert (edge < 0.03).mean() > 0.7
