@@ -68,9 +68,9 @@ class ScanStage:
             descriptors to tolerate the x-axis errors the frame rule makes on real scans.
         flat_thickness: pairs whose anchor or positive patch is thinner than this
             (:func:`~graphite_train.flatness.patch_thickness`, patch radii) add no L_D term as
-            anchors but still serve as negatives (0: every pair is an anchor). Flat patches have
-            no distinctive geometry, so their hardest negatives are other flat patches and the
-            term would only teach sensor noise.
+            anchors but still serve as negatives (0: every pair is an anchor). An experiment on
+            the idea that a flat patch's hardest negatives are other flat patches, so its term
+            teaches sensor noise; on redkitchen it lowered feature-match recall (model card).
     """
 
     steps: int
