@@ -79,6 +79,14 @@ def main() -> None:
     p.add_argument("--width", type=int, default=1, help="multiply every hidden width of the paper's network by this")
     p.add_argument("--frame-jitter", type=float, default=0.0, metavar="DEG",
                    help="turn every training patch's frame about z by a random angle of this standard deviation (degrees)")
+    p.add_argument("--frames", type=int, default=ScanDataConfig.frames_per_fragment,
+                   help="depth frames fused into each training fragment (default 6)")
+    p.add_argument("--drift", type=float, nargs=2, default=ScanDataConfig.drift, metavar=("M", "DEG"),
+                   help="tracking drift of the fusion: random-walk step s.d. per axis, metres and degrees per frame (default 0 0)")
+    p.add_argument("--furniture", type=int, nargs=2, default=ScanDataConfig.furniture, metavar=("MIN", "MAX"),
+                   help="furniture pieces per room (default 8 14)")
+    p.add_argument("--clutter", type=int, nargs=2, default=ScanDataConfig.clutter, metavar=("MIN", "MAX"),
+                   help="clutter objects per room (default 25 50)")
     p.add_argument("--flat-thickness", type=float, default=0.0, metavar="T",
                    help="pairs with a patch thinner than T patch radii are no L_D anchors, only negatives (0: off)")
     args = p.parse_args()
@@ -97,8 +105,13 @@ def main() -> None:
     cfg = TrainConfig(seed=args.seed, graph=GraphConfig(frame=args.frame, sampling=args.sampling), model=model)
     corners = CornerStage(steps=0 if init else args.corner_steps, num_corners=args.replay_corners, batch_size=cfg.batch_size,
                           graph=cfg.graph)
-    stage = ScanStage(steps=args.steps, mesh_dir=Path(args.mesh_dir), data=ScanDataConfig(frame=args.frame, sampling=args.sampling,
-                                                                               num_scenes=args.scenes, radius=tuple(args.radius)),
+    try:
+        data = ScanDataConfig(frame=args.frame, sampling=args.sampling, num_scenes=args.scenes, radius=tuple(args.radius),
+                              frames_per_fragment=args.frames, drift=tuple(args.drift), furniture=tuple(args.furniture),
+                              clutter=tuple(args.clutter))
+    except ValueError as e:
+        p.error(str(e))
+    stage = ScanStage(steps=args.steps, mesh_dir=Path(args.mesh_dir), data=data,
                       replay=corners if replay else None, replay_weight=cfg.stage2_score_replay if replay else 0.0,
                       frame_jitter_deg=args.frame_jitter, flat_thickness=args.flat_thickness,
                       **{"batch_size": cfg.batch_size, **v})
@@ -113,6 +126,7 @@ def main() -> None:
     summary = {"variant": args.variant, "frame": args.frame, "sampling": args.sampling, "radius": list(args.radius),
                "steps": args.steps, "corner_steps": corners.steps,
                "batch_size": stage.batch_size, "exclude_radius": stage.exclude_radius, "scenes": args.scenes, "width": args.width,
+               "frames": args.frames, "drift": list(args.drift), "furniture": list(args.furniture), "clutter": list(args.clutter),
                "frame_jitter_deg": args.frame_jitter, "flat_thickness": args.flat_thickness, "seed": args.seed,
                "init": args.init or ("bundled" if init else None),
                "seconds": history["seconds"], "wall_s": time.perf_counter() - t0,

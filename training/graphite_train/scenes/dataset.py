@@ -17,7 +17,7 @@ from graphite_bench.protocols import load_unit_mesh, split_meshes
 from ..cache import save_npz_atomic
 from .camera import Intrinsics
 from .fragments import room_fragments
-from .layout import make_room
+from .layout import CLUTTER_COUNT, FURNITURE_COUNT, make_room
 from .noise import DepthNoise
 from .pairs import pair_patches, select_pairs, transform
 
@@ -38,6 +38,9 @@ class ScanDataConfig:
         radius: the patch radius of each pair is drawn uniformly in this range (m).
         noise_scale: the axial noise of each room is the sensor model's times a factor drawn here.
         held_out_fraction: share of the mesh folder kept out of the clutter (the held-out objects).
+        furniture / clutter: inclusive ranges of the number of furniture pieces and clutter objects per room.
+        drift: tracking drift of the fusion, metres and degrees per frame (standard deviation per
+            axis of a random walk; (0, 0): frames fused at their true poses).
         frame: the LRF rule of the patches (``GraphConfig.frame`` of the network trained on them);
             ``"toldi"`` and ``"axial"`` patches face their fragment's first camera, as 3DMatch fragments are described.
         sampling: the patch-member rule (``GraphConfig.sampling``).
@@ -55,8 +58,21 @@ class ScanDataConfig:
     radius: tuple[float, float] = (0.15, 0.30)
     noise_scale: tuple[float, float] = (0.7, 1.5)
     held_out_fraction: float = 0.25
+    furniture: tuple[int, int] = FURNITURE_COUNT
+    clutter: tuple[int, int] = CLUTTER_COUNT
+    drift: tuple[float, float] = (0.0, 0.0)
     frame: str = "shot"
     sampling: str = "nearest"
+
+    def __post_init__(self) -> None:
+        for name in ("furniture", "clutter"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"{name} must be a range 0 <= min <= max, got {getattr(self, name)}")
+        if len(self.drift) != 2 or not all(np.isfinite(d) and d >= 0 for d in self.drift):
+            raise ValueError(f"drift must be two finite non-negative numbers (m, deg per frame), got {self.drift}")
+        if self.frames_per_fragment < 1:
+            raise ValueError(f"frames_per_fragment must be at least 1, got {self.frames_per_fragment}")
 
     @classmethod
     def tiny(cls, **changes) -> ScanDataConfig:
@@ -120,11 +136,11 @@ def build_scan_set(cfg: ScanDataConfig, seed: int, mesh_dir: Path | None = None,
     parts: dict[str, list[np.ndarray]] = {f.name: [] for f in dataclasses.fields(ScanPatchSet)}
     for s in tqdm(range(cfg.num_scenes), desc="scan scenes", disable=not progress, leave=False):
         rng = np.random.default_rng([seed, s])
-        room = make_room(rng, meshes)
+        room = make_room(rng, meshes, furniture=cfg.furniture, clutter=cfg.clutter)
         k = rng.uniform(*cfg.noise_scale)
         noise = DepthNoise(sigma_a=DepthNoise.sigma_a * k, sigma_b=DepthNoise.sigma_b * k)
         frags = room_fragments(room, rng, num_fragments=cfg.fragments_per_scene, frames=cfg.frames_per_fragment,
-                               intrinsics=intr, noise=noise)
+                               intrinsics=intr, noise=noise, drift=cfg.drift)
         pairs = select_pairs(frags, cfg.overlap)
         if len(pairs) > cfg.max_pairs_per_scene:
             pairs = [pairs[i] for i in np.sort(rng.choice(len(pairs), cfg.max_pairs_per_scene, replace=False))]

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from .camera import Intrinsics, room_trajectory
 from .fusion import FRAGMENT_VOXEL, fuse_frames, voxelise
@@ -33,15 +34,36 @@ def relative_pose(ref: Fragment, src: Fragment) -> np.ndarray:
     return np.linalg.inv(ref.pose) @ src.pose
 
 
+def tracking_drift(rng: np.random.Generator, frames: int, step_m: float, step_deg: float) -> np.ndarray:
+    """(frames, 4, 4) pose errors of a camera tracker: a random walk of small rigid motions.
+
+    The first error is the identity (the fragment frame is the first camera, exactly); each later
+    one adds a step whose translation and rotation vector have ``step_m`` metres and ``step_deg``
+    degrees of standard deviation per axis. A frame fused with error ``D`` lands where
+    ``D @ camera_to_world`` puts it instead of where the true pose does.
+    """
+    out = np.tile(np.eye(4), (frames, 1, 1))
+    for k in range(1, frames):
+        step = np.eye(4)
+        step[:3, :3] = Rotation.from_rotvec(rng.standard_normal(3) * np.radians(step_deg)).as_matrix()
+        step[:3, 3] = rng.standard_normal(3) * step_m
+        out[k] = step @ out[k - 1]
+    return out
+
+
 def room_fragments(room: Room, rng: np.random.Generator, *, num_fragments: int = 8, frames: int = 6,
                    span: tuple[float, float] = (0.25, 0.55), intrinsics: Intrinsics | None = None,
                    noise: DepthNoise | None = None, voxel: float = FRAGMENT_VOXEL,
-                   min_points: int = 500) -> list[Fragment]:
+                   min_points: int = 500, drift: tuple[float, float] = (0.0, 0.0)) -> list[Fragment]:
     """Fragments along one loop of a hand-held trajectory around ``room``.
 
     Each fragment starts at a random phase of the loop and fuses ``frames`` frames spread over a
     phase span drawn in ``span`` (radians of the loop). ``noise=None`` renders ideal depth.
-    Fragments with fewer than ``min_points`` points after voxelisation are dropped.
+    ``drift`` (metres, degrees per frame; see :func:`tracking_drift`) fuses the frames at the poses
+    a drifting tracker would report, while the fragment keeps its exact pose, as real fragments
+    fused from tracked frames and posed by a later global alignment do; (0, 0) fuses at the true
+    poses and draws nothing from ``rng``. Fragments with fewer than ``min_points`` points after
+    voxelisation are dropped.
     """
     intrinsics = intrinsics or Intrinsics()
     renderer = DepthRenderer(room.mesh)
@@ -56,7 +78,11 @@ def room_fragments(room: Room, rng: np.random.Generator, *, num_fragments: int =
             depth, incidence = renderer.render(intrinsics, e)
             depths.append(depth if noise is None else noise.apply(depth, incidence, rng))
         max_depth = noise.max_depth if noise is not None else 4.0
-        dense = fuse_frames(depths, E, intrinsics, max_depth=max_depth)
+        fused_at = E
+        if drift[0] > 0 or drift[1] > 0:
+            # world-to-camera of a camera whose camera-to-world is D @ inv(E)
+            fused_at = E @ np.linalg.inv(tracking_drift(rng, frames, *drift))
+        dense = fuse_frames(depths, fused_at, intrinsics, max_depth=max_depth)
         if len(dense) < min_points:
             continue
         points, normals = voxelise(dense, rng, voxel)

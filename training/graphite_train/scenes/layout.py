@@ -18,6 +18,9 @@ ROOM_HEIGHT = (2.4, 3.0)
 WALL_THICKNESS = 0.1
 DOOR_WIDTH = (0.8, 1.0)
 DOOR_HEIGHT = (2.0, 2.15)
+#: Default numbers of furniture pieces and of clutter objects per room (inclusive ranges).
+FURNITURE_COUNT = (8, 14)
+CLUTTER_COUNT = (25, 50)
 #: Longest side of a clutter object (m).
 CLUTTER_SIZE = (0.08, 0.45)
 
@@ -169,7 +172,7 @@ def _rest_on(m: trimesh.Trimesh, x: float, y: float, z: float, yaw: float) -> tr
 
 
 def make_room(rng: np.random.Generator, unit_meshes: list[trimesh.Trimesh] | None = None,
-              furniture: tuple[int, int] = (8, 14), clutter: tuple[int, int] = (25, 50)) -> Room:
+              furniture: tuple[int, int] = FURNITURE_COUNT, clutter: tuple[int, int] = CLUTTER_COUNT) -> Room:
     """A random room.
 
     Args:
