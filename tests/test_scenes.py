@@ -259,3 +259,62 @@ def test_scan_stage_flat_rule_leaves_flat_pairs_out_as_anchors(tmp_path, random_
     for bad in (-0.1, 1.0, float("nan")):
         with pytest.raises(InvalidArgumentError, match="flat_thickness"):
             ScanStage(steps=1, flat_thickness=bad)
+
+
+def test_tracking_drift_is_a_rigid_random_walk_of_the_given_step():
+    from graphite_train.scenes.fragments import tracking_drift
+
+    D = tracking_drift(np.random.default_rng(0), 2001, 0.002, 0.1)
+    assert np.array_equal(D[0], np.eye(4))
+    R = D[:, :3, :3]
+    assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-9) and np.allclose(np.linalg.det(R), 1.0)
+    steps = D[1:] @ np.linalg.inv(D[:-1])  # the motion added at each frame
+    assert steps[:, :3, 3].std(axis=0) == pytest.approx([0.002] * 3, rel=0.1)
+    assert np.degrees(Rotation.from_matrix(steps[:, :3, :3]).as_rotvec()).std(axis=0) == pytest.approx([0.1] * 3, rel=0.1)
+    assert np.allclose(tracking_drift(np.random.default_rng(0), 5, 0.0, 0.0), np.eye(4))
+
+
+def test_drifted_fusion_keeps_the_poses_and_blurs_the_surface(clean_room):
+    room = clean_room[0]
+    kwargs = dict(num_fragments=3, frames=4, intrinsics=TINY, noise=None)
+    exact = room_fragments(room, np.random.default_rng(7), **kwargs)
+    drifted = room_fragments(room, np.random.default_rng(7), drift=(0.004, 0.3), **kwargs)
+    again = room_fragments(room, np.random.default_rng(7), drift=(0.004, 0.3), **kwargs)
+    assert len(exact) == len(drifted) >= 2
+    renderer = DepthRenderer(room.mesh)
+    off_exact, off_drifted = [], []
+    for e, d, a in zip(exact, drifted, again):
+        assert np.array_equal(e.pose, d.pose)  # the fragment frame is the first camera, exactly
+        assert np.array_equal(d.points, a.points)  # deterministic from the seed
+        off_exact.append(renderer.distance(transform(e.pose, e.points)))
+        off_drifted.append(renderer.distance(transform(d.pose, d.points)))
+    off_exact, off_drifted = np.concatenate(off_exact), np.concatenate(off_drifted)
+    assert np.quantile(off_drifted, 0.9) > 1.5 * np.quantile(off_exact, 0.9)
+    assert np.median(off_drifted) < 0.02  # blurred by the drift, still on the scene
+
+
+def test_scan_data_config_refuses_bad_generator_settings():
+    for bad in (dict(drift=(-0.001, 0.0)), dict(drift=(0.0, float("nan"))), dict(clutter=(10, 5)),
+                dict(furniture=(-1, 3)), dict(frames_per_fragment=0)):
+        with pytest.raises(ValueError, match=next(iter(bad)).split("_")[0]):
+            ScanDataConfig(**bad)
+
+
+def test_room_clutter_counts_set_how_full_the_room_is():
+    sparse = make_room(np.random.default_rng(2), furniture=(2, 2), clutter=(0, 0))
+    full = make_room(np.random.default_rng(2), furniture=(2, 2), clutter=(60, 60))
+    assert len(full.mesh.faces) > len(sparse.mesh.faces) + 60 * 12  # at least a box's 12 triangles per object
+    assert np.array_equal(full.size, sparse.size)
+
+
+def test_fusion_skips_frames_without_returns():
+    from graphite_train.scenes.fusion import fuse_frames
+
+    wall = trimesh.creation.box(extents=(20, 0.1, 20)).apply_translation((0, 2.093, 0))  # surface off the TSDF grid
+    E = np.stack([look_at(np.array([x, 0.0, 0.0]), np.array([x, 1.0, 0.0])) for x in (0.0, 0.1, 0.2)])
+    depths = [DepthRenderer(wall).render(TINY, e)[0] for e in E[:2]]
+    empty = np.zeros_like(depths[0])
+    both = fuse_frames(depths, E[:2], TINY)
+    assert len(both) > 100
+    assert np.array_equal(fuse_frames([depths[0], empty, depths[1]], E[[0, 2, 1]], TINY), both)
+    assert len(fuse_frames([empty, empty], E[:2], TINY)) == 0

@@ -179,13 +179,18 @@ def test_cache_entries_written_side_by_side_both_land(tmp_path):
     assert sorted(p.name for p in path.parent.iterdir()) == ["entry.npz"]
 
 
-def test_train_scan_refuses_init_for_a_fresh_variant(tmp_path):
+@pytest.mark.parametrize("args, message", [
+    (["--init", "w.pt"], "--init is read by the mixed variants only"),
+    (["--drift", "-0.001", "0"], "drift must be two finite non-negative numbers"),
+    (["--clutter", "50", "10"], "clutter must be a range"),
+])
+def test_train_scan_refuses_bad_options_before_it_trains(tmp_path, args, message):
     import subprocess
     from pathlib import Path
 
     script = Path(__file__).resolve().parents[1] / "training" / "scripts" / "train_scan.py"
-    run = subprocess.run([sys.executable, str(script), "--variant", "scan-score", "--init", str(tmp_path / "w.pt"),
-                          "-o", str(tmp_path / "out.pt")], capture_output=True, text=True, timeout=120)
+    run = subprocess.run([sys.executable, str(script), "--variant", "scan-score", *args, "-o", str(tmp_path / "out.pt")],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert run.returncode == 2
-    assert "--init is read by the mixed variants only" in run.stderr
+    assert message in run.stderr
     assert not (tmp_path / "out.pt").exists()

@@ -3,7 +3,8 @@
 Flat means thinner than T patch radii (:func:`graphite_train.flatness.patch_thickness`, the rule
 of ``train_scan.py --flat-thickness``). Real patches are cut as the network cuts them (spread
 members, 225 points, ``--radius`` m) around ``--seeds`` random points per fragment (seed 0);
-thickness does not depend on the frame, so none is computed. Example (from the repository root)::
+thickness does not depend on the frame, so none is computed. The generator options are
+``train_scan.py``'s: the set of a training run is read from its cache. Example (from the repository root)::
 
     python training/scripts/flat_share.py --scenes 96 --radius-range 0.3 0.5 --radius 0.4
 """
@@ -19,7 +20,8 @@ from scipy.spatial import cKDTree
 
 from graphite_features.patches import gather_patches
 from graphite_train.flatness import patch_thickness
-from graphite_train.scenes import ScanDataConfig, load_or_build_scan_set
+from graphite_train.scenes import load_or_build_scan_set
+from graphite_train.scenes.options import add_generator_options, generator_config
 
 
 def real_thickness(fragments: list[Path], radius: float, seeds: int, patch_size: int) -> np.ndarray:
@@ -39,13 +41,13 @@ def main() -> None:
     p.add_argument("--data", default="../shared/data")
     p.add_argument("--mesh-dir", default="../shared/data/meshes")
     p.add_argument("--cache-dir", default="runs/cache")
-    p.add_argument("--scenes", type=int, default=96, help="rooms of the training set (read from the cache when built before)")
     p.add_argument("--radius-range", type=float, nargs=2, default=(0.3, 0.5), metavar=("MIN", "MAX"), help="training patch radii (m)")
     p.add_argument("--radius", type=float, default=0.4, help="patch radius of the real patches (m)")
     p.add_argument("--seeds", type=int, default=1000, help="random patches per real fragment")
     p.add_argument("--thickness", type=float, default=0.03, help="flat below this many patch radii")
+    add_generator_options(p, scenes=96)
     args = p.parse_args()
-    cfg = ScanDataConfig(frame="toldi", sampling="spread", num_scenes=args.scenes, radius=tuple(args.radius_range))
+    cfg = generator_config(p, args, frame="toldi", sampling="spread", radius=tuple(args.radius_range))
     train = load_or_build_scan_set(cfg, 0, Path(args.cache_dir), Path(args.mesh_dir), progress=True)
     synthetic = np.concatenate([patch_thickness(train.anchor_feats, train.anchor_mask),
                                 patch_thickness(train.pos_feats, train.pos_mask)])

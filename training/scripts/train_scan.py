@@ -30,6 +30,7 @@ from graphite_features.model import GraphiteNet
 from graphite_features.weights import load_weights, save_weights
 from graphite_train import CornerStage, TrainConfig, Trainer
 from graphite_train.scenes import ScanDataConfig, ScanStage
+from graphite_train.scenes.options import add_generator_options, generator_config
 
 VARIANTS = {
     "scan": dict(init=False, replay=False),
@@ -73,22 +74,14 @@ def main() -> None:
     p.add_argument("--corner-steps", type=int, default=0,
                    help="fresh variants: train this many steps on the corners first (stage 1: values, score, descriptors)")
     p.add_argument("--batch-size", type=int, default=None, help="patch pairs per scan step (default: the variant's, 64)")
-    p.add_argument("--scenes", type=int, default=ScanDataConfig.num_scenes, help="rooms of scan data (default 48)")
     p.add_argument("--exclude-radius", type=float, default=None,
                    help="near-positive exclusion in patch radii (default: the variant's, 1.5; 0: hardest over all other patches)")
     p.add_argument("--width", type=int, default=1, help="multiply every hidden width of the paper's network by this")
     p.add_argument("--frame-jitter", type=float, default=0.0, metavar="DEG",
                    help="turn every training patch's frame about z by a random angle of this standard deviation (degrees)")
-    p.add_argument("--frames", type=int, default=ScanDataConfig.frames_per_fragment,
-                   help="depth frames fused into each training fragment (default 6)")
-    p.add_argument("--drift", type=float, nargs=2, default=ScanDataConfig.drift, metavar=("M", "DEG"),
-                   help="tracking drift of the fusion: random-walk step s.d. per axis, metres and degrees per frame (default 0 0)")
-    p.add_argument("--furniture", type=int, nargs=2, default=ScanDataConfig.furniture, metavar=("MIN", "MAX"),
-                   help="furniture pieces per room (default 8 14)")
-    p.add_argument("--clutter", type=int, nargs=2, default=ScanDataConfig.clutter, metavar=("MIN", "MAX"),
-                   help="clutter objects per room (default 25 50)")
     p.add_argument("--flat-thickness", type=float, default=0.0, metavar="T",
                    help="pairs with a patch thinner than T patch radii are no L_D anchors, only negatives (0: off)")
+    add_generator_options(p)
     args = p.parse_args()
     v = dict(VARIANTS[args.variant])
     init, replay = v.pop("init"), v.pop("replay")
@@ -105,12 +98,7 @@ def main() -> None:
     cfg = TrainConfig(seed=args.seed, graph=GraphConfig(frame=args.frame, sampling=args.sampling), model=model)
     corners = CornerStage(steps=0 if init else args.corner_steps, num_corners=args.replay_corners, batch_size=cfg.batch_size,
                           graph=cfg.graph)
-    try:
-        data = ScanDataConfig(frame=args.frame, sampling=args.sampling, num_scenes=args.scenes, radius=tuple(args.radius),
-                              frames_per_fragment=args.frames, drift=tuple(args.drift), furniture=tuple(args.furniture),
-                              clutter=tuple(args.clutter))
-    except ValueError as e:
-        p.error(str(e))
+    data = generator_config(p, args, frame=args.frame, sampling=args.sampling, radius=tuple(args.radius))
     stage = ScanStage(steps=args.steps, mesh_dir=Path(args.mesh_dir), data=data,
                       replay=corners if replay else None, replay_weight=cfg.stage2_score_replay if replay else 0.0,
                       frame_jitter_deg=args.frame_jitter, flat_thickness=args.flat_thickness,

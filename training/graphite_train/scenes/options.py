@@ -1,0 +1,32 @@
+"""Command-line options of the scan generator, shared by the scripts that build or read its sets."""
+
+from __future__ import annotations
+
+import argparse
+
+from .dataset import ScanDataConfig
+
+
+def add_generator_options(parser: argparse.ArgumentParser, scenes: int = ScanDataConfig.num_scenes) -> None:
+    """Add ``--scenes`` (default ``scenes``), ``--frames``, ``--drift``, ``--furniture`` and ``--clutter``
+    (defaults: ScanDataConfig's)."""
+    d = ScanDataConfig
+    parser.add_argument("--scenes", type=int, default=scenes, help=f"rooms of scan data (default {scenes})")
+    parser.add_argument("--frames", type=int, default=d.frames_per_fragment,
+                        help=f"depth frames fused into each fragment (default {d.frames_per_fragment})")
+    parser.add_argument("--drift", type=float, nargs=2, default=d.drift, metavar=("M", "DEG"),
+                        help="tracking drift of the fusion: random-walk step s.d. per axis, metres and degrees per frame (default 0 0)")
+    parser.add_argument("--furniture", type=int, nargs=2, default=d.furniture, metavar=("MIN", "MAX"),
+                        help="furniture pieces per room (default {} {})".format(*d.furniture))
+    parser.add_argument("--clutter", type=int, nargs=2, default=d.clutter, metavar=("MIN", "MAX"),
+                        help="clutter objects per room (default {} {})".format(*d.clutter))
+
+
+def generator_config(parser: argparse.ArgumentParser, args: argparse.Namespace, **fixed) -> ScanDataConfig:
+    """The ScanDataConfig the options of :func:`add_generator_options` ask for, plus ``fixed`` fields;
+    a bad combination exits through ``parser.error`` with the config's message."""
+    try:
+        return ScanDataConfig(num_scenes=args.scenes, frames_per_fragment=args.frames, drift=tuple(args.drift),
+                              furniture=tuple(args.furniture), clutter=tuple(args.clutter), **fixed)
+    except ValueError as e:
+        parser.error(str(e))
