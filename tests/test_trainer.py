@@ -182,7 +182,6 @@ def test_cache_entries_written_side_by_side_both_land(tmp_path):
 @pytest.mark.parametrize("args, message", [
     (["--init", "w.pt"], "--init is read by the mixed variants only"),
     (["--drift", "-0.001", "0"], "drift must be two finite non-negative numbers"),
-    (["--clutter", "50", "10"], "clutter must be a range"),
 ])
 def test_train_scan_refuses_bad_options_before_it_trains(tmp_path, args, message):
     import subprocess
@@ -194,3 +193,19 @@ def test_train_scan_refuses_bad_options_before_it_trains(tmp_path, args, message
     assert run.returncode == 2
     assert message in run.stderr
     assert not (tmp_path / "out.pt").exists()
+
+
+def test_generator_options_build_the_config_or_exit_with_its_message(capsys):
+    import argparse
+
+    from graphite_train.scenes import ScanDataConfig
+    from graphite_train.scenes.options import add_generator_options, generator_config
+
+    p = argparse.ArgumentParser()
+    add_generator_options(p, scenes=7)
+    cfg = generator_config(p, p.parse_args(["--frames", "12", "--drift", "0.001", "0.05", "--clutter", "50", "100"]), frame="toldi")
+    assert cfg == ScanDataConfig(num_scenes=7, frames_per_fragment=12, drift=(0.001, 0.05), clutter=(50, 100), frame="toldi")
+    assert generator_config(p, p.parse_args([])) == ScanDataConfig(num_scenes=7)
+    with pytest.raises(SystemExit) as exit_info:
+        generator_config(p, p.parse_args(["--clutter", "50", "10"]))
+    assert exit_info.value.code == 2 and "clutter must be a range" in capsys.readouterr().err
