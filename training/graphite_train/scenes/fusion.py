@@ -25,8 +25,8 @@ def fuse_frames(depths: list[np.ndarray], extrinsics: np.ndarray, intrinsics: In
     """Surface points of the TSDF fusion of depth frames, in the first frame's camera coordinates.
 
     Args:
-        depths: F depth images (H, W) float32 in metres, 0 for no return; frames with no return
-            within ``max_depth`` add nothing.
+        depths: F depth images (H, W) float32 in metres, 0 for no return; a frame whose
+            returns within ``max_depth`` touch no TSDF block adds nothing.
         extrinsics: (F, 4, 4) world-to-camera of each frame.
         intrinsics: the camera.
         tsdf_voxel: TSDF voxel size (m); trunc_voxels: truncation distance in voxels.
@@ -42,11 +42,12 @@ def fuse_frames(depths: list[np.ndarray], extrinsics: np.ndarray, intrinsics: In
     K = o3c.Tensor(intrinsics.matrix)
     to_first = np.linalg.inv(extrinsics[0])
     for depth, E in zip(depths, extrinsics):
-        if not np.any((depth > 0) & (depth <= max_depth)):
-            continue  # a frame with no return in range (a camera against furniture): Open3D refuses to integrate it
         img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, dtype=np.float32)))
         Ek = o3c.Tensor(E @ to_first)  # first-camera frame -> this camera
-        blocks = grid.compute_unique_block_coordinates(img, K, Ek, 1.0, max_depth, trunc_voxel_multiplier=trunc_voxels)
+        try:
+            blocks = grid.compute_unique_block_coordinates(img, K, Ek, 1.0, max_depth, trunc_voxel_multiplier=trunc_voxels)
+        except RuntimeError:  # Open3D refuses a frame whose few returns touch no block (a camera against furniture)
+            continue
         grid.integrate(blocks, img, K, Ek, 1.0, max_depth, trunc_voxel_multiplier=trunc_voxels)
     try:
         pcd = grid.extract_point_cloud(weight_threshold=min_weight)
