@@ -46,7 +46,9 @@ def fuse_frames(depths: list[np.ndarray], extrinsics: np.ndarray, intrinsics: In
         Ek = o3c.Tensor(E @ to_first)  # first-camera frame -> this camera
         try:
             blocks = grid.compute_unique_block_coordinates(img, K, Ek, 1.0, max_depth, trunc_voxel_multiplier=trunc_voxels)
-        except RuntimeError:  # Open3D refuses a frame whose few returns touch no block (a camera against furniture)
+        except RuntimeError as e:  # Open3D refuses a frame whose few returns touch no block (a camera against furniture)
+            if "No block is touched" not in str(e):
+                raise
             continue
         grid.integrate(blocks, img, K, Ek, 1.0, max_depth, trunc_voxel_multiplier=trunc_voxels)
     try:
