@@ -13,6 +13,7 @@ import trimesh
 from tqdm.auto import tqdm
 
 from graphite_bench.protocols import load_unit_mesh, split_meshes
+from graphite_features.errors import InvalidArgumentError
 
 from ..cache import save_npz_atomic
 from .camera import Intrinsics
@@ -68,11 +69,11 @@ class ScanDataConfig:
         for name in ("furniture", "clutter"):
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:
-                raise ValueError(f"{name} must be a range 0 <= min <= max, got {getattr(self, name)}")
+                raise InvalidArgumentError(f"{name} must be a range 0 <= min <= max, got {getattr(self, name)}")
         if len(self.drift) != 2 or not all(np.isfinite(d) and d >= 0 for d in self.drift):
-            raise ValueError(f"drift must be two finite non-negative numbers (m, deg per frame), got {self.drift}")
+            raise InvalidArgumentError(f"drift must be two finite non-negative numbers (m, deg per frame), got {self.drift}")
         if self.frames_per_fragment < 1:
-            raise ValueError(f"frames_per_fragment must be at least 1, got {self.frames_per_fragment}")
+            raise InvalidArgumentError(f"frames_per_fragment must be at least 1, got {self.frames_per_fragment}")
 
     @classmethod
     def tiny(cls, **changes) -> ScanDataConfig:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from graphite_features.errors import InvalidArgumentError
+
 from .dataset import ScanDataConfig
 
 
@@ -28,5 +30,5 @@ def generator_config(parser: argparse.ArgumentParser, args: argparse.Namespace, 
     try:
         return ScanDataConfig(num_scenes=args.scenes, frames_per_fragment=args.frames, drift=tuple(args.drift),
                               furniture=tuple(args.furniture), clutter=tuple(args.clutter), **fixed)
-    except ValueError as e:
+    except InvalidArgumentError as e:
         parser.error(str(e))
