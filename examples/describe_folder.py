@@ -60,10 +60,10 @@ def main(argv=None) -> int:
     parser.add_argument("-o", "--output", required=True, help="folder for the .npz files (OUTDIR, created)")
     parser.add_argument("--voxel-size", type=float, default=None, help="voxel-downsample each cloud first (cloud units)")
     parser.add_argument("--seeds", type=int, default=5000, help="farthest-point patches per cloud (default 5000)")
-    parser.add_argument("--radius", type=float, default=0.25, help="patch radius in the clouds' units (default 0.25)")
-    parser.add_argument("--patch-size", type=int, default=225, help="points per patch (default 225)")
+    parser.add_argument("--radius", type=float, default=None, help="patch radius in the clouds' units (default: the model's)")
+    parser.add_argument("--patch-size", type=int, default=None, help="points per patch (default: the model's, 225)")
     parser.add_argument("--batch-size", type=int, default=512, help="patches per forward pass (default 512)")
-    parser.add_argument("--weights", help="Graphite weights file (default: the bundled weights)")
+    parser.add_argument("--weights", help="a bundled model's name or a Graphite weights file (default: graphite-scans)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
     args = parser.parse_args(argv)
 
@@ -77,7 +77,7 @@ def main(argv=None) -> int:
         parser.error(f"no cloud files ({', '.join(SUPPORTED_SUFFIXES)}) in {folder}")
     out_dir = Path(args.output)
     out_dir.mkdir(parents=True, exist_ok=True)
-    extractor = gf.GraphiteExtractor(weights=args.weights, patch_radius=args.radius, patch_size=args.patch_size,
+    extractor = gf.GraphiteExtractor(weights=args.weights, patch_radius="model" if args.radius is None else args.radius, patch_size=args.patch_size,
                                      batch_size=args.batch_size, num_seeds=args.seeds)
 
     failed = 0

@@ -11,16 +11,19 @@ then point-to-plane ICP. Moving from FPFH to Graphite changes one line (plus the
      ...
      pcd_down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 2, max_nn=30))
     -pcd_fpfh = o3d.pipelines.registration.compute_fpfh_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 5, max_nn=100))
-    +pcd_fpfh = gf.compute_graphite_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 10, max_nn=225))
+    +pcd_fpfh = gf.compute_graphite_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 16, max_nn=225))
 
 Everything else (RANSAC, checkers, ICP) stays as it was: ``compute_graphite_feature`` returns an
-Open3D ``Feature`` (32 numbers per point instead of FPFH's 33). The patch radius of 10 voxels and 225
-points (0.25 m at 2.5 cm) matched better than the 3DMatch convention of 6 voxels (0.15 m). The script below keeps both lines so
-``--features`` can pick either; ``--weights`` uses another weights file instead of the bundled one.
+Open3D ``Feature`` (32 numbers per point instead of FPFH's 33). The patch radius of 16 voxels and 225
+points (0.40 m at 2.5 cm) is the default model's (``graphite-scans``, trained on patches of 0.30-0.50 m);
+``compute_graphite_feature(pcd_down, None)`` takes them from the model itself. Scans in their sensor's
+frame (as these 3DMatch fragments are) are described with the sensor at the origin (``--viewpoint``).
+The script below keeps both lines so ``--features`` can pick either; ``--weights`` picks another model
+by name or file.
 
 By default it registers the bundled real 3DMatch pair and compares with its ground truth:
 
-    python examples/fpfh_to_graphite.py                    # Graphite, bundled weights
+    python examples/fpfh_to_graphite.py                    # Graphite, the default model
     python examples/fpfh_to_graphite.py --features fpfh    # the tutorial as it was
     python examples/fpfh_to_graphite.py --source a.ply --target b.ply --voxel-size 0.05
 
@@ -44,14 +47,15 @@ from graphite_features.metrics import relative_pose_errors
 reg = o3d.pipelines.registration
 
 
-def preprocess_point_cloud(pcd, voxel_size, features="graphite", extractor=None):
+def preprocess_point_cloud(pcd, voxel_size, features="graphite", extractor=None, viewpoint=None):
     """Downsample, estimate normals and compute features, as in Open3D's tutorial."""
     pcd_down = pcd.voxel_down_sample(voxel_size)
     pcd_down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 2, max_nn=30))
     if features == "fpfh":
         pcd_fpfh = o3d.pipelines.registration.compute_fpfh_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 5, max_nn=100))
-    else:  # the one line that replaces it (extractor=None: the bundled weights)
-        pcd_fpfh = gf.compute_graphite_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 10, max_nn=225), extractor=extractor)
+    else:  # the one line that replaces it (extractor=None: the default model)
+        pcd_fpfh = gf.compute_graphite_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 16, max_nn=225),
+                                               extractor=extractor, viewpoint=viewpoint)
     return pcd_down, pcd_fpfh
 
 
@@ -90,7 +94,9 @@ def main(argv=None) -> int:
     parser.add_argument("--target", help="target cloud file")
     parser.add_argument("--features", choices=("graphite", "fpfh"), default="graphite")
     parser.add_argument("--voxel-size", type=float, default=0.025, help="voxel in the clouds' units (default 0.025 m)")
-    parser.add_argument("--weights", help="Graphite weights file (default: the bundled weights)")
+    parser.add_argument("--weights", help="a bundled model's name or a Graphite weights file (default: graphite-scans)")
+    parser.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                        help="sensor position in both clouds' coordinates (default: 0 0 0 for the bundled pair, none for files)")
     parser.add_argument("--seed", type=int, default=0, help="Open3D RNG seed (RANSAC runs on one thread to repeat)")
     args = parser.parse_args(argv)
     if bool(args.source) != bool(args.target):
@@ -101,10 +107,11 @@ def main(argv=None) -> int:
     o3d.utility.set_max_threads(1)
     extractor = gf.GraphiteExtractor(weights=args.weights) if args.weights else None
     source, target, gt = load_clouds(args)
+    viewpoint = args.viewpoint if args.viewpoint is not None or args.source else (0.0, 0.0, 0.0)
 
     t0 = time.perf_counter()
-    source_down, source_fpfh = preprocess_point_cloud(source, args.voxel_size, args.features, extractor)
-    target_down, target_fpfh = preprocess_point_cloud(target, args.voxel_size, args.features, extractor)
+    source_down, source_fpfh = preprocess_point_cloud(source, args.voxel_size, args.features, extractor, viewpoint)
+    target_down, target_fpfh = preprocess_point_cloud(target, args.voxel_size, args.features, extractor, viewpoint)
     t1 = time.perf_counter()
     ransac = execute_global_registration(source_down, target_down, source_fpfh, target_fpfh, args.voxel_size)
     result = refine_registration(source_down, target_down, ransac.transformation, args.voxel_size)

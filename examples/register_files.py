@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     parser.add_argument("--voxel-size", type=float, default=None,
                         help="voxel in the clouds' units (default: estimated from the point spacing)")
     parser.add_argument("--features", choices=("graphite", "fpfh"), default="graphite")
-    parser.add_argument("--weights", help="Graphite weights file (default: the bundled weights)")
+    parser.add_argument("--weights", help="a bundled model's name or a Graphite weights file (default: graphite-scans)")
     parser.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default 5000)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--gt", help="ground-truth 4x4 (maps SRC into TGT) to report the errors against")

@@ -29,9 +29,9 @@ def main(argv=None) -> int:
     parser.add_argument("-o", "--output", required=True, help="picture to write (.png, .pdf, .svg, ...)")
     parser.add_argument("--voxel-size", type=float, default=None, help="voxel-downsample the cloud first (cloud units)")
     parser.add_argument("--seeds", type=int, default=500, help="farthest-point patches to draw (default 500)")
-    parser.add_argument("--radius", type=float, default=0.25, help="patch radius in the cloud's units (default 0.25)")
-    parser.add_argument("--patch-size", type=int, default=225, help="points per patch (default 225)")
-    parser.add_argument("--weights", help="Graphite weights file (default: the bundled weights)")
+    parser.add_argument("--radius", type=float, default=None, help="patch radius in the cloud's units (default: the model's)")
+    parser.add_argument("--patch-size", type=int, default=None, help="points per patch (default: the model's, 225)")
+    parser.add_argument("--weights", help="a bundled model's name or a Graphite weights file (default: graphite-scans)")
     parser.add_argument("--view", choices=viz.VIEWS, default="auto", help="projection (default auto: top-down)")
     parser.add_argument("--descriptors", metavar="PNG", help="also draw the descriptors as PCA colours")
     parser.add_argument("--descriptor-points", type=int, default=4000,
@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     points = ps.points
     if args.voxel_size is not None:
         points = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(args.voxel_size).points)
-    extractor = gf.GraphiteExtractor(weights=args.weights, patch_radius=args.radius, patch_size=args.patch_size)
+    extractor = gf.GraphiteExtractor(weights=args.weights, patch_radius="model" if args.radius is None else args.radius, patch_size=args.patch_size)
 
     keypoints, descriptors, scores = extractor.compute(points, seeds=args.seeds)
     name = Path(args.cloud).name

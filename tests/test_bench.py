@@ -13,20 +13,22 @@ def test_quick_bench_writes_tables(tmp_path):
     data_path("scans", "3dmatch_pair")
     assert main(["bench", "--quick", "-q", "--out", str(tmp_path), "--data", str(DATA)]) == 0
     text = (tmp_path / "benchmarks.md").read_text()
-    for heading in ("## objects", "## scans", "## speed"):
+    for heading in ("## objects: Graphite model graphite-scans", "## scans", "## speed"):
         assert heading in text
     results = json.loads((tmp_path / "results.json").read_text())
-    methods = {r["method"] for r in results["objects"]}
+    assert list(results["objects"]) == ["graphite-scans"]  # the default model, one section per model
+    methods = {r["method"] for r in results["objects"]["graphite-scans"]}
     assert methods == {"fpfh", "graphite"}
-    assert {r["method"] for r in results["scans"]} == {"fpfh", "graphite (seeds)", "graphite (keypoints)"}
-    speed = results["speed"][0]
+    scans = results["scans"]["graphite-scans"]
+    assert {r["method"] for r in scans} == {"fpfh", "graphite (seeds)", "graphite (keypoints)"}
+    speed = results["speed"]["graphite-scans"][0]
     assert speed["seeds"] == 5000 and speed["graphite_per_s"] > 0 and speed["fpfh_per_s"] > 0
-    ratios = results["speed_ratios"]
+    ratios = results["speed_ratios"]["graphite-scans"]
     for part in ("register", "drop_in", "busy"):
         assert ratios[part]["ratio"] > 0
     assert ratios["drop_in"]["points"] > 19_000  # every point of the 2.5 cm fragment
     assert set(ratios["stages"]["graphite"]) >= {"describe", "RANSAC", "ICP", "total"}
     assert "The ratios of issue 12" in text
-    fpfh_scan = next(r for r in results["scans"] if r["method"] == "fpfh")
+    fpfh_scan = next(r for r in scans if r["method"] == "fpfh")
     assert fpfh_scan["registration"]["success_rate"] == 1.0  # the real pair registers with FPFH
     assert (tmp_path / "speed.png").is_file()

@@ -18,7 +18,7 @@ from graphite_bench.descriptors import DescriptorCache, FpfhMethod, GraphiteMeth
 from graphite_bench.dragon import read_poses
 from graphite_bench.pair_protocol import RansacSettings, Thresholds, match_pair, nearest_matches, pose_errors, ransac_pose, summarize
 from graphite_bench.realscan import draw_keypoints
-from graphite_bench.threedmatch import load_pairs, read_gt_log
+from graphite_bench.threedmatch import _scene_mean_key, evaluate, find_scenes, load_pairs, read_gt_log, scene_mean
 from graphite_features.cli import main
 from graphite_features.errors import InvalidArgumentError
 from graphite_features.matching import match
@@ -201,25 +201,66 @@ def test_dragon_poses_parse():
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5)
 
 
+# --------------------------------------------------------------------------- scenes and means
+def test_find_scenes_lists_the_3dmatch_folders_with_both_lists(tmp_path):
+    assert find_scenes(DATA) == ["3dmatch_home_at", "3dmatch_hotel_umd1", "3dmatch_redkitchen"]
+    for name, lists in (("3dmatch_a", ("3DMatch", "3DLoMatch")), ("3dmatch_b", ("3DMatch",)), ("dragon", ("3DMatch", "3DLoMatch"))):
+        for lst in lists:
+            (tmp_path / "scans" / name / lst).mkdir(parents=True)
+            (tmp_path / "scans" / name / lst / "gt.log").write_text("")
+    assert find_scenes(tmp_path) == ["3dmatch_a"]
+    assert find_scenes(tmp_path / "nothing") == []
+    with pytest.raises(InvalidArgumentError, match="no 3DMatch scene folder"):
+        evaluate(data=DATA, scenes=["3dmatch_nowhere"], methods=("fpfh",))
+
+
+def test_scene_mean_averages_scenes_not_pairs():
+    big = {"pairs": 300, "fmr": 0.9, "fmr_mutual": 0.9, "inlier_ratio": 0.2, "inlier_ratio_mutual": 0.3, "matches_mutual": 10,
+           "rr": 0.9, "rr_pairs": 50}
+    small = {**big, "pairs": 100, "fmr": 0.5, "rr": 0.5}
+    m = scene_mean([big, small])
+    assert m["fmr"] == pytest.approx(0.7) and m["rr"] == pytest.approx(0.7) and m["pairs"] == 400 and m["rr_pairs"] == 100
+    assert m["fmr_se"] == pytest.approx(np.sqrt(0.9 * 0.1 / 300 + 0.5 * 0.5 / 100) / 2)
+    assert "rr" not in scene_mean([big, {k: v for k, v in small.items() if k not in ("rr", "rr_pairs")}])
+
+
+def test_registration_recall_over_the_registered_subset_only():
+    records = [{"inlier_ratio": 0.1, "inlier_ratio_mutual": 0.1, "matches_mutual": 1, "success": s, "rre": 1.0, "rte": 0.1}
+               for s in (True, False)] + [{"inlier_ratio": 0.0, "inlier_ratio_mutual": 0.0, "matches_mutual": 1}] * 2
+    s = summarize(records, TH)
+    assert s["pairs"] == 4 and s["fmr"] == 0.5 and s["rr"] == 0.5 and s["rr_pairs"] == 2
+
+
+def test_fpfh_radius_is_chosen_by_the_mean_over_scenes():
+    # radius a: 100 % on a big scene, 0 % on a small one (pooled 91 %); radius b: 60 % on both
+    rows_a = [{"group": "big", "inlier_ratio": 1.0} for _ in range(100)] + [{"group": "small", "inlier_ratio": 0.0} for _ in range(10)]
+    rows_b = [{"group": g, "inlier_ratio": 1.0 if k % 5 < 3 else 0.0} for g, n in (("big", 100), ("small", 10)) for k in range(n)]
+    for rows in (rows_a, rows_b):
+        for r in rows:
+            r.update(inlier_ratio_mutual=r["inlier_ratio"], matches_mutual=1)
+    assert _scene_mean_key(rows_a, TH)[0] == pytest.approx(0.5) and _scene_mean_key(rows_b, TH)[0] == pytest.approx(0.6)
+
+
 # --------------------------------------------------------------------------- CLI
 @pytest.mark.slow
 def test_quick_3dmatch_cli_run(tmp_path):
     """`graphite bench --parts 3dmatch --quick` on the real fragments writes the tables, CSV and JSON."""
     data_path("scans", "3dmatch_redkitchen")
     args = ["bench", "--data", str(DATA), "--parts", "3dmatch", "--quick", "--keypoints", "500", "--fpfh-radii", "0.1", "0.15",
-            "--workers", "1", "-q", "--out", str(tmp_path)]
+            "--workers", "1", "-q", "--out", str(tmp_path), "--sensor", "given"]
     assert main(args) == 0
     rows = list(csv.DictReader(open(tmp_path / "3dmatch_pairs.csv")))
     assert len(rows) == 5 * 3 + 1 * 2  # 3DMatch: Graphite + 2 FPFH radii; 3DLoMatch: Graphite + the chosen FPFH
-    assert {r["method"] for r in rows if r["benchmark"] == "3DLoMatch"} == {"graphite", json.loads(
-        (tmp_path / "3dmatch.json").read_text())["fpfh_best"]}
+    assert {r["sensor"] for r in rows} == {"given"} and {r["group"] for r in rows} == {"3dmatch_redkitchen"}
+    best = json.loads((tmp_path / "3dmatch.json").read_text())["fpfh_best_radius"]
+    assert {r["method"] for r in rows if r["benchmark"] == "3DLoMatch"} == {"graphite", f"fpfh r={best:g}"}
     summary = json.loads((tmp_path / "3dmatch.json").read_text())["summary"]
     for name in ("3DMatch", "3DLoMatch"):
         for method in ("graphite", "fpfh"):
             s = summary[name][method]
             assert 0 <= s["fmr"] <= 1 and 0 <= s["inlier_ratio"] <= 1 and 0 <= s["rr"] <= 1
     text = (tmp_path / "benchmarks.md").read_text()
-    assert "## 3dmatch" in text and "FPFH radius sweep" in text
+    assert "## 3dmatch" in text and "FPFH radius sweep" in text and "Sensor given: mean over 1 scenes" in text
     assert len(list((tmp_path / "cache").rglob("*.npz"))) == 4 * 3
     assert main(args) == 0  # the second run reads every descriptor from the cache
     assert len(list((tmp_path / "cache").rglob("*.npz"))) == 4 * 3
@@ -264,3 +305,41 @@ def test_frame_repeatability_counts_x_except_for_axial_frames():
     T = rigid()
     a = frame_agreement(pts, pts @ T[:3, :3].T + T[:3, 3], T, frame="shot", viewpoint=False, radius=0.8, count=50)
     assert a.shape == (50, 2) and a.max() < 1e-3  # a rigid copy gives the same frames
+
+
+def _tiny_scene(root, name, pairs):
+    """A scene folder with redkitchen's fragments 0-2 (every third point) and ``pairs`` of its 3DMatch list in both lists."""
+    src = data_path("scans", "3dmatch_redkitchen")
+    folder = root / "scans" / name
+    records = {(i, j): T for i, j, T in read_gt_log(src / "3DMatch" / "gt.log")}
+    for lst in ("3DMatch", "3DLoMatch"):
+        (folder / lst).mkdir(parents=True)
+        text = "".join(f"{i}\t {j}\t 60\n" + "\n".join(" ".join(f"{v:.9e}" for v in row) for row in records[i, j]) + "\n"
+                       for i, j in pairs)
+        (folder / lst / "gt.log").write_text(text)
+    for k in range(3):
+        np.save(folder / f"cloud_bin_{k}.npy", np.load(src / f"cloud_bin_{k}.npy")[::3])
+
+
+@pytest.mark.slow
+def test_harness_reports_each_scene_and_their_mean_with_and_without_the_sensor(tmp_path):
+    _tiny_scene(tmp_path, "3dmatch_a", [(0, 1), (0, 2)])
+    _tiny_scene(tmp_path, "3dmatch_b", [(0, 1)])
+    r = evaluate(["graphite-objects"], tmp_path, tmp_path / "out", viewpoint="both", num_keypoints=300, fpfh_radii=(0.25, 0.3),
+                 ransac_pairs=1, workers=1, progress=False, log=lambda m: None)
+    assert list(r["conditions"]) == ["given", "not given"]
+    for c in r["conditions"].values():
+        a, b = (c["scenes"][s]["3DMatch"] for s in ("3dmatch_a", "3dmatch_b"))
+        mean = c["mean"]["3DMatch"]
+        for label in ("graphite", "fpfh"):
+            assert (a[label]["pairs"], b[label]["pairs"], mean[label]["pairs"]) == (2, 1, 3)
+            assert mean[label]["fmr"] == pytest.approx((a[label]["fmr"] + b[label]["fmr"]) / 2)
+            assert (a[label]["rr_pairs"], b[label]["rr_pairs"]) == (1, 1)  # RANSAC on one pair per list and scene
+        assert set(c["sweep"]) == {"fpfh r=0.25", "fpfh r=0.3"} and set(c["sweep"]["fpfh r=0.25"]) == {"mean", "3dmatch_a", "3dmatch_b"}
+    rows = list(csv.DictReader(open(tmp_path / "out" / "3dmatch_pairs.csv")))
+    assert {r["sensor"] for r in rows} == {"given", "not given"} and {r["group"] for r in rows} == {"3dmatch_a", "3dmatch_b"}
+    text = (tmp_path / "out" / "3dmatch.md").read_text()
+    assert "Sensor given: mean over 2 scenes" in text and "Sensor not given: mean over 2 scenes" in text
+    # given and not given describe differently (the FPFH normals and the Graphite frames face the sensor or not)
+    g, n = (r["conditions"][c]["scenes"]["3dmatch_a"]["3DMatch"]["fpfh"]["inlier_ratio"] for c in ("given", "not given"))
+    assert g != n

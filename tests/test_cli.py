@@ -92,7 +92,7 @@ def test_dump_config_prints_the_defaults(capsys):
     status, out, _ = run(capsys, "dump-config")
     assert status == 0
     cfg = json.loads(out)
-    assert cfg["patch"]["radius"] == 0.25 and cfg["patch"]["num_points"] == 225
+    assert cfg["patch"]["radius"] == "model" and cfg["patch"]["num_points"] == 225
     assert cfg["model"]["descriptor_dim"] == 32
 
 
@@ -139,10 +139,8 @@ def test_describe_seeds_file_and_quiet(capsys, tmp_path, fragment, weights_file)
     status, stdout, err = run(capsys, "describe", fragment, "-o", out, "--seeds-file", seeds_file,
                               "--weights", weights_file, "-q")
     assert status == 0, err
-    # -q: no summary, no progress bar; warnings still show: this full-resolution fragment is too dense
-    assert stdout == ""
-    assert err.splitlines() == [line for line in err.splitlines() if "warning: the cloud is too dense" in line]
-    assert len(err.splitlines()) == 1
+    # -q: no summary, no progress bar; the radius follows the full-resolution fragment's spacing, so no density warning
+    assert stdout == "" and err == ""
     with np.load(out) as z:
         np.testing.assert_array_equal(z["seeds"], keypoints[:12])
         assert z["descriptors"].shape == (12, 32)
@@ -271,10 +269,10 @@ def test_missing_bundled_weights_error_says_what_to_do(capsys, monkeypatch, tmp_
     monkeypatch.setattr(weights, "bundled_weights_path", lambda: tmp_path / "graphite.pt")
     status, _, err = run(capsys, "demo", "--out", tmp_path / "demo")
     assert status == 1
-    assert_one_line_error(err, "pass --weights PATH or --features fpfh")
+    assert_one_line_error(err, "pass --weights NAME_OR_PATH or --features fpfh")
     status, _, err = run(capsys, "describe", pair[0], "-o", tmp_path / "x.npz")
     assert status == 1
-    assert_one_line_error(err, "does not exist; pass --weights PATH")
+    assert_one_line_error(err, "does not exist; pass --weights NAME_OR_PATH")
 
 
 def test_register_passes_the_device_and_builds_no_extractor(capsys, monkeypatch, pair, weights_file):

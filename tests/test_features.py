@@ -63,14 +63,23 @@ def test_to_open3d_feature_transposes():
     np.testing.assert_array_equal(f.data, d.T)
 
 
-def test_default_extractor_uses_the_bundled_weights_and_is_cached(down_cloud):
+def test_default_extractor_uses_the_default_model_and_is_cached(down_cloud):
     from graphite_features.features import _default_extractor
 
-    param = o3d.geometry.KDTreeSearchParamHybrid(radius=0.3, max_nn=64)
+    param = o3d.geometry.KDTreeSearchParamHybrid(radius=0.6, max_nn=64)
     a = gf.compute_graphite_feature(down_cloud, param)
     b = gf.compute_graphite_feature(down_cloud, param)
     assert a.dimension() == 32 and a.num() == len(down_cloud.points)
     np.testing.assert_array_equal(a.data, b.data)
-    assert _default_extractor(0.3, 64) is _default_extractor(0.3, 64)
-    bundled = gf.GraphiteExtractor(patch_radius=0.3, patch_size=64).compute(down_cloud, seeds="all")
+    assert _default_extractor(None, 0.6, 64) is _default_extractor(None, 0.6, 64)
+    bundled = gf.GraphiteExtractor(patch_radius=0.6, patch_size=64).compute(down_cloud, seeds="all")
     np.testing.assert_array_equal(a.data.T.astype(np.float32), bundled.descriptors)
+
+
+def test_without_a_search_param_the_model_sets_radius_and_size(down_cloud):
+    ext = gf.GraphiteExtractor(weights="graphite-objects")
+    feat = gf.compute_graphite_feature(down_cloud, None, weights="graphite-objects")
+    direct = ext.compute_descriptors(down_cloud, seeds="all")
+    np.testing.assert_array_equal(np.asarray(feat.data).T.astype(np.float32), direct)
+    with pytest.raises(gf.InvalidArgumentError, match="not both"):
+        gf.compute_graphite_feature(down_cloud, None, weights="graphite-objects", extractor=ext)

@@ -131,7 +131,8 @@ def test_too_small_radius_warning_names_the_spacing_not_densify(pair):
 
 def test_full_resolution_scan_warns_and_says_how_to_downsample(random_net):
     path = data_path("scans", "3dmatch_fragments", "cloud_bin_0.ply")
-    ext = gf.GraphiteExtractor(weights=random_net, num_seeds=20)
+    # a radius in metres (the default follows the cloud's spacing, which fits any density)
+    ext = gf.GraphiteExtractor(weights=random_net, num_seeds=20, patch_radius=0.25)
     with pytest.warns(gf.GraphiteWarning, match=r"too dense.*voxel_down_sample\(0.025\)"):
         ext.compute(path)
     down = o3d.io.read_point_cloud(str(path)).voxel_down_sample(0.025)
@@ -324,13 +325,14 @@ def test_bench_reports_the_machine_load(tmp_path):
 
 
 def test_docs_give_register_s_patch_radius():
-    """The quickstart's FPFH -> Graphite diff and the example use the radius register uses (10 voxels)."""
+    """The quickstart's FPFH -> Graphite diff and the example use the radius register uses (the default model's)."""
     import re
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    factor = gf.RegistrationConfig().patch_radius_factor
+    factor = gf.GraphiteExtractor().settings.patch_radius_voxels
+    assert gf.RegistrationConfig().patch_radius_factor is None  # register takes it from the model
     for page in (root / "docs" / "quickstart.md", root / "examples" / "fpfh_to_graphite.py"):
         found = re.findall(r"compute_graphite_feature\(.*?radius=voxel_size \* (\d+)", page.read_text())
         assert found and all(float(f) == factor for f in found), (page.name, found)
-    assert "`patch_radius_factor` × `voxel_size` (10 voxels)" in (root / "docs" / "api.md").read_text()
+    assert "(16 for `graphite-scans`, 10 for `graphite-objects`" in (root / "docs" / "api.md").read_text() and factor == 16

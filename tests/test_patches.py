@@ -154,4 +154,19 @@ def test_spread_patches_cover_the_ball_on_a_dense_cloud():
     assert 0.2 < (d < 0.2).mean() < 0.3
     # balls with fewer points than the patch size are the same under both rules
     small = gather_patches(tree, pts, seeds, 0.1, 225, sampling="spread")
-    np.testing.assert_array_equal(small.index, gather_patches(tree, pts, seeds, 0.1, 225).index)
+    nearest = gather_patches(tree, pts, seeds, 0.1, 225)
+    np.testing.assert_array_equal(small.mask, nearest.mask)  # the same members; equidistant ones may come in another order
+    np.testing.assert_array_equal(np.sort(small.index, axis=1), np.sort(nearest.index, axis=1))
+
+
+def test_spread_members_do_not_change_with_the_units():
+    """A grid holds many equidistant neighbours; scaling the cloud must not change which of them are members."""
+    rng = np.random.default_rng(0)
+    g = np.stack(np.meshgrid(np.arange(-30, 31), np.arange(-30, 31)), -1).reshape(-1, 2) * 0.025
+    pts = np.column_stack([g, 0.01 * rng.integers(0, 3, len(g))])  # quantised heights: exact distance ties
+    seeds = rng.choice(len(pts), 50, replace=False)
+    a = gather_patches(cKDTree(pts), pts, seeds, 0.4, 225, sampling="spread")
+    b = gather_patches(cKDTree(pts * 1000.0), pts * 1000.0, seeds, 400.0, 225, sampling="spread")
+    np.testing.assert_array_equal(a.index, b.index)
+    np.testing.assert_array_equal(a.mask, b.mask)
+    assert a.mask.sum(axis=1).min() == 225  # every ball holds more than 225 points: all slots are real members

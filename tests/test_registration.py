@@ -95,17 +95,22 @@ def test_match_mutual_and_dimension_check():
         gf.match(a, rng.normal(size=(5, 4)))
 
 
-def test_real_3dmatch_pair_with_bundled_graphite_weights():
+def test_real_3dmatch_pair_with_the_default_model():
     folder = data_path("scans", "3dmatch_pair")
     src, ref, gt = (np.load(folder / f) for f in ("src.npy", "ref.npy", "gt.npy"))
-    result = gf.register(src, ref, voxel_size=0.025)  # default: Graphite, bundled weights
+    # default: Graphite, graphite-scans; each fragment is in its own camera's frame
+    result = gf.register(src, ref, voxel_size=0.025, viewpoint=(0, 0, 0))
     assert rotation_error_deg(result.transformation, gt) < 15
     assert np.linalg.norm(result.transformation[:3, 3] - gt[:3, 3]) < 0.3
     assert gf.assess_registration(src, ref, result, 0.025).success
 
 
-def test_bundled_weights_are_the_trained_ones():
-    model, meta = gf.load_weights()
+def test_bundled_models_are_the_trained_ones():
+    _, meta = gf.load_weights("graphite-scans")  # trained on synthetic scans only, from its committed command
+    assert meta["seed"] == 0 and meta["steps"] == 5000 and meta["width"] == 2 and meta["init"] is None
+    assert (meta["frame"], meta["sampling"], meta["furniture"], meta["clutter"]) == ("toldi", "spread", [12, 20], [50, 100])
+    assert "--furniture 12 20 --clutter 50 100" in meta["command"] and "3dmatch" not in meta["command"]
+    model, meta = gf.load_weights("graphite-objects")
     assert meta["train"]["stage"] == "both" and meta["train"]["seed"] == 0
     assert meta["train"]["stage1_steps"] == 4000 and meta["train"]["stage2_steps"] == 4000
     held_out = {"boolean.ply", "capsule.ply", "cylinder.ply", "duck.ply", "large_block_obb.ply", "pins.ply", "tube.ply"}
@@ -139,7 +144,7 @@ def test_register_default_extractor_follows_the_voxel(object_pair, tmp_path, ran
                         lambda self, ps, idx, **kw: seen.append(self.patch_radius) or original(self, ps, idx, **kw))
     weights = gf.save_weights(random_net, tmp_path / "w.pt")
     gf.register(src, tgt, voxel_size=0.05, weights=weights, num_seeds=30, icp=False)
-    assert seen == [pytest.approx(0.5), pytest.approx(0.5)]  # patch_radius_factor 10 x voxel
+    assert seen == [pytest.approx(0.5), pytest.approx(0.5)]  # a file without settings: 10 voxels
     with pytest.raises(gf.InvalidArgumentError, match="not both"):
         gf.register(src, tgt, voxel_size=0.05, weights=weights, extractor=gf.GraphiteExtractor(weights=random_net))
 
@@ -194,7 +199,7 @@ def test_viewpoint_reaches_graphite_frames_and_fpfh_normals(monkeypatch, object_
     real_describe = registration.describe_for_matching
 
     def recording(ps, seeds, **kw):
-        used.append((kw["features"], None if kw["extractor"] is None else kw["extractor"].viewpoint, ps.points, ps.normals))
+        used.append((kw["features"], kw.get("viewpoint"), ps.points, ps.normals))
         return real_describe(ps, seeds, **kw)
 
     monkeypatch.setattr(registration, "describe_for_matching", recording)

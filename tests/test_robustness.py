@@ -141,9 +141,9 @@ def test_point_cloud_files(tmp_path):
     (tmp_path / "bad.npy").write_bytes(b"\x93NUMPY garbage")
     with pytest.raises(gf.InvalidPointCloudError, match="not a readable .npy"):
         gf.read_point_cloud(tmp_path / "bad.npy")
-    (tmp_path / "c.las").write_text("v 0 0 0\n")
+    (tmp_path / "c.vtk").write_text("v 0 0 0\n")
     with pytest.raises(gf.InvalidPointCloudError, match="unsupported suffix"):
-        gf.read_point_cloud(tmp_path / "c.las")
+        gf.read_point_cloud(tmp_path / "c.vtk")
     (tmp_path / "c.obj").write_text("v 0 0 0\n")  # a mesh file without faces
     with pytest.raises(gf.InvalidPointCloudError, match="c.obj"):
         gf.read_point_cloud(tmp_path / "c.obj")

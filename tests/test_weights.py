@@ -109,8 +109,11 @@ def test_format_1_files_keep_their_graph_rule_in_metadata(saved):
     assert model.graph_config.edge_factor == 2.5 and meta == {"edge_factor": 2.5}
 
 
-def test_bundled_weights_load_with_their_graph_rule():
-    model, meta = load_weights()
+def test_bundled_models_load_with_their_graph_rules():
+    model, meta = load_weights()  # the default model
+    assert model.graph_config == gf.GraphConfig(frame="toldi", sampling="spread") and meta["model"]["name"] == "graphite-scans"
+    assert "command" in meta and "train_scan.py" in meta["command"]
+    model, meta = load_weights("graphite-objects")
     assert model.graph_config == gf.GraphConfig() and "train" in meta
 
 

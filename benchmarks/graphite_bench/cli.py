@@ -19,19 +19,26 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="the data folder (in this repository: ../shared/data)")
     p.add_argument("--quick", action="store_true", help="a small run (a few minutes) for CI")
     p.add_argument("--out", default="bench_results", help="output folder for benchmarks.md, results.json, speed.png")
-    p.add_argument("--weights", default=None, help="weights file (default: bundled)")
+    p.add_argument("--weights", nargs="+", default=None, metavar="NAME_OR_FILE",
+                   help="Graphite models: bundled names or weights files (default: the default model); several are compared "
+                        "in one run (3dmatch: side by side; the other parts: one section each)")
     p.add_argument("--parts", nargs="+", choices=PARTS, default=list(DEFAULT_PARTS),
                    help="sections to run (default: objects scans speed; 3dmatch and dragon are the real-scan benchmarks)")
     p.add_argument("--patch-radius", type=float, default=None,
-                   help="3dmatch: Graphite patch radius in metres (default: the extractor's, 0.25)")
+                   help="3dmatch: Graphite patch radius in metres (default: each model's own, in voxels of 2.5 cm)")
+    p.add_argument("--scenes", nargs="+", default=None, metavar="NAME",
+                   help="3dmatch: scene folders under DATA/scans (default: every 3dmatch_* folder with both pair lists)")
+    p.add_argument("--sensor", choices=("given", "not-given", "both"), default="both",
+                   help="3dmatch: tell both methods the sensor is at each fragment's origin, not, or both in turn (default both)")
     p.add_argument("--fpfh-radii", type=float, nargs="+", default=None, metavar="R",
                    help="3dmatch: FPFH radii swept, metres (default 0.10 0.15 0.20 0.25 0.30)")
-    p.add_argument("--viewpoint", action="store_true",
-                   help="3dmatch: tell both methods the sensor is at each fragment's origin (frames / normals face it)")
+    p.add_argument("--viewpoint", action="store_true", help="3dmatch: the same as --sensor given")
     p.add_argument("--no-ransac", action="store_true", help="3dmatch: feature matching only (FMR, inlier ratio), no registration recall")
     p.add_argument("--keypoints", type=int, default=5000, help="3dmatch: random keypoints per fragment (default 5000)")
     p.add_argument("--max-pairs", type=int, default=None, metavar="N",
-                   help="3dmatch: score at most N pairs per list, a seeded random subset (default: all)")
+                   help="3dmatch: score at most N pairs per list and scene, a seeded random subset (default: all)")
+    p.add_argument("--ransac-pairs", type=int, default=None, metavar="N",
+                   help="3dmatch: registration recall on at most N of them per list and scene, another seeded subset (default: all)")
     p.add_argument("--cache", default=None, help="3dmatch/dragon: descriptor cache folder (default: OUT/cache)")
     p.add_argument("--no-cache", action="store_true", help="3dmatch/dragon: compute every descriptor afresh, store nothing")
     p.add_argument("--workers", type=int, default=2, help="3dmatch/dragon: processes for matching and RANSAC (default 2)")
@@ -56,7 +63,9 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
     cache = None if args.no_cache else (args.cache or "default")
     run_suite(args.out, quick=args.quick, data=args.data, weights=args.weights, log=log, parts=tuple(args.parts),
               scan_options=dict(patch_radius=args.patch_radius, num_keypoints=args.keypoints, max_pairs=args.max_pairs,
-                                viewpoint=args.viewpoint, register=not args.no_ransac,
+                                ransac_pairs=args.ransac_pairs, scenes=args.scenes,
+                                viewpoint=True if args.viewpoint else {"given": True, "not-given": False, "both": "both"}[args.sensor],
+                                register=not args.no_ransac,
                                 cache=cache, workers=args.workers,
                                 progress=not args.quiet, **({} if args.fpfh_radii is None else {"fpfh_radii": tuple(args.fpfh_radii)})))
     if not args.quiet:

@@ -66,20 +66,21 @@ class FpfhMethod:
 
 
 class GraphiteMethod:
-    """Graphite descriptors from an extractor (its weights and patch radius)."""
+    """Graphite descriptors from an extractor (its weights and patch radius), reported as ``label``."""
 
-    def __init__(self, extractor: GraphiteExtractor) -> None:
+    def __init__(self, extractor: GraphiteExtractor, label: str = "graphite") -> None:
         self.extractor = extractor
+        self.label = label
         self._key = {"method": "graphite", "weights_sha256": state_dict_checksum(extractor.model.state_dict()),
                      "model_config": extractor.model.config.to_dict(), "graph_config": extractor.model.graph_config.to_dict(),
                      "patch_radius": extractor.patch_radius, "patch_size": extractor.patch.num_points,
-                     "normal_max_nn": extractor.normal_max_nn}
+                     "normal_max_nn": extractor.normal_max_nn, "settings": extractor.settings.to_dict()}
         if extractor.viewpoint is not None:
             self._key["viewpoint"] = extractor.viewpoint.tolist()
 
     @property
     def name(self) -> str:
-        return "graphite"
+        return self.label
 
     def key(self) -> dict:
         return dict(self._key)

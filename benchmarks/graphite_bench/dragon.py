@@ -7,8 +7,8 @@ extra random rotation about its centroid drawn from ``default_rng((ROTATION_SEED
 scan k (target), the last pair closing the turn (336 -> 0 degrees). Keypoints are drawn with
 ``default_rng((KEYPOINT_SEED, crc32(cloud name)))``; matching and
 RANSAC follow the 3DMatch protocol with every distance scaled by the voxel: tau1 = 4 voxels,
-RANSAC distance 2 voxels, success when RRE < 15 deg and RTE < 12 voxels; Graphite patches of
-10 voxels (``register``'s default), FPFH radius swept over 2.5-12.5 voxels (max_nn 500).
+RANSAC distance 2 voxels, success when RRE < 15 deg and RTE < 12 voxels; Graphite patches of the
+model's own radius in voxels (``register``'s default), FPFH radius swept over 2.5-12.5 voxels (max_nn 500).
 """
 
 from __future__ import annotations
@@ -37,7 +37,6 @@ VOXEL = 0.002
 NUM_KEYPOINTS = 2000
 KEYPOINT_SEED = 0
 ROTATION_SEED = 0
-PATCH_RADIUS_VOXELS = 10.0
 FPFH_RADII_VOXELS = (2.5, 5.0, 7.5, 10.0, 12.5)
 FPFH_MAX_NN = 500
 #: Pairs of ``--quick``.
@@ -89,10 +88,10 @@ def load_dragon_pairs(folder: Path, quick: bool = False) -> tuple[dict[str, np.n
 def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike = "../shared/data", out: str | os.PathLike | None = None,
              methods: Sequence[str] = ("graphite", "fpfh"), quick: bool = False, *, cache: str | os.PathLike | None = "default",
              workers: int = 2, progress: bool = True, log: Callable[[str], None] = print,
-             patch_radius_voxels: float = PATCH_RADIUS_VOXELS) -> dict:
+             patch_radius_voxels: float | None = None) -> dict:
     """Score Graphite (a weights file) and the FPFH sweep on the dragon pairs; arguments as
     :func:`graphite_bench.threedmatch.evaluate` (``quick``: the first 2 pairs), with Graphite's
-    patch radius in voxels (10 by default, ``register``'s).
+    patch radius in voxels (None: the model's own, as ``register`` uses it).
 
     Returns:
         dict with ``summary`` ({"dragon": {"graphite": {...}, "fpfh": {...}}}), ``sweep``, ``fpfh_best_radius``
@@ -109,7 +108,9 @@ def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike =
     keypoints = {c: draw_keypoints(len(pts), NUM_KEYPOINTS, KEYPOINT_SEED, zlib.crc32(c.encode())) for c, pts in clouds.items()}
     chosen = []
     if "graphite" in methods:
-        chosen.append(GraphiteMethod(GraphiteExtractor(weights=weights, patch_radius=patch_radius_voxels * VOXEL)))
+        radius = "model" if patch_radius_voxels is None else patch_radius_voxels * VOXEL
+        extractor = GraphiteExtractor(weights=weights, patch_radius=radius, voxel_size=VOXEL)
+        chosen.append(GraphiteMethod(extractor))
     if "fpfh" in methods:
         chosen += [FpfhMethod(radius=f * VOXEL, normal_radius=2 * VOXEL, max_nn=FPFH_MAX_NN) for f in FPFH_RADII_VOXELS]
     cache_dir = (None if out is None else Path(out) / "cache") if cache == "default" else cache
@@ -119,7 +120,8 @@ def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike =
                            workers=workers, show_progress=progress, log=log)
     settings = {"data": str(folder), "quick": quick, "pairs": len(pairs), "voxel": VOXEL, "num_keypoints": NUM_KEYPOINTS,
                 "keypoint_seed": KEYPOINT_SEED, "rotation_seed": ROTATION_SEED, "weights": "bundled" if weights is None else str(weights),
-                "patch_radius": patch_radius_voxels * VOXEL, "fpfh_radii_voxels": list(FPFH_RADII_VOXELS), "fpfh_max_nn": FPFH_MAX_NN,
+                "patch_radius": extractor.patch_radius if "graphite" in methods else None,
+                "fpfh_radii_voxels": list(FPFH_RADII_VOXELS), "fpfh_max_nn": FPFH_MAX_NN,
                 "thresholds": THRESHOLDS, "ransac": ransac}
     result.update(settings=settings, machine=machine_line(), wall_s=time.perf_counter() - t0)
     if out is not None:
@@ -132,9 +134,10 @@ def markdown(result: dict) -> str:
     s = result["settings"]
     th, rs = s["thresholds"], s["ransac"]
     v = s["voxel"]
+    radius = "—" if s["patch_radius"] is None else f"{s['patch_radius'] / v:g}"
     text = (f"Stanford dragon range scans (`scans/dragon_range`), {s['pairs']} consecutive pairs 24 deg apart, the source turned by "
             f"a random rotation (seed {s['rotation_seed']}); voxel {v * 1000:g} mm, up to {s['num_keypoints']} random keypoints "
-            f"per scan (seed {s['keypoint_seed']}); Graphite weights: {s['weights']}, patches of {s['patch_radius'] / v:g} voxels; "
+            f"per scan (seed {s['keypoint_seed']}); Graphite weights: {s['weights']}, patches of {radius} voxels; "
             f"FPFH radius in voxels swept (max_nn {s['fpfh_max_nn']}, normals within 2 voxels), chosen by FMR. Inlier: tau1 = "
             f"{th.tau1 / v:g} voxels; FMR: inlier ratio >= {th.tau2:g}; RR: RANSAC as for 3DMatch (distance {th.ransac_distance / v:g} "
             f"voxels, {rs.max_iteration} iterations, confidence {rs.confidence:g}), success when RRE < {th.rre_deg:g} deg and "

@@ -15,7 +15,7 @@ import numpy as np
 import open3d as o3d
 
 from graphite_features.io.conversion import to_legacy_point_cloud
-from graphite_features.matching import match
+from graphite_features.matching import match_plain_and_mutual
 from graphite_features.metrics import feature_match_recall, inlier_ratio, registration_success, relative_pose_errors
 from graphite_features.registration import reproducible_open3d
 
@@ -66,7 +66,7 @@ def nearest_matches(src_desc: np.ndarray, tgt_desc: np.ndarray) -> tuple[np.ndar
         ``(plain, mutual)``: (S, 2) int32 rows (source index, nearest target index) and the
         (K, 2) int32 subset whose target's nearest source is that source, sorted by source index.
     """
-    return match(src_desc, tgt_desc, mutual=False), match(src_desc, tgt_desc, mutual=True)
+    return match_plain_and_mutual(src_desc, tgt_desc)
 
 
 def match_pair(src_kp: np.ndarray, tgt_kp: np.ndarray, src_desc: np.ndarray, tgt_desc: np.ndarray,
@@ -119,17 +119,20 @@ def summarize(records: Sequence[dict], th: Thresholds) -> dict:
     Returns:
         ``pairs``, ``fmr`` / ``fmr_mutual`` (share of pairs with inlier ratio >= tau2),
         ``inlier_ratio`` / ``inlier_ratio_mutual`` (means over pairs), ``matches_mutual`` (mean),
-        and when poses were estimated ``rr`` (registration recall) with ``median_rre`` /
-        ``median_rte`` over the successful pairs (None if there are none).
+        and when poses were estimated for some pairs ``rr`` (registration recall over those
+        ``rr_pairs`` pairs) with ``median_rre`` / ``median_rte`` over the successful pairs (None
+        if there are none).
     """
     ir = np.array([r["inlier_ratio"] for r in records])
     irm = np.array([r["inlier_ratio_mutual"] for r in records])
     out = {"pairs": len(records), "fmr": feature_match_recall(ir, th.tau2), "fmr_mutual": feature_match_recall(irm, th.tau2),
            "inlier_ratio": float(ir.mean()), "inlier_ratio_mutual": float(irm.mean()),
            "matches_mutual": float(np.mean([r["matches_mutual"] for r in records]))}
-    if all(r.get("success") is not None for r in records):
-        ok = [r for r in records if r["success"]]
-        out["rr"] = len(ok) / len(records)
+    registered = [r for r in records if r.get("success") is not None]
+    if registered:
+        ok = [r for r in registered if r["success"]]
+        out["rr"] = len(ok) / len(registered)
+        out["rr_pairs"] = len(registered)
         out["median_rre"] = float(np.median([r["rre"] for r in ok])) if ok else None
         out["median_rte"] = float(np.median([r["rte"] for r in ok])) if ok else None
     return out

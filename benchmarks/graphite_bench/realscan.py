@@ -33,13 +33,17 @@ from .pair_protocol import RansacSettings, Thresholds, match_pair, pose_errors, 
 
 @dataclass(frozen=True)
 class Pair:
-    """One registration problem: ``source`` and ``target`` cloud ids; ``T_gt`` (4, 4) maps source into target."""
+    """One registration problem: ``source`` and ``target`` cloud ids; ``T_gt`` (4, 4) maps source into target.
+
+    ``group`` names the part of a benchmark the pair belongs to (a 3DMatch scene); records carry it.
+    """
 
     name: str
     source: str
     target: str
     T_gt: np.ndarray
     overlap: float | None = None
+    group: str = ""
 
 
 def draw_keypoints(num_points: int, count: int, seed: int, cloud_number: int) -> np.ndarray:
@@ -57,7 +61,8 @@ def machine_line() -> str:
 
 def run_benchmark(clouds: dict[str, np.ndarray], keypoints: dict[str, np.ndarray], pair_lists: dict[str, Sequence[Pair]],
                   methods: Sequence, th: Thresholds, ransac: RansacSettings, *, cache: DescriptorCache, workers: int = 2,
-                  register: bool = True, show_progress: bool = True, log: Callable[[str], None] = print) -> dict:
+                  register: bool = True, show_progress: bool = True, log: Callable[[str], None] = print,
+                  ransac_pairs: set[str] | None = None, choose: Callable[[list[dict]], tuple] | None = None) -> dict:
     """Describe, match, choose the FPFH radius, register; returns the per-pair records and summaries.
 
     Args:
@@ -68,6 +73,10 @@ def run_benchmark(clouds: dict[str, np.ndarray], keypoints: dict[str, np.ndarray
         th, ransac: protocol thresholds and RANSAC settings.
         cache: descriptor cache; workers: processes for matching and RANSAC.
         register: run RANSAC (False: feature-matching figures only, no ``rr``; minutes faster).
+        ransac_pairs: names of the pairs RANSAC runs on (None: every pair); the others are matched only,
+            and registration recall is over the registered pairs (``rr_pairs`` of the summaries).
+        choose: key of FPFH's radius choice from one radius's records on the first list, the highest
+            wins (default: feature-match recall, ties to the mean inlier ratio, over all its pairs).
 
     Returns:
         ``records`` (per pair and method), ``summary`` (list -> method label -> figures),
@@ -96,6 +105,8 @@ def run_benchmark(clouds: dict[str, np.ndarray], keypoints: dict[str, np.ndarray
     fpfh = [m for m in methods if isinstance(m, FpfhMethod)]
     context = ({c: clouds[c][keypoints[c]] for c in needed}, desc, th, ransac)
     first, *others = pair_lists
+    on = (lambda p, names: names) if ransac_pairs is None else (lambda p, names: names if p.name in ransac_pairs else [])
+    choose = choose or (lambda rows: (summarize(rows, th)["fmr"], summarize(rows, th)["inlier_ratio"]))
     matched: dict[str, dict[str, list[dict]]] = {name: {} for name in pair_lists}
 
     def collect(rows: list[list[dict]]) -> None:
@@ -105,20 +116,19 @@ def run_benchmark(clouds: dict[str, np.ndarray], keypoints: dict[str, np.ndarray
 
     with _job_runner(context, workers) as run:
         # 1. The first list with every method (the FPFH sweep), RANSAC for Graphite.
-        collect(_run_jobs(run, [(first, p, names, ransac_for) for p in pair_lists[first]], f"{first}: match all", show_progress))
+        collect(_run_jobs(run, [(first, p, names, on(p, ransac_for)) for p in pair_lists[first]], f"{first}: match all", show_progress))
         sweep = {first: {m.name: summarize(matched[first][m.name], th) for m in fpfh}}
-        # Highest FMR on the first list; ties go to the higher mean inlier ratio.
-        best = max(fpfh, key=lambda m: (sweep[first][m.name]["fmr"], sweep[first][m.name]["inlier_ratio"])) if fpfh else None
+        best = max(fpfh, key=lambda m: choose(matched[first][m.name])) if fpfh else None
         registered = graphite + ([best.name] if best else [])
         # 2. RANSAC for the chosen FPFH on the first list; Graphite and the chosen FPFH on the others.
         if best is not None and register:
-            poses = _run_jobs(run, [(first, p, [best.name], [best.name]) for p in pair_lists[first]], f"{first}: RANSAC {best.name}",
-                              show_progress)
+            todo = [p for p in pair_lists[first] if on(p, [best.name])]
+            poses = _run_jobs(run, [(first, p, [best.name], [best.name]) for p in todo], f"{first}: RANSAC {best.name}", show_progress)
             rows_of = {r["pair"]: r for r in matched[first][best.name]}
             for (r,) in poses:
                 rows_of[r["pair"]].update(rre=r["rre"], rte=r["rte"], success=r["success"])
         for name in others:
-            collect(_run_jobs(run, [(name, p, registered, registered if register else []) for p in pair_lists[name]],
+            collect(_run_jobs(run, [(name, p, registered, on(p, registered) if register else []) for p in pair_lists[name]],
                               f"{name}: match{' + RANSAC' if register else ''}", show_progress))
     stage["match_and_ransac"] = time.perf_counter() - t0
 
@@ -152,7 +162,7 @@ def _pair_job(job: tuple) -> list[dict]:
         corres = r.pop("corres")
         if name in register:
             r.update(pose_errors(ransac_pose(kp[p.source], kp[p.target], corres, th.ransac_distance, ransac), p.T_gt, th))
-        rows.append({"benchmark": list_name, "pair": p.name, "overlap": p.overlap, "method": name, **r})
+        rows.append({"benchmark": list_name, "group": p.group, "pair": p.name, "overlap": p.overlap, "method": name, **r})
     return rows
 
 
@@ -186,7 +196,7 @@ def _run_jobs(run, jobs: list[tuple], what: str, show_progress: bool) -> list[li
     return out
 
 
-CSV_FIELDS = ("benchmark", "pair", "overlap", "method", "inlier_ratio", "inlier_ratio_mutual", "matches", "matches_mutual",
+CSV_FIELDS = ("benchmark", "sensor", "group", "pair", "overlap", "method", "inlier_ratio", "inlier_ratio_mutual", "matches", "matches_mutual",
               "rre", "rte", "success")
 
 

@@ -8,17 +8,16 @@ benchmark starts, against its quiet time; plus each stage's seconds (:func:`issu
 Descriptor throughput and peak memory, Graphite vs Open3D FPFH, on one cloud:
 
 Default case (issue 2): ../shared/data/scans/3dmatch_fragments/cloud_bin_0.ply voxelised at
-2.5 cm, 5000 farthest-point seeds, Graphite patches of 225 points within 6 voxels (0.15 m, the
-3DMatch convention) and 10 voxels (0.25 m, the default), FPFH with
-radius 0.125 m (5 voxels) and max_nn 100 at the same 5000 points. Normals are estimated once,
-before timing, for both. Each method runs in its own process so its peak memory is its own.
-Graphite is timed twice at 10 voxels: with keypoints and scores (``describe``) and descriptors
-only (``describe(keypoints=False)``, what ``compute_graphite_feature`` and seed-anchored
-``register`` run). Speed depends on the weights' patch rules (their ``GraphConfig``: spread
-patches search 4x more neighbours) but not on their values, so a seeded random network with the
-bundled rules is timed unless --weights is given. ``--radius-voxels`` picks the radii timed with
-keypoints. ``--profile`` also prints where Graphite's time goes (the
-extractor's torch.profiler labels: neighbour gather, LRF + features, graph building, network).
+2.5 cm, 5000 farthest-point seeds, Graphite patches of the model's own radius and size (the
+default model: 16 voxels, 225 spread members), FPFH with radius 0.125 m (5 voxels) and max_nn 100
+at the same 5000 points. Normals are estimated once, before timing, for both. Each method runs in
+its own process so its peak memory is its own. Graphite is timed twice: with keypoints and scores
+(``describe``) and descriptors only (``describe(keypoints=False)``, what
+``compute_graphite_feature`` and seed-anchored ``register`` run). Speed depends on the weights'
+patch rules and widths (spread patches search 4x more neighbours), not on their values.
+``--radius-voxels`` picks other radii timed with keypoints. ``--profile`` also prints where
+Graphite's time goes (the extractor's torch.profiler labels: neighbour gather, LRF + features,
+graph building, network).
 
     python -m graphite_bench.speed [--cloud PLY] [--voxel 0.025] [--seeds 5000] [--repeats 3] [--weights FILE] [--radius-voxels R ...]
         [--profile] [--ratios]
@@ -27,6 +26,7 @@ extractor's torch.profiler labels: neighbour gather, LRF + features, graph build
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -38,6 +38,8 @@ import time
 from pathlib import Path
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"  # beside a checkout of the repository
+#: FPFH's best 3DMatch radius in the harness's sweep (metres) and the neighbour cap that lets the radius bound it.
+BEST_FPFH_RADIUS, BEST_FPFH_MAX_NN = 0.30, 500
 DEFAULT_CLOUD = DATA / "scans" / "3dmatch_fragments" / "cloud_bin_0.ply"
 
 
@@ -56,7 +58,7 @@ def _prepare(cloud: str, voxel: float, seeds: int):
     return down, pts, select_seeds(pts, seeds, default_count=seeds, rng_seed=0)
 
 
-def _run(method: str, cloud: str, voxel: float, seeds: int, repeats: int, weights, threads, queue, radius_voxels=10.0,
+def _run(method: str, cloud: str, voxel: float, seeds: int, repeats: int, weights, threads, queue, radius_voxels=None,
          keypoints=True) -> None:
     import numpy as np
     import open3d as o3d
@@ -69,9 +71,8 @@ def _run(method: str, cloud: str, voxel: float, seeds: int, repeats: int, weight
         import graphite_features as gf
         from graphite_features.io.conversion import PointSet
 
-        torch.manual_seed(0)
-        net = gf.GraphiteNet() if weights is None else weights
-        ext = gf.GraphiteExtractor(weights=net, patch_radius=radius_voxels * voxel, patch_size=225)
+        radius = "model" if radius_voxels is None else radius_voxels * voxel
+        ext = gf.GraphiteExtractor(weights=weights, patch_radius=radius, voxel_size=voxel)
         ps = PointSet(pts.copy(), np.asarray(down.normals).copy())
         fn = lambda: ext.describe(ps, seed_idx, keypoints=keypoints)  # noqa: E731
     else:
@@ -86,13 +87,14 @@ def _run(method: str, cloud: str, voxel: float, seeds: int, repeats: int, weight
         fn()
         times.append(time.perf_counter() - t0)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    name = "fpfh" if method == "fpfh" else f"graphite R={radius_voxels:g}v" + ("" if keypoints else " desc-only")
+    shown = "model's" if radius_voxels is None else f"{radius_voxels:g}v"
+    name = "fpfh" if method == "fpfh" else f"graphite R={shown}" + ("" if keypoints else " desc-only")
     queue.put({"method": name, "points": len(pts), "seeds": len(seed_idx), "best_s": min(times),
                "median_s": sorted(times)[len(times) // 2], "peak_rss_mib": peak / 1024, "rss_increase_mib": (peak - base) / 1024})
 
 
 def measure(method: str, cloud: str, voxel: float, seeds: int, repeats: int = 3, weights=None, threads=None,
-            radius_voxels: float = 10.0, keypoints: bool = True) -> dict:
+            radius_voxels: float | None = None, keypoints: bool = True) -> dict:
     """Run one method in a fresh process and return its timing and memory row."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
@@ -105,7 +107,7 @@ def measure(method: str, cloud: str, voxel: float, seeds: int, repeats: int = 3,
 
 
 def print_profile(cloud: str, voxel: float, seeds: int, weights=None) -> None:
-    """Time the extractor's labelled stages (torch.profiler record_function blocks) at 10 voxels."""
+    """Time the extractor's labelled stages (torch.profiler record_function blocks) at the model's radius."""
     import numpy as np
     import torch
     from torch.profiler import profile
@@ -114,8 +116,7 @@ def print_profile(cloud: str, voxel: float, seeds: int, weights=None) -> None:
     from graphite_features.io.conversion import PointSet
 
     down, pts, seed_idx = _prepare(cloud, voxel, seeds)
-    torch.manual_seed(0)
-    ext = gf.GraphiteExtractor(weights=gf.GraphiteNet() if weights is None else weights, patch_radius=10 * voxel)
+    ext = gf.GraphiteExtractor(weights=weights, voxel_size=voxel)
     ps = PointSet(pts.copy(), np.asarray(down.normals).copy())
     with profile(activities=[torch.profiler.ProfilerActivity.CPU]):
         ext.describe(ps, seed_idx)  # warm-up, the profiler's first session included
@@ -153,6 +154,8 @@ def register_stages(src, ref, voxel: float, features: str, num_threads: int, ext
     from graphite_features.patches import select_seeds
     from graphite_features.threads import limit_threads
 
+    from .tasks import at_voxel
+
     reg = o3d.pipelines.registration
     cfg, times = RegistrationConfig(), {}
 
@@ -170,8 +173,7 @@ def register_stages(src, ref, voxel: float, features: str, num_threads: int, ext
                  for d, k in ((src_d, 0), (tgt_d, 1))]
         ext = None
         if features == "graphite":
-            ext = (extractor or gf.GraphiteExtractor()).replace(patch_radius=cfg.patch_radius_factor * voxel,
-                                                                num_threads=num_threads)
+            ext = at_voxel(extractor or gf.GraphiteExtractor(), voxel, cfg.patch_radius_factor).replace(num_threads=num_threads)
         desc = [timed("describe", lambda d=d, s=s: R.describe_for_matching(d, s, features=features, extractor=ext,
                                                                            voxel=voxel, config=cfg))
                 for d, s in ((src_d, seeds[0]), (tgt_d, seeds[1]))]
@@ -246,9 +248,14 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     default_seeds = RegistrationConfig().graphite_num_seeds  # what register's default extractor describes
     g = _best(lambda: gf.register(src, ref, 0.025, extractor=ext, num_seeds=default_seeds), repeats, warm_up)
     f = _best(lambda: gf.register(src, ref, 0.025, features="fpfh"), repeats, warm_up)
+    wide = dataclasses.replace(RegistrationConfig(), fpfh_radius_factor=BEST_FPFH_RADIUS / 0.025, fpfh_max_nn=BEST_FPFH_MAX_NN)
+    fw = _best(lambda: gf.register(src, ref, 0.025, features="fpfh", config=wide), repeats, warm_up)
+    out["model"] = ext.model_name
     out["register"] = {"graphite_s": g[0], "graphite_median_s": g[1], "fpfh_s": f[0], "fpfh_median_s": f[1],
-                       "ratio": f[0] / g[0], "threads": quiet_threads, "seeds": default_seeds}
-    log(f"register: graphite {g[0]:.2f} s, fpfh {f[0]:.2f} s, ratio {f[0] / g[0]:.3f} ({quiet_threads} threads)")
+                       "ratio": f[0] / g[0], "threads": quiet_threads, "seeds": default_seeds,
+                       "fpfh_best_radius_s": fw[0], "best_radius_ratio": fw[0] / g[0]}
+    log(f"register: graphite {g[0]:.2f} s, fpfh {f[0]:.2f} s (5 voxels), {fw[0]:.2f} s ({BEST_FPFH_RADIUS} m), ratios "
+        f"{f[0] / g[0]:.3f} / {fw[0] / g[0]:.3f} ({quiet_threads} threads)")
     out["register_other_seeds"] = {}
     for n in other_seeds:
         t = _best(lambda n=n: gf.register(src, ref, 0.025, extractor=ext, num_seeds=n), repeats, warm_up)
@@ -259,12 +266,15 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     pcd = o3d.io.read_point_cloud(str(data / "scans" / "3dmatch_fragments" / "cloud_bin_0.ply")).voxel_down_sample(0.025)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
     hybrid = o3d.geometry.KDTreeSearchParamHybrid
-    g2 = _best(lambda: gf.compute_graphite_feature(pcd, hybrid(radius=0.25, max_nn=225), extractor=ext), repeats, warm_up)
+    g2 = _best(lambda: gf.compute_graphite_feature(pcd, None, extractor=ext), repeats, warm_up)
     f2 = _best(lambda: reg.compute_fpfh_feature(pcd, hybrid(radius=0.125, max_nn=100)), repeats, warm_up)
+    f3 = _best(lambda: reg.compute_fpfh_feature(pcd, hybrid(radius=BEST_FPFH_RADIUS, max_nn=BEST_FPFH_MAX_NN)), repeats, warm_up)
     n = len(pcd.points)
     out["drop_in"] = {"points": n, "graphite_s": g2[0], "fpfh_s": f2[0], "graphite_per_s": n / g2[0],
-                      "fpfh_per_s": n / f2[0], "ratio": f2[0] / g2[0]}
-    log(f"drop-in, {n} points: graphite {g2[0]:.2f} s, fpfh {f2[0]:.3f} s, rate ratio {f2[0] / g2[0]:.3f}")
+                      "fpfh_per_s": n / f2[0], "ratio": f2[0] / g2[0], "fpfh_best_radius_per_s": n / f3[0],
+                      "best_radius_ratio": f3[0] / g2[0]}
+    log(f"drop-in, {n} points: graphite {g2[0]:.2f} s, fpfh {f2[0]:.3f} s (5 voxels) / {f3[0]:.3f} s ({BEST_FPFH_RADIUS} m), "
+        f"rate ratios {f2[0] / g2[0]:.3f} / {f3[0] / g2[0]:.3f}")
 
     spin = _competitor()
     try:
@@ -289,13 +299,20 @@ def ratios_markdown(r: dict) -> str:
     reg_, drop, busy = r["register"], r["drop_in"], r["busy"]
     lines = [f"Load average before / after: {r['load_before'][0]:.1f} / {r['load_after'][0]:.1f} on {r['cores']} cores "
              f"({r['busy_elsewhere_at_start']} kept busy by other processes at the start).", "",
+             f"Graphite model: {r.get('model', '?')}.", "",
              "| measure | Graphite | Open3D / reference | ratio | target |", "| --- | --- | --- | --- | --- |",
              f"| `register`, 3DMatch pair, defaults ({reg_['seeds']} seeds, {reg_['threads']} threads) | {reg_['graphite_s']:.2f} s | "
-             f"FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s | {reg_['ratio']:.2f} | >= 1.0 |",
+             f"FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s (5 voxels) | {reg_['ratio']:.2f} | >= 1.0 |",
+             *([f"| `register`, against FPFH at {BEST_FPFH_RADIUS} m, max_nn {BEST_FPFH_MAX_NN} | {reg_['graphite_s']:.2f} s | "
+                f"FPFH + RANSAC + ICP {reg_['fpfh_best_radius_s']:.2f} s | {reg_['best_radius_ratio']:.2f} | >= 1.0 |"]
+               if "fpfh_best_radius_s" in reg_ else []),
              *(f"| `register`, `num_seeds={n}` | {v['graphite_s']:.2f} s | FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s | "
                f"{v['ratio']:.2f} | — |" for n, v in r.get("register_other_seeds", {}).items()),
              f"| `compute_graphite_feature`, all {drop['points']} points at 2.5 cm | {drop['graphite_per_s']:.0f} /s | "
-             f"`compute_fpfh_feature` {drop['fpfh_per_s']:.0f} /s | {drop['ratio']:.3f} | >= 0.5 |",
+             f"`compute_fpfh_feature` {drop['fpfh_per_s']:.0f} /s (5 voxels) | {drop['ratio']:.3f} | — |",
+             *([f"| `compute_graphite_feature`, against FPFH at {BEST_FPFH_RADIUS} m, max_nn {BEST_FPFH_MAX_NN} | "
+                f"{drop['graphite_per_s']:.0f} /s | `compute_fpfh_feature` {drop['fpfh_best_radius_per_s']:.0f} /s | "
+                f"{drop['best_radius_ratio']:.3f} | >= 0.5 |"] if "fpfh_best_radius_per_s" in drop else []),
              f"| `register`, one core busy (default: {busy['threads']} threads) | {busy['busy_s']:.2f} s | quiet "
              f"{busy['quiet_s']:.2f} s | {busy['ratio']:.2f}x | <= 2x |",
              f"| `register`, one core busy, every core (`num_threads={r['cores']}`) | {busy['busy_every_core_s']:.2f} s | "
@@ -312,15 +329,18 @@ def main(argv=None) -> int:
     ap.add_argument("--voxel", type=float, default=0.025)
     ap.add_argument("--seeds", type=int, default=5000)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--weights", default=None, help="weights file (default: a seeded random network with the bundled patch rules)")
+    ap.add_argument("--weights", default=None, help="a bundled model's name or a weights file (default: the default model)")
     ap.add_argument("--json", default=None)
-    ap.add_argument("--radius-voxels", type=float, nargs="+", default=[6.0, 10.0], metavar="R",
-                    help="Graphite patch radii timed with keypoints, in voxels (default 6 10)")
-    ap.add_argument("--profile", action="store_true", help="also print where Graphite's time goes (10 voxels)")
-    ap.add_argument("--ratios", action="store_true", help="only the ratios of issue 12 and the register stages")
+    ap.add_argument("--radius-voxels", type=float, nargs="+", default=[None], metavar="R",
+                    help="Graphite patch radii timed with keypoints, in voxels (default: the model's own)")
+    ap.add_argument("--profile", action="store_true", help="also print where Graphite's time goes (the model's radius)")
+    ap.add_argument("--ratios", action="store_true",
+                    help="only the ratios of issue 12 and the register stages, for --weights (default: the default model)")
     args = ap.parse_args(argv)
     if args.ratios:
-        r = issue_ratios(DATA, args.repeats)
+        import graphite_features as gf
+
+        r = issue_ratios(DATA, args.repeats, extractor=gf.GraphiteExtractor(weights=args.weights))
         print(ratios_markdown(r))
         if args.json:
             Path(args.json).write_text(json.dumps(r, indent=2))

@@ -26,6 +26,7 @@ from graphite_features.patches import select_seeds
 from .protocols import load_3dmatch_pair, split_meshes
 from .speed import issue_ratios, ratios_markdown
 from .tasks import object_registration, scan_descriptor_matching, scan_registration
+from .threedmatch import model_label
 
 #: Object cases: name -> make_object_pair options.
 OBJECT_CASES = {
@@ -171,20 +172,22 @@ def describe_load(before: dict, after: dict | None = None) -> str:
     return text
 
 
-def run_3dmatch(data: Path, weights, quick: bool, log, out_dir: Path, options: dict) -> tuple[str, dict]:
-    """The redkitchen 3DMatch / 3DLoMatch benchmark (:func:`graphite_bench.threedmatch.evaluate`)."""
+def run_3dmatch(data: Path, weights: list, quick: bool, log, out_dir: Path, options: dict) -> tuple[str, dict]:
+    """The 3DMatch / 3DLoMatch benchmark over the scenes found, every model side by side
+    (:func:`graphite_bench.threedmatch.evaluate`)."""
     from . import threedmatch
 
     r = threedmatch.evaluate(weights=weights, data=data, out=out_dir, quick=quick, log=log, **options)
-    return threedmatch.markdown(r), {k: r[k] for k in ("summary", "sweep", "fpfh_best_radius", "seconds", "wall_s")}
+    conditions = {c: {k: v[k] for k in ("mean", "scenes", "sweep", "fpfh_best_radius", "seconds")} for c, v in r["conditions"].items()}
+    return threedmatch.markdown(r), {"conditions": conditions, "wall_s": r["wall_s"]}
 
 
 def run_dragon(data: Path, weights, quick: bool, log, out_dir: Path, options: dict) -> tuple[str, dict]:
-    """The dragon range-scan pairs (:func:`graphite_bench.dragon.evaluate`)."""
+    """The dragon range-scan pairs (:func:`graphite_bench.dragon.evaluate`) for one model."""
     from . import dragon
 
     opts = {k: v for k, v in options.items() if k in ("cache", "workers", "progress")}
-    r = dragon.evaluate(weights=weights, data=data, out=out_dir, quick=quick, log=log, **opts)
+    r = dragon.evaluate(weights=weights, data=data, out=None, quick=quick, log=log, **opts)
     return dragon.markdown(r), {k: r[k] for k in ("summary", "sweep", "fpfh_best_radius", "seconds", "wall_s")}
 
 
@@ -203,7 +206,7 @@ def run_suite(out_dir: str | Path, *, quick: bool = False, data: str | Path = ".
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     data = Path(data)
-    extractor = GraphiteExtractor(weights=weights)
+    models = list(weights) if isinstance(weights, (list, tuple)) else [weights]
     load_start = machine_load()
     log(f"machine: {describe_load(load_start)}")
     t0 = time.perf_counter()
@@ -211,17 +214,25 @@ def run_suite(out_dir: str | Path, *, quick: bool = False, data: str | Path = ".
     runners = {"objects": run_objects, "scans": run_scans}
     real_scan = {"3dmatch": run_3dmatch, "dragon": run_dragon}
     for part in parts:
-        if part == "speed":
-            text, rec = run_speed(data, extractor, quick, log, out_dir)
-            ratios = issue_ratios(data, repeats=1 if quick else 3, extractor=extractor, log=log, warm_up=not quick)
-            text += "\n\n### The ratios of issue 12 (one run, Open3D side by side)\n\n" + ratios_markdown(ratios)
-            results["speed_ratios"] = ratios
-        elif part in real_scan:
-            text, rec = real_scan[part](data, weights, quick, log, out_dir, dict(scan_options or {}))
-        else:
-            text, rec = runners[part](data, extractor, quick, log)
-        sections.append(f"## {part}\n\n{text}\n")
-        results[part] = rec
+        if part == "3dmatch":
+            text, rec = run_3dmatch(data, models, quick, log, out_dir, dict(scan_options or {}))
+            sections.append(f"## {part}\n\n{text}\n")
+            results[part] = rec
+            continue
+        for w in models:
+            label = model_label(w)
+            extractor = GraphiteExtractor(weights=w)
+            if part == "speed":
+                text, rec = run_speed(data, extractor, quick, log, out_dir)
+                ratios = issue_ratios(data, repeats=1 if quick else 3, extractor=extractor, log=log, warm_up=not quick)
+                text += "\n\n### The ratios of issue 12 (one run, Open3D side by side)\n\n" + ratios_markdown(ratios)
+                results.setdefault("speed_ratios", {})[label] = ratios
+            elif part in real_scan:
+                text, rec = real_scan[part](data, w, quick, log, out_dir, dict(scan_options or {}))
+            else:
+                text, rec = runners[part](data, extractor, quick, log)
+            sections.append(f"## {part}: Graphite model {label}\n\n{text}\n")
+            results.setdefault(part, {})[label] = rec
     machine = (f"{platform.machine()} {platform.processor() or ''}, {__import__('os').cpu_count()} cores; Python "
                f"{platform.python_version()}, torch {torch.__version__}, open3d {o3d.__version__}")
     elapsed = time.perf_counter() - t0

@@ -38,13 +38,19 @@ ADDS_SUCCESS = 0.05
 
 def _scaled(extractor: GraphiteExtractor | None, source, config: RegistrationConfig | None,
             voxel: float | None = None) -> GraphiteExtractor | None:
-    """``extractor`` with register's default patch radius (``patch_radius_factor`` voxels), so that
-    a benchmark's patches follow each cloud's voxel size as the default extractor's do."""
+    """``extractor`` with register's default patch radius (the model's radius in voxels, or
+    ``patch_radius_factor`` voxels), so that a benchmark's patches follow each cloud's voxel size
+    as the default extractor's do."""
     if extractor is None:
         return None
     cfg = config or RegistrationConfig()
     voxel = estimate_voxel_size(np.asarray(source, dtype=np.float64)) if voxel is None else voxel
-    return extractor.replace(patch_radius=cfg.patch_radius_factor * voxel)
+    return at_voxel(extractor, voxel, cfg.patch_radius_factor)
+
+
+def at_voxel(extractor: GraphiteExtractor, voxel: float, factor: float | None = None) -> GraphiteExtractor:
+    """``extractor`` describing at ``voxel``: the model's radius in voxels, or ``factor`` voxels when given."""
+    return extractor.replace(voxel_size=voxel, patch_radius="model" if factor is None else factor * voxel)
 
 
 def object_registration(mesh_paths, *, features: str, pairs_per_mesh: int = 5, seed: int = 0, noise_sigma: float = 0.0,
@@ -110,7 +116,7 @@ def scan_descriptor_matching(src: np.ndarray, ref: np.ndarray, T_gt: np.ndarray,
     seeds_r = select_seeds(r.points, num_seeds, default_count=num_seeds, method="random", rng_seed=seed + 1)
     ext = None
     if features == "graphite":
-        ext = (extractor or GraphiteExtractor()).replace(patch_radius=(patch_radius_factor or cfg.patch_radius_factor) * voxel)
+        ext = at_voxel(extractor or GraphiteExtractor(), voxel, patch_radius_factor or cfg.patch_radius_factor)
     t0 = time.perf_counter()
     fs, idx_s = describe_for_matching(s, seeds_s, features=features, extractor=ext, voxel=voxel, config=cfg, anchor=anchor)
     fr, idx_r = describe_for_matching(r, seeds_r, features=features, extractor=ext, voxel=voxel, config=cfg, anchor=anchor)

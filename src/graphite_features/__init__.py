@@ -16,6 +16,7 @@ from .features import compute_graphite_feature
 from .io import PointSet, read_point_cloud, to_open3d_feature
 from .matching import match
 from .model import GraphiteNet
+from .models import DEFAULT_MODEL, ModelSettings, list_models
 from .registration import estimate_voxel_size, register
 from .weights import load_weights, save_weights
 
@@ -23,6 +24,9 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BatchItem",
+    "DEFAULT_MODEL",
+    "ModelSettings",
+    "list_models",
     "GraphConfig",
     "GraphiteConfig",
     "GraphiteError",

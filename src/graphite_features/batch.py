@@ -115,7 +115,7 @@ def _register_task(source: str, target: str, options: dict) -> tuple[dict | None
     t0 = time.perf_counter()
     try:
         record = register_record(source, target, **options)
-        return record, None, time.perf_counter() - t0, []
+        return record, None, time.perf_counter() - t0, record["warnings"]
     except Exception as exc:  # one bad pair must not stop the batch; the parent reports it
         return None, _one_line(exc), time.perf_counter() - t0, []
 
@@ -124,17 +124,20 @@ def register_record(source, target, *, voxel_size: float | None = None, weights=
     """Register one pair and return the JSON record ``register_many`` writes for it.
 
     Keys: transformation (4x4 list), fitness, inlier_rmse, voxel_size (the one used),
-    voxel_size_estimated and success (False for the failure signature: near-identity motion with fitness < 0.1).
+    voxel_size_estimated, success (False for the failure signature: near-identity motion with
+    fitness < 0.1) and warnings (the GraphiteWarning messages ``register`` gave, e.g. a fallback to
+    one-way matches; ``register_many`` also re-issues them, prefixed with the pair).
     """
     from .io.conversion import as_point_set
     from .registration import estimate_voxel_size, register
 
     src, tgt = as_point_set(source, name="source"), as_point_set(target, name="target")
     voxel = estimate_voxel_size(src) if voxel_size is None else voxel_size
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", GraphiteWarning)  # the outcome is in the record
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", GraphiteWarning)
         result = register(src, tgt, voxel_size=voxel_size, weights=weights, **register_options)
-    return result_record(result, voxel, estimated=voxel_size is None)
+    notes = list(dict.fromkeys(str(w.message) for w in caught if issubclass(w.category, GraphiteWarning)))
+    return {**result_record(result, voxel, estimated=voxel_size is None), "warnings": notes}
 
 
 def result_record(result, voxel: float, *, estimated: bool) -> dict:
@@ -376,9 +379,11 @@ def register_many(pairs: Iterable[tuple[str | os.PathLike, str | os.PathLike]], 
         nxt = [next(written, None)]
 
         def on_done(i, value):
-            record, error, seconds, _ = value
+            record, error, seconds, notes = value
             source, target = pairs[i]
             head = {"source": source, "target": target}
+            for note in notes:  # register's warnings on the worker, e.g. a fallback to one-way matches
+                warnings.warn(f"{source} -> {target}: {note}", GraphiteWarning, stacklevel=6)
             if error is None:
                 lines[i] = json.dumps({**head, **record, "seconds": seconds})
                 items[i] = BatchItem(f"{source} -> {target}", str(output), None, seconds,

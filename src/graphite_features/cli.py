@@ -123,8 +123,9 @@ def _cmd_describe(args) -> int:
 
     if len(args.clouds) == 1 and (args.workers is not None or args.scheduler):
         raise InvalidArgumentError("--workers and --scheduler describe several clouds: give more than one input")
-    ext = GraphiteExtractor(weights=args.weights, patch_radius=args.radius, patch_size=args.patch_size, seed=args.seed,
-                            batch_size=args.batch_size, device=args.device, num_threads=args.threads, viewpoint=args.viewpoint)
+    ext = GraphiteExtractor(weights=args.weights, patch_radius="model" if args.radius is None else args.radius,
+                            patch_size=args.patch_size, seed=args.seed, batch_size=args.batch_size, device=args.device,
+                            num_threads=args.threads, viewpoint=args.viewpoint, voxel_size=args.voxel_size)
     if len(args.clouds) > 1:
         return _cmd_describe_many(args, ext)
     args.cloud = args.clouds[0]
@@ -240,7 +241,8 @@ def _cmd_register(args) -> int:
         t0 = time.perf_counter()
         result = register(source, target, voxel_size=args.voxel_size, features=args.features, weights=args.weights,
                           device=args.device, icp=not args.no_icp, seed=args.seed, num_seeds=args.num_seeds,
-                          progress=advance, num_threads=args.threads, viewpoint=args.viewpoint)
+                          progress=advance, num_threads=args.threads, viewpoint=args.viewpoint,
+                          source_viewpoint=args.source_viewpoint, target_viewpoint=args.target_viewpoint)
         elapsed = time.perf_counter() - t0
         T = np.asarray(result.transformation)
         if args.plot:
@@ -300,6 +302,32 @@ def _cmd_delegated(args) -> int:
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
 
 
+def model_lines() -> list[str]:
+    """One line per bundled model, its name first: version, parameters, training data, inputs, headline, file checksum."""
+    from .models import file_sha256, list_models, model_path
+    from .weights import load_weights
+
+    lines = []
+    for name in list_models():
+        model, metadata = load_weights(name)
+        card, settings = metadata.get("model", {}), metadata.get("inference", {})
+        params = sum(p.numel() for p in model.parameters())
+        g = model.graph_config
+        default = " (default)" if name == list_models()[0] else ""
+        lines.append(f"{name}{default}  version {card.get('version', '?')}  {params:,} parameters  "
+                     f"patches: {settings.get('patch_radius_voxels', '?'):g} voxels, {settings.get('patch_size', '?')} {g.sampling} members, "
+                     f"{g.frame} frame{', sensor position expected' if settings.get('expects_viewpoint') else ''}  "
+                     f"trained on: {card.get('trained_on', '?')}  inputs: {card.get('inputs', '?')}  "
+                     f"figures: {card.get('headline', '?')}  sha256 {file_sha256(model_path(name))}")
+    return lines
+
+
+def _cmd_models(args) -> int:
+    for line in model_lines():
+        print(line)
+    return 0
+
+
 def _cmd_dump_config(args) -> int:
     from .config import GraphiteConfig
 
@@ -310,6 +338,9 @@ def _cmd_dump_config(args) -> int:
 def _add_threads_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, metavar="N",
                    help="CPU threads (default: the cores other processes leave idle; results change with it only by float rounding (under 1e-6))")
+
+
+WEIGHTS_HELP = "a bundled model's name (see 'graphite models'; default graphite-scans) or a weights file"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -335,12 +366,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seeds-file", help="text file of seed indices, one per line")
     p.add_argument("--voxel-size", type=float, default=None,
                    help="voxel-downsample the cloud first (cloud units; 3DMatch: 0.025); indices then refer to it")
-    p.add_argument("--radius", type=float, default=0.25, help="patch radius in the cloud's units (default 0.25)")
-    p.add_argument("--patch-size", type=int, default=225, help="points per patch (default 225)")
+    p.add_argument("--radius", type=float, default=None,
+                   help="patch radius in the cloud's units (default: the model's, in voxels of --voxel-size, else scaled by the point spacing)")
+    p.add_argument("--patch-size", type=int, default=None, help="points per patch (default: the model's, 225)")
     p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="sensor position in the clouds' coordinates (0 0 0 for scans in their sensor's frame): patch frames face it")
     p.add_argument("--batch-size", type=int, default=512, help="patches per forward pass (default 512)")
-    p.add_argument("--weights", default=None, help="weights file (default: bundled)")
+    p.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     p.add_argument("--device", default="cpu", help="where the network runs: cpu (default), cuda, cuda:N or auto")
     p.add_argument("--seed", type=int, default=0)
     _add_threads_option(p)
@@ -361,12 +393,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --pairs: run on this Dask scheduler (tcp://host:8786; needs graphite-features[dask])")
     p.add_argument("--voxel-size", type=float, default=None, help="voxel in the clouds' units (default: estimated)")
     p.add_argument("--features", choices=("graphite", "fpfh"), default="graphite")
-    p.add_argument("--weights", default=None, help="Graphite weights file (default: bundled)")
+    p.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     p.add_argument("--device", default="cpu", help="where the Graphite network runs: cpu (default), cuda, cuda:N or auto")
     p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default: 2000 Graphite, 5000 FPFH)")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")
     p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                   help="sensor position in the clouds' coordinates (0 0 0 for scans in their sensor's frame): patch frames face it")
+                   help="sensor position shared by both clouds' coordinates (0 0 0 for scans in their sensor's frame): patch "
+                        "frames face it (default: a PCD file's VIEWPOINT when the model expects one)")
+    p.add_argument("--source-viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="the source's sensor position in its coordinates (over --viewpoint)")
+    p.add_argument("--target-viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="the target's sensor position in its coordinates (over --viewpoint)")
     p.add_argument("--seed", type=int, default=0)
     _add_threads_option(p)
     p.add_argument("-o", "--output", help="write the 4x4 transformation to this text file (--pairs: the JSON-lines file)")
@@ -382,9 +419,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="graphite_demo",
                    help="output folder for transformations and before_after.png (default graphite_demo)")
     p.add_argument("--features", choices=("graphite", "fpfh", "both"), default="both")
-    p.add_argument("--weights", default=None, help="Graphite weights file (default: bundled)")
+    p.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no report")
     p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("models", help="list the bundled models, one a line: name, version, settings, training data, figures, checksum")
+    p.set_defaults(func=_cmd_models)
 
     for name, help_text in (("train", "train GraphiteNet and write a weights file (needs ./training installed)"),
                             ("bench", "benchmark Graphite against Open3D FPFH (needs ./benchmarks installed)")):
@@ -425,7 +465,7 @@ def main(argv: list[str] | None = None) -> int:
     except (GraphiteError, OSError) as exc:
         hint = ""
         if isinstance(exc, WeightsError) and getattr(args, "weights", "") is None:
-            hint = "; pass --weights PATH" + (" or --features fpfh" if hasattr(args, "features") else "")
+            hint = "; pass --weights NAME_OR_PATH" + (" or --features fpfh" if hasattr(args, "features") else "")
         print(f"{prog}: error: {_one_line(exc)}{hint}", file=sys.stderr)
         return 1
     except ImportError as exc:  # an optional dependency (matplotlib for --plot)

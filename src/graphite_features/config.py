@@ -18,18 +18,22 @@ class PatchConfig:
     """How patches are cut around seeds.
 
     Attributes:
-        radius: patch radius in the cloud's units (metres for scans); 10 voxels at 2.5 cm.
-            (3DMatch convention 0.15 m; 0.25 m matched better with the bundled weights.)
-            None makes every patch the ``num_points`` nearest neighbours, scaled by the farthest.
-        num_points: points per patch, n; the nearest ``num_points`` inside ``radius`` are kept.
-            Patches with fewer points are masked (never padded with outside points).
+        radius: patch radius in the cloud's units (metres for scans), or ``"model"`` (the
+            default): the model's own radius at the cloud's scale (see
+            :class:`~graphite_features.models.ModelSettings`). None makes every patch the
+            ``num_points`` nearest neighbours, scaled by the farthest.
+        num_points: points per patch, n (the bundled models': 225). Patches with fewer points
+            are masked (never padded with outside points).
     """
 
-    radius: float | None = 0.25
+    radius: float | str | None = "model"
     num_points: int = 225
 
     def __post_init__(self) -> None:
-        if self.radius is not None:
+        if isinstance(self.radius, str):
+            if self.radius != "model":
+                raise InvalidArgumentError(f"PatchConfig.radius must be a number, None or 'model', got {self.radius!r}")
+        elif self.radius is not None:
             check_positive("PatchConfig.radius", self.radius)
         check_positive_int("PatchConfig.num_points", self.num_points, minimum=2)
 
@@ -134,8 +138,9 @@ class RegistrationConfig:
 
     Attributes:
         normal_radius_factor / normal_max_nn: normal estimation (Open3D tutorial: 2 v, 30).
-        patch_radius_factor: Graphite patch radius = factor * voxel (3DMatch: 0.15 / 0.025 = 6;
-            10 matched better with the bundled weights: docs/model_card.md).
+        patch_radius_factor: Graphite patch radius = factor * voxel; None (default): the model's
+            own radius in voxels (``ModelSettings.patch_radius_voxels``: 16 for graphite-scans,
+            10 for graphite-objects).
         fpfh_radius_factor / fpfh_max_nn: FPFH search (Open3D tutorial: 5 v, 100).
         num_seeds: patches described per cloud with FPFH (3DMatch convention: 5000).
         graphite_num_seeds: patches per cloud of ``register``'s default Graphite extractor: 2000
@@ -148,7 +153,7 @@ class RegistrationConfig:
 
     normal_radius_factor: float = 2.0
     normal_max_nn: int = 30
-    patch_radius_factor: float = 10.0
+    patch_radius_factor: float | None = None
     fpfh_radius_factor: float = 5.0
     fpfh_max_nn: int = 100
     num_seeds: int = 5000
@@ -162,6 +167,8 @@ class RegistrationConfig:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            if v is None and f.name == "patch_radius_factor":
+                continue
             if isinstance(v, int) and not isinstance(v, bool):
                 check_positive_int(f"RegistrationConfig.{f.name}", v)
             else:

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from .config import RegistrationConfig
 from .errors import InvalidArgumentError
 from .extractor import GraphiteExtractor
 from .metrics import relative_pose_errors
@@ -17,6 +18,8 @@ from .registration import register
 
 #: 3DMatch's registration success rule: rotation < 15 degrees and translation < 0.3 m.
 SUCCESS_RRE_DEG, SUCCESS_RTE_M = 15.0, 0.3
+#: The sample pair's voxel (metres).
+SAMPLE_VOXEL = 0.025
 
 
 def load_sample_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -39,14 +42,16 @@ def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, feature
         out_dir: output folder (created).
         quiet: no report and no progress bar.
         features: "graphite", "fpfh" or "both".
-        weights: Graphite weights (path or GraphiteNet) instead of the bundled file.
+        weights: a bundled model's name, a weights file or a GraphiteNet (default: the default model).
         plot: write the pictures (needs matplotlib; skipped with a note on stderr without it).
     """
     if features not in ("graphite", "fpfh", "both"):
         raise InvalidArgumentError(f"features must be 'graphite', 'fpfh' or 'both', got {features!r}")
     src, tgt, gt = load_sample_pair()
     kinds = ("graphite", "fpfh") if features == "both" else (features,)
-    network = GraphiteExtractor(weights=weights).model if "graphite" in kinds else None  # a bad file fails here, before any work
+    # a bad name or file fails here, before any work
+    extractor = GraphiteExtractor(weights=weights, voxel_size=SAMPLE_VOXEL, num_seeds=RegistrationConfig().graphite_num_seeds) \
+        if "graphite" in kinds else None
     if plot:
         from . import viz
 
@@ -59,12 +64,17 @@ def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, feature
     out_dir.mkdir(parents=True, exist_ok=True)
     ok, written = True, []
     if not quiet:
-        print(f"sample pair: source {len(src)} points, target {len(tgt)} points (3DMatch, metres)")
+        print(f"sample pair: source {len(src)} points, target {len(tgt)} points (3DMatch, metres, each in its own "
+              f"camera's frame, so the sensor is at the origin of both)")
+        if extractor is not None:
+            print(f"Graphite model: {extractor.model_name} (patches of {extractor.settings.patch_radius_voxels:g} voxels = "
+                  f"{extractor.patch_radius:g} m, {extractor.patch.num_points} members)")
     bar = tqdm(kinds, desc="registering", unit="run", disable=True if quiet else None, file=sys.stderr, leave=False)
     for i, kind in enumerate(bar):
         bar.set_postfix_str(kind)
         t0 = time.perf_counter()
-        result = register(src, tgt, voxel_size=0.025, features=kind, weights=network if kind == "graphite" else None, seed=0)
+        result = register(src, tgt, voxel_size=SAMPLE_VOXEL, features=kind, extractor=extractor if kind == "graphite" else None,
+                          seed=0, viewpoint=(0.0, 0.0, 0.0))
         seconds = time.perf_counter() - t0
         T = np.asarray(result.transformation)
         rre, rte = relative_pose_errors(T, gt)

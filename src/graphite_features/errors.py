@@ -57,12 +57,12 @@ def check_positive_int(name: str, value: object, *, minimum: int = 1) -> int:
     return int(value)
 
 
-def check_viewpoint(value: object) -> np.ndarray:
+def check_viewpoint(value: object, name: str = "viewpoint") -> np.ndarray:
     """Return ``value`` as a (3,) float64 array if it is three finite numbers, else raise InvalidArgumentError."""
     try:
         v = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InvalidArgumentError(f"viewpoint must be three numbers (x, y, z), got {value!r}") from None
+        raise InvalidArgumentError(f"{name} must be three numbers (x, y, z), got {value!r}") from None
     if v.shape != (3,) or not np.isfinite(v).all():
-        raise InvalidArgumentError(f"viewpoint must be three finite numbers (x, y, z), got {value!r}")
+        raise InvalidArgumentError(f"{name} must be three finite numbers (x, y, z), got {value!r}")
     return v

@@ -17,6 +17,7 @@ from .device import resolve_device
 from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudError, check_positive, check_positive_int, check_viewpoint
 from .io.conversion import PointSet, as_point_set, estimate_normals
 from .model import GraphiteNet
+from .models import LEGACY_SETTINGS, ModelSettings, settings_from_metadata
 from .patches import Patches, canonical_node_features, check_seed_method, gather_patches, point_spacing, select_seeds
 from .threads import limit_threads, resolve_num_threads
 from .weights import load_weights
@@ -29,6 +30,10 @@ MAX_RADIUS_TO_EXTENT = 10.0
 _GATHER_CHUNK = 8192
 #: Warn when most patches are cut at ``patch_size`` points inside this share of the patch radius.
 _CROWDED_REACH = 0.5
+#: ``patch_radius`` value meaning "the model's radius, scaled by the cloud" (the default).
+MODEL_RADIUS = "model"
+#: Models whose missing-sensor warning was given in this process (it is given once per model).
+_warned_no_viewpoint: set[str] = set()
 
 
 @dataclass(frozen=True)
@@ -55,20 +60,49 @@ class GraphiteFeatures:
     def __iter__(self):
         return iter((self.keypoints, self.descriptors, self.scores))
 
+    def __getitem__(self, i):
+        """``result[0]``, ``result[1]``, ``result[2]`` (or a slice): keypoints, descriptors, scores, as the unpacking gives them."""
+        return (self.keypoints, self.descriptors, self.scores)[i]
+
     def __len__(self) -> int:
         return len(self.seeds)
+
+
+def check_prepared(ps: PointSet, seed_idx: np.ndarray) -> None:
+    """Refuse what :meth:`GraphiteExtractor.describe` cannot describe, with a message naming the problem."""
+    if not isinstance(ps, PointSet):
+        raise InvalidArgumentError(f"describe() takes a PointSet from prepare(), got {type(ps).__name__}")
+    points, normals = ps.points, ps.normals
+    if not (isinstance(points, np.ndarray) and points.dtype == np.float64 and points.ndim == 2 and points.shape[1] == 3):
+        raise InvalidArgumentError("describe() needs ps.points as an (N, 3) float64 array: pass the cloud through prepare() first")
+    if normals is None:
+        raise InvalidArgumentError("describe() needs normals (ps.normals is None): pass the cloud through prepare(), which estimates them")
+    if not (isinstance(normals, np.ndarray) and normals.shape == points.shape):
+        raise InvalidArgumentError(f"describe() needs ps.normals of shape {points.shape}, got {np.shape(normals)}")
+    if not np.allclose(np.einsum("ij,ij->i", normals, normals), 1.0, atol=1e-4):
+        raise InvalidArgumentError("describe() needs unit-length normals: pass the cloud through prepare(), which normalises them")
+    idx = np.asarray(seed_idx)
+    if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
+        raise InvalidArgumentError(f"seed_idx must be a 1-D integer array, got dtype {idx.dtype} and shape {idx.shape}")
+    if len(idx) and (idx.min() < 0 or idx.max() >= len(points)):
+        raise InvalidArgumentError(f"seed_idx must lie in [0, {len(points)}), got values from {idx.min()} to {idx.max()}")
 
 
 class GraphiteExtractor:
     """Describe point-cloud patches with the Graphite network.
 
     Args:
-        weights: None for the bundled weights, a path to a weights file, or a
-            :class:`~graphite_features.model.GraphiteNet` (used as given, switched to eval mode).
-        patch_radius: patch radius R in the cloud's units (default 0.25 m = 10 voxels at
-            2.5 cm; the 3DMatch convention 0.15 m matched worse with the bundled weights). ``None`` makes
-            every patch the ``patch_size`` nearest neighbours, scaled by their farthest distance.
-        patch_size: points per patch n (3DMatch: 225). Smaller patches are masked.
+        weights: a bundled model's name (:func:`~graphite_features.list_models`; None: the default,
+            ``"graphite-scans"``), a path to a weights file, or a
+            :class:`~graphite_features.model.GraphiteNet` (copied, so the caller's network is left
+            as it was; a bare network has no settings and describes with 10-voxel patches).
+        patch_radius: patch radius R in the cloud's units. ``"model"`` (default): the model's own
+            radius at the cloud's scale: ``ModelSettings.patch_radius_voxels * voxel_size`` when
+            ``voxel_size`` is given, else ``patch_radius_spacings`` times the cloud's point spacing
+            (so a cloud in millimetres gets the same descriptors as in metres). A number fixes it;
+            ``None`` makes every patch the ``patch_size`` nearest neighbours, scaled by their
+            farthest distance.
+        patch_size: points per patch n (None: the model's, 225 for the bundled ones). Smaller patches are masked.
         device: "cpu" (default), "cuda", "cuda:N" or "auto".
         batch_size: patches per forward pass; bounds memory (about 0.5 MB per patch at n = 225).
         num_seeds: seeds when ``compute`` gets ``seeds=None`` (every point if the cloud is smaller).
@@ -82,13 +116,19 @@ class GraphiteExtractor:
         viewpoint: the sensor position (3,) in the cloud's coordinates, e.g. ``(0, 0, 0)`` for a
             depth or lidar scan in its sensor's frame (3DMatch fragments are in their first
             camera's frame). Each patch's frame then faces the sensor, which makes it repeatable
-            on the near-planar patches that fill indoor scans. None (default) signs the frame
-            from the patch's shape alone; needed for clouds with no single sensor (objects,
-            merged maps). Move it with the cloud if you transform the cloud.
+            on the near-planar patches that fill indoor scans. None (default): the cloud's own
+            sensor position when it carries one (a PCD file's ``VIEWPOINT``, a
+            :class:`~graphite_features.PointSet`'s ``viewpoint``) and the model expects one;
+            otherwise each frame is signed from the patch's shape alone, as clouds with no single
+            sensor (objects, merged maps) need. A model that expects a sensor warns once when it
+            describes without one. Move it with the cloud if you transform the cloud.
+        voxel_size: the voxel the cloud was downsampled with, in its units; with the default
+            ``patch_radius`` the radius is then exactly the model's radius in voxels. None: the
+            scale is read from the cloud's point spacing.
 
     Example:
         >>> import numpy as np, graphite_features as gf
-        >>> ext = gf.GraphiteExtractor(weights=gf.GraphiteNet(), patch_radius=0.3, num_seeds=50)
+        >>> ext = gf.GraphiteExtractor(weights="graphite-objects", patch_radius=0.3, num_seeds=50)
         >>> pts = np.random.default_rng(0).random((500, 3))
         >>> keypoints, descriptors, scores = ext.compute(pts)
         >>> keypoints.shape, descriptors.shape, scores.shape
@@ -98,8 +138,8 @@ class GraphiteExtractor:
     def __init__(
         self,
         weights: str | os.PathLike | GraphiteNet | None = None,
-        patch_radius: float | None = 0.25,
-        patch_size: int = 225,
+        patch_radius: float | str | None = MODEL_RADIUS,
+        patch_size: int | None = None,
         device: str = "cpu",
         batch_size: int = 512,
         *,
@@ -109,20 +149,31 @@ class GraphiteExtractor:
         normal_max_nn: int = 30,
         num_threads: int | None = None,
         viewpoint=None,
+        voxel_size: float | None = None,
     ) -> None:
         if isinstance(weights, GraphiteNet):
-            self.model, self.metadata = weights, {}
+            self.model, self.metadata = copy.deepcopy(weights), {}
         else:
             self.model, self.metadata = load_weights(weights)
+        self.settings: ModelSettings = settings_from_metadata(self.metadata) if self.metadata else LEGACY_SETTINGS
+        self.model_name: str = str(self.metadata.get("model", {}).get("name", "unnamed weights"))
         self._configure(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
                         num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn,
-                        num_threads=num_threads, viewpoint=viewpoint)
+                        num_threads=num_threads, viewpoint=viewpoint, voxel_size=voxel_size)
 
     def _configure(self, *, patch_radius, patch_size, device, batch_size, num_seeds, seed_method, seed,
-                   normal_max_nn, num_threads, viewpoint) -> None:
+                   normal_max_nn, num_threads, viewpoint, voxel_size) -> None:
         """Validate and set every option but the network (shared by the constructor and :meth:`replace`)."""
-        self.patch = PatchConfig(radius=None if patch_radius is None else check_positive("patch_radius", patch_radius),
-                                 num_points=check_positive_int("patch_size", patch_size, minimum=2))
+        self.voxel_size = None if voxel_size is None else check_positive("voxel_size", voxel_size)
+        if isinstance(patch_radius, str):
+            if patch_radius != MODEL_RADIUS:
+                raise InvalidArgumentError(f"patch_radius must be a number, None or {MODEL_RADIUS!r}, got {patch_radius!r}")
+            radius = MODEL_RADIUS if self.voxel_size is None else self.settings.patch_radius_voxels * self.voxel_size
+        else:
+            radius = None if patch_radius is None else check_positive("patch_radius", patch_radius)
+        size = self.settings.patch_size if patch_size is None else check_positive_int("patch_size", patch_size, minimum=2)
+        self._radius = radius
+        self.patch = PatchConfig(radius=radius, num_points=size)
         self.device = resolve_device(device)
         self.model = self.model.to(self.device).eval()
         self.batch_size = check_positive_int("batch_size", batch_size)
@@ -134,12 +185,37 @@ class GraphiteExtractor:
         self.viewpoint = None if viewpoint is None else check_viewpoint(viewpoint)
         self._options = dict(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
                              num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn,
-                             num_threads=num_threads, viewpoint=viewpoint)
+                             num_threads=num_threads, viewpoint=viewpoint, voxel_size=voxel_size)
 
     @property
-    def patch_radius(self) -> float | None:
-        """Patch radius in the cloud's units (None: nearest-neighbour patches)."""
-        return self.patch.radius
+    def patch_radius(self) -> float | str | None:
+        """Patch radius in the cloud's units; ``"model"`` when it follows each cloud's point spacing
+        (see :meth:`radius_for`); None for nearest-neighbour patches."""
+        return self._radius
+
+    def radius_for(self, points: np.ndarray, tree: cKDTree | None = None) -> float | None:
+        """The patch radius used on ``points`` (N, 3), in their units (None: nearest-neighbour patches);
+        ``tree``, a KD-tree on ``points``, saves building one."""
+        if self._radius == MODEL_RADIUS:
+            return self.settings.patch_radius_spacings * point_spacing(points, tree)
+        return self._radius
+
+    def viewpoint_for(self, ps: PointSet) -> np.ndarray | None:
+        """The sensor position a cloud is described with: the extractor's, else the cloud's own when
+        the model expects one; warns once per model when a model that expects one gets none."""
+        if self.viewpoint is not None:
+            return self.viewpoint
+        if self.settings.expects_viewpoint:
+            if ps.viewpoint is not None:
+                return ps.viewpoint
+            if self.model_name not in _warned_no_viewpoint:
+                _warned_no_viewpoint.add(self.model_name)
+                warnings.warn(
+                    f"model {self.model_name!r} was trained with frames facing the sensor, and this cloud carries no sensor "
+                    "position: each patch frame is signed from its shape instead, which registers fewer scan pairs (see the "
+                    "model card). Pass viewpoint=(x, y, z), e.g. (0, 0, 0) for a scan in its sensor's frame; this warning is "
+                    "shown once per model", GraphiteWarning, stacklevel=4)
+        return None
 
     def replace(self, **changes) -> GraphiteExtractor:
         """A new extractor with the same network and weights metadata, some constructor options changed.
@@ -156,7 +232,7 @@ class GraphiteExtractor:
         return new
 
     def __repr__(self) -> str:
-        return (f"GraphiteExtractor(patch_radius={self.patch_radius}, patch_size={self.patch.num_points}, "
+        return (f"GraphiteExtractor(weights={self.model_name!r}, patch_radius={self.patch_radius!r}, patch_size={self.patch.num_points}, "
                 f"device='{self.device}', batch_size={self.batch_size}, num_seeds={self.num_seeds})")
 
     def prepare(self, pcd) -> PointSet:
@@ -165,16 +241,17 @@ class GraphiteExtractor:
         diagonal = float(np.linalg.norm(np.ptp(ps.points, axis=0)))
         if diagonal == 0.0:
             raise InvalidPointCloudError("pcd has all points identical; there is no geometry to describe")
-        if self.patch_radius is not None and self.patch_radius > MAX_RADIUS_TO_EXTENT * diagonal:
+        radius = None if self._radius == MODEL_RADIUS else self._radius  # a radius scaled by the cloud fits it
+        if radius is not None and radius > MAX_RADIUS_TO_EXTENT * diagonal:
             raise InvalidArgumentError(
-                f"patch_radius={self.patch_radius:g} is over {MAX_RADIUS_TO_EXTENT:g}x the cloud's size "
+                f"patch_radius={radius:g} is over {MAX_RADIUS_TO_EXTENT:g}x the cloud's size "
                 f"(bounding-box diagonal {diagonal:g}); are the units right (mm vs m)? Use a radius near "
                 f"{diagonal / 10:g}, or patch_radius=None for nearest-neighbour patches")
-        if self.patch_radius is not None and self.patch_radius > diagonal:
-            warnings.warn(f"patch_radius={self.patch_radius:g} exceeds the cloud's bounding-box diagonal {diagonal:g}: "
+        if radius is not None and radius > diagonal:
+            warnings.warn(f"patch_radius={radius:g} exceeds the cloud's bounding-box diagonal {diagonal:g}: "
                           "every patch spans the whole cloud", GraphiteWarning, stacklevel=3)
         if ps.normals is None:
-            ps = PointSet(ps.points, estimate_normals(ps.points, max_nn=self.normal_max_nn))
+            ps = PointSet(ps.points, estimate_normals(ps.points, max_nn=self.normal_max_nn), ps.viewpoint)
         return ps
 
     def compute(self, pcd, seeds=None, *, progress=None) -> GraphiteFeatures:
@@ -215,20 +292,31 @@ class GraphiteExtractor:
         """Context running a call on this extractor's thread count (see ``num_threads``)."""
         return limit_threads(resolve_num_threads(self.num_threads), open3d=True)
 
-    def describe(self, ps: PointSet, seed_idx: np.ndarray, *, progress=None, keypoints: bool = True) -> GraphiteFeatures:
+    def describe(self, ps: PointSet, seed_idx: np.ndarray, *, progress=None, keypoints: bool = True,
+                 viewpoint=None) -> GraphiteFeatures:
         """Describe a prepared cloud (from :meth:`prepare`) at the given seed indices (S,).
 
         ``progress(done, total)``, if given, is called after each batch of patches.
         ``keypoints=False`` computes descriptors only (keypoints and scores come back None).
-        """
-        with self._threads() as workers:
-            return self._describe(ps, seed_idx, progress, keypoints, workers)
+        ``viewpoint`` (3,), if given, is the sensor position for this call (over the extractor's).
 
-    def _describe(self, ps: PointSet, seed_idx: np.ndarray, progress, keypoints: bool, workers: int) -> GraphiteFeatures:
+        Raises:
+            InvalidArgumentError: ``ps`` is not a prepared cloud (float64 (N, 3) points with unit
+                (N, 3) normals), or ``seed_idx`` is not 1-D integers in [0, N).
+        """
+        check_prepared(ps, seed_idx)
+        with self._threads() as workers:
+            return self._describe(ps, seed_idx, progress, keypoints, workers,
+                                  None if viewpoint is None else check_viewpoint(viewpoint))
+
+    def _describe(self, ps: PointSet, seed_idx: np.ndarray, progress, keypoints: bool, workers: int,
+                  viewpoint: np.ndarray | None = None) -> GraphiteFeatures:
         centre = ps.points.mean(axis=0)
         points = ps.points - centre  # keeps float32 precision for far-from-origin scans
-        viewpoint = None if self.viewpoint is None else self.viewpoint - centre
+        sensor = self.viewpoint_for(ps) if viewpoint is None else viewpoint
+        viewpoint = None if sensor is None else sensor - centre
         tree = cKDTree(points)
+        radius = self.radius_for(points, tree)
         s = len(seed_idx)
         desc = np.empty((s, self.model.config.descriptor_dim), dtype=np.float32)
         scores = np.empty(s, dtype=np.float32)
@@ -237,10 +325,10 @@ class GraphiteExtractor:
             for start in range(0, s, _GATHER_CHUNK):
                 chunk = seed_idx[start:start + _GATHER_CHUNK]
                 with record_function("graphite.gather"):
-                    patches = gather_patches(tree, points, chunk, self.patch_radius, self.patch.num_points, workers=workers,
+                    patches = gather_patches(tree, points, chunk, radius, self.patch.num_points, workers=workers,
                                              sampling=self.model.graph_config.sampling)
                 if start == 0:
-                    self._check_density(tree, points, patches)
+                    self._check_density(tree, points, patches, radius)
                 # Similar-sized patches share a batch, so the padded width P stays small.
                 order = np.argsort(patches.mask.sum(axis=1), kind="stable")
                 for b0 in range(0, len(chunk), self.batch_size):
@@ -258,24 +346,24 @@ class GraphiteExtractor:
             seeds=seed_idx.copy(), keypoint_indices=kp_idx,
         )
 
-    def _check_density(self, tree: cKDTree, points: np.ndarray, patches: Patches) -> None:
+    def _check_density(self, tree: cKDTree, points: np.ndarray, patches: Patches, radius: float | None) -> None:
         """Warn when the patch radius does not suit the cloud's density (first chunk of patches)."""
-        if self.patch_radius is None:
+        if radius is None:
             return
         if np.median(patches.mask.sum(axis=1)) < 4:
             spacing = point_spacing(points, tree)
-            warnings.warn(f"patch_radius={self.patch_radius:g} holds fewer than 4 points in most patches: the points are "
+            warnings.warn(f"patch_radius={radius:g} holds fewer than 4 points in most patches: the points are "
                           f"about {spacing:.3g} apart, so the radius is too small for this cloud (are the units right, "
                           f"mm vs m?); use a radius of about {10 * spacing:.3g}", GraphiteWarning, stacklevel=4)
             return
         full = patches.mask.all(axis=1)
         if full.mean() > 0.5:
             reach = np.linalg.norm(points[patches.index[full, -1]] - points[patches.seeds[full]], axis=1)
-            if np.median(reach) < _CROWDED_REACH * self.patch_radius:
+            if np.median(reach) < _CROWDED_REACH * radius:
                 # The voxel at which patch_size points fill the radius: R / 10 for the default 225 points.
-                voxel = self.patch_radius * 1.5 / np.sqrt(self.patch.num_points)
+                voxel = radius * 1.5 / np.sqrt(self.patch.num_points)
                 warnings.warn(
-                    f"the cloud is too dense for patch_radius={self.patch_radius:g}: most patches reach their "
+                    f"the cloud is too dense for patch_radius={radius:g}: most patches reach their "
                     f"{self.patch.num_points} points within {np.median(reach):.3g} of the seed, so they describe a much "
                     f"smaller area than the radius; voxel-downsample the cloud to the patches' resolution first, e.g. "
                     f"pcd.voxel_down_sample({voxel:.3g})", GraphiteWarning, stacklevel=4)

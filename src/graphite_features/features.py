@@ -3,19 +3,20 @@
 from __future__ import annotations
 
 import functools
+import os
 
 import numpy as np
 import open3d as o3d
 
 from .errors import InvalidArgumentError
-from .extractor import GraphiteExtractor
+from .extractor import MODEL_RADIUS, GraphiteExtractor
 from .io.conversion import to_open3d_feature
 
 
 @functools.lru_cache(maxsize=8)
-def _default_extractor(radius: float | None, max_nn: int) -> GraphiteExtractor:
-    """A cached extractor with the bundled weights per (radius, max_nn); the last 8 are kept."""
-    return GraphiteExtractor(patch_radius=radius, patch_size=max_nn)
+def _default_extractor(weights: str | None, radius: float | str | None, max_nn: int | None) -> GraphiteExtractor:
+    """A cached extractor per (model, radius, max_nn); the last 8 are kept."""
+    return GraphiteExtractor(weights, patch_radius=radius, patch_size=max_nn)
 
 
 def search_param_to_patch(search_param) -> tuple[float | None, int]:
@@ -32,21 +33,29 @@ def search_param_to_patch(search_param) -> tuple[float | None, int]:
     if isinstance(search_param, g.KDTreeSearchParamKNN):
         return None, int(search_param.knn)
     raise InvalidArgumentError(
-        "search_param must be an open3d.geometry.KDTreeSearchParamHybrid, ...Radius or ...KNN, "
-        f"got {type(search_param).__name__}"
+        "search_param must be None (the model's own patch radius and size), an open3d.geometry.KDTreeSearchParamHybrid, "
+        f"...Radius or ...KNN, got {type(search_param).__name__}"
     )
 
 
-def compute_graphite_feature(input, search_param, indices=None, *, extractor: GraphiteExtractor | None = None):
+def compute_graphite_feature(input, search_param=None, indices=None, *, extractor: GraphiteExtractor | None = None,
+                             weights: str | os.PathLike | None = None, viewpoint=None):
     """Graphite descriptors in Open3D's ``Feature`` form: swap it for ``compute_fpfh_feature``.
 
     Args:
         input: the (usually voxel-downsampled) cloud; any type ``GraphiteExtractor`` accepts.
             Normals are used if present, estimated on a copy otherwise.
-        search_param: Open3D KD-tree search parameter; radius -> patch radius, max_nn -> patch size.
-        indices: optional point indices to describe (as Open3D 0.20's FPFH); default every point.
-        extractor: optional extractor to use instead of the cached default with bundled weights
-            (its radius and patch size are then taken from ``search_param`` all the same).
+        search_param: None (recommended): the model's own patch radius, scaled by the cloud's
+            point spacing, and its patch size. An Open3D KD-tree search parameter overrides them:
+            radius -> patch radius, max_nn -> patch size (FPFH's radius is rarely the right
+            one for the model: see docs/choosing_parameters.md).
+        indices: optional point indices to describe (as Open3D 0.20's FPFH), integers in
+            ``[0, N)``; default every point.
+        extractor: optional extractor to use instead of a cached one for ``weights`` (with a
+            ``search_param``, its radius and patch size are taken from it all the same).
+        weights: a bundled model's name or a weights file (None: the default model); not with ``extractor``.
+        viewpoint: the sensor position (3,) in the cloud's coordinates, e.g. ``(0, 0, 0)`` for a scan
+            in its sensor's frame (see :class:`GraphiteExtractor`); None: the extractor's rule.
 
     Returns:
         ``open3d.pipelines.registration.Feature`` with ``dimension() == 32`` and one column per
@@ -54,16 +63,35 @@ def compute_graphite_feature(input, search_param, indices=None, *, extractor: Gr
         and ``registration_fgr_based_on_feature_matching``.
 
     Example:
-        >>> feat = compute_graphite_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=0.25, max_nn=225))  # doctest: +SKIP
+        >>> feat = compute_graphite_feature(pcd_down, None)  # doctest: +SKIP
     """
-    radius, max_nn = search_param_to_patch(search_param)
-    if max_nn < 2:
-        raise InvalidArgumentError(f"search_param max_nn/knn must be >= 2, got {max_nn}")
-    if radius is not None and not radius > 0:
-        raise InvalidArgumentError(f"search_param radius must be > 0, got {radius}")
+    if extractor is not None and weights is not None:
+        raise InvalidArgumentError("give extractor or weights, not both (the extractor carries its own weights)")
+    if search_param is None:
+        radius, max_nn = MODEL_RADIUS, None
+    else:
+        radius, max_nn = search_param_to_patch(search_param)
+        if max_nn < 2:
+            raise InvalidArgumentError(f"search_param max_nn/knn must be >= 2, got {max_nn}")
+        if radius is not None and not radius > 0:
+            raise InvalidArgumentError(f"search_param radius must be > 0, got {radius}")
     if extractor is None:
-        ext = _default_extractor(radius, max_nn)
+        ext = _default_extractor(None if weights is None else str(weights), radius, max_nn)
+    elif search_param is None:
+        ext = extractor
     else:
         ext = extractor.replace(patch_radius=radius, patch_size=max_nn)
-    seeds = "all" if indices is None else np.asarray(indices, dtype=np.int64)
+    if viewpoint is not None:
+        ext = ext.replace(viewpoint=viewpoint)
+    seeds = "all" if indices is None else check_indices(indices)
     return to_open3d_feature(ext.compute_descriptors(input, seeds=seeds))
+
+
+def check_indices(indices) -> np.ndarray:
+    """``indices`` as a 1-D int64 array, refusing floats, booleans and other non-integer types."""
+    arr = np.asarray(indices)
+    if arr.size == 0:
+        raise InvalidArgumentError("indices is empty; pass None to describe every point")
+    if arr.ndim != 1 or not np.issubdtype(arr.dtype, np.integer):
+        raise InvalidArgumentError(f"indices must be a 1-D sequence of integers, got dtype {arr.dtype} and shape {arr.shape}")
+    return arr.astype(np.int64)

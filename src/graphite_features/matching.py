@@ -56,6 +56,18 @@ def match(features_a, features_b, *, mutual: bool = True) -> np.ndarray:
     return np.ascontiguousarray(np.stack([rows, ab], axis=1), dtype=np.int32)
 
 
+def match_plain_and_mutual(features_a, features_b) -> tuple[np.ndarray, np.ndarray]:
+    """``(match(a, b, mutual=False), match(a, b, mutual=True))`` from one distance pass (arguments as :func:`match`)."""
+    a = _as_descriptor_array(features_a, "features_a")
+    b = _as_descriptor_array(features_b, "features_b")
+    if a.shape[1] != b.shape[1]:
+        raise InvalidArgumentError(f"descriptor dimensions differ: features_a has {a.shape[1]}, features_b has {b.shape[1]}")
+    ab, ba = _nearest(a.astype(np.float32, copy=False), b.astype(np.float32, copy=False), both=True)
+    rows = np.arange(len(a))
+    plain = np.ascontiguousarray(np.stack([rows, ab], axis=1), dtype=np.int32)
+    return plain, plain[ba[ab] == rows]
+
+
 def _nearest(a: np.ndarray, b: np.ndarray, both: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Exact nearest neighbours by brute force: (N,) index into B of each A row, and with ``both``
     the (M,) index into A of each B row; ties go to the lower index.

@@ -135,6 +135,20 @@ class Patches:
 SPREAD_POOL = 4
 
 
+def _tie_stable_order(dist: np.ndarray, index: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of a KD-tree answer (S, k) re-sorted by distance quantised to 2^-30 radii, ties by point index.
+
+    Scans quantised on a grid hold many equidistant neighbours, and the KD-tree orders them by
+    the last bits of their distances, which a change of units or a translation moves; the spread
+    members are picked by rank, so they would change with the units. The quantised order does not.
+    """
+    finite = np.isfinite(dist)
+    # distances reach at most the radius (2^30 steps); misses sort last; key < 2^63, so the shift cannot overflow
+    q = np.where(finite, np.rint(np.where(finite, dist, 0.0) * (2.0 ** 30 / radius)), 2.0 ** 31 - 1).astype(np.int64)
+    order = np.argsort((q << 32) | index, axis=1)
+    return np.take_along_axis(dist, order, axis=1), np.take_along_axis(index, order, axis=1)
+
+
 def gather_patches(tree: cKDTree, points: np.ndarray, seeds: np.ndarray, radius: float | None, num_points: int,
                    *, workers: int = -1, sampling: str = "nearest") -> Patches:
     """Cut a patch of at most ``num_points`` points within ``radius`` around each seed.
@@ -163,6 +177,7 @@ def gather_patches(tree: cKDTree, points: np.ndarray, seeds: np.ndarray, radius:
     dist = np.asarray(dist, dtype=np.float64).reshape(len(seeds), k)
     index = np.asarray(index, dtype=np.int64).reshape(len(seeds), k)
     if spread and k > num_points:
+        dist, index = _tie_stable_order(dist, index, radius)
         count = np.isfinite(dist).sum(axis=1)
         ranks = np.floor(np.arange(num_points)[None, :] * ((count - 1) / (num_points - 1))[:, None] + 0.5).astype(np.int64)
         ranks = np.where((count > num_points)[:, None], ranks, np.arange(num_points)[None, :])

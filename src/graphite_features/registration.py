@@ -112,14 +112,14 @@ def downsample_with_normals(ps: PointSet, voxel: float, cfg: RegistrationConfig)
         normals = np.asarray(pcd.normals).copy()
         length = np.linalg.norm(normals, axis=1)
         if (length > 1e-6).all():
-            return PointSet(points, normals / length[:, None])
-    return PointSet(points, estimate_normals(points, radius=cfg.normal_radius_factor * voxel, max_nn=cfg.normal_max_nn))
+            return PointSet(points, normals / length[:, None], ps.viewpoint)
+    return PointSet(points, estimate_normals(points, radius=cfg.normal_radius_factor * voxel, max_nn=cfg.normal_max_nn), ps.viewpoint)
 
 
 def describe_for_matching(ps: PointSet, seeds: np.ndarray, *, features: str, extractor: GraphiteExtractor | None,
                           voxel: float, config: RegistrationConfig | None = None, min_score: float | None = None,
                           anchor: str = "seeds", progress: Callable[[int, int], None] | None = None,
-                          ) -> tuple[np.ndarray, np.ndarray]:
+                          viewpoint: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The description step of :func:`register`, for code that scores matches without RANSAC.
 
     Args:
@@ -129,6 +129,8 @@ def describe_for_matching(ps: PointSet, seeds: np.ndarray, *, features: str, ext
         voxel: the voxel size in the cloud's units. config: the factors (default RegistrationConfig()).
         min_score: keep only Graphite patches whose score exceeds it. anchor: "seeds" or "keypoints".
         progress: optional ``progress(done, total)``, called as patches are described.
+        viewpoint: Graphite: the sensor position (3,) this cloud is described with (None: the
+            extractor's rule, :meth:`GraphiteExtractor.viewpoint_for`). FPFH orients nothing here.
 
     Returns:
         Descriptors (S', D) float and the cloud index (S',) int64 of the point each one stands for.
@@ -144,7 +146,8 @@ def describe_for_matching(ps: PointSet, seeds: np.ndarray, *, features: str, ext
             progress(len(seeds), len(seeds))
         return np.asarray(fpfh.data).T[seeds], seeds
     # Seed-anchored matching without a score filter needs no keypoint branch.
-    result = extractor.describe(ps, seeds, keypoints=anchor == "keypoints" or min_score is not None, progress=progress)
+    result = extractor.describe(ps, seeds, keypoints=anchor == "keypoints" or min_score is not None, progress=progress,
+                                viewpoint=viewpoint)
     keep = np.ones(len(seeds), dtype=bool) if min_score is None else result.scores > min_score
     where = result.keypoint_indices if anchor == "keypoints" else result.seeds
     return result.descriptors[keep], where[keep]
@@ -175,6 +178,8 @@ def register(
     num_threads: int | None = None,
     device: str | None = None,
     viewpoint=None,
+    source_viewpoint=None,
+    target_viewpoint=None,
 ) -> reg.RegistrationResult:
     """Register ``source`` onto ``target``: the returned transformation maps source into target.
 
@@ -193,23 +198,28 @@ def register(
             a cloud's estimated voxel size draws a GraphiteWarning.
         features: "graphite" or "fpfh".
         extractor: the Graphite extractor to use, honoured as configured: its patch radius, patch
-            size, ``num_seeds`` and ``seed_method``. Default: the bundled (or ``weights``) network
-            with a patch radius of ``patch_radius_factor * voxel_size`` (10 voxels), 2000
-            farthest-point seeds (``graphite_num_seeds``). Not used with ``features="fpfh"``.
-        weights: weights file (or a GraphiteNet) for the default extractor (not with ``extractor``).
+            size, ``num_seeds`` and ``seed_method``. Default: the default model (or ``weights``)
+            with its own patch radius in voxels of ``voxel_size`` and patch size (see
+            :class:`~graphite_features.models.ModelSettings`; ``config.patch_radius_factor``
+            overrides the radius), 2000 farthest-point seeds (``graphite_num_seeds``). Not used
+            with ``features="fpfh"``.
+        weights: a bundled model's name, a weights file or a GraphiteNet for the default extractor
+            (not with ``extractor``).
         icp: refine with point-to-plane ICP.
         seed: seeds the seed selection and RANSAC (default: the extractor's ``seed``, else 0).
             Results are repeatable for a given seed: RANSAC runs single-threaded with Open3D's
             RNG seeded (see :func:`reproducible_open3d`).
-        mutual_filter: keep only mutual nearest-neighbour matches (never silently dropped).
-        min_score: keep only Graphite patches whose score exceeds it (the paper uses 0.2).
+        mutual_filter: keep only mutual nearest-neighbour matches. With fewer than 3 of them,
+            ``register`` falls back to the one-way matches and says so with a GraphiteWarning.
+        min_score: keep only Graphite patches whose score exceeds it (the paper uses 0.2); refused
+            with ``features="fpfh"`` (FPFH has no score).
         num_seeds: patches per cloud; overrides the extractor's ``num_seeds`` (FPFH: default 5000;
             every point of a smaller cloud).
         max_correspondence_distance: RANSAC inlier distance (default 1.5 voxel).
         config: other defaults.
         anchor: where a Graphite correspondence is placed: "seeds" (the patch centre the
             descriptor describes; default, the more accurate on our benchmarks) or "keypoints"
-            (the node with the largest keypoint value in the patch).
+            (the node with the largest keypoint value in the patch; refused with ``features="fpfh"``).
         progress: optional ``progress(stage, done, total)``, called as each stage advances:
             "describing source" and "describing target" (patches), "RANSAC" and "ICP" (0/1, 1/1).
         num_threads: CPU threads for torch and Open3D during the call; None (default) takes the
@@ -221,7 +231,12 @@ def register(
             with ``features="fpfh"``.
         viewpoint: the sensor position (3,) shared by both clouds' coordinates, e.g. ``(0, 0, 0)``
             when each scan is in its own sensor's frame. Graphite's patch frames (the extractor's
-            ``viewpoint``, which this overrides) and FPFH's normals then face it. Default None.
+            ``viewpoint``, which this overrides) and FPFH's normals then face it. Default None:
+            a cloud that carries its sensor position (a PCD file's ``VIEWPOINT``) is described
+            with it when the model expects one; FPFH's normals are oriented only by a position
+            given here.
+        source_viewpoint, target_viewpoint: one sensor position per cloud, in that cloud's
+            coordinates (override ``viewpoint`` for that cloud).
 
     Returns:
         ``open3d.pipelines.registration.RegistrationResult``; ``fitness`` is the share of
@@ -243,10 +258,14 @@ def register(
         raise InvalidArgumentError(f"anchor must be 'seeds' or 'keypoints', got {anchor!r}")
     if min_score is not None and not 0 <= min_score < 1:
         raise InvalidArgumentError(f"min_score must lie in [0, 1), got {min_score}")
+    if features == "fpfh" and (min_score is not None or anchor != "seeds"):
+        raise InvalidArgumentError("min_score and anchor='keypoints' apply to Graphite only: FPFH has no score and no keypoints")
     device = "cpu" if device is None else device
     if features == "graphite" and extractor is None:
         resolve_device(device)  # a bad device fails here, before any work
     viewpoint = None if viewpoint is None else check_viewpoint(viewpoint)
+    sensors = [check_viewpoint(v, name) if v is not None else viewpoint
+               for v, name in ((source_viewpoint, "source_viewpoint"), (target_viewpoint, "target_viewpoint"))]
     src = as_point_set(source, name="source", min_points=MIN_CLOUD_POINTS)
     tgt = as_point_set(target, name="target", min_points=MIN_CLOUD_POINTS)
     voxel = _estimate_voxel(src.points) if voxel_size is None else check_positive("voxel_size", voxel_size)
@@ -259,8 +278,9 @@ def register(
     threads = resolve_num_threads(num_threads)
     with limit_threads(threads, open3d=True):
         src_d, tgt_d = downsample_with_normals(src, voxel, cfg), downsample_with_normals(tgt, voxel, cfg)
-        if viewpoint is not None and features == "fpfh":
-            src_d, tgt_d = (PointSet(d.points, orient_normals(d.points, d.normals, viewpoint)) for d in (src_d, tgt_d))
+        if features == "fpfh":
+            src_d, tgt_d = (d if v is None else PointSet(d.points, orient_normals(d.points, d.normals, v), d.viewpoint)
+                            for d, v in zip((src_d, tgt_d), sensors))
         for name, d, full in (("source", src_d, src), ("target", tgt_d, tgt)):
             if len(d) < MIN_CLOUD_POINTS:
                 raise InvalidArgumentError(
@@ -270,15 +290,11 @@ def register(
         seed_count, seed_method = cfg.num_seeds, "fps"
         if features == "graphite":
             if extractor is None:
-                extractor = GraphiteExtractor(weights, patch_radius=cfg.patch_radius_factor * voxel,
-                                              num_seeds=cfg.graphite_num_seeds, num_threads=threads, device=device,
-                                              viewpoint=viewpoint)
-            else:  # its calls run on the thread count decided here, and face the viewpoint given here
-                changes = {"num_threads": threads} if extractor.num_threads != threads else {}
-                if viewpoint is not None:
-                    changes["viewpoint"] = viewpoint
-                if changes:
-                    extractor = extractor.replace(**changes)
+                radius = "model" if cfg.patch_radius_factor is None else cfg.patch_radius_factor * voxel
+                extractor = GraphiteExtractor(weights, patch_radius=radius, voxel_size=voxel,
+                                              num_seeds=cfg.graphite_num_seeds, num_threads=threads, device=device)
+            elif extractor.num_threads != threads:  # its calls run on the thread count decided here
+                extractor = extractor.replace(num_threads=threads)
             seed_count, seed_method = extractor.num_seeds, extractor.seed_method
             seed = extractor.seed if seed is None else seed
         seed = 0 if seed is None else int(seed)
@@ -289,9 +305,9 @@ def register(
         seeds_t = select_seeds(tgt_d.points, None, default_count=seed_count, method=seed_method, rng_seed=seed + 1)
         common = dict(features=features, extractor=extractor, voxel=voxel, config=cfg, min_score=min_score, anchor=anchor)
         report = progress or (lambda stage, done, total: None)
-        desc_s, kp_s = describe_for_matching(src_d, seeds_s, **common,
+        desc_s, kp_s = describe_for_matching(src_d, seeds_s, **common, viewpoint=sensors[0],
                                              progress=lambda done, total: report("describing source", done, total))
-        desc_t, kp_t = describe_for_matching(tgt_d, seeds_t, **common,
+        desc_t, kp_t = describe_for_matching(tgt_d, seeds_t, **common, viewpoint=sensors[1],
                                              progress=lambda done, total: report("describing target", done, total))
         if len(desc_s) < 3 or len(desc_t) < 3:
             return _failed_result(f"registration failed: {len(desc_s)} source and {len(desc_t)} target patches have a score "

@@ -9,9 +9,11 @@ two cores. The default here takes only the cores that are idle when a call start
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import threading
 import time
+from pathlib import Path
 
 import open3d as o3d
 import torch
@@ -20,11 +22,54 @@ from .errors import check_positive_int
 
 
 def usable_cores() -> int:
-    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    """CPU cores this process may use: its affinity mask where the OS has one, capped by the
+    container's cgroup CPU quota (:func:`_cgroup_cpu_limit`), at least 1."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cores = max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
+        cores = max(1, os.cpu_count() or 1)
+    quota = _cgroup_cpu_limit()
+    return cores if quota is None else min(cores, quota)
+
+
+@functools.cache
+def _cgroup_cpu_limit(root: str = "/sys/fs/cgroup") -> int | None:
+    """The CPUs a cgroup CPU quota allows (quota / period, rounded up, at least 1), or None
+    where there is no quota or no readable cgroup files under ``root``.
+
+    cgroup v2 ``cpu.max`` ("max 100000": no limit, "200000 100000": 2 CPUs) is read first, then
+    cgroup v1 ``cpu/cpu.cfs_quota_us`` and ``cpu.cfs_period_us`` (quota -1: no limit). Only the
+    files at ``root`` are read, which is the container's own cgroup in Docker and Kubernetes
+    (cgroup namespaces). Cached: the files are read once per ``root``.
+    """
+    base = Path(root)
+    try:
+        words = (base / "cpu.max").read_text().split()
+    except OSError:
+        words = None
+    if words is not None:
+        if len(words) != 2 or words[0] == "max":
+            return None
+        return _cpus_from_quota(words[0], words[1])
+    for folder in ("cpu", "cpu,cpuacct"):
+        try:
+            quota = (base / folder / "cpu.cfs_quota_us").read_text().strip()
+            period = (base / folder / "cpu.cfs_period_us").read_text().strip()
+        except OSError:
+            continue
+        return _cpus_from_quota(quota, period)
+    return None
+
+
+def _cpus_from_quota(quota: str, period: str) -> int | None:
+    """ceil(quota / period), at least 1; None for no limit (a negative quota) or malformed values."""
+    try:
+        q, p = int(quota), int(period)
+    except ValueError:
+        return None
+    if q <= 0 or p <= 0:
+        return None
+    return max(1, -(-q // p))
 
 
 def _own_running_threads() -> int:

@@ -8,13 +8,13 @@ Layout (a dict saved with ``torch.save``, read with ``weights_only=True``)::
     graph_config    GraphConfig.to_dict(): the patch-graph rule the weights were trained with
     state_dict      GraphiteNet.state_dict()
     sha256          checksum of the state dict (names, dtypes, shapes and bytes)
-    metadata        free-form dict: training command, seed, steps, losses, ...
+    metadata        free-form dict: training command, seed, steps, losses, ...; a bundled model's also
+                    holds ``model`` (its card) and ``inference`` (:class:`~graphite_features.models.ModelSettings`)
 """
 
 from __future__ import annotations
 
 import hashlib
-import importlib.resources
 import os
 from pathlib import Path
 
@@ -23,17 +23,17 @@ import torch
 from .config import GraphConfig, ModelConfig
 from .errors import GraphiteError, WeightsError
 from .model import GraphiteNet
+from .models import DEFAULT_MODEL, is_model_name, model_path
 
 FORMAT_NAME = "graphite-features-weights"
 FORMAT_VERSION = 2
 #: Versions this release reads: 1 kept its graph rule in ``metadata["edge_factor"]``.
 READABLE_VERSIONS = (1, 2)
-BUNDLED_WEIGHTS = "graphite.pt"
 
 
 def bundled_weights_path() -> Path:
-    """Path of the weights file shipped inside the package (it may not exist in a dev tree)."""
-    return Path(str(importlib.resources.files("graphite_features") / "data" / BUNDLED_WEIGHTS))
+    """Path of the default bundled model's file (:data:`~graphite_features.models.DEFAULT_MODEL`)."""
+    return model_path(DEFAULT_MODEL)
 
 
 def state_dict_checksum(state_dict: dict[str, torch.Tensor]) -> str:
@@ -72,16 +72,22 @@ def load_weights(path: str | os.PathLike | None = None) -> tuple[GraphiteNet, di
     """Load a weights file into a :class:`GraphiteNet` in eval mode on the CPU.
 
     Args:
-        path: a weights file, or None for the bundled one.
+        path: a bundled model's name (``graphite_features.list_models()``), a weights file, or
+            None for the default model.
 
     Returns:
         (model, metadata).
 
     Raises:
-        WeightsError: the file is missing, empty, truncated or corrupt, of another format version,
-            fails its checksum, or holds a different architecture; the message names the file.
+        WeightsError: an unknown model name; the file is missing, empty, truncated or corrupt, of
+            another format version, fails its checksum, or holds a different architecture; the
+            message names the file.
     """
-    path = bundled_weights_path() if path is None else Path(path)
+    if path is None:
+        path = bundled_weights_path()
+    elif is_model_name(path) and not Path(path).is_file():
+        path = model_path(path)
+    path = Path(path)
     where = f"weights file {str(path)!r}"
     if not path.is_file():
         raise WeightsError(f"{where} does not exist")

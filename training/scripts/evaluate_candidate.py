@@ -39,15 +39,15 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="the harness's quick subsets (a smoke test)")
     p.add_argument("--viewpoint", action="store_true", help="redkitchen: the sensor is at each fragment's origin")
     p.add_argument("--screen", action="store_true", help="redkitchen FMR and inlier ratios only")
-    p.add_argument("--radius-voxels", type=float, default=10.0,
-                   help="Graphite patch radius in voxels: redkitchen (2.5 cm) and dragon (2 mm); default 10")
+    p.add_argument("--radius-voxels", type=float, default=None,
+                   help="Graphite patch radius in voxels: redkitchen (2.5 cm) and dragon (2 mm); default: the file's own (10 without settings)")
     args = p.parse_args()
     weights = None if args.weights == "bundled" else args.weights
     out = Path(args.out)
     row: dict = {"weights": args.weights}
     t0 = time.perf_counter()
     r = threedmatch.evaluate(weights, args.data, out, methods=("graphite",), quick=args.quick, cache=args.cache,
-                             patch_radius=args.radius_voxels * threedmatch.VOXEL,
+                             patch_radius=None if args.radius_voxels is None else args.radius_voxels * threedmatch.VOXEL,
                              viewpoint=args.viewpoint, register=not args.screen, workers=args.workers, progress=False,
                              log=lambda m: None)
     for name in ("3DMatch", "3DLoMatch"):

@@ -24,23 +24,28 @@ from ..errors import InvalidArgumentError, InvalidPointCloudError
 MESH_SAMPLE_COUNT = 20_000
 #: File suffixes that always hold a triangle mesh (read with trimesh).
 MESH_SUFFIXES = (".obj", ".stl", ".off")
+#: File suffixes read by :mod:`graphite_features.io.readers` (optional libraries: the ``las`` and ``e57`` extras).
+SURVEY_SUFFIXES = (".las", ".laz", ".e57")
 #: File suffixes read by :func:`read_point_cloud` (a .ply holds a cloud or a mesh).
-SUPPORTED_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts", ".npy", *MESH_SUFFIXES)
+SUPPORTED_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts", ".npy", *MESH_SUFFIXES, *SURVEY_SUFFIXES)
 #: The last three columns of an (N, 6) array are normals only if every row has length 1 within this.
 NORMAL_LENGTH_TOLERANCE = 0.01
 
 
 @dataclass(frozen=True)
 class PointSet:
-    """A cloud: ``points`` (N, 3) and optional ``normals`` (N, 3).
+    """A cloud: ``points`` (N, 3), optional ``normals`` (N, 3) and optional sensor ``viewpoint`` (3,).
 
     Returned by :func:`read_point_cloud` (float64, unit normals) and accepted wherever a cloud is
     taken. Build one to pass normals explicitly, e.g. ``PointSet(xyz, normals)``: normals of any
-    non-zero length are accepted there and normalised.
+    non-zero length are accepted there and normalised. ``viewpoint`` is where the sensor was, in
+    the cloud's coordinates (a PCD file's ``VIEWPOINT`` header, an E57 scan's pose); models that
+    expect a sensor position use it when the caller gives none.
     """
 
     points: np.ndarray
     normals: np.ndarray | None = None
+    viewpoint: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.points)
@@ -63,7 +68,7 @@ def as_point_set(data, *, name: str = "pcd", min_points: int = 1, require_normal
         InvalidPointCloudError: unsupported type, wrong shape or dtype, fewer than ``min_points``
             points, NaN/inf in points or normals, zero-length normals, unreadable file.
     """
-    points, normals = _extract_arrays(data, name)
+    points, normals, viewpoint = _extract_arrays(data, name)
     points = _clean_array(points, f"{name} points")
     if len(points) < min_points:
         raise InvalidPointCloudError(
@@ -83,36 +88,41 @@ def as_point_set(data, *, name: str = "pcd", min_points: int = 1, require_normal
         normals = normals / lengths[:, None]
     elif require_normals:
         raise InvalidPointCloudError(f"{name} has no normals")
-    return PointSet(points=points, normals=normals)
+    if viewpoint is not None:
+        viewpoint = _clean_array(np.asarray(viewpoint, dtype=np.float64).reshape(1, -1), f"{name} viewpoint")
+        if viewpoint.shape != (1, 3):
+            raise InvalidPointCloudError(f"{name} viewpoint must be 3 numbers, got {viewpoint.size}")
+        viewpoint = viewpoint[0]
+    return PointSet(points=points, normals=normals, viewpoint=viewpoint)
 
 
-def _extract_arrays(data, name: str) -> tuple[np.ndarray, np.ndarray | None]:
-    """Return (points, normals-or-None) as raw arrays of whatever dtype the input had."""
+def _extract_arrays(data, name: str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Return (points, normals-or-None, viewpoint-or-None) as raw arrays of whatever dtype the input had."""
     if isinstance(data, PointSet):
-        return data.points, data.normals
+        return data.points, data.normals, data.viewpoint
     if isinstance(data, (str, os.PathLike)):
-        ps = read_point_cloud(data)
-        return ps.points, ps.normals
+        ps = _read_raw(Path(data))
+        return ps.points, ps.normals, ps.viewpoint
     if isinstance(data, o3d.geometry.PointCloud):
         pts = np.asarray(data.points)
-        return pts, (np.asarray(data.normals) if data.has_normals() else None)
+        return pts, (np.asarray(data.normals) if data.has_normals() else None), None
     if isinstance(data, o3d.t.geometry.PointCloud):
         pts = data.point.positions.cpu().numpy() if "positions" in data.point else np.zeros((0, 3))
         nrm = data.point.normals.cpu().numpy() if "normals" in data.point else None
-        return pts, nrm
+        return pts, nrm, None
     try:
         import trimesh
     except ImportError:  # pragma: no cover - trimesh is a dependency
         trimesh = None
     if trimesh is not None and isinstance(data, trimesh.Trimesh):
         ps = sample_mesh_surface(data, name)
-        return ps.points, ps.normals
+        return ps.points, ps.normals, None
     if trimesh is not None and isinstance(data, trimesh.PointCloud):
-        return np.asarray(data.vertices), None
+        return np.asarray(data.vertices), None, None
     if type(data).__module__.startswith("torch"):
         data = data.detach().cpu().numpy()
     if isinstance(data, np.ndarray):
-        return split_columns(data, name)
+        return (*split_columns(data, name), None)
     raise InvalidPointCloudError(
         f"{name} must be an open3d PointCloud, an (N, 3)/(N, 6) array, a trimesh object or a file path, "
         f"got {type(data).__name__}"
@@ -211,12 +221,21 @@ def read_point_cloud(path: str | os.PathLike) -> PointSet:
 
     Args:
         path: .ply, .pcd, .xyz, .xyzn, .xyzrgb, .pts (through Open3D), .npy ((N, 3) or (N, 6)
-            xyz + unit normals), or a mesh file.
+            xyz + unit normals), .las, .laz, .e57 (:mod:`graphite_features.io.readers`), or a mesh file.
+
+    Returns:
+        PointSet with ``points`` (N, 3) float64, unit ``normals`` (N, 3) float64 or None, and the
+        sensor ``viewpoint`` (3,) when the file holds one; checked as :func:`as_point_set` checks.
 
     Raises:
         InvalidPointCloudError: missing file, unsupported suffix, unreadable or empty file.
     """
     path = Path(path)
+    return as_point_set(_read_raw(path), name=f"point cloud file {str(path)!r}")
+
+
+def _read_raw(path: Path) -> PointSet:
+    """The file's arrays as stored (see :func:`read_point_cloud`)."""
     if not path.is_file():
         raise InvalidPointCloudError(f"point cloud file {str(path)!r} does not exist")
     suffix = path.suffix.lower()
@@ -224,6 +243,10 @@ def read_point_cloud(path: str | os.PathLike) -> PointSet:
         raise InvalidPointCloudError(f"point cloud file {str(path)!r}: unsupported suffix {suffix!r}; use one of {SUPPORTED_SUFFIXES}")
     if path.stat().st_size == 0:
         raise InvalidPointCloudError(f"point cloud file {str(path)!r} is empty (0 bytes)")
+    if suffix in SURVEY_SUFFIXES:
+        from .readers import read_e57, read_las  # imported on use: readers imports PointSet from this module
+
+        return read_e57(path) if suffix == ".e57" else read_las(path)
     if suffix == ".npy":
         try:
             arr = np.load(path, allow_pickle=False)
@@ -237,7 +260,35 @@ def read_point_cloud(path: str | os.PathLike) -> PointSet:
         pcd = o3d.io.read_point_cloud(str(path), format="auto", remove_nan_points=False, remove_infinite_points=False)
     if pcd.is_empty():
         raise InvalidPointCloudError(f"point cloud file {str(path)!r} could not be read or holds no points")
-    return PointSet(np.asarray(pcd.points).copy(), np.asarray(pcd.normals).copy() if pcd.has_normals() else None)
+    viewpoint = read_pcd_viewpoint(path) if suffix == ".pcd" else None
+    return PointSet(np.asarray(pcd.points).copy(), np.asarray(pcd.normals).copy() if pcd.has_normals() else None, viewpoint)
+
+
+def read_pcd_viewpoint(path: str | os.PathLike) -> np.ndarray | None:
+    """The sensor position (3,) of a PCD file's ``VIEWPOINT tx ty tz qw qx qy qz`` header line, or None.
+
+    PCL and Open3D write ``VIEWPOINT 0 0 0 1 0 0 0`` (a sensor at the origin) into every PCD
+    file, so a file with the default line says the cloud is in its sensor's frame. A header
+    without the line, or with a malformed one, gives None. Only the header (the lines before
+    ``DATA``) is read.
+    """
+    with open(path, "rb") as f:
+        for _ in range(32):  # the PCD header has 11 lines; a few comments may come first
+            raw = f.readline()
+            if not raw:
+                break
+            words = raw.decode("ascii", errors="replace").split()
+            if not words:
+                continue
+            if words[0].upper() == "DATA":
+                break
+            if words[0].upper() == "VIEWPOINT":
+                try:
+                    values = [float(v) for v in words[1:8]]
+                except ValueError:
+                    return None
+                return np.array(values[:3]) if len(values) == 7 and np.all(np.isfinite(values)) else None
+    return None
 
 
 def estimate_normals(points: np.ndarray, radius: float | None = None, max_nn: int = 30) -> np.ndarray:
