@@ -44,12 +44,8 @@ def match(features_a, features_b, *, mutual: bool = True) -> np.ndarray:
     Raises:
         InvalidArgumentError: empty inputs, non-finite values, or different dimensions.
     """
-    a = _as_descriptor_array(features_a, "features_a")
-    b = _as_descriptor_array(features_b, "features_b")
-    if a.shape[1] != b.shape[1]:
-        raise InvalidArgumentError(f"descriptor dimensions differ: features_a has {a.shape[1]}, features_b has {b.shape[1]}")
-    ab, ba = _nearest(a.astype(np.float32, copy=False), b.astype(np.float32, copy=False), both=mutual)
-    rows = np.arange(len(a))
+    ab, ba = _nearest_checked(features_a, features_b, both=mutual)
+    rows = np.arange(len(ab))
     if mutual:
         keep = ba[ab] == rows
         rows, ab = rows[keep], ab[keep]
@@ -58,14 +54,19 @@ def match(features_a, features_b, *, mutual: bool = True) -> np.ndarray:
 
 def match_plain_and_mutual(features_a, features_b) -> tuple[np.ndarray, np.ndarray]:
     """``(match(a, b, mutual=False), match(a, b, mutual=True))`` from one distance pass (arguments as :func:`match`)."""
+    ab, ba = _nearest_checked(features_a, features_b, both=True)
+    rows = np.arange(len(ab))
+    plain = np.ascontiguousarray(np.stack([rows, ab], axis=1), dtype=np.int32)
+    return plain, plain[ba[ab] == rows]
+
+
+def _nearest_checked(features_a, features_b, both: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`_nearest` on validated descriptors of the same dimension (the checks of :func:`match`)."""
     a = _as_descriptor_array(features_a, "features_a")
     b = _as_descriptor_array(features_b, "features_b")
     if a.shape[1] != b.shape[1]:
         raise InvalidArgumentError(f"descriptor dimensions differ: features_a has {a.shape[1]}, features_b has {b.shape[1]}")
-    ab, ba = _nearest(a.astype(np.float32, copy=False), b.astype(np.float32, copy=False), both=True)
-    rows = np.arange(len(a))
-    plain = np.ascontiguousarray(np.stack([rows, ab], axis=1), dtype=np.int32)
-    return plain, plain[ba[ab] == rows]
+    return _nearest(a.astype(np.float32, copy=False), b.astype(np.float32, copy=False), both=both)
 
 
 def _nearest(a: np.ndarray, b: np.ndarray, both: bool) -> tuple[np.ndarray, np.ndarray | None]:
