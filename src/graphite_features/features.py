@@ -83,15 +83,6 @@ def compute_graphite_feature(input, search_param=None, indices=None, *, extracto
         ext = extractor.replace(patch_radius=radius, patch_size=max_nn)
     if viewpoint is not None:
         ext = ext.replace(viewpoint=viewpoint)
-    seeds = "all" if indices is None else check_indices(indices)
+    seeds = "all" if indices is None else np.asarray(indices)  # select_seeds refuses empty, float and out-of-range indices
     return to_open3d_feature(ext.compute_descriptors(input, seeds=seeds))
 
-
-def check_indices(indices) -> np.ndarray:
-    """``indices`` as a 1-D int64 array, refusing floats, booleans and other non-integer types."""
-    arr = np.asarray(indices)
-    if arr.size == 0:
-        raise InvalidArgumentError("indices is empty; pass None to describe every point")
-    if arr.ndim != 1 or not np.issubdtype(arr.dtype, np.integer):
-        raise InvalidArgumentError(f"indices must be a 1-D sequence of integers, got dtype {arr.dtype} and shape {arr.shape}")
-    return arr.astype(np.int64)
