@@ -106,7 +106,6 @@ def run_benchmark(clouds: dict[str, np.ndarray], keypoints: dict[str, np.ndarray
     context = ({c: clouds[c][keypoints[c]] for c in needed}, desc, th, ransac)
     first, *others = pair_lists
     on = (lambda p, names: names) if ransac_pairs is None else (lambda p, names: names if p.name in ransac_pairs else [])
-    choose = choose or (lambda rows: (summarize(rows, th)["fmr"], summarize(rows, th)["inlier_ratio"]))
     matched: dict[str, dict[str, list[dict]]] = {name: {} for name in pair_lists}
 
     def collect(rows: list[list[dict]]) -> None:
@@ -118,7 +117,9 @@ def run_benchmark(clouds: dict[str, np.ndarray], keypoints: dict[str, np.ndarray
         # 1. The first list with every method (the FPFH sweep), RANSAC for Graphite.
         collect(_run_jobs(run, [(first, p, names, on(p, ransac_for)) for p in pair_lists[first]], f"{first}: match all", show_progress))
         sweep = {first: {m.name: summarize(matched[first][m.name], th) for m in fpfh}}
-        best = max(fpfh, key=lambda m: choose(matched[first][m.name])) if fpfh else None
+        key = ((lambda m: choose(matched[first][m.name])) if choose is not None
+               else (lambda m: (sweep[first][m.name]["fmr"], sweep[first][m.name]["inlier_ratio"])))
+        best = max(fpfh, key=key) if fpfh else None
         registered = graphite + ([best.name] if best else [])
         # 2. RANSAC for the chosen FPFH on the first list; Graphite and the chosen FPFH on the others.
         if best is not None and register:
