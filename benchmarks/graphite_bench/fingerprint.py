@@ -8,7 +8,8 @@ A refactor that must not change results is checked by recording before and after
     python -m graphite_bench.fingerprint compare before.npz after.npz
 
 Recorded: keypoints, descriptors, scores and seeds of ``GraphiteExtractor().compute`` (5000
-farthest-point seeds, default radius) and ``compute_descriptors`` for both clouds of the pair.
+farthest-point seeds, default radius) and ``compute_descriptors`` for both clouds of the pair, and the
+transformation and fitness of ``register`` on the pair with Graphite and with FPFH (seed 0).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from graphite_features import GraphiteExtractor
+from graphite_features import GraphiteExtractor, register
 
 from .protocols import load_3dmatch_pair
 
@@ -33,6 +34,9 @@ def record(out: Path, data: Path, weights=None) -> dict[str, np.ndarray]:
         f = ext.compute(points)
         arrays.update({f"{name}_kp": f.keypoints, f"{name}_desc": f.descriptors, f"{name}_score": f.scores,
                        f"{name}_seeds": f.seeds, f"{name}_desc_only": ext.compute_descriptors(points)})
+    for features in ("graphite", "fpfh"):
+        result = register(src, ref, features=features, weights=weights if features == "graphite" else None, seed=0)
+        arrays[f"register_{features}"] = np.append(np.asarray(result.transformation).ravel(), result.fitness)
     np.savez(out, **arrays)
     return arrays
 
