@@ -42,7 +42,7 @@ def main(argv=None) -> int:
                         help="voxel in the clouds' units (default: estimated from the point spacing)")
     parser.add_argument("--features", choices=("graphite", "fpfh"), default="graphite")
     parser.add_argument("--weights", help="a bundled model's name or a Graphite weights file (default: graphite-scans)")
-    parser.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default 5000)")
+    parser.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default 2000 Graphite, 5000 FPFH)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--gt", help="ground-truth 4x4 (maps SRC into TGT) to report the errors against")
     parser.add_argument("-o", "--output", help="write the 4x4 transformation to this text file")
@@ -54,9 +54,10 @@ def main(argv=None) -> int:
     voxel = args.voxel_size or gf.estimate_voxel_size(source.points)
 
     t0 = time.perf_counter()
-    weights = args.weights if args.features == "graphite" else None
-    result = gf.register(source, target, voxel_size=voxel, features=args.features, weights=weights,
-                         seed=args.seed, num_seeds=args.num_seeds)
+    config = gf.RegistrationConfig() if args.num_seeds is None else gf.RegistrationConfig(
+        num_seeds=args.num_seeds, graphite_num_seeds=args.num_seeds)
+    features = (args.weights or "graphite") if args.features == "graphite" else "fpfh"
+    result = gf.register(source, target, voxel_size=voxel, features=features, seed=args.seed, config=config)
     seconds = time.perf_counter() - t0
 
     T = np.asarray(result.transformation)

@@ -256,7 +256,7 @@ def test_cli_registers_the_pairs_of_a_file(capsys, tmp_path, clouds):
         assert {"transformation", "fitness", "inlier_rmse", "voxel_size", "voxel_size_estimated", "success",
                 "seconds"} <= set(r)
         assert r["voxel_size_estimated"] is True and np.array(r["transformation"]).shape == (4, 4)
-    alone = gf.register(good[1], good[0], features="fpfh", num_seeds=300, icp=False)
+    alone = gf.register(good[1], good[0], features="fpfh", config=gf.RegistrationConfig(num_seeds=300), icp=False)
     np.testing.assert_allclose(lines[2]["transformation"], np.asarray(alone.transformation), atol=1e-9)
 
 

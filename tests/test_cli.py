@@ -287,7 +287,7 @@ def test_register_passes_the_device_and_builds_no_extractor(capsys, monkeypatch,
     src, ref, _ = pair
     status, _, _ = run(capsys, "register", src, ref, "--weights", weights_file, "--device", "cpu", "-q")
     assert status == cli.EXIT_NOT_SUCCESSFUL  # the stand-in result has fitness 0
-    assert calls[0]["device"] == "cpu" and calls[0]["weights"] == str(weights_file) and "extractor" not in calls[0]
+    assert calls[0]["features"] == str(weights_file) and "device" not in calls[0]  # register builds its own extractor
 
 
 def test_register_unsupported_device_is_one_clear_line(capsys, pair):
@@ -295,7 +295,7 @@ def test_register_unsupported_device_is_one_clear_line(capsys, pair):
     status, stdout, err = run(capsys, "register", src, ref, "--device", "mps")
     assert status == 1 and err.count("\n") == 1 and "'mps' is not supported" in err and "Traceback" not in err
     with pytest.raises(gf.InvalidArgumentError, match="not supported"):
-        gf.register(src, ref, device="mps")
+        gf.default_extractor(0.025, device="mps")
 
 
 def test_describe_viewpoint_reaches_the_frames(capsys, tmp_path, pair, weights_file):

@@ -100,7 +100,7 @@ def test_unknown_model_name_is_one_short_error_listing_the_names():
     message = str(info.value)
     assert "graphite-lidar" in message and all(n in message for n in MODEL_NAMES) and "\n" not in message
     with pytest.raises(WeightsError, match="graphite-scans, graphite-objects"):
-        gf.register(np.zeros((5, 3)), np.zeros((5, 3)), weights="nope") if False else gf.load_weights("nope")
+        gf.load_weights("nope")
 
 
 def test_a_path_still_works(tmp_path):
@@ -154,7 +154,8 @@ def test_a_cloud_that_carries_its_sensor_position_uses_it(scan, tmp_path):
 
 def test_register_and_drop_in_take_a_model_by_name(scan):
     src, tgt, gt = load_sample_pair()
-    result = gf.register(src, tgt, 0.025, weights="graphite-objects", num_seeds=300, icp=False, viewpoint=(0, 0, 0))
+    result = gf.register(src, tgt, 0.025, features="graphite-objects", config=gf.RegistrationConfig(graphite_num_seeds=300),
+                         icp=False, viewpoint=(0, 0, 0))
     assert np.asarray(result.transformation).shape == (4, 4)
     feat = gf.compute_graphite_feature(scan[:3000], None, indices=np.arange(50), weights="graphite-objects")
     assert (feat.dimension(), feat.num()) == (32, 50)
@@ -174,11 +175,14 @@ def test_register_takes_one_viewpoint_per_cloud(monkeypatch):
         return original(self, ps, idx, **kw)
 
     monkeypatch.setattr(gf.GraphiteExtractor, "describe", spy)
-    gf.register(src, tgt, 0.025, num_seeds=100, icp=False, source_viewpoint=(1, 2, 3), target_viewpoint=(4, 5, 6))
-    gf.register(src, tgt, 0.025, num_seeds=100, icp=False, viewpoint=(0, 0, 0), target_viewpoint=(4, 5, 6))
-    assert seen == [(1, 2, 3), (4, 5, 6), (0, 0, 0), (4, 5, 6)]
-    with pytest.raises(gf.InvalidArgumentError, match="source_viewpoint"):
-        gf.register(src, tgt, 0.025, source_viewpoint=(1, 2))
+    few = gf.RegistrationConfig(graphite_num_seeds=100)
+    gf.register(src, tgt, 0.025, config=few, icp=False, viewpoint=((1, 2, 3), (4, 5, 6)))
+    gf.register(src, tgt, 0.025, config=few, icp=False, viewpoint=np.array([[0, 0, 0], [4, 5, 6]]))
+    gf.register(src, tgt, 0.025, config=few, icp=False, viewpoint=(7, 8, 9))
+    assert seen == [(1, 2, 3), (4, 5, 6), (0, 0, 0), (4, 5, 6), (7, 8, 9), (7, 8, 9)]
+    for bad, name in (((1, 2), "viewpoint"), (((1, 2, 3), (1, 2)), r"viewpoint\[1\]"), (np.zeros((3, 3)), "viewpoint")):
+        with pytest.raises(gf.InvalidArgumentError, match=name):
+            gf.register(src, tgt, 0.025, viewpoint=bad)
 
 
 def test_models_command_prints_one_line_per_model(capsys):

@@ -92,7 +92,7 @@ def test_near_identity_with_no_fitness_is_a_failure(pair):
     src, ref = pair
     far = ref + np.array([5.0, 0.0, 0.0])  # no overlap at the identity, and RANSAC can accept nothing
     with pytest.warns(gf.GraphiteWarning, match="registration failed: fitness 0.0000 with a near-identity motion"):
-        result = gf.register(src, far, 0.025, features="fpfh", max_correspondence_distance=1e-6)
+        result = gf.register(src, far, 0.025, features="fpfh", config=gf.RegistrationConfig(ransac_distance_factor=1e-6))
     assert is_unregistered(result, result.fitness, 0.025)
     verdict = gf.assess_registration(src, far, result, 0.025)
     assert not verdict.success and "near-identity" in verdict.reason
@@ -264,7 +264,7 @@ def test_min_score_failure_names_both_counts(pair, random_net):
     src, ref = pair
     ext = gf.GraphiteExtractor(weights=random_net, num_seeds=50)
     with pytest.warns(gf.GraphiteWarning, match=r"\d+ source and \d+ target patches have a score above min_score=0.9999"):
-        result = gf.register(src, ref, 0.025, extractor=ext, min_score=0.9999)
+        result = gf.register(src, ref, 0.025, features=ext, min_score=0.9999)
     assert result.fitness == 0
 
 
@@ -292,7 +292,7 @@ def test_no_dependency_warning_leaks_under_error_filter():
 def test_register_reports_progress_within_stages(pair):
     src, ref = pair
     calls = []
-    gf.register(src, ref, 0.025, features="fpfh", num_seeds=500, config=gf.RegistrationConfig(max_iteration=2000),
+    gf.register(src, ref, 0.025, features="fpfh", config=gf.RegistrationConfig(max_iteration=2000, num_seeds=500),
                 progress=lambda *a: calls.append(a))
     stages = list(dict.fromkeys(stage for stage, _, _ in calls))
     assert stages == ["describing source", "describing target", "RANSAC", "ICP"]
@@ -305,7 +305,7 @@ def test_register_progress_counts_graphite_patches(pair, random_net):
     src, ref = pair
     calls = []
     ext = gf.GraphiteExtractor(weights=random_net, num_seeds=300, batch_size=100)
-    gf.register(src, ref, 0.025, extractor=ext, icp=False, config=gf.RegistrationConfig(max_iteration=2000),
+    gf.register(src, ref, 0.025, features=ext, icp=False, config=gf.RegistrationConfig(max_iteration=2000),
                 progress=lambda *a: calls.append(a))
     source = [d for s, d, _ in calls if s == "describing source"]
     assert source == sorted(source) and len(source) >= 3 and source[-1] == 300

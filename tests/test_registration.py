@@ -28,7 +28,7 @@ def test_fpfh_recovers_known_motion(object_pair):
 
 def test_graphite_path_runs(object_pair, object_extractor):
     src, tgt, T = object_pair
-    result = gf.register(src, tgt, voxel_size=0.05, extractor=object_extractor, num_seeds=300)
+    result = gf.register(src, tgt, voxel_size=0.05, features=object_extractor.replace(num_seeds=300))
     assert result.transformation.shape == (4, 4)
     R = result.transformation[:3, :3]
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
@@ -129,11 +129,11 @@ def test_register_honours_the_extractor_it_is_given(object_pair, random_net):
     src, tgt, _ = object_pair
     ext = _RecordingExtractor(weights=random_net, patch_radius=0.3, patch_size=64, num_seeds=40, seed_method="random")
     ext.calls = []
-    gf.register(src, tgt, voxel_size=0.05, extractor=ext, icp=False)
-    assert ext.calls == [(0.3, 40), (0.3, 40)]  # its radius and seed count, not 10 voxels / 5000
+    gf.register(src, tgt, voxel_size=0.05, features=ext, icp=False)
+    assert ext.calls == [(0.3, 40), (0.3, 40)]  # its radius and seed count, not 10 voxels / 2000
     ext.calls = []
-    gf.register(src, tgt, voxel_size=0.05, extractor=ext, icp=False, num_seeds=25)
-    assert ext.calls == [(0.3, 25), (0.3, 25)]  # an explicit num_seeds wins
+    gf.register(src, tgt, voxel_size=0.05, features=ext, icp=False, config=gf.RegistrationConfig(graphite_num_seeds=25))
+    assert ext.calls == [(0.3, 40), (0.3, 40)]  # the config's counts are for the default extractor only
 
 
 def test_register_default_extractor_follows_the_voxel(object_pair, tmp_path, random_net, monkeypatch):
@@ -143,10 +143,15 @@ def test_register_default_extractor_follows_the_voxel(object_pair, tmp_path, ran
     monkeypatch.setattr(gf.GraphiteExtractor, "describe",
                         lambda self, ps, idx, **kw: seen.append(self.patch_radius) or original(self, ps, idx, **kw))
     weights = gf.save_weights(random_net, tmp_path / "w.pt")
-    gf.register(src, tgt, voxel_size=0.05, weights=weights, num_seeds=30, icp=False)
+    gf.register(src, tgt, voxel_size=0.05, features=weights, config=gf.RegistrationConfig(graphite_num_seeds=30), icp=False)
     assert seen == [pytest.approx(0.5), pytest.approx(0.5)]  # a file without settings: 10 voxels
-    with pytest.raises(gf.InvalidArgumentError, match="not both"):
-        gf.register(src, tgt, voxel_size=0.05, weights=weights, extractor=gf.GraphiteExtractor(weights=random_net))
+    seen.clear()
+    gf.register(src, tgt, voxel_size=0.05, features=str(weights), config=gf.RegistrationConfig(graphite_num_seeds=30,
+                patch_radius_factor=4.0), icp=False)
+    assert seen == [pytest.approx(0.2), pytest.approx(0.2)]  # a path as text, and the config's factor
+    for bad in ("fphf", 3, None):
+        with pytest.raises(gf.InvalidArgumentError, match="features must be 'graphite', 'fpfh', a bundled model's name"):
+            gf.register(src, tgt, voxel_size=0.05, features=bad)
 
 
 def test_default_seed_counts_graphite_2000_fpfh_5000(monkeypatch):
@@ -165,52 +170,55 @@ def test_default_seed_counts_graphite_2000_fpfh_5000(monkeypatch):
         seen.append(len(seeds))
         raise Stop
 
-    monkeypatch.setattr(registration_module, "describe_for_matching", spy)
-    for kwargs in (dict(), dict(features="fpfh"), dict(num_seeds=300), dict(features="fpfh", num_seeds=300)):
+    monkeypatch.setattr(registration_module, "describe_cloud", spy)
+    few = gf.RegistrationConfig(num_seeds=300, graphite_num_seeds=400)
+    for kwargs in (dict(), dict(features="fpfh"), dict(config=few), dict(features="fpfh", config=few)):
         with pytest.raises(Stop):
             gf.register(src, ref, voxel_size=0.025, **kwargs)
-    assert seen == [2000, 5000, 300, 300]
+    assert seen == [2000, 5000, 400, 300]
 
 
-def test_device_goes_to_the_default_extractor_and_is_ignored_with_one(monkeypatch, object_pair, object_extractor, random_net):
-    from graphite_features import registration
-
-    built = []
-    real = registration.GraphiteExtractor
-
-    def recording(*args, **kwargs):
-        built.append(kwargs.get("device"))
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(registration, "GraphiteExtractor", recording)
+def test_device_goes_through_the_extractor(object_pair, random_net):
+    """register has no device option: a GPU extractor is passed as features (default_extractor
+    builds register's own at a voxel); a bad device fails when the extractor is built."""
     src, tgt, _ = object_pair
-    gf.register(src, tgt, weights=random_net, device="cpu", num_seeds=20, icp=False)
-    assert built == ["cpu"]
-    gf.register(src, tgt, extractor=object_extractor, device="mps", num_seeds=20, icp=False)  # its own device
-    assert built == ["cpu"]
+    assert gf.default_extractor(0.05, random_net, device="cpu").device.type == "cpu"
     with pytest.raises(gf.InvalidArgumentError, match="'mps' is not supported"):
-        gf.register(src, tgt, device="mps")
+        gf.default_extractor(0.05, random_net, device="mps")
+    with pytest.raises(TypeError, match="device"):
+        gf.register(src, tgt, device="cpu")
 
 
 def test_viewpoint_reaches_graphite_frames_and_fpfh_normals(monkeypatch, object_pair, object_extractor, random_net):
+    import open3d as o3d
+
     from graphite_features import registration
 
-    used = []
-    real_describe = registration.describe_for_matching
+    used, normals = [], []
+    real_describe, real_fpfh = registration.describe_cloud, o3d.pipelines.registration.compute_fpfh_feature
 
     def recording(ps, seeds, **kw):
-        used.append((kw["features"], kw.get("viewpoint"), ps.points, ps.normals))
+        used.append(kw.get("viewpoint"))
         return real_describe(ps, seeds, **kw)
 
-    monkeypatch.setattr(registration, "describe_for_matching", recording)
+    def fpfh(pcd, param, **kw):
+        normals.append((np.asarray(pcd.points).copy(), np.asarray(pcd.normals).copy()))
+        return real_fpfh(pcd, param, **kw)
+
+    monkeypatch.setattr(registration, "describe_cloud", recording)
+    monkeypatch.setattr(o3d.pipelines.registration, "compute_fpfh_feature", fpfh)
     src, tgt, _ = object_pair
     viewpoint = (0.0, 0.0, 5.0)
-    gf.register(src, tgt, weights=random_net, num_seeds=20, icp=False, viewpoint=viewpoint)
-    gf.register(src, tgt, extractor=object_extractor, num_seeds=20, icp=False, viewpoint=viewpoint)
-    assert all(v is not None and np.allclose(v, viewpoint) for _, v, _, _ in used)
+    few = gf.RegistrationConfig(graphite_num_seeds=20, num_seeds=50)
+    gf.register(src, tgt, features=gf.default_extractor(0.05, random_net), config=few, icp=False, viewpoint=viewpoint)
+    gf.register(src, tgt, features=object_extractor.replace(num_seeds=20), icp=False, viewpoint=viewpoint)
+    assert len(used) == 4 and all(v is not None and np.allclose(v, viewpoint) for v in used)
     used.clear()
-    gf.register(src, tgt, features="fpfh", num_seeds=50, icp=False, viewpoint=viewpoint)
-    for _, _, pts, nrm in used:
+    gf.register(src, tgt, features=object_extractor.replace(num_seeds=20), icp=False, viewpoint=(viewpoint, None))
+    assert np.allclose(used[0], viewpoint) and used[1] is None  # one position per cloud
+    gf.register(src, tgt, features="fpfh", config=few, icp=False, viewpoint=viewpoint)
+    assert len(normals) == 2
+    for pts, nrm in normals:
         assert (np.einsum("ij,ij->i", np.asarray(viewpoint) - pts, nrm) >= 0).all()
     with pytest.raises(gf.InvalidArgumentError, match="viewpoint"):
         gf.register(src, tgt, viewpoint=(0, 0))

@@ -183,7 +183,7 @@ def test_register_same_transformation_across_runs_and_thread_counts(cloud, objec
     try:
         for threads in (1, 2, 1):
             torch.set_num_threads(threads)
-            results.append(gf.register(cloud[:, :3], tgt, 0.05, extractor=object_extractor, num_seeds=200, seed=4).transformation)
+            results.append(gf.register(cloud[:, :3], tgt, 0.05, features=object_extractor.replace(num_seeds=200), seed=4).transformation)
     finally:
         torch.set_num_threads(before)
     for r in results[1:]:

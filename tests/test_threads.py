@@ -69,13 +69,13 @@ def test_settings_restored_after_an_exception(random_net, duck_cloud, caller_thr
 def test_register_restores_settings_also_after_an_exception(random_net, duck_cloud, caller_threads, monkeypatch):
     src = duck_cloud[:, :3]
     ext = gf.GraphiteExtractor(weights=random_net, patch_size=128)
-    gf.register(src, src + 0.01, voxel_size=0.05, extractor=ext, num_seeds=60, num_threads=1)
+    gf.register(src, src + 0.01, voxel_size=0.05, features=ext.replace(num_seeds=60), num_threads=1)
     assert torch.get_num_threads() == caller_threads and o3d.utility.get_max_threads() == caller_threads
 
     def broken_match(*args, **kwargs):
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(registration_module, "match", broken_match)
+    monkeypatch.setattr(registration_module, "match_correspondences", broken_match)
     with pytest.raises(RuntimeError, match="boom"):
         gf.register(src, src + 0.01, voxel_size=0.05, features="fpfh", num_threads=1)
     assert torch.get_num_threads() == caller_threads and o3d.utility.get_max_threads() == caller_threads

@@ -35,7 +35,7 @@ def record(out: Path, data: Path, weights=None) -> dict[str, np.ndarray]:
         arrays.update({f"{name}_kp": f.keypoints, f"{name}_desc": f.descriptors, f"{name}_score": f.scores,
                        f"{name}_seeds": f.seeds, f"{name}_desc_only": ext.compute_descriptors(points)})
     for features in ("graphite", "fpfh"):
-        result = register(src, ref, features=features, weights=weights if features == "graphite" else None, seed=0)
+        result = register(src, ref, features=(weights or "graphite") if features == "graphite" else features, seed=0)
         arrays[f"register_{features}"] = np.append(np.asarray(result.transformation).ravel(), result.fitness)
     np.savez(out, **arrays)
     return arrays

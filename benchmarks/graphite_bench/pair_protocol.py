@@ -12,14 +12,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
-from graphite_features.io.conversion import to_legacy_point_cloud
+from graphite_features.config import RegistrationConfig
 from graphite_features.matching import match_plain_and_mutual
 from graphite_features.metrics import feature_match_recall, inlier_ratio, registration_success, relative_pose_errors
-from graphite_features.registration import reproducible_open3d
-
-reg = o3d.pipelines.registration
+from graphite_features.pipeline import MIN_CORRESPONDENCES, solve_ransac
 
 
 @dataclass(frozen=True)
@@ -46,14 +43,23 @@ class RansacSettings:
 
     Point-to-point estimation without scaling, ``ransac_n`` = 3, edge-length (0.9) and distance
     checkers, at most ``max_iteration`` iterations with ``confidence``; seeded and single-threaded
-    through ``reproducible_open3d`` so every run gives the same poses.
+    through ``graphite_features.pipeline.reproducible_open3d`` so every run gives the same poses.
     """
 
     max_iteration: int = 50_000
     confidence: float = 0.999
     edge_length: float = 0.9
-    ransac_n: int = 3
     seed: int = 0
+
+    @property
+    def ransac_n(self) -> int:
+        """Correspondences per RANSAC sample: 3, as ``register``'s solver draws them."""
+        return MIN_CORRESPONDENCES
+
+    def config(self) -> RegistrationConfig:
+        """These settings as the SDK's solver (:func:`graphite_features.pipeline.solve_ransac`) takes them."""
+        return RegistrationConfig(max_iteration=self.max_iteration, confidence=self.confidence,
+                                  edge_length_similarity=self.edge_length)
 
 
 def nearest_matches(src_desc: np.ndarray, tgt_desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -91,19 +97,12 @@ def match_pair(src_kp: np.ndarray, tgt_kp: np.ndarray, src_desc: np.ndarray, tgt
 
 def ransac_pose(src_kp: np.ndarray, tgt_kp: np.ndarray, corres: np.ndarray, distance: float,
                 settings: RansacSettings) -> np.ndarray:
-    """(4, 4) pose mapping source into target from Open3D correspondence RANSAC.
+    """(4, 4) pose mapping source into target from the SDK's correspondence RANSAC
+    (:func:`graphite_features.pipeline.solve_ransac`, the solver ``register`` runs).
 
     ``corres`` is (K, 2) int (source row, target row) into ``src_kp`` / ``tgt_kp``.
     """
-    src = to_legacy_point_cloud(src_kp)
-    tgt = to_legacy_point_cloud(tgt_kp)
-    checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(settings.edge_length),
-                reg.CorrespondenceCheckerBasedOnDistance(distance)]
-    with reproducible_open3d(settings.seed):
-        result = reg.registration_ransac_based_on_correspondence(
-            src, tgt, o3d.utility.Vector2iVector(np.ascontiguousarray(corres, dtype=np.int32)), distance,
-            reg.TransformationEstimationPointToPoint(False), settings.ransac_n, checkers,
-            reg.RANSACConvergenceCriteria(settings.max_iteration, settings.confidence))
+    result = solve_ransac(src_kp, tgt_kp, corres, distance, config=settings.config(), seed=settings.seed)
     return np.asarray(result.transformation).copy()
 
 

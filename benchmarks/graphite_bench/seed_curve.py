@@ -51,16 +51,16 @@ def run_curve(folder: Path, stride: int, seed_counts: list[int], score_seeds: li
             clouds[k] = np.load(folder / f"cloud_bin_{k}.npy").astype(np.float64)
         return clouds[k]
 
-    ext = gf.GraphiteExtractor(num_threads=threads)
+    ext = gf.default_extractor(0.025, num_threads=threads)
     settings = [("fpfh", dict(features="fpfh"))] if fpfh else []
-    settings += [(f"graphite {n} seeds", dict(extractor=ext, num_seeds=n)) for n in seed_counts]
-    settings += [(f"graphite {n} seeds, S > 0.2", dict(extractor=ext, num_seeds=n, min_score=0.2)) for n in score_seeds]
+    settings += [(f"graphite {n} seeds", dict(features=ext.replace(num_seeds=n))) for n in seed_counts]
+    settings += [(f"graphite {n} seeds, S > 0.2", dict(features=ext.replace(num_seeds=n), min_score=0.2)) for n in score_seeds]
     rows = []
     for name, options in settings:
         ok, times = [], []
         for i, j, T in pairs:
             t0 = time.perf_counter()
-            result = gf.register(cloud(j), cloud(i), voxel_size=0.025, num_threads=threads, **options)
+            result = gf.register(cloud(j), cloud(i), voxel_size=0.025, num_threads=threads, viewpoint=(0, 0, 0), **options)
             times.append(time.perf_counter() - t0)
             rre, rte = relative_pose_errors(np.asarray(result.transformation), T)
             ok.append(bool(rre < 15.0 and rte < 0.3))

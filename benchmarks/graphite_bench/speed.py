@@ -41,6 +41,8 @@ DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"  # beside 
 #: FPFH's best 3DMatch radius in the harness's sweep (metres) and the neighbour cap that lets the radius bound it.
 BEST_FPFH_RADIUS, BEST_FPFH_MAX_NN = 0.30, 500
 DEFAULT_CLOUD = DATA / "scans" / "3dmatch_fragments" / "cloud_bin_0.ply"
+#: The 3DMatch pair's voxel (metres) and its sensor position: each fragment is in its first camera's frame.
+VOXEL, SENSOR = 0.025, (0.0, 0.0, 0.0)
 
 
 def _prepare(cloud: str, voxel: float, seeds: int):
@@ -140,23 +142,17 @@ def _pair(data: Path):
     return np.load(folder / "src.npy"), np.load(folder / "ref.npy")
 
 
-def register_stages(src, ref, voxel: float, features: str, num_threads: int, extractor=None) -> dict:
-    """Seconds per stage of ``register(src, ref, voxel, features=...)`` with its defaults, the
-    stages run one by one exactly as ``register`` runs them (same functions, same order)."""
-    import numpy as np
-    import open3d as o3d
+def register_stages(src, ref, voxel: float, features, num_threads: int, viewpoint=SENSOR) -> dict:
+    """Seconds per stage of ``register(src, ref, voxel, features=features, viewpoint=viewpoint)``,
+    its stages (:mod:`graphite_features.pipeline`) called one by one in ``register``'s order.
 
-    import graphite_features as gf
-    from graphite_features import registration as R
+    ``features``: "fpfh" or a GraphiteExtractor (e.g. ``default_extractor(voxel)``).
+    """
+    from graphite_features import pipeline
     from graphite_features.config import RegistrationConfig
-    from graphite_features.io.conversion import as_point_set, to_legacy_point_cloud
-    from graphite_features.matching import match
     from graphite_features.patches import select_seeds
     from graphite_features.threads import limit_threads
 
-    from .tasks import at_voxel
-
-    reg = o3d.pipelines.registration
     cfg, times = RegistrationConfig(), {}
 
     def timed(name, fn):
@@ -166,38 +162,19 @@ def register_stages(src, ref, voxel: float, features: str, num_threads: int, ext
         return out
 
     with limit_threads(num_threads, open3d=True):
-        src_d, tgt_d = (timed("downsample + normals", lambda c=c: R.downsample_with_normals(as_point_set(c), voxel, cfg))
+        src_d, tgt_d = (timed("downsample + normals", lambda c=c: pipeline.prepare_cloud(c, voxel, config=cfg))
                         for c in (src, ref))
-        count = cfg.graphite_num_seeds if features == "graphite" else cfg.num_seeds
-        seeds = [timed("seeds (FPS)", lambda d=d, k=k: select_seeds(d.points, None, default_count=count, rng_seed=k))
+        describer = features if features == "fpfh" else features.replace(num_threads=num_threads)
+        count, method = (cfg.num_seeds, "fps") if features == "fpfh" else (describer.num_seeds, describer.seed_method)
+        seeds = [timed("seeds", lambda d=d, k=k: select_seeds(d.points, None, default_count=count, method=method, rng_seed=k))
                  for d, k in ((src_d, 0), (tgt_d, 1))]
-        ext = None
-        if features == "graphite":
-            ext = at_voxel(extractor or gf.GraphiteExtractor(), voxel, cfg.patch_radius_factor).replace(num_threads=num_threads)
-        desc = [timed("describe", lambda d=d, s=s: R.describe_for_matching(d, s, features=features, extractor=ext,
-                                                                           voxel=voxel, config=cfg))
+        desc = [timed("describe", lambda d=d, s=s: pipeline.describe_cloud(d, s, features=describer, voxel_size=voxel,
+                                                                            config=cfg, viewpoint=viewpoint))
                 for d, s in ((src_d, seeds[0]), (tgt_d, seeds[1]))]
-        pairs = timed("match", lambda: match(desc[0][0], desc[1][0], mutual=True))
-        corres = np.ascontiguousarray(np.stack([desc[0][1][pairs[:, 0]], desc[1][1][pairs[:, 1]]], axis=1), dtype=np.int32)
-        src_pcd, tgt_pcd = (to_legacy_point_cloud(d.points, d.normals) for d in (src_d, tgt_d))
-        dist = cfg.ransac_distance_factor * voxel
-        checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.edge_length_similarity),
-                    reg.CorrespondenceCheckerBasedOnDistance(dist)]
-
-        def ransac():
-            with R.reproducible_open3d(0):
-                return reg.registration_ransac_based_on_correspondence(
-                    src_pcd, tgt_pcd, o3d.utility.Vector2iVector(corres), dist, reg.TransformationEstimationPointToPoint(False),
-                    3, checkers, reg.RANSACConvergenceCriteria(cfg.max_iteration, cfg.confidence))
-
-        result = timed("RANSAC", ransac)
-
-        def icp():
-            with R.reproducible_open3d(0):
-                return reg.registration_icp(src_pcd, tgt_pcd, cfg.icp_distance_factor * voxel, result.transformation,
-                                            reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=50))
-
-        timed("ICP", icp)
+        corres = timed("match", lambda: pipeline.match_correspondences(*desc[0], *desc[1]))
+        result = timed("RANSAC", lambda: pipeline.solve_ransac(src_d, tgt_d, corres, cfg.ransac_distance_factor * voxel,
+                                                               config=cfg))
+        timed("ICP", lambda: pipeline.refine_icp(src_d, tgt_d, result.transformation, cfg.icp_distance_factor * voxel))
     times["total"] = sum(times.values())
     return times
 
@@ -240,16 +217,18 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     from graphite_features.config import RegistrationConfig
     from graphite_features.threads import busy_cores_elsewhere, resolve_num_threads, usable_cores
 
+    from .tasks import at_voxel
+
     reg = o3d.pipelines.registration
-    ext = extractor or gf.GraphiteExtractor()
+    ext = at_voxel(extractor, VOXEL) if extractor is not None else gf.default_extractor(VOXEL)
     src, ref = _pair(data)
     out = {"load_before": os.getloadavg(), "cores": usable_cores(), "busy_elsewhere_at_start": busy_cores_elsewhere()}
     quiet_threads = resolve_num_threads(None)
-    default_seeds = RegistrationConfig().graphite_num_seeds  # what register's default extractor describes
-    g = _best(lambda: gf.register(src, ref, 0.025, extractor=ext, num_seeds=default_seeds), repeats, warm_up)
-    f = _best(lambda: gf.register(src, ref, 0.025, features="fpfh"), repeats, warm_up)
-    wide = dataclasses.replace(RegistrationConfig(), fpfh_radius_factor=BEST_FPFH_RADIUS / 0.025, fpfh_max_nn=BEST_FPFH_MAX_NN)
-    fw = _best(lambda: gf.register(src, ref, 0.025, features="fpfh", config=wide), repeats, warm_up)
+    default_seeds = ext.num_seeds  # what register's default extractor describes
+    g = _best(lambda: gf.register(src, ref, VOXEL, features=ext, viewpoint=SENSOR), repeats, warm_up)
+    f = _best(lambda: gf.register(src, ref, VOXEL, features="fpfh", viewpoint=SENSOR), repeats, warm_up)
+    wide = dataclasses.replace(RegistrationConfig(), fpfh_radius_factor=BEST_FPFH_RADIUS / VOXEL, fpfh_max_nn=BEST_FPFH_MAX_NN)
+    fw = _best(lambda: gf.register(src, ref, VOXEL, features="fpfh", config=wide, viewpoint=SENSOR), repeats, warm_up)
     out["model"] = ext.model_name
     out["register"] = {"graphite_s": g[0], "graphite_median_s": g[1], "fpfh_s": f[0], "fpfh_median_s": f[1],
                        "ratio": f[0] / g[0], "threads": quiet_threads, "seeds": default_seeds,
@@ -258,15 +237,16 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
         f"{f[0] / g[0]:.3f} / {fw[0] / g[0]:.3f} ({quiet_threads} threads)")
     out["register_other_seeds"] = {}
     for n in other_seeds:
-        t = _best(lambda n=n: gf.register(src, ref, 0.025, extractor=ext, num_seeds=n), repeats, warm_up)
+        t = _best(lambda n=n: gf.register(src, ref, VOXEL, features=ext.replace(num_seeds=n), viewpoint=SENSOR), repeats, warm_up)
         out["register_other_seeds"][n] = {"graphite_s": t[0], "ratio": f[0] / t[0]}
         log(f"register, {n} seeds: graphite {t[0]:.2f} s, ratio {f[0] / t[0]:.3f}")
-    out["stages"] = {kind: register_stages(src, ref, 0.025, kind, quiet_threads, ext) for kind in ("graphite", "fpfh")}
+    out["stages"] = {kind: register_stages(src, ref, VOXEL, describer, quiet_threads)
+                     for kind, describer in (("graphite", ext), ("fpfh", "fpfh"))}
 
     pcd = o3d.io.read_point_cloud(str(data / "scans" / "3dmatch_fragments" / "cloud_bin_0.ply")).voxel_down_sample(0.025)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
     hybrid = o3d.geometry.KDTreeSearchParamHybrid
-    g2 = _best(lambda: gf.compute_graphite_feature(pcd, None, extractor=ext), repeats, warm_up)
+    g2 = _best(lambda: gf.compute_graphite_feature(pcd, None, extractor=ext, viewpoint=SENSOR), repeats, warm_up)
     f2 = _best(lambda: reg.compute_fpfh_feature(pcd, hybrid(radius=0.125, max_nn=100)), repeats, warm_up)
     f3 = _best(lambda: reg.compute_fpfh_feature(pcd, hybrid(radius=BEST_FPFH_RADIUS, max_nn=BEST_FPFH_MAX_NN)), repeats, warm_up)
     n = len(pcd.points)
@@ -280,8 +260,8 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     try:
         time.sleep(0.5)
         busy_threads = resolve_num_threads(None)
-        b = _best(lambda: gf.register(src, ref, 0.025, extractor=ext, num_seeds=default_seeds), repeats, warm_up)
-        every = _best(lambda: gf.register(src, ref, 0.025, extractor=ext, num_seeds=default_seeds, num_threads=usable_cores()),
+        b = _best(lambda: gf.register(src, ref, VOXEL, features=ext, viewpoint=SENSOR), repeats, warm_up)
+        every = _best(lambda: gf.register(src, ref, VOXEL, features=ext, viewpoint=SENSOR, num_threads=usable_cores()),
                       max(1, repeats - 2), warm_up)
     finally:
         spin.kill()

@@ -13,7 +13,6 @@ import open3d as o3d
 
 from graphite_features.config import RegistrationConfig
 from graphite_features.extractor import GraphiteExtractor
-from graphite_features.io.conversion import PointSet
 from graphite_features.matching import match
 from graphite_features.metrics import (
     feature_match_recall,
@@ -25,7 +24,8 @@ from graphite_features.metrics import (
     symmetric_alignment_error,
 )
 from graphite_features.patches import select_seeds
-from graphite_features.registration import describe_for_matching, downsample_with_normals, estimate_voxel_size, register
+from graphite_features.pipeline import describe_cloud, prepare_cloud
+from graphite_features.registration import estimate_voxel_size, register
 
 from .protocols import iter_object_pairs
 
@@ -36,13 +36,14 @@ reg = o3d.pipelines.registration
 ADDS_SUCCESS = 0.05
 
 
-def _scaled(extractor: GraphiteExtractor | None, source, config: RegistrationConfig | None,
-            voxel: float | None = None) -> GraphiteExtractor | None:
-    """``extractor`` with register's default patch radius (the model's radius in voxels, or
-    ``patch_radius_factor`` voxels), so that a benchmark's patches follow each cloud's voxel size
-    as the default extractor's do."""
-    if extractor is None:
-        return None
+def _scaled(features: str, extractor: GraphiteExtractor | None, source, config: RegistrationConfig | None,
+            voxel: float | None = None):
+    """``register``'s ``features=``: ``extractor`` with register's default patch radius (the
+    model's radius in voxels, or ``patch_radius_factor`` voxels), so that a benchmark's patches
+    follow each cloud's voxel size as the default extractor's do; ``features`` itself for FPFH or
+    without an extractor."""
+    if extractor is None or features == "fpfh":
+        return features
     cfg = config or RegistrationConfig()
     voxel = estimate_voxel_size(np.asarray(source, dtype=np.float64)) if voxel is None else voxel
     return at_voxel(extractor, voxel, cfg.patch_radius_factor)
@@ -70,7 +71,7 @@ def object_registration(mesh_paths, *, features: str, pairs_per_mesh: int = 5, s
     for name, pair in iter_object_pairs(mesh_paths, seed, pairs_per_mesh, num_points=num_points, noise_sigma=noise_sigma,
                                         resample_target=resample_target, crop_ratio=crop_ratio):
         t0 = time.perf_counter()
-        result = register(pair.source, pair.target, features=features, extractor=_scaled(extractor, pair.source, config),
+        result = register(pair.source, pair.target, features=_scaled(features, extractor, pair.source, config),
                           icp=icp, seed=seed, config=config)
         seconds.append(time.perf_counter() - t0)
         T = np.asarray(result.transformation)
@@ -110,16 +111,15 @@ def scan_descriptor_matching(src: np.ndarray, ref: np.ndarray, T_gt: np.ndarray,
     descriptor stands for: its seed (patch centre) or its detected keypoint.
     """
     cfg = dataclasses.replace(RegistrationConfig(), fpfh_radius_factor=fpfh_radius_factor)
-    s = downsample_with_normals(PointSet(np.asarray(src, dtype=np.float64)), voxel, cfg)
-    r = downsample_with_normals(PointSet(np.asarray(ref, dtype=np.float64)), voxel, cfg)
+    s, r = prepare_cloud(src, voxel, config=cfg, name="src"), prepare_cloud(ref, voxel, config=cfg, name="ref")
     seeds_s = select_seeds(s.points, num_seeds, default_count=num_seeds, method="random", rng_seed=seed)
     seeds_r = select_seeds(r.points, num_seeds, default_count=num_seeds, method="random", rng_seed=seed + 1)
-    ext = None
+    describer = "fpfh"
     if features == "graphite":
-        ext = at_voxel(extractor or GraphiteExtractor(), voxel, patch_radius_factor or cfg.patch_radius_factor)
+        describer = at_voxel(extractor or GraphiteExtractor(), voxel, patch_radius_factor or cfg.patch_radius_factor)
     t0 = time.perf_counter()
-    fs, idx_s = describe_for_matching(s, seeds_s, features=features, extractor=ext, voxel=voxel, config=cfg, anchor=anchor)
-    fr, idx_r = describe_for_matching(r, seeds_r, features=features, extractor=ext, voxel=voxel, config=cfg, anchor=anchor)
+    fs, idx_s = describe_cloud(s, seeds_s, features=describer, voxel_size=voxel, config=cfg, anchor=anchor)
+    fr, idx_r = describe_cloud(r, seeds_r, features=describer, voxel_size=voxel, config=cfg, anchor=anchor)
     kp_s, kp_r = s.points[idx_s], r.points[idx_r]
     seconds = time.perf_counter() - t0
     pairs = match(fs, fr, mutual=mutual)
@@ -134,7 +134,7 @@ def scan_registration(src, ref, T_gt, *, features: str, seeds=range(10), voxel: 
     ok, rre, rte, secs = [], [], [], []
     for sd in seeds:
         t0 = time.perf_counter()
-        result = register(src, ref, voxel, features=features, extractor=_scaled(extractor, src, None, voxel), seed=int(sd),
+        result = register(src, ref, voxel, features=_scaled(features, extractor, src, None, voxel), seed=int(sd),
                           anchor=anchor)
         secs.append(time.perf_counter() - t0)
         e_r, e_t = relative_pose_errors(np.asarray(result.transformation), T_gt)

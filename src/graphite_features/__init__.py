@@ -17,7 +17,8 @@ from .io import PointSet, read_point_cloud, to_open3d_feature
 from .matching import match
 from .model import GraphiteNet
 from .models import DEFAULT_MODEL, ModelSettings, list_models
-from .registration import estimate_voxel_size, register
+from .pipeline import describe_cloud, match_correspondences, prepare_cloud, refine_icp, solve_ransac
+from .registration import default_extractor, estimate_voxel_size, register
 from .weights import load_weights, save_weights
 
 __version__ = "0.1.0"
@@ -46,13 +47,19 @@ __all__ = [
     "assess_registration",
     "RegistrationAssessment",
     "compute_graphite_feature",
+    "default_extractor",
+    "describe_cloud",
     "describe_many",
     "estimate_voxel_size",
     "match",
+    "match_correspondences",
+    "prepare_cloud",
+    "refine_icp",
     "register",
     "register_many",
     "load_weights",
     "read_point_cloud",
     "save_weights",
+    "solve_ransac",
     "to_open3d_feature",
 ]

@@ -126,3 +126,10 @@ def assess_registration(source, target, transformation, max_distance: float, *, 
         reasons.append(f"conditioning {conditioning:.2e} < {min_conditioning} (the overlap does not pin down every motion: "
                        "a plane, a sphere, a cylinder or another symmetric shape)")
     return RegistrationAssessment(not reasons, fitness, rmse, conditioning, "; ".join(reasons))
+
+
+def failure_message(fitness: float, voxel: float, voxel_note: str = "") -> str:
+    """The one-line diagnosis of a registration with the failure signature (:func:`is_unregistered`),
+    as ``register`` warns it and ``graphite register`` prints it; ``voxel_note`` e.g. " (estimated)"."""
+    return (f"registration failed: fitness {fitness:.4f} with a near-identity motion at voxel_size={voxel:.4g}{voxel_note}; "
+            "check that the clouds overlap and are in the units of voxel_size")

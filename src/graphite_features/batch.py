@@ -74,26 +74,32 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
-def describe_arrays(extractor, path: str, voxel_size: float | None = None, seeds=None) -> dict[str, np.ndarray]:
-    """The arrays ``graphite describe`` saves for one cloud file.
-
-    Returns:
-        keypoints (S, 3), descriptors (S, 32), scores (S,), seeds (S,), keypoint_indices (S,),
-        and with ``voxel_size`` the described, downsampled cloud as points (N, 3).
-    """
-    from .config import RegistrationConfig
+def read_cloud_to_describe(path: str, voxel_size: float | None = None):
+    """Read a cloud file as a PointSet; with ``voxel_size``, prepared as ``register`` prepares it
+    (:func:`~graphite_features.pipeline.prepare_cloud`: downsampled, normals averaged or estimated)."""
+    from .errors import check_positive
     from .io.conversion import read_point_cloud
-    from .registration import downsample_with_normals
+    from .pipeline import prepare_cloud
 
     cloud = read_point_cloud(path)
-    if voxel_size is not None:
-        cloud = downsample_with_normals(cloud, voxel_size, RegistrationConfig())
-    out = extractor.compute(cloud, seeds)
-    arrays = dict(keypoints=out.keypoints, descriptors=out.descriptors, scores=out.scores,
-                  seeds=out.seeds, keypoint_indices=out.keypoint_indices)
-    if voxel_size is not None:  # the indices refer to the downsampled cloud: keep it
+    return cloud if voxel_size is None else prepare_cloud(cloud, check_positive("voxel_size", voxel_size))
+
+
+def describe_record(features, cloud, *, downsampled: bool) -> dict[str, np.ndarray]:
+    """The arrays ``graphite describe`` saves: keypoints (S, 3), descriptors (S, 32), scores (S,),
+    seeds (S,), keypoint_indices (S,), and for a ``downsampled`` cloud its points (N, 3), which the
+    indices refer to."""
+    arrays = dict(keypoints=features.keypoints, descriptors=features.descriptors, scores=features.scores,
+                  seeds=features.seeds, keypoint_indices=features.keypoint_indices)
+    if downsampled:
         arrays["points"] = cloud.points
     return arrays
+
+
+def describe_arrays(extractor, path: str, voxel_size: float | None = None, seeds=None) -> dict[str, np.ndarray]:
+    """The arrays ``graphite describe`` saves for one cloud file (see :func:`describe_record`)."""
+    cloud = read_cloud_to_describe(path, voxel_size)
+    return describe_record(extractor.compute(cloud, seeds), cloud, downsampled=voxel_size is not None)
 
 
 def _describe_task(extractor, path: str, voxel_size: float | None, seeds) -> tuple[dict | None, str | None, float, list]:
@@ -120,8 +126,12 @@ def _register_task(source: str, target: str, options: dict) -> tuple[dict | None
         return None, _one_line(exc), time.perf_counter() - t0, []
 
 
-def register_record(source, target, *, voxel_size: float | None = None, weights=None, **register_options) -> dict:
+def register_record(source, target, *, voxel_size: float | None = None, device: str = "cpu", **register_options) -> dict:
     """Register one pair and return the JSON record ``register_many`` writes for it.
+
+    ``device``: where the default extractor of a named model or weights file
+    (:func:`~graphite_features.registration.default_extractor`) runs; the other keywords go to
+    :func:`~graphite_features.register`.
 
     Keys: transformation (4x4 list), fitness, inlier_rmse, voxel_size (the one used),
     voxel_size_estimated, success (False for the failure signature: near-identity motion with
@@ -129,13 +139,17 @@ def register_record(source, target, *, voxel_size: float | None = None, weights=
     one-way matches; ``register_many`` also re-issues them, prefixed with the pair).
     """
     from .io.conversion import as_point_set
-    from .registration import estimate_voxel_size, register
+    from .registration import default_extractor, estimate_voxel_size, register
 
     src, tgt = as_point_set(source, name="source"), as_point_set(target, name="target")
     voxel = estimate_voxel_size(src) if voxel_size is None else voxel_size
+    features = register_options.get("features", "graphite")
+    if device != "cpu" and isinstance(features, str | os.PathLike) and features != "fpfh":
+        register_options["features"] = default_extractor(voxel, None if features == "graphite" else features,
+                                                         config=register_options.get("config"), device=device)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", GraphiteWarning)
-        result = register(src, tgt, voxel_size=voxel_size, weights=weights, **register_options)
+        result = register(src, tgt, voxel_size=voxel_size, **register_options)
     notes = list(dict.fromkeys(str(w.message) for w in caught if issubclass(w.category, GraphiteWarning)))
     return {**result_record(result, voxel, estimated=voxel_size is None), "warnings": notes}
 
@@ -340,7 +354,7 @@ def describe_many(inputs: Iterable[str | os.PathLike], out_dir: str | os.PathLik
 
 
 def register_many(pairs: Iterable[tuple[str | os.PathLike, str | os.PathLike]], output: str | os.PathLike, *,
-                  workers: int | None = None, client=None, voxel_size: float | None = None, weights=None,
+                  workers: int | None = None, client=None, voxel_size: float | None = None, device: str = "cpu",
                   progress: bool = True, **register_options) -> list[BatchItem]:
     """Register every (source, target) pair of files, writing one JSON line per pair to ``output``.
 
@@ -354,9 +368,11 @@ def register_many(pairs: Iterable[tuple[str | os.PathLike, str | os.PathLike]], 
         output: the JSON-lines file to write (replaced).
         workers, client, progress: as in :func:`describe_many`.
         voxel_size: as in :func:`~graphite_features.register` (None: estimated per pair).
-        weights: Graphite weights file (default: bundled).
-        **register_options: more keywords of :func:`~graphite_features.register` (features,
-            icp, seed, num_seeds, min_score, ...).
+        device: where each worker runs the network of ``features`` given by name or file
+            ("cpu", the default; "cuda", ...). A ``GraphiteExtractor`` runs on its own device.
+        **register_options: more keywords of :func:`~graphite_features.register` (features:
+            "graphite", "fpfh", a model name, a weights file or an extractor, which is sent to
+            every worker; icp, seed, min_score, config, viewpoint, ...).
 
     Returns:
         One :class:`BatchItem` per pair, in input order (``summary``: fitness, voxel_size, success).
@@ -365,10 +381,11 @@ def register_many(pairs: Iterable[tuple[str | os.PathLike, str | os.PathLike]], 
     if not pairs:
         raise InvalidArgumentError("register_many needs at least one (source, target) pair")
     workers = _check_workers(workers)
-    if "extractor" in register_options:
-        raise InvalidArgumentError("register_many builds its extractor on each worker; pass weights= instead")
+    from .registration import check_features
+
+    check_features(register_options.get("features", "graphite"))
     options = dict(register_options, voxel_size=None if voxel_size is None else check_positive("voxel_size", voxel_size),
-                   weights=weights)
+                   device=device)
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
     items: list[BatchItem | None] = [None] * len(pairs)

@@ -57,19 +57,6 @@ def _prepare_output(path) -> Path:
     return path
 
 
-def _read_cloud(path: str, voxel_size: float | None):
-    """Read a cloud file (PointSet); voxel-downsample it (normals kept or re-estimated) if asked."""
-    from .config import RegistrationConfig
-    from .errors import check_positive
-    from .io.conversion import read_point_cloud
-    from .registration import downsample_with_normals
-
-    ps = read_point_cloud(path)
-    if voxel_size is not None:
-        ps = downsample_with_normals(ps, check_positive("voxel_size", voxel_size), RegistrationConfig())
-    return ps
-
-
 def describe_with_progress(extractor, cloud, seeds=None, quiet: bool = False):
     """``extractor.compute(cloud, seeds)`` with a progress bar over the patches."""
     with _progress(None, "describing", quiet, unit="patch") as bar:
@@ -119,6 +106,7 @@ def _cmd_describe_many(args, ext) -> int:
 
 
 def _cmd_describe(args) -> int:
+    from .batch import describe_record, read_cloud_to_describe
     from .extractor import GraphiteExtractor
 
     if len(args.clouds) == 1 and (args.workers is not None or args.scheduler):
@@ -132,16 +120,11 @@ def _cmd_describe(args) -> int:
     _check_pictures(args.plot, args.plot_descriptors)
     output = _npz_path(_prepare_output(args.output))
     seeds = _read_seeds_file(args.seeds_file) if args.seeds_file else args.seeds
-    cloud = _read_cloud(args.cloud, args.voxel_size)
+    ps = read_cloud_to_describe(args.cloud, args.voxel_size)  # seeds and keypoint indices refer to its points
     t0 = time.perf_counter()
-    out = describe_with_progress(ext, cloud, seeds, quiet=args.quiet)
-    ps = cloud  # seeds and keypoint indices refer to its points
+    out = describe_with_progress(ext, ps, seeds, quiet=args.quiet)
     elapsed = time.perf_counter() - t0
-    arrays = dict(keypoints=out.keypoints, descriptors=out.descriptors, scores=out.scores,
-                  seeds=out.seeds, keypoint_indices=out.keypoint_indices)
-    if args.voxel_size is not None:  # the indices refer to the downsampled cloud: keep it
-        arrays["points"] = ps.points
-    np.savez(output, **arrays)
+    np.savez(output, **describe_record(out, ps, downsampled=args.voxel_size is not None))
     if not args.quiet:
         print(f"described {len(out)} patches of {len(ps)} points in {elapsed:.2f} s -> {output}")
     if args.plot or args.plot_descriptors:
@@ -180,6 +163,19 @@ def read_pairs_file(path) -> list[tuple[str, str]]:
     return pairs
 
 
+def _register_options(args) -> dict:
+    """``register``'s keywords from the register command's flags (``device`` aside: see :func:`_cmd_register`)."""
+    from .config import RegistrationConfig
+
+    config = None if args.num_seeds is None else RegistrationConfig(num_seeds=args.num_seeds, graphite_num_seeds=args.num_seeds)
+    both = args.viewpoint
+    viewpoint = both if args.source_viewpoint is None and args.target_viewpoint is None else (
+        args.source_viewpoint if args.source_viewpoint is not None else both,
+        args.target_viewpoint if args.target_viewpoint is not None else both)
+    return dict(features="fpfh" if args.features == "fpfh" else args.weights or "graphite", config=config,
+                icp=not args.no_icp, seed=args.seed, num_threads=args.threads, viewpoint=viewpoint)
+
+
 def _cmd_register_many(args) -> int:
     from .batch import register_many
 
@@ -195,9 +191,7 @@ def _cmd_register_many(args) -> int:
         # failures are reported below as errors, one line each
         warnings.filterwarnings("ignore", message=r".*\(skipped\)$", category=GraphiteWarning)
         items = register_many(pairs, output, workers=args.workers, client=args.scheduler, voxel_size=args.voxel_size,
-                              weights=args.weights, progress=not args.quiet, features=args.features,
-                              device=args.device, icp=not args.no_icp, seed=args.seed, num_seeds=args.num_seeds,
-                              num_threads=args.threads, viewpoint=args.viewpoint)
+                              progress=not args.quiet, device=args.device, **_register_options(args))
     failed = [item for item in items if not item.ok]
     unsuccessful = [item for item in items if item.ok and not item.summary["success"]]
     for item in failed:
@@ -209,9 +203,10 @@ def _cmd_register_many(args) -> int:
 
 
 def _cmd_register(args) -> int:
+    from .assessment import failure_message
     from .batch import result_record
     from .io.conversion import read_point_cloud
-    from .registration import estimate_voxel_size, register
+    from .registration import default_extractor, estimate_voxel_size, register
 
     if args.weights is not None and args.features != "graphite":
         raise InvalidArgumentError("--weights applies to --features graphite only")
@@ -238,11 +233,12 @@ def _cmd_register(args) -> int:
             bar.n = done
             bar.refresh()
 
+        options = _register_options(args)
+        if args.device != "cpu" and options["features"] != "fpfh":
+            options["features"] = default_extractor(voxel, None if options["features"] == "graphite" else options["features"],
+                                                    config=options["config"], device=args.device)
         t0 = time.perf_counter()
-        result = register(source, target, voxel_size=args.voxel_size, features=args.features, weights=args.weights,
-                          device=args.device, icp=not args.no_icp, seed=args.seed, num_seeds=args.num_seeds,
-                          progress=advance, num_threads=args.threads, viewpoint=args.viewpoint,
-                          source_viewpoint=args.source_viewpoint, target_viewpoint=args.target_viewpoint)
+        result = register(source, target, voxel_size=args.voxel_size, progress=advance, **options)
         elapsed = time.perf_counter() - t0
         T = np.asarray(result.transformation)
         if args.plot:
@@ -267,9 +263,7 @@ def _cmd_register(args) -> int:
     elif not output:  # -q still prints the result when it goes nowhere else
         print(np.array2string(T, precision=6, suppress_small=True))
     if not record["success"]:
-        print(f"graphite register: registration failed: fitness {result.fitness:.4f} with a near-identity motion "
-              f"at voxel_size {voxel:.4g} ({voxel_note}); check that the clouds overlap and are in the units of "
-              "the voxel size", file=sys.stderr)
+        print(f"graphite register: {failure_message(result.fitness, voxel, f' ({voxel_note})')}", file=sys.stderr)
         return EXIT_NOT_SUCCESSFUL
     return 0
 

@@ -10,11 +10,9 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from .config import RegistrationConfig
 from .errors import InvalidArgumentError
-from .extractor import GraphiteExtractor
 from .metrics import relative_pose_errors
-from .registration import register
+from .registration import default_extractor, register
 
 #: 3DMatch's registration success rule: rotation < 15 degrees and translation < 0.3 m.
 SUCCESS_RRE_DEG, SUCCESS_RTE_M = 15.0, 0.3
@@ -50,8 +48,7 @@ def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, feature
     src, tgt, gt = load_sample_pair()
     kinds = ("graphite", "fpfh") if features == "both" else (features,)
     # a bad name or file fails here, before any work
-    extractor = GraphiteExtractor(weights=weights, voxel_size=SAMPLE_VOXEL, num_seeds=RegistrationConfig().graphite_num_seeds) \
-        if "graphite" in kinds else None
+    extractor = default_extractor(SAMPLE_VOXEL, weights) if "graphite" in kinds else None
     if plot:
         from . import viz
 
@@ -73,7 +70,7 @@ def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, feature
     for i, kind in enumerate(bar):
         bar.set_postfix_str(kind)
         t0 = time.perf_counter()
-        result = register(src, tgt, voxel_size=SAMPLE_VOXEL, features=kind, extractor=extractor if kind == "graphite" else None,
+        result = register(src, tgt, voxel_size=SAMPLE_VOXEL, features=extractor if kind == "graphite" else kind,
                           seed=0, viewpoint=(0.0, 0.0, 0.0))
         seconds = time.perf_counter() - t0
         T = np.asarray(result.transformation)

@@ -18,10 +18,11 @@ from tqdm.auto import tqdm
 
 from graphite_bench.protocols import load_unit_mesh, split_meshes
 from graphite_features.config import RegistrationConfig
-from graphite_features.io.conversion import PointSet
+from graphite_features.errors import InvalidArgumentError
 from graphite_features.model import GraphiteNet
 from graphite_features.patches import farthest_point_seeds
-from graphite_features.registration import downsample_with_normals, estimate_voxel_size
+from graphite_features.pipeline import prepare_cloud
+from graphite_features.registration import estimate_voxel_size
 
 from .batches import pad, to_device, trim
 from .losses import descriptor_triplet, value_triplet
@@ -116,8 +117,10 @@ def make_pose_pair(mesh: trimesh.Trimesh, rng: np.random.Generator, *, num_point
     T = random_pose(rng)
     q_pts = q_pts @ T[:3, :3].T + T[:3, 3]
     voxel = estimate_voxel_size(p_pts)
-    P = downsample_with_normals(PointSet(p_pts), voxel, cfg)
-    Q = downsample_with_normals(PointSet(q_pts), voxel, cfg)
+    try:
+        P, Q = prepare_cloud(p_pts, voxel, config=cfg), prepare_cloud(q_pts, voxel, config=cfg)
+    except InvalidArgumentError:  # fewer than 16 points left
+        return None
     if len(P) < 32 or len(Q) < 32:
         return None
     radius = rng.uniform(*radius_voxels) * voxel

@@ -1,0 +1,247 @@
+"""The stages of :func:`~graphite_features.register`, one public function each.
+
+``register`` is these five calls in order; code that needs one stage alone (scoring matches
+without RANSAC, timing each stage, a custom solver) calls them directly and gets the same
+results::
+
+    src_d = prepare_cloud(src, voxel)                      # voxel-downsample, unit normals
+    seeds = select_seeds(src_d.points, None, default_count=2000)
+    desc, where = describe_cloud(src_d, seeds, features=extractor, voxel_size=voxel)
+    corres = match_correspondences(desc_s, where_s, desc_t, where_t)   # (K, 2) int32 point indices
+    result = solve_ransac(src_d, tgt_d, corres, 1.5 * voxel)          # Open3D correspondence RANSAC
+    result = refine_icp(src_d, tgt_d, result.transformation, voxel)   # point-to-plane ICP
+"""
+
+from __future__ import annotations
+
+import contextlib
+import warnings
+from collections.abc import Callable
+
+import numpy as np
+import open3d as o3d
+
+from .config import RegistrationConfig
+from .errors import GraphiteWarning, InvalidArgumentError, check_positive
+from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
+from .io.conversion import PointSet, as_point_set, estimate_normals, orient_normals, to_legacy_point_cloud
+from .matching import match
+
+reg = o3d.pipelines.registration
+
+#: Fewest correspondences RANSAC can solve from (it samples 3 at a time).
+MIN_CORRESPONDENCES = 3
+#: Point-to-plane ICP iterations of :func:`refine_icp`.
+ICP_MAX_ITERATION = 50
+
+
+class RegistrationFailed(InvalidArgumentError):
+    """A stage found too little to go on (too few patches above ``min_score``, or too few matches).
+
+    :func:`~graphite_features.register` turns it into its documented failure result (identity,
+    fitness 0, a GraphiteWarning); a caller of the stages sees it as this exception.
+    """
+
+
+class TooFewPointsError(InvalidArgumentError):
+    """:func:`prepare_cloud`'s voxel leaves fewer than 16 of a cloud's points; ``kept``, ``total``
+    and ``name`` say which cloud and how many, ``advice`` what to do."""
+
+    def __init__(self, voxel: float, kept: int, total: int, name: str, advice: str = "use a smaller voxel_size") -> None:
+        self.voxel, self.kept, self.total, self.name = voxel, kept, total, name
+        super().__init__(f"voxel_size={voxel:g} leaves only {kept} of the {name}'s {total} points ({MIN_CLOUD_POINTS} "
+                         f"needed); {advice}")
+
+
+@contextlib.contextmanager
+def reproducible_open3d(seed: int):
+    """Seed Open3D's RNG and run it on one thread, restoring the thread count afterwards.
+
+    Open3D's RANSAC draws from one shared generator inside a parallel loop, so a seed alone does
+    not make it repeatable (Open3D issues #7475, #6169); a single thread does.
+    """
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.random.seed(int(seed))
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(previous)
+
+
+def prepare_cloud(cloud, voxel_size: float, *, config: RegistrationConfig | None = None, name: str = "cloud") -> PointSet:
+    """Voxel-downsample a cloud and give it unit normals: the first stage of ``register``.
+
+    Normals the cloud carries are averaged per voxel and kept; a cloud without them (or with a
+    voxel whose normals cancel out) gets normals estimated within ``config.normal_radius_factor``
+    voxels (``normal_max_nn`` neighbours).
+
+    Args:
+        cloud: any supported cloud (not modified), at least 16 points.
+        voxel_size: the voxel in the cloud's units (> 0).
+        config: ``normal_radius_factor`` and ``normal_max_nn`` (default ``RegistrationConfig()``).
+        name: the cloud's name in error messages.
+
+    Returns:
+        A PointSet of M points (M, 3) float64 with unit normals (M, 3) and the cloud's viewpoint.
+
+    Raises:
+        InvalidPointCloudError: a bad cloud. InvalidArgumentError: a bad voxel;
+        TooFewPointsError (an InvalidArgumentError) for one that leaves fewer than 16 points.
+    """
+    ps = as_point_set(cloud, name=name, min_points=MIN_CLOUD_POINTS)
+    voxel = check_positive("voxel_size", voxel_size)
+    down = _downsample_with_normals(ps, voxel, config or RegistrationConfig())
+    if len(down) < MIN_CLOUD_POINTS:
+        raise TooFewPointsError(voxel, len(down), len(ps), name)
+    return down
+
+
+def _downsample_with_normals(ps: PointSet, voxel: float, cfg: RegistrationConfig) -> PointSet:
+    pcd = to_legacy_point_cloud(ps.points, ps.normals).voxel_down_sample(voxel)
+    points = np.asarray(pcd.points).copy()
+    if ps.normals is not None:
+        normals = np.asarray(pcd.normals).copy()
+        length = np.linalg.norm(normals, axis=1)
+        if (length > 1e-6).all():
+            return PointSet(points, normals / length[:, None], ps.viewpoint)
+    return PointSet(points, estimate_normals(points, radius=cfg.normal_radius_factor * voxel, max_nn=cfg.normal_max_nn), ps.viewpoint)
+
+
+def describe_cloud(ps: PointSet, seeds: np.ndarray, *, features: GraphiteExtractor | str, voxel_size: float,
+                   config: RegistrationConfig | None = None, min_score: float | None = None, anchor: str = "seeds",
+                   viewpoint=None, progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Describe the seeds of a prepared cloud, with Graphite or with Open3D FPFH.
+
+    Args:
+        ps: a cloud from :func:`prepare_cloud` (N points with unit normals).
+        seeds: (S,) int indices of the points to describe (e.g. from
+            :func:`~graphite_features.patches.select_seeds`).
+        features: a :class:`~graphite_features.GraphiteExtractor` (used as configured) or
+            ``"fpfh"`` (radius ``config.fpfh_radius_factor * voxel_size``, ``fpfh_max_nn``).
+        voxel_size: the voxel ``ps`` was prepared with, in its units.
+        config: FPFH's factors (default ``RegistrationConfig()``).
+        min_score: Graphite only: keep the patches whose score exceeds it.
+        anchor: Graphite only: a descriptor stands for its seed ("seeds") or for its patch's
+            keypoint ("keypoints").
+        viewpoint: the sensor position (3,) in ``ps``'s coordinates, or None. Graphite: patch
+            frames face it (None: the extractor's rule, :meth:`GraphiteExtractor.viewpoint_for`).
+            FPFH: normals are flipped to face it first (None: as they are).
+        progress: optional ``progress(done, total)``, called as patches are described.
+
+    Returns:
+        Descriptors (S', D) (float32 Graphite, D = 32; float64 FPFH, D = 33) and the cloud index
+        (S',) int64 of the point each one stands for (S' = S unless ``min_score`` drops some).
+    """
+    if isinstance(features, str):
+        if features != "fpfh":
+            raise InvalidArgumentError(f"features must be a GraphiteExtractor or 'fpfh', got {features!r}")
+        if min_score is not None or anchor != "seeds":
+            raise InvalidArgumentError("min_score and anchor='keypoints' apply to Graphite only: FPFH has no score and no keypoints")
+        return _describe_fpfh(ps, seeds, voxel_size, config or RegistrationConfig(), viewpoint, progress)
+    if anchor not in ("seeds", "keypoints"):
+        raise InvalidArgumentError(f"anchor must be 'seeds' or 'keypoints', got {anchor!r}")
+    # Seed-anchored matching without a score filter needs no keypoint branch.
+    result = features.describe(ps, seeds, keypoints=anchor == "keypoints" or min_score is not None, progress=progress,
+                               viewpoint=viewpoint)
+    keep = np.ones(len(seeds), dtype=bool) if min_score is None else result.scores > min_score
+    where = result.keypoint_indices if anchor == "keypoints" else result.seeds
+    return result.descriptors[keep], where[keep]
+
+
+def _describe_fpfh(ps: PointSet, seeds: np.ndarray, voxel: float, cfg: RegistrationConfig, viewpoint,
+                   progress) -> tuple[np.ndarray, np.ndarray]:
+    if progress is not None:
+        progress(0, len(seeds))
+    normals = ps.normals if viewpoint is None else orient_normals(ps.points, ps.normals, viewpoint)
+    fpfh = reg.compute_fpfh_feature(to_legacy_point_cloud(ps.points, normals), o3d.geometry.KDTreeSearchParamHybrid(
+        radius=cfg.fpfh_radius_factor * voxel, max_nn=cfg.fpfh_max_nn))
+    if progress is not None:
+        progress(len(seeds), len(seeds))
+    return np.asarray(fpfh.data).T[seeds], np.asarray(seeds)
+
+
+def match_correspondences(source_descriptors: np.ndarray, source_indices: np.ndarray, target_descriptors: np.ndarray,
+                          target_indices: np.ndarray, *, mutual: bool = True) -> np.ndarray:
+    """Nearest-neighbour descriptor matches as point correspondences for RANSAC.
+
+    With ``mutual``, fewer than 3 mutual matches fall back to the one-way matches, with a
+    GraphiteWarning saying so (RANSAC cannot start from fewer than 3).
+
+    Args:
+        source_descriptors, target_descriptors: (S, D) and (T, D) descriptors.
+        source_indices, target_indices: (S,) and (T,) cloud index of the point each descriptor
+            stands for (the second output of :func:`describe_cloud`).
+        mutual: keep only pairs that are each other's nearest neighbour.
+
+    Returns:
+        (K, 2) int32 rows (source point index, target point index), K >= 3.
+
+    Raises:
+        RegistrationFailed: fewer than 3 descriptors on a side, or fewer than 3 matches.
+    """
+    if len(source_descriptors) < MIN_CORRESPONDENCES or len(target_descriptors) < MIN_CORRESPONDENCES:
+        raise RegistrationFailed(f"{len(source_descriptors)} source and {len(target_descriptors)} target descriptors "
+                                 f"({MIN_CORRESPONDENCES} needed in each)")
+    pairs = match(source_descriptors, target_descriptors, mutual=mutual)
+    if len(pairs) < MIN_CORRESPONDENCES and mutual:
+        warnings.warn(f"only {len(pairs)} mutual matches; using one-way matches instead", GraphiteWarning, stacklevel=2)
+        pairs = match(source_descriptors, target_descriptors, mutual=False)
+    if len(pairs) < MIN_CORRESPONDENCES:
+        raise RegistrationFailed(f"{len(pairs)} correspondences ({MIN_CORRESPONDENCES} needed)")
+    return np.ascontiguousarray(np.stack([source_indices[pairs[:, 0]], target_indices[pairs[:, 1]]], axis=1), dtype=np.int32)
+
+
+def _legacy(cloud) -> o3d.geometry.PointCloud:
+    if isinstance(cloud, o3d.geometry.PointCloud):
+        return cloud
+    if isinstance(cloud, PointSet):
+        return to_legacy_point_cloud(cloud.points, cloud.normals)
+    return to_legacy_point_cloud(np.asarray(cloud, dtype=np.float64))
+
+
+def solve_ransac(source, target, correspondences: np.ndarray, distance: float, *,
+                 config: RegistrationConfig | None = None, seed: int = 0) -> reg.RegistrationResult:
+    """Open3D ``registration_ransac_based_on_correspondence`` with ``register``'s checkers.
+
+    Point-to-point estimation without scaling from 3 correspondences at a time, edge-length
+    (``config.edge_length_similarity``) and distance (``distance``) checkers, at most
+    ``config.max_iteration`` iterations at ``config.confidence``; seeded and single-threaded so
+    the same inputs give the same pose (:func:`reproducible_open3d`).
+
+    Args:
+        source, target: prepared PointSets, legacy Open3D clouds or (N, 3) arrays.
+        correspondences: (K, 2) int (source point index, target point index).
+        distance: inlier distance in the clouds' units.
+        config: RANSAC's settings (default ``RegistrationConfig()``).
+        seed: seeds Open3D's RNG.
+
+    Returns:
+        Open3D's ``RegistrationResult`` (transformation maps source into target).
+    """
+    cfg = config or RegistrationConfig()
+    checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.edge_length_similarity),
+                reg.CorrespondenceCheckerBasedOnDistance(distance)]
+    corres = o3d.utility.Vector2iVector(np.ascontiguousarray(correspondences, dtype=np.int32))
+    with reproducible_open3d(seed):
+        return reg.registration_ransac_based_on_correspondence(
+            _legacy(source), _legacy(target), corres, distance, reg.TransformationEstimationPointToPoint(False),
+            MIN_CORRESPONDENCES, checkers, reg.RANSACConvergenceCriteria(cfg.max_iteration, cfg.confidence))
+
+
+def refine_icp(source, target, transformation, distance: float, *, seed: int = 0) -> reg.RegistrationResult:
+    """Point-to-plane ICP from ``transformation`` (50 iterations at most), as ``register`` refines.
+
+    Args:
+        source, target: prepared PointSets or legacy Open3D clouds; the target needs normals.
+        transformation: (4, 4) initial pose mapping source into target.
+        distance: correspondence distance in the clouds' units.
+        seed: seeds Open3D's RNG (ICP runs single-threaded, so results repeat exactly).
+
+    Returns:
+        Open3D's ``RegistrationResult``.
+    """
+    with reproducible_open3d(seed):
+        return reg.registration_icp(_legacy(source), _legacy(target), distance, np.asarray(transformation, dtype=np.float64),
+                                    reg.TransformationEstimationPointToPlane(),
+                                    reg.ICPConvergenceCriteria(max_iteration=ICP_MAX_ITERATION))

@@ -1,0 +1,99 @@
+"""register's stages as public functions: composing them gives register's result, each refuses bad input."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import graphite_features as gf
+from graphite_features import pipeline
+from graphite_features.patches import select_seeds
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def object_pair(duck_cloud):
+    """The duck and its copy moved by T (4, 4), point for point."""
+    angle = 0.4
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
+    T[:3, 3] = (0.2, -0.1, 0.3)
+    src = np.ascontiguousarray(duck_cloud[:, :3], dtype=np.float64)
+    return src, src @ T[:3, :3].T + T[:3, 3], T
+
+
+def _compose(src, tgt, voxel, features, seed=0, viewpoint=None, icp=True):
+    """register's composition, written out as a caller of the stages writes it."""
+    cfg = gf.RegistrationConfig()
+    s, t = gf.prepare_cloud(src, voxel, name="source"), gf.prepare_cloud(tgt, voxel, name="target")
+    count, method = (cfg.num_seeds, "fps") if features == "fpfh" else (features.num_seeds, features.seed_method)
+    described = [gf.describe_cloud(c, select_seeds(c.points, None, default_count=count, method=method, rng_seed=seed + k),
+                                   features=features, voxel_size=voxel, viewpoint=viewpoint) for k, c in enumerate((s, t))]
+    corres = gf.match_correspondences(*described[0], *described[1])
+    result = gf.solve_ransac(s, t, corres, cfg.ransac_distance_factor * voxel, seed=seed)
+    return gf.refine_icp(s, t, result.transformation, cfg.icp_distance_factor * voxel, seed=seed) if icp else result
+
+
+@pytest.mark.parametrize("kind", ["graphite", "fpfh"])
+def test_the_stages_composed_give_register_s_result_bit_for_bit(kind, object_pair, object_extractor):
+    src, tgt, _ = object_pair
+    features = object_extractor.replace(num_seeds=120, num_threads=1) if kind == "graphite" else "fpfh"
+    viewpoint = (0.0, 0.0, 3.0)
+    composed = _compose(src, tgt, 0.05, features, seed=2, viewpoint=viewpoint)
+    registered = gf.register(src, tgt, 0.05, features=features, seed=2, viewpoint=viewpoint, num_threads=1)
+    np.testing.assert_array_equal(np.asarray(composed.transformation), np.asarray(registered.transformation))
+    assert composed.fitness == registered.fitness
+
+
+def test_prepare_cloud_keeps_the_input_and_refuses_an_oversized_voxel(object_pair):
+    src = object_pair[0].copy()
+    before = src.copy()
+    ps = gf.prepare_cloud(src, 0.05)
+    np.testing.assert_array_equal(src, before)
+    assert ps.points.dtype == np.float64 and np.allclose(np.linalg.norm(ps.normals, axis=1), 1.0)
+    with pytest.raises(pipeline.TooFewPointsError, match=r"leaves only \d+ of the scan's \d+ points \(16 needed\); use a smaller"):
+        gf.prepare_cloud(src, 5.0, name="scan")
+    with pytest.raises(gf.InvalidArgumentError, match="voxel_size"):
+        gf.prepare_cloud(src, -1.0)
+
+
+def test_describe_cloud_refuses_what_fpfh_has_not(object_pair):
+    ps = gf.prepare_cloud(object_pair[0], 0.05)
+    seeds = np.arange(10)
+    desc, where = gf.describe_cloud(ps, seeds, features="fpfh", voxel_size=0.05)
+    assert desc.shape == (10, 33) and np.array_equal(where, seeds)
+    for bad in (dict(min_score=0.2), dict(anchor="keypoints")):
+        with pytest.raises(gf.InvalidArgumentError, match="Graphite only"):
+            gf.describe_cloud(ps, seeds, features="fpfh", voxel_size=0.05, **bad)
+    with pytest.raises(gf.InvalidArgumentError, match="GraphiteExtractor or 'fpfh'"):
+        gf.describe_cloud(ps, seeds, features="shot", voxel_size=0.05)
+
+
+def test_match_correspondences_falls_back_aloud_and_fails_below_three():
+    a = np.eye(4, dtype=np.float32)
+    b = np.array([[1, 0, 0, 0], [0.9, 0.1, 0, 0], [0.8, 0.2, 0, 0]], dtype=np.float32)  # every b is nearest a[0]
+    idx_a, idx_b = np.array([10, 11, 12, 13]), np.array([20, 21, 22])
+    with pytest.warns(gf.GraphiteWarning, match="only 1 mutual matches; using one-way matches instead"):
+        corres = gf.match_correspondences(a, idx_a, b, idx_b)
+    assert corres.dtype == np.int32 and set(corres[:, 0]) <= set(idx_a) and set(corres[:, 1]) <= set(idx_b)
+    with pytest.raises(pipeline.RegistrationFailed, match="3 needed"):
+        gf.match_correspondences(a[:2], idx_a[:2], b, idx_b)
+
+
+def test_solve_ransac_takes_arrays_and_repeats(object_pair):
+    src, tgt, T = object_pair
+    idx = np.arange(0, len(src), 7)
+    corres = np.stack([idx, idx], axis=1)  # object_pair's target is the moved source, point for point
+    runs = [np.asarray(gf.solve_ransac(src, tgt, corres, 0.02, seed=5).transformation) for _ in range(2)]
+    np.testing.assert_array_equal(runs[0], runs[1])
+    np.testing.assert_allclose(runs[0], T, atol=1e-6)
+
+
+def test_the_harness_and_the_speed_benchmark_solve_through_the_sdk():
+    """No second copy of the pipeline: the benchmarks call Open3D's RANSAC and ICP only through the stages."""
+    bench = ROOT / "benchmarks" / "graphite_bench"
+    for path in sorted(bench.glob("*.py")):
+        text = path.read_text()
+        for call in (".registration_ransac_based_on_correspondence(", ".registration_icp("):
+            assert call not in text, f"{path.name} calls {call} itself"
