@@ -23,15 +23,13 @@ from pathlib import Path
 import numpy as np
 
 import graphite_features as gf
+from graphite_features.errors import check_transformation
 from graphite_features.metrics import relative_pose_errors
 
 
 def load_matrix(path: str) -> np.ndarray:
     """A 4x4 matrix from .npy or a whitespace-separated text file."""
-    T = np.load(path) if path.endswith(".npy") else np.loadtxt(path)
-    if T.shape != (4, 4):
-        raise gf.InvalidArgumentError(f"{path!r} must hold a 4x4 matrix, got shape {T.shape}")
-    return T
+    return check_transformation(np.load(path) if path.endswith(".npy") else np.loadtxt(path), repr(path))
 
 
 def main(argv=None) -> int:

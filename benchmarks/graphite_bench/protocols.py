@@ -42,6 +42,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from graphite_features.errors import check_transformation
+
 __all__ = [
     "MESH_EXTENSIONS",
     "ObjectPair",
@@ -466,9 +468,8 @@ def load_3dmatch_pair(folder: PathLike) -> tuple[np.ndarray, np.ndarray, np.ndar
     for arr, name in ((src, "src.npy"), (ref, "ref.npy")):
         if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] == 0:
             raise ValueError(f"{name} must hold an (N, 3) array; got {arr.shape}")
-    if gt.shape != (4, 4):
-        raise ValueError(f"gt.npy must hold a (4, 4) array; got {gt.shape}")
-    for arr, name in ((src, "src.npy"), (ref, "ref.npy"), (gt, "gt.npy")):
+    gt = check_transformation(gt, "gt.npy")
+    for arr, name in ((src, "src.npy"), (ref, "ref.npy")):
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"{name} contains NaN or inf values")
     return src, ref, gt

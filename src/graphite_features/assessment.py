@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .errors import InvalidArgumentError, check_positive
+from .errors import check_positive, check_transformation
 from .io.conversion import as_point_set, estimate_normals
 
 #: Defaults of :func:`assess_registration`, chosen on the cases in tests/test_assessment.py.
@@ -30,18 +30,9 @@ def as_transformation(transformation) -> np.ndarray:
     """A (4, 4) float64 copy of ``transformation`` (an array or an Open3D ``RegistrationResult``).
 
     Raises:
-        InvalidArgumentError: not a finite 4 x 4 matrix.
+        InvalidArgumentError: not a finite 4 x 4 matrix (see :func:`graphite_features.errors.check_transformation`).
     """
-    T = getattr(transformation, "transformation", transformation)
-    try:
-        T = np.array(T, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InvalidArgumentError(f"transformation must be a (4, 4) matrix, got {type(T).__name__}") from exc
-    if T.shape != (4, 4):
-        raise InvalidArgumentError(f"transformation must be a (4, 4) matrix, got shape {T.shape}")
-    if not np.isfinite(T).all():
-        raise InvalidArgumentError("transformation holds NaN or inf")
-    return T
+    return check_transformation(transformation)
 
 
 def is_unregistered(transformation, fitness: float, scale: float, *, min_fitness: float = MIN_FITNESS) -> bool:

@@ -66,3 +66,35 @@ def check_viewpoint(value: object, name: str = "viewpoint") -> np.ndarray:
     if v.shape != (3,) or not np.isfinite(v).all():
         raise InvalidArgumentError(f"{name} must be three finite numbers (x, y, z), got {value!r}")
     return v
+
+
+def check_transformation(value: object, name: str = "transformation", *, batched: bool | None = False) -> np.ndarray:
+    """Return ``value`` as a float64 copy of a finite 4 x 4 matrix, else raise InvalidArgumentError.
+
+    The one check of homogeneous transformations: ``assess_registration``, the pictures of
+    :mod:`graphite_features.viz`, :mod:`graphite_features.metrics` and the benchmark harness use it.
+
+    Args:
+        value: an array-like, or anything with a ``.transformation`` (an Open3D ``RegistrationResult``).
+        name: what the message calls it.
+        batched: False: one (4, 4) matrix; True: a stack (B, 4, 4) with B >= 1; None: either
+            (a stack may then be empty).
+
+    Raises:
+        InvalidArgumentError (a ValueError): not numbers, the wrong shape, or NaN / inf.
+    """
+    T = getattr(value, "transformation", value)
+    try:
+        T = np.array(T, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidArgumentError(f"{name} must be a (4, 4) matrix, got {type(T).__name__}") from exc
+    one, stack = T.shape == (4, 4), T.ndim == 3 and T.shape[1:] == (4, 4)
+    if batched is False and not one:
+        raise InvalidArgumentError(f"{name} must be a (4, 4) matrix, got shape {T.shape}")
+    if batched is True and not (stack and T.shape[0] >= 1):
+        raise InvalidArgumentError(f"{name} must have shape (B, 4, 4) with B >= 1, got shape {T.shape}")
+    if batched is None and not (one or stack):
+        raise InvalidArgumentError(f"{name} must have shape (4, 4) or (B, 4, 4), got shape {T.shape}")
+    if not np.isfinite(T).all():
+        raise InvalidArgumentError(f"{name} holds NaN or inf")
+    return T

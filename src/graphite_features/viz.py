@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import GraphiteError, InvalidArgumentError, check_positive_int
+from .errors import GraphiteError, InvalidArgumentError, check_positive_int, check_transformation
 from .io.conversion import as_point_set
 
 __all__ = [
@@ -137,14 +137,6 @@ def _transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
-def _as_transformation(transformation) -> np.ndarray:
-    """A (4, 4) rigid transformation from an array or anything with ``.transformation``."""
-    T = np.asarray(getattr(transformation, "transformation", transformation), dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise InvalidArgumentError(f"transformation must be a finite (4, 4) matrix, got shape {T.shape}")
-    return T
-
-
 def _limits(*clouds: np.ndarray, margin: float = 0.03) -> tuple[np.ndarray, float]:
     """Centre (3,) and half-width of one cube holding every cloud (shared, equal-aspect axes)."""
     allp = np.concatenate(clouds, axis=0)
@@ -242,7 +234,7 @@ def plot_registration(
     path = check_image_path(path)
     view = _check_view(view)
     max_points = check_positive_int("max_points", max_points)
-    T = _as_transformation(transformation)
+    T = check_transformation(transformation)
     src = _subsample(_points(source, "source"), max_points, seed=0)
     tgt = _subsample(_points(target, "target"), max_points, seed=1)
     moved = _transform(src, T)
