@@ -42,7 +42,7 @@ import open3d as o3d
 
 import graphite_features as gf
 from graphite_features.demo import load_sample_pair
-from graphite_features.metrics import relative_pose_errors
+from graphite_features.metrics import registration_success, relative_pose_errors
 
 reg = o3d.pipelines.registration
 
@@ -124,7 +124,7 @@ def main(argv=None) -> int:
     print(f"fitness {result.fitness:.4f}  inlier_rmse {result.inlier_rmse:.4f}")
     if gt is not None:
         rre, rte = relative_pose_errors(result.transformation, gt)
-        ok = rre < 15 and rte < 0.3
+        ok = registration_success(result.transformation, gt)
         print(f"rotation error {rre:.2f} deg  translation error {rte:.3f} m  {'success' if ok else 'FAILED'} "
               "(3DMatch rule: < 15 deg and < 0.3 m)")
     return 0

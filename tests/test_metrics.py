@@ -1,4 +1,5 @@
-"""Tests for graphite_features.metrics."""
+"""Tests for graphite_features.metrics: the pose errors and the success rule the SDK keeps
+(the benchmark metrics are tested in tests/test_bench_metrics.py)."""
 
 import numpy as np
 import pytest
@@ -6,16 +7,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+import graphite_features as gf
+from graphite_features import demo
+from graphite_features.assessment import as_transformation
+from graphite_features.errors import check_transformation
 from graphite_features.metrics import (
-    euler_errors,
-    feature_match_recall,
-    inlier_ratio,
+    SUCCESS_RRE_DEG,
+    SUCCESS_RTE,
     registration_success,
     relative_pose_errors,
     rotation_error_deg,
-    summarize_object_registration,
     translation_error,
-    translation_errors,
 )
 
 
@@ -43,12 +45,6 @@ def test_identity_gives_zero_errors():
     assert rotation_error_deg(I4, I4) == 0.0
     assert translation_error(np.zeros(3), np.zeros(3)) == 0.0
     assert relative_pose_errors(I4, I4) == (0.0, 0.0)
-    R = np.stack([I3] * 4)
-    assert euler_errors(R, R) == {"mse": 0.0, "rmse": 0.0, "mae": 0.0}
-    assert translation_errors(np.zeros((4, 3)), np.zeros((4, 3))) == {"mse": 0.0, "rmse": 0.0, "mae": 0.0}
-    s = summarize_object_registration(np.stack([I4] * 3), np.stack([I4] * 3))
-    assert s["rot_rmse"] == 0.0 and s["trans_rmse"] == 0.0
-    assert s["success_rate"] == 1.0 and s["median_rre"] == 0.0 and s["num_pairs"] == 3
 
 
 def test_ten_degrees_about_z():
@@ -88,84 +84,7 @@ def test_rre_matches_scipy_relative_angle(seed_a, seed_b):
     assert got == pytest.approx(rotation_error_deg(Rb.as_matrix(), Ra.as_matrix()), abs=1e-9)
 
 
-# --------------------------------------------------------------------------- DCP metrics
-def test_euler_errors_match_hand_computation():
-    # sample 1: errors (z, y, x) = (1, -2, 3) deg; sample 2: (0, 0, 4) deg
-    R_gt = np.stack([_zyx(10, 20, 30), _zyx(5, 15, 25)])
-    R_est = np.stack([_zyx(11, 18, 33), _zyx(5, 15, 29)])
-    diffs = np.array([1, -2, 3, 0, 0, 4], dtype=float)
-    out = euler_errors(R_est, R_gt)
-    assert out["mse"] == pytest.approx(np.mean(diffs**2))  # 30 / 6 = 5
-    assert out["mse"] == pytest.approx(5.0)
-    assert out["rmse"] == pytest.approx(np.sqrt(5.0))
-    assert out["mae"] == pytest.approx(10.0 / 6.0)
-    # DCP compares against the sampled angles directly: same numbers
-    out2 = euler_errors(R_est, euler_gt_deg=[[10, 20, 30], [5, 15, 25]])
-    for k in out:
-        assert out2[k] == pytest.approx(out[k])
-
-
-def test_euler_errors_are_not_wrapped():
-    # 179 vs -179 deg about z: geodesically 2 deg apart, DCP's Euler metric says 358
-    out = euler_errors(_zyx(179, 0, 0)[None], _zyx(-179, 0, 0)[None])
-    assert out["mae"] == pytest.approx(358.0 / 3.0)
-    assert rotation_error_deg(_zyx(179, 0, 0), _zyx(-179, 0, 0)) == pytest.approx(2.0)
-
-
-def test_translation_errors_hand_computation():
-    t_gt = np.zeros((2, 3))
-    t_est = np.array([[0.1, -0.2, 0.0], [0.0, 0.0, 0.3]])
-    out = translation_errors(t_est, t_gt)
-    assert out["mse"] == pytest.approx((0.01 + 0.04 + 0.09) / 6)
-    assert out["rmse"] == pytest.approx(np.sqrt((0.01 + 0.04 + 0.09) / 6))
-    assert out["mae"] == pytest.approx(0.6 / 6)
-
-
-def test_summarize_object_registration_success_rate():
-    T_gt = np.stack([np.eye(4)] * 4)
-    T_est = np.stack([_T(_rz(a), [0.0, 0.0, 0.1 * i]) for i, a in enumerate((0.0, 2.0, 4.9, 6.0))])
-    s = summarize_object_registration(T_est, T_gt)
-    assert s["success_rate"] == pytest.approx(0.75)
-    assert s["median_rre"] == pytest.approx((2.0 + 4.9) / 2)
-    assert s["mean_rte"] == pytest.approx(0.15)
-    assert s["rot_mse"] == pytest.approx(np.mean(np.array([0, 0, 0, 2, 0, 0, 4.9, 0, 0, 6, 0, 0]) ** 2))
-    assert s["trans_mae"] == pytest.approx(0.6 / 12)
-    assert summarize_object_registration(T_est, T_gt, success_deg=10)["success_rate"] == 1.0
-    strict = summarize_object_registration(T_est, T_gt, success_deg=10, success_trans=0.15)
-    assert strict["success_rate"] == pytest.approx(0.5)
-
-
-# --------------------------------------------------------------------------- scan metrics
-def test_inlier_ratio_with_known_outliers():
-    rng = np.random.default_rng(0)
-    src = rng.uniform(-1, 1, size=(100, 3))
-    T = _T(_rz(30.0), [0.5, -0.2, 1.0])
-    tgt = src @ T[:3, :3].T + T[:3, 3]
-    tgt[:70] += rng.normal(scale=0.01, size=(70, 3))  # inliers: small noise
-    direction = rng.normal(size=(30, 3))
-    tgt[70:] += 0.5 * direction / np.linalg.norm(direction, axis=1, keepdims=True)  # outliers
-    assert inlier_ratio(src, tgt, T, tau1=0.1) == pytest.approx(0.70)
-    assert inlier_ratio(src, tgt, T, tau1=1.0) == pytest.approx(1.0)
-    # with the wrong pose nothing matches
-    assert inlier_ratio(src, tgt, np.eye(4), tau1=0.1) < 0.1
-    assert inlier_ratio(np.zeros((0, 3)), np.zeros((0, 3)), T) == 0.0
-
-
-def test_inlier_ratio_threshold_is_strict():
-    src = np.zeros((2, 3))
-    tgt = np.array([[0.1, 0.0, 0.0], [0.05, 0.0, 0.0]])
-    assert inlier_ratio(src, tgt, np.eye(4), tau1=0.1) == pytest.approx(0.5)
-
-
-def test_feature_match_recall():
-    assert feature_match_recall([0.04, 0.05, 0.5, 0.0]) == pytest.approx(0.5)  # >= tau2 passes
-    assert feature_match_recall(np.array([0.2, 0.3]), tau2=0.25) == pytest.approx(0.5)
-    with pytest.raises(ValueError):
-        feature_match_recall([])
-    with pytest.raises(ValueError):
-        feature_match_recall([1.5])
-
-
+# --------------------------------------------------------------------------- success rule
 def test_registration_success():
     T_gt = np.eye(4)
     assert registration_success(_T(_rz(14.0), [0.29, 0, 0]), T_gt) is True
@@ -187,18 +106,8 @@ def test_registration_success():
         (translation_error, (np.zeros(4), np.zeros(4))),
         (relative_pose_errors, (np.eye(3), np.eye(3))),
         (relative_pose_errors, (np.eye(4), np.stack([np.eye(4)] * 2))),
-        (euler_errors, (np.eye(3), np.eye(3))),
-        (euler_errors, (np.stack([np.eye(3)] * 2), np.stack([np.eye(3)] * 3))),
-        (euler_errors, (np.stack([np.eye(3)] * 2),)),
-        (translation_errors, (np.zeros(3), np.zeros(3))),
-        (translation_errors, (np.zeros((2, 3)), np.zeros((3, 3)))),
-        (summarize_object_registration, (np.eye(4), np.eye(4))),
-        (summarize_object_registration, (np.zeros((0, 4, 4)), np.zeros((0, 4, 4)))),
-        (inlier_ratio, (np.zeros((5, 3)), np.zeros((4, 3)), np.eye(4))),
-        (inlier_ratio, (np.zeros((5, 2)), np.zeros((5, 2)), np.eye(4))),
-        (inlier_ratio, (np.zeros((5, 3)), np.zeros((5, 3)), np.eye(3))),
-        (feature_match_recall, (np.zeros((2, 2)),)),
         (registration_success, (np.eye(3), np.eye(3))),
+        (relative_pose_errors, (np.full((4, 4), np.nan), np.eye(4))),
     ],
 )
 def test_shape_errors_raise_value_error(fn, args):
@@ -211,5 +120,51 @@ def test_non_finite_input_raises():
     bad[0, 0] = np.nan
     with pytest.raises(ValueError):
         rotation_error_deg(bad, np.eye(3))
-    with pytest.raises(ValueError):
-        inlier_ratio(np.full((2, 3), np.inf), np.zeros((2, 3)), np.eye(4))
+
+
+def test_pose_errors_take_a_registration_result():
+    class Result:
+        transformation = _T(_rz(10.0), [0.0, 0.0, 0.2])
+
+    rre, rte = relative_pose_errors(Result(), np.eye(4))
+    assert rre == pytest.approx(10.0, abs=1e-9) and rte == pytest.approx(0.2)
+    assert registration_success(Result(), np.eye(4)) is True
+
+
+def test_the_success_rule_is_15_degrees_and_0_3():
+    assert (SUCCESS_RRE_DEG, SUCCESS_RTE) == (15.0, 0.3)
+    assert (demo.SUCCESS_RRE_DEG, demo.SUCCESS_RTE_M) == (SUCCESS_RRE_DEG, SUCCESS_RTE)
+    assert registration_success(_T(_rz(14.99)), np.eye(4)) and not registration_success(_T(_rz(15.01)), np.eye(4))
+    assert registration_success(_T(t=[0.299, 0, 0]), np.eye(4)) and not registration_success(_T(t=[0.3, 0, 0]), np.eye(4))
+
+
+# --------------------------------------------------------------------------- the one 4x4 check
+def test_check_transformation():
+    T = _T(_rz(5.0), [1.0, 2.0, 3.0])
+    out = check_transformation(T.tolist())
+    assert out.dtype == np.float64 and out.shape == (4, 4) and np.array_equal(out, T)
+    out[0, 0] = 7.0
+    assert T[0, 0] != 7.0  # a copy
+
+    class Result:
+        transformation = T
+
+    assert np.array_equal(check_transformation(Result()), T)
+    stack = np.stack([T, T])
+    assert check_transformation(stack, batched=True).shape == (2, 4, 4)
+    assert check_transformation(stack, batched=None).shape == (2, 4, 4)
+    assert check_transformation(T, batched=None).shape == (4, 4)
+    for value, batched, match in [(np.eye(3), False, "T must be a \\(4, 4\\) matrix"), (stack, False, "shape"),
+                                  (T, True, "B, 4, 4"), (np.zeros((0, 4, 4)), True, "B >= 1"),
+                                  (np.eye(3), None, "shape"), (np.full((4, 4), np.inf), False, "NaN or inf"),
+                                  ("abc", False, "str"), ([[1, 2], [3]], False, "list")]:
+        with pytest.raises(gf.InvalidArgumentError, match=match):
+            check_transformation(value, "T", batched=batched)
+
+
+def test_every_4x4_check_is_the_one_helper():
+    bad = np.eye(3)
+    for call in (lambda: as_transformation(bad), lambda: relative_pose_errors(bad, bad),
+                 lambda: gf.assess_registration(np.zeros((10, 3)), np.zeros((10, 3)), bad, 0.1)):
+        with pytest.raises(gf.InvalidArgumentError, match="must be a \\(4, 4\\) matrix|must have shape \\(4, 4\\) or"):
+            call()

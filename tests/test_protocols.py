@@ -9,6 +9,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from graphite_bench.metrics import inlier_ratio
 from graphite_bench.protocols import (
     ObjectPair,
     crop_by_plane,
@@ -21,7 +22,6 @@ from graphite_bench.protocols import (
     make_object_pair,
     split_meshes,
 )
-from graphite_features.metrics import inlier_ratio
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 MESH_DIR = DATA / "meshes"

@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation
 from graphite_features.errors import InvalidArgumentError
 from graphite_features.extractor import GraphiteExtractor
 from graphite_features.io.conversion import read_point_cloud, to_legacy_point_cloud
+from graphite_features.metrics import SUCCESS_RRE_DEG
 
 from .descriptors import DescriptorCache, FpfhMethod, GraphiteMethod
 from .pair_protocol import RansacSettings, Thresholds
@@ -41,7 +42,7 @@ FPFH_RADII_VOXELS = (2.5, 5.0, 7.5, 10.0, 12.5)
 FPFH_MAX_NN = 500
 #: Pairs of ``--quick``.
 QUICK_PAIRS = 2
-THRESHOLDS = Thresholds(tau1=4 * VOXEL, tau2=0.05, ransac_distance=2 * VOXEL, rre_deg=15.0, rte=12 * VOXEL)
+THRESHOLDS = Thresholds(tau1=4 * VOXEL, tau2=0.05, ransac_distance=2 * VOXEL, rre_deg=SUCCESS_RRE_DEG, rte=12 * VOXEL)
 
 
 def read_poses(path: str | Path) -> dict[str, np.ndarray]:

@@ -16,8 +16,10 @@ import open3d as o3d
 
 from graphite_features.io.conversion import to_legacy_point_cloud
 from graphite_features.matching import match_plain_and_mutual
-from graphite_features.metrics import feature_match_recall, inlier_ratio, registration_success, relative_pose_errors
+from graphite_features.metrics import SUCCESS_RRE_DEG, SUCCESS_RTE, registration_success, relative_pose_errors
 from graphite_features.registration import reproducible_open3d
+
+from .metrics import feature_match_recall, inlier_ratio
 
 reg = o3d.pipelines.registration
 
@@ -36,8 +38,8 @@ class Thresholds:
     tau1: float = 0.1
     tau2: float = 0.05
     ransac_distance: float = 0.05
-    rre_deg: float = 15.0
-    rte: float = 0.3
+    rre_deg: float = SUCCESS_RRE_DEG
+    rte: float = SUCCESS_RTE
 
 
 @dataclass(frozen=True)

@@ -41,7 +41,7 @@ def fixed_pairs(folder: Path, stride: int, offset: int = 0) -> list[tuple[int, i
 def run_curve(folder: Path, stride: int, seed_counts: list[int], score_seeds: list[int], threads: int,
               log=print, offset: int = 0, fpfh: bool = True) -> list[dict]:
     import graphite_features as gf
-    from graphite_features.metrics import relative_pose_errors
+    from graphite_features.metrics import registration_success
 
     pairs = fixed_pairs(folder, stride, offset)
     clouds = {}
@@ -62,8 +62,7 @@ def run_curve(folder: Path, stride: int, seed_counts: list[int], score_seeds: li
             t0 = time.perf_counter()
             result = gf.register(cloud(j), cloud(i), voxel_size=0.025, num_threads=threads, **options)
             times.append(time.perf_counter() - t0)
-            rre, rte = relative_pose_errors(np.asarray(result.transformation), T)
-            ok.append(bool(rre < 15.0 and rte < 0.3))
+            ok.append(registration_success(np.asarray(result.transformation), T))
         row = {"setting": name, "pairs": len(pairs), "recall": float(np.mean(ok)), "successes": ok,
                "median_s": float(np.median(times)), "mean_s": float(np.mean(times)), "load": os.getloadavg()[0]}
         rows.append(row)

@@ -15,18 +15,11 @@ from graphite_features.config import RegistrationConfig
 from graphite_features.extractor import GraphiteExtractor
 from graphite_features.io.conversion import PointSet
 from graphite_features.matching import match
-from graphite_features.metrics import (
-    feature_match_recall,
-    inlier_ratio,
-    registration_success,
-    relative_pose_errors,
-    rotation_error_deg,
-    summarize_object_registration,
-    symmetric_alignment_error,
-)
+from graphite_features.metrics import registration_success, relative_pose_errors, rotation_error_deg
 from graphite_features.patches import select_seeds
 from graphite_features.registration import describe_for_matching, downsample_with_normals, estimate_voxel_size, register
 
+from .metrics import feature_match_recall, inlier_ratio, summarize_object_registration, symmetric_alignment_error
 from .protocols import iter_object_pairs
 
 reg = o3d.pipelines.registration

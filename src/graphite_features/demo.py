@@ -13,11 +13,13 @@ from tqdm.auto import tqdm
 from .config import RegistrationConfig
 from .errors import InvalidArgumentError
 from .extractor import GraphiteExtractor
-from .metrics import relative_pose_errors
+from .metrics import SUCCESS_RRE_DEG, SUCCESS_RTE, registration_success, relative_pose_errors
 from .registration import register
 
-#: 3DMatch's registration success rule: rotation < 15 degrees and translation < 0.3 m.
-SUCCESS_RRE_DEG, SUCCESS_RTE_M = 15.0, 0.3
+#: 3DMatch's registration success rule (rotation < 15 degrees and translation < 0.3 m), defined in
+#: :mod:`graphite_features.metrics`; these names stay for callers that took them from here.
+SUCCESS_RTE_M = SUCCESS_RTE
+__all__ = ["SUCCESS_RRE_DEG", "SUCCESS_RTE_M", "load_sample_pair", "run_demo"]
 #: The sample pair's voxel (metres).
 SAMPLE_VOXEL = 0.025
 
@@ -78,7 +80,7 @@ def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, feature
         seconds = time.perf_counter() - t0
         T = np.asarray(result.transformation)
         rre, rte = relative_pose_errors(T, gt)
-        success = rre < SUCCESS_RRE_DEG and rte < SUCCESS_RTE_M
+        success = registration_success(T, gt)
         ok &= success
         np.savetxt(out_dir / f"transformation_{kind}.txt", T)
         written.append(f"transformation_{kind}.txt")
