@@ -11,7 +11,7 @@ import torch
 import trimesh
 
 import graphite_features as gf
-from graphite_bench.protocols import load_unit_mesh
+from graphite_train.meshes import load_unit_mesh
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

@@ -15,13 +15,10 @@ from graphite_bench.protocols import (
     crop_by_plane,
     dcp_pose,
     iter_object_pairs,
-    list_mesh_files,
     load_3dmatch_pair,
-    load_meshes,
-    load_unit_mesh,
     make_object_pair,
-    split_meshes,
 )
+from graphite_train.meshes import list_mesh_files, load_unit_mesh
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 MESH_DIR = DATA / "meshes"
@@ -187,46 +184,6 @@ def test_make_object_pair_rejects_bad_arguments(duck):
         make_object_pair(duck, 0, noise_sigma=-1)
 
 
-# --------------------------------------------------------------------------- meshes
-def test_every_shared_mesh_loads(mesh_files):
-    meshes, failures = load_meshes(MESH_DIR)
-    assert failures == {}, f"meshes failed to load: {failures}"
-    assert sorted(meshes) == sorted(p.stem for p in mesh_files)
-    for name, mesh in meshes.items():
-        v = np.asarray(mesh.vertices)
-        assert np.max(np.linalg.norm(v, axis=1)) == pytest.approx(1.0), name
-        np.testing.assert_allclose(0.5 * (v.min(0) + v.max(0)), 0.0, atol=1e-9, err_msg=name)
-        assert mesh.area > 0, name
-
-
-def test_load_unit_mesh_errors_and_multibody(tmp_path):
-    with pytest.raises(FileNotFoundError):
-        load_unit_mesh(tmp_path / "nope.ply")
-    empty = tmp_path / "empty.ply"
-    empty.write_bytes(b"")
-    with pytest.raises(ValueError):
-        load_unit_mesh(empty)
-    cloud = tmp_path / "cloud.ply"
-    trimesh.PointCloud(np.random.default_rng(0).normal(size=(50, 3))).export(cloud)
-    with pytest.raises(ValueError):
-        load_unit_mesh(cloud)
-    flat = tmp_path / "flat.ply"  # every face has zero area
-    trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [2, 0, 0]], faces=[[0, 1, 2]], process=False).export(flat)
-    with pytest.raises(ValueError):
-        load_unit_mesh(flat)
-    # a scene with two bodies is concatenated
-    a = trimesh.creation.box(extents=[1, 1, 1])
-    b = trimesh.creation.box(extents=[1, 1, 1])
-    b.apply_translation([3, 0, 0])
-    scene_path = tmp_path / "two.glb"
-    trimesh.Scene([a, b]).export(scene_path)
-    mesh = load_unit_mesh(scene_path)
-    assert len(mesh.faces) == 24
-    assert np.max(np.linalg.norm(mesh.vertices, axis=1)) == pytest.approx(1.0)
-    meshes, failures = load_meshes([scene_path, empty, cloud])
-    assert list(meshes) == ["two"] and set(failures) == {"empty", "cloud"}
-
-
 # --------------------------------------------------------------------------- 3DMatch
 def test_load_3dmatch_pair():
     if not PAIR_DIR.is_dir():
@@ -251,28 +208,3 @@ def test_load_3dmatch_pair_names_missing_file(tmp_path):
     np.save(tmp_path / "ref.npy", np.zeros((5, 2)))
     with pytest.raises(ValueError):
         load_3dmatch_pair(tmp_path)
-
-
-# --------------------------------------------------------------------------- split
-def test_split_meshes_deterministic_and_disjoint(mesh_files):
-    train, test = split_meshes(MESH_DIR, held_out_fraction=0.25, seed=0)
-    train2, test2 = split_meshes(str(MESH_DIR), held_out_fraction=0.25, seed=0)
-    assert train == train2 and test == test2
-    assert set(train).isdisjoint(test)
-    assert sorted(train + test) == sorted(mesh_files)
-    assert len(test) == 7
-    other_train, other_test = split_meshes(MESH_DIR, held_out_fraction=0.25, seed=1)
-    assert len(other_test) == 7 and other_test != test
-    assert split_meshes(MESH_DIR, held_out_fraction=0.0)[1] == []
-    with pytest.raises(ValueError):
-        split_meshes(MESH_DIR, held_out_fraction=1.5)
-
-
-def test_split_depends_only_on_names(tmp_path, mesh_files):
-    for p in mesh_files:
-        (tmp_path / p.name).write_bytes(b"")  # content is irrelevant to the split
-    (tmp_path / "notes.txt").write_text("not a mesh")
-    train, test = split_meshes(tmp_path)
-    ref_train, ref_test = split_meshes(MESH_DIR)
-    assert [p.name for p in test] == [p.name for p in ref_test]
-    assert [p.name for p in train] == [p.name for p in ref_train]

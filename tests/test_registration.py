@@ -59,7 +59,7 @@ def test_without_icp_and_inputs_untouched(object_pair):
 
 
 def test_voxel_size_estimate(object_pair):
-    from graphite_bench.protocols import load_unit_mesh
+    from graphite_train.meshes import load_unit_mesh
 
     src, _, _ = object_pair
     area = load_unit_mesh(data_path("meshes", "duck.ply")).area

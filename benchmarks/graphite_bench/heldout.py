@@ -1,11 +1,11 @@
 """Held-out evaluation of the shipped weights against Open3D FPFH (issue 3's acceptance table).
 
-Objects: the meshes that training held out (evaluation.split_meshes), unit-normalised, 1024
+Objects: the meshes that training held out (graphite_train.meshes.read_mesh_split), unit-normalised, 1024
 points, DCP poses (<= 45 deg per axis, translation in [-0.5, 0.5]), target resampled
 independently with gaussian noise sigma 0.01 clipped at 0.05. FPFH's radius is swept and its best
 used. Scans: inlier ratio of descriptor matches on ../shared/data/scans/3dmatch_pair.
 
-    python benchmarks/heldout_eval.py [--weights PATH] [--pairs-per-mesh 10]
+    python -m graphite_bench.heldout [--weights PATH] [--pairs-per-mesh 10]
 """
 
 from __future__ import annotations
@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 
 import graphite_features as gf
-from graphite_bench.protocols import load_3dmatch_pair, split_meshes
+from graphite_bench.protocols import load_3dmatch_pair
 from graphite_bench.tasks import best_fpfh_radius, object_registration, scan_descriptor_matching
+from graphite_train.meshes import read_mesh_split
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"  # beside a checkout of the repository
 
@@ -32,7 +33,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="also write the results here")
     args = ap.parse_args(argv)
     data = Path(args.data)
-    _, held_out = split_meshes(data / "meshes", held_out_fraction=0.25, seed=0)
+    held_out = read_mesh_split(data / "meshes").held_out
     ext = gf.GraphiteExtractor(weights=args.weights)
     common = dict(pairs_per_mesh=args.pairs_per_mesh, seed=0, noise_sigma=0.01, resample_target=True)
     print(f"held-out meshes ({len(held_out)}): {', '.join(p.stem for p in held_out)}")

@@ -2,7 +2,7 @@
 
 Object protocol (after ``WangYueFt/dcp`` ``data.py``; see ``ECOSYSTEM.md`` section 4):
 
-* meshes are normalised with :func:`load_unit_mesh` (bounding-box centre at the
+* meshes are normalised with :func:`graphite_train.meshes.load_unit_mesh` (bounding-box centre at the
   origin, farthest vertex on the unit sphere, like ModelNet40's unit-sphere
   objects);
 * a pose is drawn with :func:`dcp_pose`: each Euler angle uniform in
@@ -35,7 +35,7 @@ from __future__ import annotations
 import hashlib
 import math
 import warnings
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,146 +43,19 @@ import numpy as np
 import trimesh
 
 from graphite_features.errors import check_transformation
+from graphite_train.meshes import load_unit_mesh
 
 __all__ = [
-    "MESH_EXTENSIONS",
     "ObjectPair",
-    "list_mesh_files",
-    "load_unit_mesh",
-    "load_meshes",
     "dcp_pose",
     "crop_by_plane",
     "make_object_pair",
     "iter_object_pairs",
     "load_3dmatch_pair",
-    "split_meshes",
 ]
 
 PathLike = str | Path
 RngLike = np.random.Generator | int | np.random.SeedSequence | None
-
-#: File extensions treated as meshes by :func:`list_mesh_files` / :func:`split_meshes`.
-MESH_EXTENSIONS = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf", ".dae", ".3mf")
-
-
-# --------------------------------------------------------------------------- meshes
-def list_mesh_files(mesh_dir: PathLike) -> list[Path]:
-    """List mesh files in a folder (non-recursive), sorted by file name.
-
-    Args:
-        mesh_dir: Folder holding mesh files with an extension in
-            :data:`MESH_EXTENSIONS` (case-insensitive).
-
-    Returns:
-        Paths sorted by file name.
-
-    Raises:
-        FileNotFoundError: If ``mesh_dir`` is not an existing folder.
-    """
-    d = Path(mesh_dir)
-    if not d.is_dir():
-        raise FileNotFoundError(f"mesh folder not found: {d}")
-    files = [p for p in d.iterdir() if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS]
-    return sorted(files, key=lambda p: p.name)
-
-
-def _to_single_mesh(loaded, path: Path) -> trimesh.Trimesh:
-    """Concatenate whatever trimesh returned into one Trimesh."""
-    if isinstance(loaded, trimesh.Trimesh):
-        return loaded
-    if isinstance(loaded, trimesh.Scene):
-        geoms = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
-    elif isinstance(loaded, (list, tuple)):
-        geoms = [g for g in loaded if isinstance(g, trimesh.Trimesh)]
-    else:
-        geoms = []
-    if not geoms:
-        raise ValueError(f"{path.name}: file holds no triangle mesh (got {type(loaded).__name__})")
-    return geoms[0] if len(geoms) == 1 else trimesh.util.concatenate(geoms)
-
-
-def load_unit_mesh(path: PathLike) -> trimesh.Trimesh:
-    """Load a mesh and normalise it to the unit sphere.
-
-    Multi-body files and scenes are concatenated into one mesh. Faces with zero
-    area, faces touching non-finite vertices and unreferenced vertices are
-    dropped. The mesh is then translated so its axis-aligned bounding-box centre
-    is at the origin and scaled uniformly so that the **farthest vertex lies at
-    distance 1** from the origin (the object fits the unit sphere, as ModelNet40
-    objects do in DCP). Units of the file are irrelevant after this.
-
-    Args:
-        path: Mesh file readable by trimesh (PLY, OBJ, STL, GLB, ...).
-
-    Returns:
-        A new :class:`trimesh.Trimesh`, float64 vertices, max vertex norm 1.
-
-    Raises:
-        FileNotFoundError: If ``path`` does not exist.
-        ValueError: If the file cannot be parsed, has no faces, zero surface
-            area or zero extent.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"mesh file not found: {p}")
-    try:
-        loaded = trimesh.load(str(p), force="mesh")
-    except Exception as exc:  # trimesh raises many exception types on bad files
-        raise ValueError(f"{p.name}: could not be loaded by trimesh: {exc!r}") from exc
-    mesh = _to_single_mesh(loaded, p)
-
-    vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    faces = np.asarray(mesh.faces, dtype=np.int64)
-    if faces.ndim != 2 or faces.shape[0] == 0 or vertices.shape[0] == 0:
-        raise ValueError(f"{p.name}: mesh is empty (no faces)")
-    finite_v = np.all(np.isfinite(vertices), axis=1)
-    faces = faces[np.all(finite_v[faces], axis=1)]
-    if faces.shape[0]:
-        tri = vertices[faces]
-        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        faces = faces[area > 0]
-    if faces.shape[0] == 0:
-        raise ValueError(f"{p.name}: mesh has no non-degenerate faces (zero surface area)")
-    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
-    mesh.remove_unreferenced_vertices()
-
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
-    v = v - centre
-    radius = float(np.max(np.linalg.norm(v, axis=1)))
-    if not np.isfinite(radius) or radius <= 0:
-        raise ValueError(f"{p.name}: mesh has zero extent")
-    return trimesh.Trimesh(vertices=v / radius, faces=np.asarray(mesh.faces), process=False)
-
-
-def load_meshes(
-    paths: PathLike | Iterable[PathLike],
-) -> tuple[dict[str, trimesh.Trimesh], dict[str, str]]:
-    """Load several meshes with :func:`load_unit_mesh`, reporting failures.
-
-    Args:
-        paths: A folder (all files from :func:`list_mesh_files`) or an iterable
-            of mesh paths.
-
-    Returns:
-        ``(meshes, failures)``: ``meshes`` maps file stem to the normalised mesh
-        (in input order); ``failures`` maps file stem to the error message of
-        every file that could not be loaded.
-    """
-    if isinstance(paths, (str, Path)) and Path(paths).is_dir():
-        paths = list_mesh_files(paths)
-    elif isinstance(paths, (str, Path)):
-        paths = [paths]
-    meshes: dict[str, trimesh.Trimesh] = {}
-    failures: dict[str, str] = {}
-    for path in paths:
-        p = Path(path)
-        try:
-            meshes[p.stem] = load_unit_mesh(p)
-        except (ValueError, FileNotFoundError) as exc:
-            failures[p.stem] = str(exc)
-    return meshes, failures
-
 
 # --------------------------------------------------------------------------- poses
 def dcp_pose(
@@ -473,48 +346,3 @@ def load_3dmatch_pair(folder: PathLike) -> tuple[np.ndarray, np.ndarray, np.ndar
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"{name} contains NaN or inf values")
     return src, ref, gt
-
-
-# --------------------------------------------------------------------------- splits
-def split_meshes(
-    mesh_dir: PathLike, held_out_fraction: float = 0.25, seed: int = 0
-) -> tuple[list[Path], list[Path]]:
-    """Deterministic train / held-out split of the meshes in a folder.
-
-    Files (see :func:`list_mesh_files`) are ranked by
-    ``sha256(f"{seed}:{file_name}")`` and the first ``round(held_out_fraction *
-    n)`` go to the held-out set (at least one file on each side when ``n >= 2``
-    and ``0 < held_out_fraction < 1``). The result depends only on the file
-    names and ``seed``: stable across runs, machines and Python versions.
-
-    Args:
-        mesh_dir: Folder with mesh files.
-        held_out_fraction: Fraction held out for evaluation, in ``[0, 1]``.
-        seed: Integer that selects a different split.
-
-    Returns:
-        ``(train_paths, test_paths)``, each sorted by file name; disjoint, and
-        together all mesh files of the folder.
-
-    Raises:
-        FileNotFoundError: If ``mesh_dir`` is not a folder.
-        ValueError: If ``held_out_fraction`` is outside ``[0, 1]`` or the folder
-            holds no mesh files.
-    """
-    if not 0.0 <= held_out_fraction <= 1.0:
-        raise ValueError(f"held_out_fraction must be in [0, 1]; got {held_out_fraction}")
-    files = list_mesh_files(mesh_dir)
-    n = len(files)
-    if n == 0:
-        raise ValueError(f"no mesh files in {mesh_dir}")
-    n_test = int(round(held_out_fraction * n))
-    if n >= 2 and 0.0 < held_out_fraction < 1.0:
-        n_test = min(max(n_test, 1), n - 1)
-
-    def key(p: Path) -> tuple[str, str]:
-        return hashlib.sha256(f"{int(seed)}:{p.name}".encode()).hexdigest(), p.name
-
-    ranked = sorted(files, key=key)
-    test = sorted(ranked[:n_test], key=lambda p: p.name)
-    train = sorted(ranked[n_test:], key=lambda p: p.name)
-    return train, test

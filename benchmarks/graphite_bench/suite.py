@@ -22,8 +22,9 @@ from graphite_features.config import RegistrationConfig
 from graphite_features.extractor import GraphiteExtractor
 from graphite_features.io.conversion import PointSet
 from graphite_features.patches import select_seeds
+from graphite_train.meshes import read_mesh_split
 
-from .protocols import load_3dmatch_pair, split_meshes
+from .protocols import load_3dmatch_pair
 from .speed import issue_ratios, ratios_markdown
 from .tasks import object_registration, scan_descriptor_matching, scan_registration
 from .threedmatch import model_label
@@ -46,7 +47,7 @@ def _table(header: list[str], rows: list[list]) -> str:
 
 
 def run_objects(data: Path, extractor: GraphiteExtractor, quick: bool, log) -> tuple[str, list[dict]]:
-    _, held_out = split_meshes(data / "meshes", held_out_fraction=0.25, seed=0)
+    held_out = read_mesh_split(data / "meshes").held_out
     pairs = 1 if quick else 5
     cases = {k: OBJECT_CASES[k] for k in (("resampled + noise 0.01", "partial 70 %") if quick else OBJECT_CASES)}
     fpfh_cfg = dataclasses.replace(RegistrationConfig(), fpfh_radius_factor=5.0)

@@ -2,8 +2,9 @@
 
 ``Trainer`` runs a list of ``Stage`` objects (each with its own data and loss: ``CornerStage``,
 ``PosePairStage``) with checkpoints and exact resume; ``train`` builds them from a ``TrainConfig``.
-Depends on the SDK (``graphite_features``) and on the benchmark harness (``graphite_bench``, for
-the held-out mesh split); the SDK never imports it. Install from a checkout: ``pip install -e ./training``.
+Depends on the SDK (``graphite_features``) only; the SDK never imports it. It owns the shared meshes'
+committed train / held-out split (``graphite_train.meshes``), which the benchmark harness reads to
+evaluate on the held-out meshes. Install from a checkout: ``pip install -e ./training``.
 """
 
 from .config import TrainConfig

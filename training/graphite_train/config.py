@@ -21,7 +21,9 @@ class TrainConfig:
         stage1_corners / stage1_steps: corner pairs generated and optimiser steps of stage 1.
         stage2_pairs / stage2_steps / stage2_seeds: pose pairs, steps and matched patches per pair.
         num_procedural: procedural shapes added to the training meshes in stage 2.
-        held_out_fraction: share of the mesh folder kept out of training (graphite_bench.protocols.split_meshes).
+        held_out_fraction: share of the mesh folder kept out of training; the split itself is the committed
+            manifest ``graphite_train/mesh_split.json`` (graphite_train.meshes.read_mesh_split), whose share is 0.25:
+            another value is refused.
         batch_size: patch pairs per step. lr / weight_decay: AdamW, cosine decay per stage.
         stage2_score_replay: weight of the stage-1 score loss replayed during stage 2 (the score
             has no stage-2 target; replay keeps it calibrated).

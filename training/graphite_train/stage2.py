@@ -16,7 +16,6 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from tqdm.auto import tqdm
 
-from graphite_bench.protocols import load_unit_mesh, split_meshes
 from graphite_features.config import RegistrationConfig
 from graphite_features.io.conversion import PointSet
 from graphite_features.model import GraphiteNet
@@ -25,6 +24,7 @@ from graphite_features.registration import downsample_with_normals, estimate_vox
 
 from .batches import pad, to_device, trim
 from .losses import descriptor_triplet, value_triplet
+from .meshes import load_unit_mesh, read_mesh_split
 from .patch_data import PatchArrays, cut_patches
 from .stage1 import CornerStage
 
@@ -169,7 +169,7 @@ def build_pose_pair_set(mesh_dir: Path, *, num_pairs: int, seed: int, num_seeds:
                         held_out_fraction: float, patch_size: int,
                         progress: bool = False) -> tuple[PosePairSet, list[str]]:
     """Generate the pose pairs in memory (deterministic from ``seed``); returns them and the held-in mesh names."""
-    train_paths, _ = split_meshes(mesh_dir, held_out_fraction=held_out_fraction, seed=0)
+    train_paths = read_mesh_split(mesh_dir, held_out_fraction=held_out_fraction).train
     shapes = training_shapes(train_paths, num_procedural, seed=seed + 17)
     rng = np.random.default_rng(seed + 29)
     pairs: list[PosePairPatches] = []
@@ -227,7 +227,7 @@ class PosePairStage:
     Args:
         steps: optimiser steps. mesh_dir: folder of training meshes (a held-out share is kept out).
         num_pairs / num_seeds: pose pairs and matched patches per pair. num_procedural: procedural
-        shapes added. held_out_fraction: see split_meshes. batch_size: patch pairs per step.
+        shapes added. held_out_fraction: the committed split's share (see graphite_train.meshes.read_mesh_split). batch_size: patch pairs per step.
         margin: triplet margin. patch_size: points per patch.
     """
 

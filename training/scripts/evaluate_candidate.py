@@ -23,8 +23,8 @@ from pathlib import Path
 
 import graphite_features as gf
 from graphite_bench import dragon, threedmatch
-from graphite_bench.protocols import split_meshes
 from graphite_bench.tasks import object_registration
+from graphite_train.meshes import read_mesh_split
 
 KEYS = ("fmr", "fmr_mutual", "inlier_ratio", "inlier_ratio_mutual", "rr", "pairs")
 
@@ -59,7 +59,7 @@ def main() -> None:
     d = dragon.evaluate(weights, args.data, out, methods=("graphite",), quick=args.quick, cache=args.cache,
                         workers=args.workers, progress=False, log=lambda m: None, patch_radius_voxels=args.radius_voxels)
     row["dragon"] = {k: v for k, v in d["summary"]["dragon"]["graphite"].items() if k in KEYS}
-    _, held_out = split_meshes(Path(args.data) / "meshes", held_out_fraction=0.25, seed=0)
+    held_out = read_mesh_split(Path(args.data) / "meshes").held_out
     obj = object_registration(held_out, features="graphite", extractor=gf.GraphiteExtractor(weights=weights),
                               pairs_per_mesh=1 if args.quick else 5, seed=0, noise_sigma=0.01, resample_target=True)
     row["objects"] = {k: obj[k] for k in ("success_rate", "adds_success_rate", "rot_mae")}

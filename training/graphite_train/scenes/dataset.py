@@ -12,10 +12,10 @@ import numpy as np
 import trimesh
 from tqdm.auto import tqdm
 
-from graphite_bench.protocols import load_unit_mesh, split_meshes
 from graphite_features.errors import InvalidArgumentError
 
 from ..cache import save_npz_atomic
+from ..meshes import load_unit_mesh, read_mesh_split
 from .camera import Intrinsics
 from .fragments import room_fragments
 from .layout import CLUTTER_COUNT, FURNITURE_COUNT, make_room
@@ -38,7 +38,8 @@ class ScanDataConfig:
         patches_per_pair: random anchor points per pair. patch_size: n.
         radius: the patch radius of each pair is drawn uniformly in this range (m).
         noise_scale: the axial noise of each room is the sensor model's times a factor drawn here.
-        held_out_fraction: share of the mesh folder kept out of the clutter (the held-out objects).
+        held_out_fraction: share of the mesh folder kept out of the clutter (the held-out objects); the
+            split is the committed manifest (``graphite_train.meshes``) and this must be its share, 0.25.
         furniture / clutter: inclusive ranges of the number of furniture pieces and clutter objects per room.
         drift: tracking drift of the fusion, metres and degrees per frame (standard deviation per
             axis of a random walk; (0, 0): frames fused at their true poses).
@@ -122,10 +123,10 @@ def _pad(arr: np.ndarray, width: int) -> np.ndarray:
 
 
 def clutter_meshes(mesh_dir: Path | None, held_out_fraction: float) -> list[trimesh.Trimesh]:
-    """The training share of the shared meshes (``split_meshes`` seed 0), unit-normalised."""
+    """The training meshes of the committed split (:func:`graphite_train.meshes.read_mesh_split`), unit-normalised."""
     if mesh_dir is None:
         return []
-    train, _ = split_meshes(mesh_dir, held_out_fraction=held_out_fraction, seed=0)
+    train = read_mesh_split(mesh_dir, held_out_fraction=held_out_fraction).train
     return [load_unit_mesh(p) for p in train]
 
 
@@ -177,7 +178,7 @@ def cache_path(cfg: ScanDataConfig, seed: int, cache_dir: Path, mesh_names: list
 def load_or_build_scan_set(cfg: ScanDataConfig, seed: int, cache_dir: Path, mesh_dir: Path | None = None,
                            progress: bool = False) -> ScanPatchSet:
     """The set from ``cache_dir`` if built before with the same settings, else build and cache it."""
-    names = [] if mesh_dir is None else [p.name for p in split_meshes(mesh_dir, cfg.held_out_fraction, 0)[0]]
+    names = [] if mesh_dir is None else [p.name for p in read_mesh_split(mesh_dir, held_out_fraction=cfg.held_out_fraction).train]
     path = cache_path(cfg, seed, cache_dir, names)
     if path.is_file():
         with np.load(path) as z:
