@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import graphite_features
 
 SDK = Path(graphite_features.__file__).parent
@@ -59,3 +61,20 @@ def test_train_and_bench_delegate_to_their_packages(capsys):
     assert "--data" in capsys.readouterr().out
     assert main(["bench", "--data", "/nonexistent/folder", "-q"]) == 1
     assert "--data" in capsys.readouterr().err
+
+
+def test_the_evaluation_tools_are_harness_modules(capsys, tmp_path):
+    """evaluate_candidate and match_only moved from training/scripts to graphite_bench."""
+    from graphite_bench import evaluate_candidate, match_only
+
+    root = Path(__file__).resolve().parents[1]
+    assert not (root / "training" / "scripts" / "evaluate_candidate.py").exists()
+    assert not (root / "training" / "scripts" / "match_only.py").exists()
+    for module in (evaluate_candidate, match_only):
+        with pytest.raises(SystemExit) as exc:
+            module.main(["--help"])
+        assert exc.value.code == 0
+        assert f"python -m {module.__name__}" in capsys.readouterr().out
+    # nothing cached and no method asked for: loads the scene's pairs, scores nothing
+    data = root.parent / "shared" / "data"
+    assert match_only.main(["--fpfh-radii", "--data", str(data), "--cache", str(tmp_path)]) == 0

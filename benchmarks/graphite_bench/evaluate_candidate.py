@@ -4,9 +4,10 @@ Runs the harness's own benchmarks with Graphite only (FPFH's rows do not depend 
 they come from one full ``graphite bench --parts 3dmatch dragon`` run): redkitchen 3DMatch and
 3DLoMatch (``graphite_bench.threedmatch``), the dragon range scans (``graphite_bench.dragon``)
 and the held-out objects (``graphite_bench.tasks.object_registration``, 5 poses per mesh as in
-the model card). Example::
+the model card). Run from the repository root (the defaults of ``--data`` and ``--cache`` are
+relative to it)::
 
-    OMP_NUM_THREADS=1 python training/scripts/evaluate_candidate.py runs/mixed.pt --out runs/bench/mixed
+    OMP_NUM_THREADS=1 python -m graphite_bench.evaluate_candidate runs/mixed.pt --out runs/bench/mixed
 
 ``--viewpoint`` tells the extractor the redkitchen sensor position (each fragment's origin), as
 ``graphite bench --viewpoint`` does; the dragon and the objects have no single sensor and are
@@ -18,19 +19,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import graphite_features as gf
-from graphite_bench import dragon, threedmatch
-from graphite_bench.tasks import object_registration
 from graphite_train.meshes import read_mesh_split
+
+from . import dragon, threedmatch
+from .tasks import object_registration
 
 KEYS = ("fmr", "fmr_mutual", "inlier_ratio", "inlier_ratio_mutual", "rr", "pairs")
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m graphite_bench.evaluate_candidate", description=__doc__.splitlines()[0])
     p.add_argument("weights", help="weights file, or 'bundled'")
     p.add_argument("--out", required=True)
     p.add_argument("--data", default="../shared/data")
@@ -41,7 +44,7 @@ def main() -> None:
     p.add_argument("--screen", action="store_true", help="redkitchen FMR and inlier ratios only")
     p.add_argument("--radius-voxels", type=float, default=None,
                    help="Graphite patch radius in voxels: redkitchen (2.5 cm) and dragon (2 mm); default: the file's own (10 without settings)")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     weights = None if args.weights == "bundled" else args.weights
     out = Path(args.out)
     row: dict = {"weights": args.weights}
@@ -55,7 +58,7 @@ def main() -> None:
     if args.screen:
         row["eval_s"] = time.perf_counter() - t0
         print(json.dumps(row))
-        return
+        return 0
     d = dragon.evaluate(weights, args.data, out, methods=("graphite",), quick=args.quick, cache=args.cache,
                         workers=args.workers, progress=False, log=lambda m: None, patch_radius_voxels=args.radius_voxels)
     row["dragon"] = {k: v for k, v in d["summary"]["dragon"]["graphite"].items() if k in KEYS}
@@ -67,7 +70,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "row.json").write_text(json.dumps(row, indent=2))
     print(json.dumps(row))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,38 +1,41 @@
 """Redkitchen FMR and inlier ratios from cached descriptors only (no RANSAC, so no registration recall).
 
-The same pairs, keypoints, descriptors (``graphite_bench``'s cache), matching and summaries as
-``graphite_bench.threedmatch.evaluate``; for when the machine is too loaded for the RANSAC part.
-A method whose descriptors are not all cached is skipped. Example::
+The same pairs, keypoints, descriptors (the harness's cache), matching and summaries as
+:func:`graphite_bench.threedmatch.evaluate`; for when the machine is too loaded for the RANSAC part.
+A method whose descriptors are not all cached is skipped. Run from the repository root (the
+defaults of ``--data`` and ``--cache`` are relative to it)::
 
-    python training/scripts/match_only.py runs/mixed.pt bundled --cache runs/bench/cache
+    python -m graphite_bench.match_only runs/mixed.pt bundled --cache runs/bench/cache
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from graphite_bench import threedmatch
-from graphite_bench.descriptors import DescriptorCache, FpfhMethod, GraphiteMethod
-from graphite_bench.pair_protocol import Thresholds, match_pair, summarize
-from graphite_bench.realscan import draw_keypoints
 from graphite_features import GraphiteExtractor
+
+from . import threedmatch
+from .descriptors import DescriptorCache, FpfhMethod, GraphiteMethod
+from .pair_protocol import Thresholds, match_pair, summarize
+from .realscan import draw_keypoints
 
 KEYS = ("fmr", "fmr_mutual", "inlier_ratio", "inlier_ratio_mutual", "pairs")
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m graphite_bench.match_only", description=__doc__.splitlines()[0])
     p.add_argument("weights", nargs="*", help="weights files, or 'bundled'")
     p.add_argument("--fpfh-radii", type=float, nargs="*", default=list(threedmatch.FPFH_RADII),
                    help="FPFH radii (m) to score, among the harness's sweep")
     p.add_argument("--data", default="../shared/data")
     p.add_argument("--cache", default="runs/bench/cache")
     p.add_argument("--json", default=None)
-    args = p.parse_args()
+    args = p.parse_args(argv)
     scene = Path(args.data) / threedmatch.SCENE
     lists = {name: threedmatch.load_pairs(scene, name) for name in threedmatch.PAIR_LISTS}
     ids = sorted({c for pairs in lists.values() for q in pairs for c in (q.source, q.target)})
@@ -63,7 +66,8 @@ def main() -> None:
         print(label, json.dumps(out[label]))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
