@@ -171,3 +171,13 @@ def test_overlapping_calls_from_python_threads_share_one_setting_and_restore_it(
         t.join()
     assert len({count for pair in inside for count in pair}) == 1  # one count in force for all of them
     assert torch.get_num_threads() == before
+
+
+def test_the_harness_runs_pairs_on_one_thread_and_restores_the_callers_count():
+    """graphite_bench.realscan's in-process runner goes through limit_threads, not its own setter."""
+    from graphite_bench import realscan
+
+    previous = torch.get_num_threads()
+    with realscan._job_runner(("context",), workers=1):
+        assert torch.get_num_threads() == 1 and realscan._CONTEXT == ("context",)
+    assert torch.get_num_threads() == previous and realscan._CONTEXT == ()

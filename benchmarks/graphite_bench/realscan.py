@@ -27,6 +27,8 @@ import open3d as o3d
 import torch
 from tqdm import tqdm
 
+from graphite_features.threads import limit_threads
+
 from .descriptors import DescriptorCache, FpfhMethod, GraphiteMethod
 from .pair_protocol import RansacSettings, Thresholds, match_pair, pose_errors, ransac_pose, summarize
 
@@ -175,13 +177,12 @@ def _job_runner(context: tuple, workers: int):
     one (the brute-force matching ran 2x faster with 1 thread than with 2 on the busy 2-core machine).
     """
     if workers <= 1:
-        previous = torch.get_num_threads()
-        _init_worker(context, 1)
-        try:
-            yield lambda jobs: map(_pair_job, jobs)
-        finally:
-            torch.set_num_threads(previous)
-            _init_worker((), None)
+        with limit_threads(1):  # the caller's thread counts come back afterwards
+            _init_worker(context, None)
+            try:
+                yield lambda jobs: map(_pair_job, jobs)
+            finally:
+                _init_worker((), None)
     else:
         with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                                  initializer=_init_worker, initargs=(context, 1)) as pool:

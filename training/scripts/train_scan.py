@@ -23,10 +23,9 @@ import sys
 import time
 from pathlib import Path
 
-import torch
-
 from graphite_features.config import FRAMES, SAMPLINGS, GraphConfig, ModelConfig
 from graphite_features.model import GraphiteNet
+from graphite_features.threads import limit_threads
 from graphite_features.weights import load_weights, save_weights
 from graphite_train import CornerStage, TrainConfig, Trainer
 from graphite_train.scenes import ScanDataConfig, ScanStage
@@ -104,13 +103,13 @@ def main() -> None:
                       frame_jitter_deg=args.frame_jitter, flat_thickness=args.flat_thickness,
                       **{"batch_size": cfg.batch_size, **v})
     stages = [corners, stage] if corners.steps > 0 else [stage]
-    torch.set_num_threads(1)
     t0 = time.perf_counter()
-    if init:
-        trainer = _FromWeights(stages, cfg, device="cpu", init=Path(args.init) if args.init else None)
-    else:
-        trainer = Trainer(stages, cfg, device="cpu")
-    history = trainer.run(args.output, cache_dir=args.cache_dir)
+    with limit_threads(1):
+        if init:
+            trainer = _FromWeights(stages, cfg, device="cpu", init=Path(args.init) if args.init else None)
+        else:
+            trainer = Trainer(stages, cfg, device="cpu")
+        history = trainer.run(args.output, cache_dir=args.cache_dir)
     summary = {"variant": args.variant, "frame": args.frame, "sampling": args.sampling, "radius": list(args.radius),
                "steps": args.steps, "corner_steps": corners.steps,
                "batch_size": stage.batch_size, "exclude_radius": stage.exclude_radius, "scenes": args.scenes, "width": args.width,
