@@ -78,3 +78,51 @@ def test_the_evaluation_tools_are_harness_modules(capsys, tmp_path):
     # nothing cached and no method asked for: loads the scene's pairs, scores nothing
     data = root.parent / "shared" / "data"
     assert match_only.main(["--fpfh-radii", "--data", str(data), "--cache", str(tmp_path)]) == 0
+
+
+# --- each package owns its code (issue 23) ---------------------------------------------------
+
+ROOT = Path(__file__).resolve().parents[1]
+#: The benchmark metrics that moved to graphite_bench.metrics.
+BENCH_METRICS = ("euler_errors", "translation_errors", "summarize_object_registration", "inlier_ratio",
+                 "feature_match_recall", "symmetric_alignment_error")
+
+
+def test_no_file_under_training_mentions_the_harness():
+    """What `git grep -n graphite_bench training/` checks, over every file (docstrings and data included)."""
+    offenders = [str(p.relative_to(ROOT)) for p in (ROOT / "training").rglob("*")
+                 if p.is_file() and "__pycache__" not in p.parts and ".egg-info" not in str(p)
+                 and "graphite_bench" in p.read_text(encoding="utf-8", errors="replace")]
+    assert offenders == []
+
+
+def test_training_imports_neither_the_harness_nor_is_imported_by_the_sdk():
+    code = ("import sys, graphite_train, graphite_train.meshes, graphite_train.scenes.dataset, graphite_train.stage2\n"
+            "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] == 'graphite_bench')))")
+    result = _python(code)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == ""
+
+
+def test_sdk_metrics_hold_no_benchmark_metric():
+    import graphite_features.metrics as sdk
+    from graphite_bench import metrics as bench
+
+    for name in BENCH_METRICS:
+        assert not hasattr(sdk, name), name
+        assert callable(getattr(bench, name)), name
+    text = Path(sdk.__file__).read_text()
+    for word in ("euler", "feature_match_recall", "inlier", "DCP", "ADD-S"):
+        assert word not in text.replace("DCP Euler errors, inlier ratio, feature-match recall, ADD-S", ""), word
+    assert set(sdk.__all__) == {"SUCCESS_RRE_DEG", "SUCCESS_RTE", "rotation_error_deg", "translation_error",
+                                "relative_pose_errors", "registration_success"}
+
+
+def test_the_mesh_split_is_package_data_and_the_harness_reads_it():
+    train_project = (ROOT / "training" / "pyproject.toml").read_text()
+    assert '[tool.setuptools.package-data]' in train_project and 'graphite_train = ["mesh_split.json"]' in train_project
+    assert "graphite-bench" not in train_project
+    assert '"graphite-train"' in (ROOT / "benchmarks" / "pyproject.toml").read_text()
+    for module in ("heldout", "suite", "evaluate_candidate"):
+        text = (ROOT / "benchmarks" / "graphite_bench" / f"{module}.py").read_text()
+        assert "read_mesh_split" in text and "split_meshes" not in text, module

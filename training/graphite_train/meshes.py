@@ -1,6 +1,6 @@
 """The shared meshes: listing, loading (unit-normalised) and the committed train / held-out split.
 
-Training uses the training meshes and the benchmark harness (``graphite_bench``) evaluates on the
+Training uses the training meshes and the benchmark harness (``benchmarks/``) evaluates on the
 held-out ones; both read them from here, so training never imports the harness. The split is a
 committed manifest, ``mesh_split.json`` beside this module (package data): it names every
 training and held-out mesh file, so adding a mesh to the folder never moves a held-out mesh into
