@@ -1,0 +1,26 @@
+"""The patches-per-cloud curve: evenly spread pairs, one row per setting and list, recall as the scene mean."""
+
+import numpy as np
+import pytest
+from conftest import data_path
+
+from graphite_bench.seed_curve import run_curve, spread_pairs
+
+
+def test_spread_pairs_takes_both_ends_and_never_repeats():
+    assert spread_pairs(list(range(10)), 3) == [0, 4, 9]  # rounded linspace: first, middle, last
+    assert spread_pairs(list(range(4)), 10) == [0, 1, 2, 3]
+    picked = spread_pairs(list(range(506)), 12)
+    assert len(set(picked)) == 12 and picked[0] == 0 and picked[-1] == 505
+
+
+@pytest.mark.slow
+def test_run_curve_registers_real_pairs_and_means_over_scenes():
+    data = data_path()
+    rows = run_curve(data, ["3dmatch_redkitchen", "3dmatch_home_at"], ["3DMatch"], 1, [300], [], 1, log=lambda *_: None,
+                     fpfh=False)
+    (row,) = rows
+    assert row["setting"] == "graphite 300 patches" and row["list"] == "3DMatch" and row["pairs"] == 2
+    assert set(row["per_scene"]) == {"3dmatch_redkitchen", "3dmatch_home_at"}
+    assert row["recall"] == np.mean(list(row["per_scene"].values()))
+    assert all(isinstance(ok, bool) for oks in row["successes"].values() for ok in oks)
