@@ -1,11 +1,11 @@
-"""register(): recovers known motions with FPFH and on the real 3DMatch pair; Graphite's path runs."""
+"""register(): recovers known motions with FPFH and Graphite, and on the real 3DMatch pair."""
 
 import numpy as np
 import pytest
 from conftest import data_path, rigid
 
 import graphite_features as gf
-from graphite_features.metrics import rotation_error_deg
+from graphite_features.metrics import relative_pose_errors, rotation_error_deg
 from graphite_features.registration import estimate_voxel_size
 
 
@@ -26,13 +26,22 @@ def test_fpfh_recovers_known_motion(object_pair):
     assert result.fitness > 0.8
 
 
-def test_graphite_path_runs(object_pair, object_extractor):
+def test_graphite_path_recovers_known_motion(object_pair, object_extractor):
+    """Graphite descriptors (seeded random weights) + RANSAC find the 168 deg motion of the duck.
+
+    The coarse pose (icp=False) is what the descriptors earn: with each cloud's descriptors
+    shuffled, RANSAC lands 38 deg off at fitness 0.51, yet ICP still pulls that into the basin,
+    so only the coarse check tells Graphite's matches from none (seeds 0-5: at most 3.2 deg, 0.018).
+    """
     src, tgt, T = object_pair
-    result = gf.register(src, tgt, voxel_size=0.05, extractor=object_extractor, num_seeds=300)
-    assert result.transformation.shape == (4, 4)
-    R = result.transformation[:3, :3]
-    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
-    assert 0.0 <= result.fitness <= 1.0
+    coarse = gf.register(src, tgt, voxel_size=0.05, extractor=object_extractor, num_seeds=300, icp=False)
+    rre, rte = relative_pose_errors(coarse.transformation, T)
+    assert rre < 5.0 and rte < 0.05, f"coarse pose off by {rre:.2f} deg, {rte:.4f} (voxel 0.05)"
+    assert coarse.fitness > 0.8
+    refined = gf.register(src, tgt, voxel_size=0.05, extractor=object_extractor, num_seeds=300)
+    rre, rte = relative_pose_errors(refined.transformation, T)
+    assert rre < 2.0 and rte < 0.02, f"refined pose off by {rre:.2f} deg, {rte:.4f}"
+    assert refined.fitness > 0.8
 
 
 def test_real_3dmatch_pair_with_fpfh():
