@@ -1,8 +1,11 @@
 """Bad and awkward input: every case gets a clear error or a correct answer (docs/robustness.md)."""
 
-import resource
+import json
+import subprocess
+import sys
 import threading
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -215,17 +218,63 @@ def test_thread_safety(object_extractor, cloud):
         np.testing.assert_array_equal(s, r)
 
 
-def test_two_million_points_memory_bounded(random_net):
-    """2M points, 5000 seeds: peak RSS grows by less than 3 GiB (batching bounds the patches)."""
-    rng = np.random.default_rng(0)
-    pts = rng.random((2_000_000, 3)) * np.array([10.0, 10.0, 0.1])
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    out = gf.GraphiteExtractor(weights=random_net, patch_radius=0.15, patch_size=225).compute(pts)
-    grown_gib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 2**20
-    assert out.descriptors.shape == (5000, 32)
-    assert grown_gib < 3.0, f"peak RSS grew by {grown_gib:.2f} GiB"
+_PEAK_CHILD = """
+import json, sys
+def kib(key):
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith(key + ":"))
+setup, operation = sys.argv[1:3]
+scope = {}
+exec(setup, scope)
+before = kib("VmRSS")
+with open("/proc/self/clear_refs", "w") as f:
+    f.write("5")  # resets VmHWM, the peak RSS, to the current RSS
+exec(operation, scope)
+print(json.dumps({"before_kib": before, "peak_kib": kib("VmHWM"), "result": scope.get("result")}))
+"""
 
 
+def _peak_growth(setup: str, operation: str) -> tuple[float, object]:
+    """Peak RSS an operation adds over the RSS before it, in GiB, and its ``result``: measured in
+    a fresh interpreter (the imports and data of ``setup`` and every other test stay out of it),
+    with Linux's peak counter reset just before the operation, so a transient peak counts too."""
+    proc = subprocess.run([sys.executable, "-c", _PEAK_CHILD, setup, operation], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    return (report["peak_kib"] - report["before_kib"]) / 2**20, report["result"]
+
+
+_needs_peak_reset = pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="peak RSS reset is Linux's /proc")
+
+
+@_needs_peak_reset
+def test_peak_measure_sees_a_transient_allocation():
+    """The measure the 2M-point test relies on: 1 GiB allocated and freed inside the operation
+    shows in full (the RSS after it is back down), and an operation that allocates nothing reads ~0."""
+    grown, _ = _peak_growth("import numpy as np", "a = np.ones(2**27); del a")
+    assert 0.95 < grown < 1.2, grown
+    grown, _ = _peak_growth("import numpy as np", "b = 1")
+    assert grown < 0.05, grown
+
+
+@pytest.mark.slow
+@_needs_peak_reset
+def test_two_million_points_memory_bounded():
+    """2M points, 5000 seeds: the call's own peak RSS stays under 0.75 GiB (batching bounds the patches).
+
+    Measured on 2 cores: 0.37 GiB at the default batch_size=512 (the cloud, its tree and
+    normals, one batch of patches); the same call in one pass of all 5000 patches
+    (batch_size=5000) peaks at 1.18 GiB, so the bound fails where batching is lost.
+    """
+    setup = (
+        "import numpy as np, torch, graphite_features as gf\n"
+        "torch.manual_seed(1234)\n"
+        "ext = gf.GraphiteExtractor(weights=gf.GraphiteNet().eval(), patch_radius=0.15, patch_size=225)\n"
+        "pts = np.random.default_rng(0).random((2_000_000, 3)) * np.array([10.0, 10.0, 0.1])\n"
+    )
+    grown_gib, shape = _peak_growth(setup, "result = list(ext.compute(pts).descriptors.shape)")
+    assert shape == [5000, 32]
+    assert grown_gib < 0.75, f"the call's peak RSS grew by {grown_gib:.2f} GiB"
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
