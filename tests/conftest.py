@@ -54,3 +54,17 @@ def rigid(seed: int = 3, translation=(0.3, -1.0, 2.0)) -> np.ndarray:
     T[:3, :3] = Rotation.random(random_state=seed).as_matrix()
     T[:3, 3] = translation
     return T
+
+
+@pytest.fixture()
+def seen_threads(monkeypatch):
+    """Records torch's thread count each time the network runs."""
+    seen = []
+    forward = gf.GraphiteNet.forward_patches
+
+    def spy(self, *args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return forward(self, *args, **kwargs)
+
+    monkeypatch.setattr(gf.GraphiteNet, "forward_patches", spy)
+    return seen

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -162,33 +161,30 @@ def test_registration_never_raises_on_unregistrable_pairs(cloud):
     assert not verdict.success, verdict
 
 
-def test_bit_identical_across_runs_and_thread_counts(object_extractor, cloud):
-    before = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        one = object_extractor.compute(cloud, seeds=SEEDS).descriptors
-        torch.set_num_threads(2)
-        two = object_extractor.compute(cloud, seeds=SEEDS).descriptors
-        again = object_extractor.compute(cloud, seeds=SEEDS).descriptors
-    finally:
-        torch.set_num_threads(before)
+def test_bit_identical_across_runs_and_thread_counts(object_extractor, cloud, seen_threads):
+    # Explicit counts: the default follows the machine's load, and on a busy machine it is 1
+    # whatever torch is set to, so "1 vs 2" would compare 1 with 1. The spy shows what ran.
+    runs = []
+    for n in (1, 2, 2):
+        seen_threads.clear()
+        runs.append(object_extractor.replace(num_threads=n).compute(cloud, seeds=SEEDS).descriptors)
+        assert set(seen_threads) == {n}
+    one, two, again = runs
     np.testing.assert_array_equal(one, two)
     np.testing.assert_array_equal(two, again)
 
 
-def test_register_same_transformation_across_runs_and_thread_counts(cloud, object_extractor):
+def test_register_same_transformation_across_runs_and_thread_counts(cloud, object_extractor, seen_threads):
     from conftest import rigid
 
     T = rigid(seed=8, translation=(0.1, 0.2, -0.3))
     tgt = cloud[:, :3] @ T[:3, :3].T + T[:3, 3]
-    before = torch.get_num_threads()
     results = []
-    try:
-        for threads in (1, 2, 1):
-            torch.set_num_threads(threads)
-            results.append(gf.register(cloud[:, :3], tgt, 0.05, extractor=object_extractor, num_seeds=200, seed=4).transformation)
-    finally:
-        torch.set_num_threads(before)
+    for n in (1, 2, 1):
+        seen_threads.clear()
+        results.append(gf.register(cloud[:, :3], tgt, 0.05, extractor=object_extractor, num_seeds=200, seed=4,
+                                   num_threads=n).transformation)
+        assert set(seen_threads) == {n}
     for r in results[1:]:
         np.testing.assert_array_equal(r, results[0])
 

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
+import io
 import json
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -28,20 +26,6 @@ def caller_threads():
     yield 2
     torch.set_num_threads(before)
     o3d.utility.set_max_threads(before_o3d)
-
-
-@pytest.fixture()
-def seen_threads(monkeypatch):
-    """Records torch's thread count each time the network runs."""
-    seen = []
-    forward = gf.GraphiteNet.forward_patches
-
-    def spy(self, *args, **kwargs):
-        seen.append(torch.get_num_threads())
-        return forward(self, *args, **kwargs)
-
-    monkeypatch.setattr(gf.GraphiteNet, "forward_patches", spy)
-    return seen
 
 
 def test_extractor_runs_on_the_asked_threads_and_restores_the_callers(random_net, duck_cloud, caller_threads, seen_threads):
@@ -112,16 +96,61 @@ def test_default_takes_the_idle_cores_and_the_callers_setting_as_ceiling(random_
     assert threads.resolve_num_threads(3) == 3  # a number is used as given
 
 
-@pytest.mark.skipif(not Path("/proc/loadavg").exists(), reason="counts come from Linux's /proc")
-def test_a_busy_process_elsewhere_is_counted():
-    spin = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-    try:
-        time.sleep(0.5)
-        assert threads.busy_cores_elsewhere() >= 1
-    finally:
-        spin.kill()
-        spin.wait()
-    assert 1 <= threads.usable_cores()
+class _FakeLoadavg:
+    """Serves /proc/loadavg with the given runnable counts, one per read; other files are real."""
+
+    def __init__(self, monkeypatch, running: list[int]):
+        self.running, self.reads = list(running), 0
+        real_open = open
+
+        def fake_open(path, *args, **kwargs):
+            if path != "/proc/loadavg":
+                return real_open(path, *args, **kwargs)
+            count = self.running[min(self.reads, len(self.running) - 1)]
+            self.reads += 1
+            return io.StringIO(f"0.50 0.40 0.30 {count}/321 4242\n")
+
+        monkeypatch.setattr(threads, "open", fake_open, raising=False)
+
+
+@pytest.mark.parametrize(
+    ("own", "running", "expected"),
+    [(1, [2, 2, 2], 1),  # one busy process elsewhere: counted
+     (1, [1, 1, 1], 0),  # only this process runs
+     (3, [5, 5, 5], 2),  # this process's own running threads are not counted
+     (1, [4, 1, 4], 0),  # a process that ran for one sample only is not counted (the fewest is taken)
+     (2, [1, 1, 1], 0)],  # never below 0
+)
+def test_busy_processes_elsewhere_are_counted(monkeypatch, own, running, expected):
+    """Read from a fake /proc/loadavg, so the count does not depend on what else the machine runs."""
+    monkeypatch.setattr(threads, "_own_running_threads", lambda: own)
+    fake = _FakeLoadavg(monkeypatch, running)
+    assert threads.busy_cores_elsewhere(samples=3, interval_s=0) == expected
+    assert fake.reads == 3
+
+
+def test_idle_cores_follow_the_busy_count(monkeypatch, caller_threads):
+    monkeypatch.setattr(threads, "usable_cores", lambda: 2)
+    monkeypatch.setattr(threads, "_own_running_threads", lambda: 1)
+    _FakeLoadavg(monkeypatch, [2])  # one busy process elsewhere: one of the two cores is left
+    assert threads.resolve_num_threads(None) == 1
+    _FakeLoadavg(monkeypatch, [1])  # nothing elsewhere: both, the caller's torch setting
+    assert threads.resolve_num_threads(None) == caller_threads == 2
+
+
+def test_unreadable_loadavg_counts_nothing(monkeypatch):
+    def broken(path, *args, **kwargs):
+        raise OSError("no /proc here")
+
+    monkeypatch.setattr(threads, "open", broken, raising=False)
+    assert threads.busy_cores_elsewhere() == 0
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="counts come from Linux's /proc")
+def test_own_running_threads_on_this_machine():
+    """The real /proc: the thread reading its own state is running, whatever else the machine does."""
+    assert threads._own_running_threads() >= 1
+    assert threads.busy_cores_elsewhere() >= 0 and threads.usable_cores() >= 1
 
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, "2", True])
