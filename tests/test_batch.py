@@ -16,6 +16,7 @@ import graphite_features as gf
 from graphite_features import cli
 
 SEEDS = 12
+PATCH = 128
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +34,8 @@ def clouds(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def extractor(random_net):
-    return gf.GraphiteExtractor(weights=random_net, patch_size=64, num_seeds=SEEDS)
+    # 128 points: at the model's radius, 64-point patches of these clouds would be "too dense" (a GraphiteWarning)
+    return gf.GraphiteExtractor(weights=random_net, patch_size=PATCH, num_seeds=SEEDS)
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +85,7 @@ def test_cli_describes_many_clouds_into_a_folder(capsys, tmp_path, clouds, extra
     good, broken = clouds
     out = tmp_path / "described"
     status = cli.main(["describe", str(good[0]), str(good[1]), str(broken), "-o", str(out), "--workers", "2",
-                       "--seeds", str(SEEDS), "--patch-size", "64", "--weights", str(weights_file)])
+                       "--seeds", str(SEEDS), "--patch-size", str(PATCH), "--weights", str(weights_file)])
     stdout, err = capsys.readouterr()
     assert status == 1  # one input failed; the others were written
     assert [line for line in err.splitlines() if "error:" in line] == [
@@ -93,7 +95,7 @@ def test_cli_describes_many_clouds_into_a_folder(capsys, tmp_path, clouds, extra
         assert_same_as_alone(out / f"{path.stem}.npz", extractor, path)
     # the single-input form is unchanged: its file equals the many-input one
     single = tmp_path / "single.npz"
-    assert cli.main(["describe", str(good[0]), "-o", str(single), "--seeds", str(SEEDS), "--patch-size", "64",
+    assert cli.main(["describe", str(good[0]), "-o", str(single), "--seeds", str(SEEDS), "--patch-size", str(PATCH),
                      "--weights", str(weights_file), "-q"]) == 0
     with np.load(single) as a, np.load(out / "src.npz") as b:
         assert a.files == b.files
@@ -155,7 +157,7 @@ def test_cli_and_register_many_reach_a_scheduler_by_address(capsys, tmp_path, cl
     good, _ = clouds
     address = dask_cluster.scheduler_address
     status = cli.main(["describe", str(good[0]), str(good[1]), "-o", str(tmp_path), "--scheduler", address,
-                       "--seeds", str(SEEDS), "--patch-size", "64", "--weights", str(weights_file), "-q"])
+                       "--seeds", str(SEEDS), "--patch-size", str(PATCH), "--weights", str(weights_file), "-q"])
     assert status == 0, capsys.readouterr().err
     for path in good:
         assert_same_as_alone(tmp_path / f"{path.stem}.npz", extractor, path)

@@ -84,7 +84,8 @@ def test_every_input_type_gives_the_same_result(object_extractor, duck_cloud, tm
 
 def test_trimesh_mesh_input_is_sampled(object_extractor, duck_cloud):
     mesh = trimesh.creation.box(extents=(1, 1, 1))
-    out = object_extractor.compute(mesh, seeds=20)
+    with pytest.warns(gf.GraphiteWarning, match="too dense for patch_radius=0.3"):  # the sampled mesh is dense
+        out = object_extractor.compute(mesh, seeds=20)
     assert out.descriptors.shape == (20, 32)
     assert np.abs(np.abs(out.keypoints).max(axis=1) - 0.5).max() < 1e-9  # keypoints lie on the box surface
 

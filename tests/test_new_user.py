@@ -64,7 +64,8 @@ def test_clouds_in_different_units_name_the_estimate(pair):
 
 def test_voxel_far_above_the_estimate_warns(pair):
     src, ref = pair
-    with pytest.warns(gf.GraphiteWarning, match=r"voxel_size=0.5 is .*x the source's estimated voxel size"):
+    with pytest.warns(gf.GraphiteWarning, match=r"voxel_size=0.5 is .*x the source's estimated voxel size"), \
+            pytest.warns(gf.GraphiteWarning, match=r"voxel_size=0.5 is .*x the target's estimated voxel size"):
         gf.register(src, ref, 0.5, features="fpfh", icp=False)
 
 

@@ -84,7 +84,9 @@ def test_register_option_errors(object_pair):
         gf.register(src, tgt, features="shot")
     with pytest.raises(gf.InvalidArgumentError, match="voxel_size"):
         gf.register(src, tgt, voxel_size=-1)
-    with pytest.raises(gf.InvalidArgumentError, match="voxel_size=10"):
+    with pytest.warns(gf.GraphiteWarning, match="voxel_size=10 is .*x the source's estimated"), \
+            pytest.warns(gf.GraphiteWarning, match="voxel_size=10 is .*x the target's estimated"), \
+            pytest.raises(gf.InvalidArgumentError, match="voxel_size=10"):
         gf.register(src, tgt, voxel_size=10.0, features="fpfh")
     with pytest.raises(gf.InvalidPointCloudError, match="source"):
         gf.register(np.zeros((3, 3)), tgt)

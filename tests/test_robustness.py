@@ -31,7 +31,9 @@ def test_too_few_points(object_extractor, n):
 
 def test_fewer_points_than_a_patch_works(random_net):
     pts = np.random.default_rng(0).random((20, 3))
-    out = gf.GraphiteExtractor(weights=random_net, patch_radius=10.0, patch_size=225).compute(pts)
+    with pytest.warns(gf.GraphiteWarning, match="patch_radius=10 exceeds the cloud's bounding-box diagonal"), \
+            pytest.warns(gf.GraphiteWarning, match="too dense for patch_radius=10"):
+        out = gf.GraphiteExtractor(weights=random_net, patch_radius=10.0, patch_size=225).compute(pts)
     assert out.descriptors.shape == (20, 32) and np.isfinite(out.descriptors).all()
 
 
@@ -125,7 +127,8 @@ def test_bad_radius(random_net, radius):
 def test_radius_out_of_scale(random_net, cloud):
     with pytest.raises(gf.InvalidArgumentError, match="units right"):
         gf.GraphiteExtractor(weights=random_net, patch_radius=1e9).compute(cloud)
-    with pytest.warns(gf.GraphiteWarning, match="exceeds the cloud's bounding-box diagonal"):
+    with pytest.warns(gf.GraphiteWarning, match="exceeds the cloud's bounding-box diagonal"), \
+            pytest.warns(gf.GraphiteWarning, match="too dense for patch_radius=5"):
         gf.GraphiteExtractor(weights=random_net, patch_radius=5.0, patch_size=32).compute(cloud, seeds=5)
     with pytest.warns(gf.GraphiteWarning, match="fewer than 4 points"):
         gf.GraphiteExtractor(weights=random_net, patch_radius=1e-6).compute(cloud, seeds=5)
