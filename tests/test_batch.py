@@ -163,7 +163,10 @@ def test_cli_and_register_many_reach_a_scheduler_by_address(capsys, tmp_path, cl
         assert_same_as_alone(tmp_path / f"{path.stem}.npz", extractor, path)
     items = gf.register_many([(good[0], good[1])], tmp_path / "poses.jsonl", client=address, features="fpfh",
                              progress=False)
-    assert items[0].ok and json.loads((tmp_path / "poses.jsonl").read_text())["success"] in (True, False)
+    record = json.loads((tmp_path / "poses.jsonl").read_text())
+    assert items[0].ok and isinstance(record["success"], bool)
+    alone = gf.register(good[0], good[1], features="fpfh")  # what the worker ran, here
+    np.testing.assert_allclose(record["transformation"], np.asarray(alone.transformation), atol=1e-9)
 
 
 def test_unreachable_scheduler_is_one_clear_error(tmp_path, clouds, monkeypatch):
