@@ -152,9 +152,14 @@ def test_a_cloud_that_carries_its_sensor_position_uses_it(scan, tmp_path):
     assert not np.allclose(elsewhere, given, atol=1e-3)
 
 
-def test_register_and_drop_in_take_a_model_by_name(scan):
+def test_register_and_drop_in_take_a_model_by_name(scan, monkeypatch):
     src, tgt, gt = load_sample_pair()
+    used = []
+    original = gf.GraphiteExtractor.describe
+    monkeypatch.setattr(gf.GraphiteExtractor, "describe",
+                        lambda self, ps, idx, **kw: used.append(self.model_name) or original(self, ps, idx, **kw))
     result = gf.register(src, tgt, 0.025, weights="graphite-objects", num_seeds=300, icp=False, viewpoint=(0, 0, 0))
+    assert used == ["graphite-objects", "graphite-objects"]  # both clouds described by the named model
     assert np.asarray(result.transformation).shape == (4, 4)
     feat = gf.compute_graphite_feature(scan[:3000], None, indices=np.arange(50), weights="graphite-objects")
     assert (feat.dimension(), feat.num()) == (32, 50)

@@ -166,12 +166,21 @@ def test_replace_keeps_num_threads(random_net):
     assert ext.replace(patch_radius=0.5).num_threads == 1
 
 
-def test_cli_threads_option(capsys, tmp_path, caller_threads):
+def test_cli_threads_option(capsys, tmp_path, caller_threads, monkeypatch):
     folder = data_path("scans", "3dmatch_pair")
+    inside = []
+    real_limit = registration_module.limit_threads
+
+    def recording(n, **kwargs):
+        inside.append(n)
+        return real_limit(n, **kwargs)
+
+    monkeypatch.setattr(registration_module, "limit_threads", recording)
     status = cli.main(["register", str(folder / "src.npy"), str(folder / "ref.npy"), "--features", "fpfh",
                        "--voxel-size", "0.05", "--threads", "1", "--json"])
     out, err = capsys.readouterr()
     assert status == 0, err
+    assert inside == [1]  # register ran on the one thread asked for
     assert np.array(json.loads(out)["transformation"]).shape == (4, 4)
     assert torch.get_num_threads() == caller_threads
     status = cli.main(["describe", str(folder / "src.npy"), "-o", str(tmp_path / "d.npz"), "--threads", "0"])
