@@ -53,6 +53,7 @@ def assert_same_as_alone(npz_path, extractor, cloud_path):
         np.testing.assert_array_equal(z["keypoint_indices"], alone.keypoint_indices)
 
 
+@pytest.mark.slow
 def test_describe_many_on_a_process_pool_skips_a_broken_input(tmp_path, clouds, extractor):
     good, broken = clouds
     inputs = [good[0], broken, good[1]]
@@ -81,6 +82,7 @@ def test_describe_many_refuses_clashing_names_and_bad_options(tmp_path, clouds, 
     assert not (tmp_path / "out").exists()  # refused before any work
 
 
+@pytest.mark.slow
 def test_cli_describes_many_clouds_into_a_folder(capsys, tmp_path, clouds, extractor, weights_file):
     good, broken = clouds
     out = tmp_path / "described"
@@ -111,6 +113,7 @@ def test_cli_many_inputs_options_need_several_clouds(capsys, tmp_path, clouds):
     assert status == 1 and "single input" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_register_many_writes_one_json_line_per_pair(tmp_path, clouds):
     good, broken = clouds
     pairs = [(good[0], good[1]), (good[0], broken), (good[1], good[0])]
@@ -135,6 +138,7 @@ def dask_cluster():
         yield cluster
 
 
+@pytest.mark.slow
 def test_describe_many_on_a_dask_cluster(tmp_path, clouds, extractor, dask_cluster):
     from dask.distributed import Client
 
@@ -152,6 +156,7 @@ def test_describe_many_on_a_dask_cluster(tmp_path, clouds, extractor, dask_clust
                          extractor=extractor.replace(patch_radius=0.01), progress=False)
 
 
+@pytest.mark.slow
 def test_cli_and_register_many_reach_a_scheduler_by_address(capsys, tmp_path, clouds, dask_cluster, weights_file,
                                                            extractor):
     good, _ = clouds
@@ -241,6 +246,29 @@ def test_a_broken_pool_reports_every_remaining_task(monkeypatch):
     assert len(failed) == 7 and all("terminated abruptly" in results[i][1] for i in failed)
 
 
+def test_describe_many_in_process_keeps_order_skips_a_broken_input_and_matches_alone(monkeypatch, tmp_path, clouds,
+                                                                                  extractor):
+    """The fast twin of the process-pool test: the same bookkeeping with one worker thread
+    standing in for the pool (no spawn, no torch import per worker)."""
+    from graphite_features import batch
+
+    monkeypatch.setattr(batch, "ProcessPoolExecutor", _CountingPool)
+    monkeypatch.setattr(batch, "_single_thread", lambda: None)  # a worker thread must not set this process's threads
+    _CountingPool.peak, _CountingPool.break_after = 0, None
+    good, broken = clouds
+    inputs = [good[0], broken, good[1]]
+    with pytest.warns(gf.GraphiteWarning, match=r"broken.ply: .*could not be read.*skipped"):
+        items = gf.describe_many(inputs, tmp_path / "out", workers=1, extractor=extractor, progress=False)
+    assert [item.input for item in items] == [str(p) for p in inputs]
+    assert [item.ok for item in items] == [True, False, True]
+    for item, path in ((items[0], good[0]), (items[2], good[1])):
+        assert item.output == str(tmp_path / "out" / f"{path.stem}.npz") and item.summary["patches"] == SEEDS
+        assert_same_as_alone(item.output, extractor, path)
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["ref.npz", "src.npz"]
+    assert _CountingPool.peak >= 1  # the inputs went through the (stand-in) pool
+
+
+@pytest.mark.slow
 def test_cli_registers_the_pairs_of_a_file(capsys, tmp_path, clouds):
     good, broken = clouds
     pairs_file = tmp_path / "pairs.txt"

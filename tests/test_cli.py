@@ -62,6 +62,7 @@ def assert_one_line_error(err: str, fragment: str):
 
 # --- version, help, config -------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_version_as_a_process():
     proc = subprocess.run([sys.executable, "-m", "graphite_features.cli", "--version"],
                           capture_output=True, text=True, timeout=120)
@@ -195,6 +196,7 @@ def test_register_graphite_with_a_weights_file(capsys, pair, weights_file):
     assert "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_demo_fpfh_meets_the_3dmatch_rule(capsys, tmp_path):
     out = tmp_path / "demo"
     status, stdout, err = run(capsys, "demo", "--features", "fpfh", "--out", out)
@@ -255,6 +257,7 @@ def test_bad_input_gives_one_line_and_nonzero_exit(capsys, bad_inputs, case):
     assert_one_line_error(err, fragment)
 
 
+@pytest.mark.slow
 def test_missing_file_error_as_a_process(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "graphite_features.cli", "describe", str(tmp_path / "nope.ply"),
                            "-o", str(tmp_path / "x.npz")], capture_output=True, text=True, timeout=120)

@@ -87,6 +87,7 @@ def test_fpfh_to_graphite_docstring_shows_a_one_line_swap():
     assert added[0].lstrip()[1:].split("=", 1)[1].strip().rstrip(")") in code
 
 
+@pytest.mark.slow
 def test_fpfh_to_graphite_registers_the_bundled_pair_with_fpfh():
     proc = run_script("fpfh_to_graphite.py", "--features", "fpfh")
     assert proc.returncode == 0, proc.stderr
@@ -97,12 +98,14 @@ def test_fpfh_to_graphite_registers_the_bundled_pair_with_fpfh():
     assert parse_matrix(proc.stdout).shape == (4, 4)
 
 
+@pytest.mark.slow
 def test_fpfh_to_graphite_runs_graphite_with_a_weights_file(weights_file):
     proc = run_script("fpfh_to_graphite.py", "--weights", weights_file, "--voxel-size", 0.2)
     assert proc.returncode == 0, proc.stderr
     assert "graphite:" in proc.stdout and "32-d features" in proc.stdout  # random weights: pose not checked
 
 
+@pytest.mark.slow
 def test_register_files_recovers_the_ground_truth(tmp_path, pair):
     src, ref, gt = pair
     T_file = tmp_path / "T.txt"
@@ -123,6 +126,7 @@ def test_register_files_missing_file_is_one_line(monkeypatch, capsys, tmp_path, 
     assert "\n" not in code
 
 
+@pytest.mark.slow
 def test_describe_folder_writes_one_npz_per_cloud(tmp_path, pair, fragment, weights_file):
     folder = tmp_path / "clouds"
     folder.mkdir()
@@ -154,6 +158,7 @@ def test_describe_folder_rejects_a_missing_folder(monkeypatch, capsys, tmp_path)
     assert "is not a folder" in err.strip().splitlines()[-1]
 
 
+@pytest.mark.slow
 def test_visualize_keypoints_writes_both_pictures(tmp_path, fragment, weights_file):
     kp, desc = tmp_path / "kp.png", tmp_path / "desc.png"
     proc = run_script("visualize_keypoints.py", fragment, "-o", kp, "--voxel-size", 0.05, "--seeds", 100,

@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import graphite_features
 
 SDK = Path(graphite_features.__file__).parent
@@ -35,6 +37,7 @@ def test_no_sdk_module_refers_to_the_repository_data_folder_or_dev_packages():
             assert f"import {name}" not in text and f"from {name}" not in text, (path, name)
 
 
+@pytest.mark.slow
 def test_train_and_bench_say_what_to_install_when_missing():
     block = ("import sys, importlib.abc\n"
              "class Block(importlib.abc.MetaPathFinder):\n"

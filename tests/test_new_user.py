@@ -269,6 +269,7 @@ def test_min_score_failure_names_both_counts(pair, random_net):
     assert result.fitness == 0
 
 
+@pytest.mark.slow
 def test_no_dependency_warning_leaks_under_error_filter():
     """A fresh process: torch warns about sparse CSR tensors once per process, on first use."""
     code = textwrap.dedent("""

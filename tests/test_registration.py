@@ -44,6 +44,7 @@ def test_graphite_path_recovers_known_motion(object_pair, object_extractor):
     assert refined.fitness > 0.8
 
 
+@pytest.mark.slow
 def test_real_3dmatch_pair_with_fpfh():
     folder = data_path("scans", "3dmatch_pair")
     src, ref, gt = (np.load(folder / f) for f in ("src.npy", "ref.npy", "gt.npy"))
@@ -106,6 +107,7 @@ def test_match_mutual_and_dimension_check():
         gf.match(a, rng.normal(size=(5, 4)))
 
 
+@pytest.mark.slow
 def test_real_3dmatch_pair_with_the_default_model():
     folder = data_path("scans", "3dmatch_pair")
     src, ref, gt = (np.load(folder / f) for f in ("src.npy", "ref.npy", "gt.npy"))

@@ -124,6 +124,7 @@ def test_noise_drops_grazing_returns_and_depth_edges():
     assert (out[:, :47] > 0).all() and (out[:, 53:] > 0).all()
 
 
+@pytest.mark.slow
 def test_generator_is_deterministic_and_seeded():
     cfg = ScanDataConfig.tiny()
     mesh_dir = data_path("meshes")

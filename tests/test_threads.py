@@ -74,6 +74,7 @@ def test_results_do_not_depend_on_the_thread_count(random_net, duck_cloud):
     np.testing.assert_allclose(one.scores, two.scores, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_register_on_the_real_pair_does_not_depend_on_the_thread_count():
     folder = data_path("scans", "3dmatch_pair")
     src, ref = np.load(folder / "src.npy"), np.load(folder / "ref.npy")
