@@ -6,6 +6,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 import pytest
 import torch
 import trimesh
@@ -16,6 +17,13 @@ from graphite_bench.protocols import load_unit_mesh
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
+
+# One torch and one Open3D thread unless a test asks for more (tests/test_threads.py sets and
+# restores its own counts): with other processes busy on a small machine, the default one thread
+# per core stalls every parallel op at its barrier (the trainer tests took 5-10 s each instead of
+# 0.2 s at load 3 on 2 cores), and the SDK's default count would follow the load from test to test.
+torch.set_num_threads(1)
+o3d.utility.set_max_threads(1)
 
 
 def data_path(*parts: str) -> Path:
