@@ -18,6 +18,7 @@ def _python(code: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_importing_the_sdk_imports_no_training_or_benchmark_module():
     code = ("import sys, graphite_features, graphite_features.cli\n"
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in {'graphite_train', 'graphite_bench'}"

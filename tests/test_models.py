@@ -152,6 +152,7 @@ def test_a_cloud_that_carries_its_sensor_position_uses_it(scan, tmp_path):
     assert not np.allclose(elsewhere, given, atol=1e-3)
 
 
+@pytest.mark.slow
 def test_register_and_drop_in_take_a_model_by_name(scan, monkeypatch):
     src, tgt, gt = load_sample_pair()
     used = []

@@ -79,6 +79,7 @@ def test_cli_refuses_the_millimetre_case_in_one_line(capsys, tmp_path, pair):
     assert len(err.strip().splitlines()) == 1 and "mm vs m" in err
 
 
+@pytest.mark.slow
 def test_cli_prints_the_voxel_size_used(capsys, pair_files, pair):
     status, out, _ = run(capsys, "register", *pair_files, "--features", "fpfh", "--json")
     assert status == 0
@@ -253,6 +254,7 @@ def test_describe_reports_the_file_it_writes(capsys, tmp_path, pair_files):
     assert out.strip().endswith(str(tmp_path / "b.txt.npz")) and (tmp_path / "b.txt.npz").is_file()
 
 
+@pytest.mark.slow
 def test_register_quiet_still_prints_the_result(capsys, tmp_path, pair_files):
     status, out, err = run(capsys, "register", *pair_files, "--features", "fpfh", "--no-icp", "-q")
     assert status == 0 and err == ""

@@ -275,6 +275,7 @@ def test_tracking_drift_is_a_rigid_random_walk_of_the_given_step():
     assert np.allclose(tracking_drift(np.random.default_rng(0), 5, 0.0, 0.0), np.eye(4))
 
 
+@pytest.mark.slow
 def test_drifted_fusion_keeps_the_poses_and_blurs_the_surface(clean_room):
     room = clean_room[0]
     kwargs = dict(num_fragments=3, frames=4, intrinsics=TINY, noise=None)
