@@ -18,6 +18,7 @@ def _python(code: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_importing_the_sdk_imports_no_training_or_benchmark_module():
     code = ("import sys, graphite_features, graphite_features.cli\n"
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in {'graphite_train', 'graphite_bench'}"
@@ -37,6 +38,7 @@ def test_no_sdk_module_refers_to_the_repository_data_folder_or_dev_packages():
             assert f"import {name}" not in text and f"from {name}" not in text, (path, name)
 
 
+@pytest.mark.slow
 def test_train_and_bench_say_what_to_install_when_missing():
     block = ("import sys, importlib.abc\n"
              "class Block(importlib.abc.MetaPathFinder):\n"

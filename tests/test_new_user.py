@@ -64,7 +64,8 @@ def test_clouds_in_different_units_name_the_estimate(pair):
 
 def test_voxel_far_above_the_estimate_warns(pair):
     src, ref = pair
-    with pytest.warns(gf.GraphiteWarning, match=r"voxel_size=0.5 is .*x the source's estimated voxel size"):
+    with pytest.warns(gf.GraphiteWarning, match=r"voxel_size=0.5 is .*x the source's estimated voxel size"), \
+            pytest.warns(gf.GraphiteWarning, match=r"voxel_size=0.5 is .*x the target's estimated voxel size"):
         gf.register(src, ref, 0.5, features="fpfh", icp=False)
 
 
@@ -78,6 +79,7 @@ def test_cli_refuses_the_millimetre_case_in_one_line(capsys, tmp_path, pair):
     assert len(err.strip().splitlines()) == 1 and "mm vs m" in err
 
 
+@pytest.mark.slow
 def test_cli_prints_the_voxel_size_used(capsys, pair_files, pair):
     status, out, _ = run(capsys, "register", *pair_files, "--features", "fpfh", "--json")
     assert status == 0
@@ -252,6 +254,7 @@ def test_describe_reports_the_file_it_writes(capsys, tmp_path, pair_files):
     assert out.strip().endswith(str(tmp_path / "b.txt.npz")) and (tmp_path / "b.txt.npz").is_file()
 
 
+@pytest.mark.slow
 def test_register_quiet_still_prints_the_result(capsys, tmp_path, pair_files):
     status, out, err = run(capsys, "register", *pair_files, "--features", "fpfh", "--no-icp", "-q")
     assert status == 0 and err == ""
@@ -268,6 +271,7 @@ def test_min_score_failure_names_both_counts(pair, random_net):
     assert result.fitness == 0
 
 
+@pytest.mark.slow
 def test_no_dependency_warning_leaks_under_error_filter():
     """A fresh process: torch warns about sparse CSR tensors once per process, on first use."""
     code = textwrap.dedent("""

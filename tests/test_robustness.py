@@ -1,12 +1,14 @@
 """Bad and awkward input: every case gets a clear error or a correct answer (docs/robustness.md)."""
 
-import resource
+import json
+import subprocess
+import sys
 import threading
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -29,7 +31,9 @@ def test_too_few_points(object_extractor, n):
 
 def test_fewer_points_than_a_patch_works(random_net):
     pts = np.random.default_rng(0).random((20, 3))
-    out = gf.GraphiteExtractor(weights=random_net, patch_radius=10.0, patch_size=225).compute(pts)
+    with pytest.warns(gf.GraphiteWarning, match="patch_radius=10 exceeds the cloud's bounding-box diagonal"), \
+            pytest.warns(gf.GraphiteWarning, match="too dense for patch_radius=10"):
+        out = gf.GraphiteExtractor(weights=random_net, patch_radius=10.0, patch_size=225).compute(pts)
     assert out.descriptors.shape == (20, 32) and np.isfinite(out.descriptors).all()
 
 
@@ -123,7 +127,8 @@ def test_bad_radius(random_net, radius):
 def test_radius_out_of_scale(random_net, cloud):
     with pytest.raises(gf.InvalidArgumentError, match="units right"):
         gf.GraphiteExtractor(weights=random_net, patch_radius=1e9).compute(cloud)
-    with pytest.warns(gf.GraphiteWarning, match="exceeds the cloud's bounding-box diagonal"):
+    with pytest.warns(gf.GraphiteWarning, match="exceeds the cloud's bounding-box diagonal"), \
+            pytest.warns(gf.GraphiteWarning, match="too dense for patch_radius=5"):
         gf.GraphiteExtractor(weights=random_net, patch_radius=5.0, patch_size=32).compute(cloud, seeds=5)
     with pytest.warns(gf.GraphiteWarning, match="fewer than 4 points"):
         gf.GraphiteExtractor(weights=random_net, patch_radius=1e-6).compute(cloud, seeds=5)
@@ -159,33 +164,30 @@ def test_registration_never_raises_on_unregistrable_pairs(cloud):
     assert not verdict.success, verdict
 
 
-def test_bit_identical_across_runs_and_thread_counts(object_extractor, cloud):
-    before = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        one = object_extractor.compute(cloud, seeds=SEEDS).descriptors
-        torch.set_num_threads(2)
-        two = object_extractor.compute(cloud, seeds=SEEDS).descriptors
-        again = object_extractor.compute(cloud, seeds=SEEDS).descriptors
-    finally:
-        torch.set_num_threads(before)
+def test_bit_identical_across_runs_and_thread_counts(object_extractor, cloud, seen_threads):
+    # Explicit counts: the default follows the machine's load, and on a busy machine it is 1
+    # whatever torch is set to, so "1 vs 2" would compare 1 with 1. The spy shows what ran.
+    runs = []
+    for n in (1, 2, 2):
+        seen_threads.clear()
+        runs.append(object_extractor.replace(num_threads=n).compute(cloud, seeds=SEEDS).descriptors)
+        assert set(seen_threads) == {n}
+    one, two, again = runs
     np.testing.assert_array_equal(one, two)
     np.testing.assert_array_equal(two, again)
 
 
-def test_register_same_transformation_across_runs_and_thread_counts(cloud, object_extractor):
+def test_register_same_transformation_across_runs_and_thread_counts(cloud, object_extractor, seen_threads):
     from conftest import rigid
 
     T = rigid(seed=8, translation=(0.1, 0.2, -0.3))
     tgt = cloud[:, :3] @ T[:3, :3].T + T[:3, 3]
-    before = torch.get_num_threads()
     results = []
-    try:
-        for threads in (1, 2, 1):
-            torch.set_num_threads(threads)
-            results.append(gf.register(cloud[:, :3], tgt, 0.05, features=object_extractor.replace(num_seeds=200), seed=4).transformation)
-    finally:
-        torch.set_num_threads(before)
+    for n in (1, 2, 1):
+        seen_threads.clear()
+        results.append(gf.register(cloud[:, :3], tgt, 0.05, features=object_extractor.replace(num_seeds=200), seed=4,
+                                   num_threads=n).transformation)
+        assert set(seen_threads) == {n}
     for r in results[1:]:
         np.testing.assert_array_equal(r, results[0])
 
@@ -215,17 +217,63 @@ def test_thread_safety(object_extractor, cloud):
         np.testing.assert_array_equal(s, r)
 
 
-def test_two_million_points_memory_bounded(random_net):
-    """2M points, 5000 seeds: peak RSS grows by less than 3 GiB (batching bounds the patches)."""
-    rng = np.random.default_rng(0)
-    pts = rng.random((2_000_000, 3)) * np.array([10.0, 10.0, 0.1])
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    out = gf.GraphiteExtractor(weights=random_net, patch_radius=0.15, patch_size=225).compute(pts)
-    grown_gib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 2**20
-    assert out.descriptors.shape == (5000, 32)
-    assert grown_gib < 3.0, f"peak RSS grew by {grown_gib:.2f} GiB"
+_PEAK_CHILD = """
+import json, sys
+def kib(key):
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith(key + ":"))
+setup, operation = sys.argv[1:3]
+scope = {}
+exec(setup, scope)
+before = kib("VmRSS")
+with open("/proc/self/clear_refs", "w") as f:
+    f.write("5")  # resets VmHWM, the peak RSS, to the current RSS
+exec(operation, scope)
+print(json.dumps({"before_kib": before, "peak_kib": kib("VmHWM"), "result": scope.get("result")}))
+"""
 
 
+def _peak_growth(setup: str, operation: str) -> tuple[float, object]:
+    """Peak RSS an operation adds over the RSS before it, in GiB, and its ``result``: measured in
+    a fresh interpreter (the imports and data of ``setup`` and every other test stay out of it),
+    with Linux's peak counter reset just before the operation, so a transient peak counts too."""
+    proc = subprocess.run([sys.executable, "-c", _PEAK_CHILD, setup, operation], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    return (report["peak_kib"] - report["before_kib"]) / 2**20, report["result"]
+
+
+_needs_peak_reset = pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="peak RSS reset is Linux's /proc")
+
+
+@_needs_peak_reset
+def test_peak_measure_sees_a_transient_allocation():
+    """The measure the 2M-point test relies on: 1 GiB allocated and freed inside the operation
+    shows in full (the RSS after it is back down), and an operation that allocates nothing reads ~0."""
+    grown, _ = _peak_growth("import numpy as np", "a = np.ones(2**27); del a")
+    assert 0.95 < grown < 1.2, grown
+    grown, _ = _peak_growth("import numpy as np", "b = 1")
+    assert grown < 0.05, grown
+
+
+@pytest.mark.slow
+@_needs_peak_reset
+def test_two_million_points_memory_bounded():
+    """2M points, 5000 seeds: the call's own peak RSS stays under 0.75 GiB (batching bounds the patches).
+
+    Measured on 2 cores: 0.37 GiB at the default batch_size=512 (the cloud, its tree and
+    normals, one batch of patches); the same call in one pass of all 5000 patches
+    (batch_size=5000) peaks at 1.18 GiB, so the bound fails where batching is lost.
+    """
+    setup = (
+        "import numpy as np, torch, graphite_features as gf\n"
+        "torch.manual_seed(1234)\n"
+        "ext = gf.GraphiteExtractor(weights=gf.GraphiteNet().eval(), patch_radius=0.15, patch_size=225)\n"
+        "pts = np.random.default_rng(0).random((2_000_000, 3)) * np.array([10.0, 10.0, 0.1])\n"
+    )
+    grown_gib, shape = _peak_growth(setup, "result = list(ext.compute(pts).descriptors.shape)")
+    assert shape == [5000, 32]
+    assert grown_gib < 0.75, f"the call's peak RSS grew by {grown_gib:.2f} GiB"
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
