@@ -33,6 +33,43 @@ def data_path(*parts: str) -> Path:
     return path
 
 
+def rz(deg: float) -> np.ndarray:
+    """(3, 3) rotation by ``deg`` degrees about z."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("z", deg, degrees=True).as_matrix()
+
+
+def zyx(z: float, y: float, x: float) -> np.ndarray:
+    """(3, 3) rotation from intrinsic z-y-x Euler angles in degrees (DCP's convention)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("zyx", [z, y, x], degrees=True).as_matrix()
+
+
+def homogeneous(R=None, t=None) -> np.ndarray:
+    """(4, 4) transform from a rotation (3, 3) and a translation (3,), identity where omitted."""
+    T = np.eye(4)
+    if R is not None:
+        T[:3, :3] = R
+    if t is not None:
+        T[:3, 3] = t
+    return T
+
+
+@pytest.fixture(scope="module")
+def mesh_files():
+    """The 28 shared mesh files, sorted by name."""
+    from graphite_train.meshes import list_mesh_files
+
+    mesh_dir = DATA / "meshes"
+    if not mesh_dir.is_dir():
+        pytest.fail(f"shared mesh data missing: expected {mesh_dir}")
+    files = list_mesh_files(mesh_dir)
+    assert len(files) == 28, f"expected 28 meshes in {mesh_dir}, found {len(files)}"
+    return files
+
+
 @pytest.fixture(scope="session")
 def random_net() -> gf.GraphiteNet:
     """A GraphiteNet from seeded random initialisation (tests must not depend on trained weights)."""

@@ -3,7 +3,7 @@
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
+from conftest import homogeneous, rz, zyx
 
 from graphite_bench.metrics import (
     euler_errors,
@@ -14,23 +14,6 @@ from graphite_bench.metrics import (
     translation_errors,
 )
 from graphite_features.metrics import rotation_error_deg
-
-
-def _rz(deg):
-    return Rotation.from_euler("z", deg, degrees=True).as_matrix()
-
-
-def _T(R=None, t=None):
-    T = np.eye(4)
-    if R is not None:
-        T[:3, :3] = R
-    if t is not None:
-        T[:3, 3] = t
-    return T
-
-
-def _zyx(z, y, x):
-    return Rotation.from_euler("zyx", [z, y, x], degrees=True).as_matrix()
 
 
 # --------------------------------------------------------------------------- identity
@@ -47,8 +30,8 @@ def test_identity_gives_zero_errors():
 # --------------------------------------------------------------------------- DCP metrics
 def test_euler_errors_match_hand_computation():
     # sample 1: errors (z, y, x) = (1, -2, 3) deg; sample 2: (0, 0, 4) deg
-    R_gt = np.stack([_zyx(10, 20, 30), _zyx(5, 15, 25)])
-    R_est = np.stack([_zyx(11, 18, 33), _zyx(5, 15, 29)])
+    R_gt = np.stack([zyx(10, 20, 30), zyx(5, 15, 25)])
+    R_est = np.stack([zyx(11, 18, 33), zyx(5, 15, 29)])
     diffs = np.array([1, -2, 3, 0, 0, 4], dtype=float)
     out = euler_errors(R_est, R_gt)
     assert out["mse"] == pytest.approx(np.mean(diffs**2))  # 30 / 6 = 5
@@ -63,9 +46,9 @@ def test_euler_errors_match_hand_computation():
 
 def test_euler_errors_are_not_wrapped():
     # 179 vs -179 deg about z: geodesically 2 deg apart, DCP's Euler metric says 358
-    out = euler_errors(_zyx(179, 0, 0)[None], _zyx(-179, 0, 0)[None])
+    out = euler_errors(zyx(179, 0, 0)[None], zyx(-179, 0, 0)[None])
     assert out["mae"] == pytest.approx(358.0 / 3.0)
-    assert rotation_error_deg(_zyx(179, 0, 0), _zyx(-179, 0, 0)) == pytest.approx(2.0)
+    assert rotation_error_deg(zyx(179, 0, 0), zyx(-179, 0, 0)) == pytest.approx(2.0)
 
 
 def test_translation_errors_hand_computation():
@@ -79,7 +62,7 @@ def test_translation_errors_hand_computation():
 
 def test_summarize_object_registration_success_rate():
     T_gt = np.stack([np.eye(4)] * 4)
-    T_est = np.stack([_T(_rz(a), [0.0, 0.0, 0.1 * i]) for i, a in enumerate((0.0, 2.0, 4.9, 6.0))])
+    T_est = np.stack([homogeneous(rz(a), [0.0, 0.0, 0.1 * i]) for i, a in enumerate((0.0, 2.0, 4.9, 6.0))])
     s = summarize_object_registration(T_est, T_gt)
     assert s["success_rate"] == pytest.approx(0.75)
     assert s["median_rre"] == pytest.approx((2.0 + 4.9) / 2)
@@ -95,7 +78,7 @@ def test_summarize_object_registration_success_rate():
 def test_inlier_ratio_with_known_outliers():
     rng = np.random.default_rng(0)
     src = rng.uniform(-1, 1, size=(100, 3))
-    T = _T(_rz(30.0), [0.5, -0.2, 1.0])
+    T = homogeneous(rz(30.0), [0.5, -0.2, 1.0])
     tgt = src @ T[:3, :3].T + T[:3, 3]
     tgt[:70] += rng.normal(scale=0.01, size=(70, 3))  # inliers: small noise
     direction = rng.normal(size=(30, 3))
@@ -153,13 +136,13 @@ def test_non_finite_input_raises():
 def test_symmetric_alignment_error():
     rng = np.random.default_rng(0)
     pts = rng.uniform(-1, 1, size=(200, 3))
-    T = _T(_rz(30.0), [0.1, 0.2, 0.3])
+    T = homogeneous(rz(30.0), [0.1, 0.2, 0.3])
     assert symmetric_alignment_error(pts, T, T) == 0.0
-    shifted = _T(_rz(30.0), [0.1, 0.2, 0.35])
+    shifted = homogeneous(rz(30.0), [0.1, 0.2, 0.35])
     assert 0.0 < symmetric_alignment_error(pts, shifted, T) <= 0.05 + 1e-12
     # a sphere's points rotated about its centre lie on themselves: ADD-S near 0, rotation error 90 deg
     sphere = rng.normal(size=(4000, 3))
     sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
-    assert symmetric_alignment_error(sphere, _T(_rz(90.0)), np.eye(4)) < 0.06
+    assert symmetric_alignment_error(sphere, homogeneous(rz(90.0)), np.eye(4)) < 0.06
     with pytest.raises(ValueError):
         symmetric_alignment_error(pts, np.eye(3), T)

@@ -25,14 +25,6 @@ MESH_DIR = DATA / "meshes"
 MANIFEST = Path(__file__).resolve().parents[1] / "training" / "graphite_train" / "mesh_split.json"
 
 
-@pytest.fixture(scope="module")
-def mesh_files():
-    if not MESH_DIR.is_dir():
-        pytest.fail(f"shared mesh data missing: expected {MESH_DIR}")
-    files = list_mesh_files(MESH_DIR)
-    assert len(files) == 28, f"expected 28 meshes in {MESH_DIR}, found {len(files)}"
-    return files
-
 
 def former_split(names: list[str], held_out_fraction: float = 0.25, seed: int = 0) -> tuple[list[str], list[str]]:
     """The hash-ranked rule the manifest replaced (graphite_bench.protocols.split_meshes, kept here to check

@@ -3,6 +3,7 @@
 
 import numpy as np
 import pytest
+from conftest import homogeneous, rz
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
@@ -21,23 +22,6 @@ from graphite_features.metrics import (
 )
 
 
-def _rz(deg):
-    return Rotation.from_euler("z", deg, degrees=True).as_matrix()
-
-
-def _T(R=None, t=None):
-    T = np.eye(4)
-    if R is not None:
-        T[:3, :3] = R
-    if t is not None:
-        T[:3, 3] = t
-    return T
-
-
-def _zyx(z, y, x):
-    return Rotation.from_euler("zyx", [z, y, x], degrees=True).as_matrix()
-
-
 # --------------------------------------------------------------------------- RRE / RTE
 def test_identity_gives_zero_errors():
     I3, I4 = np.eye(3), np.eye(4)
@@ -48,12 +32,12 @@ def test_identity_gives_zero_errors():
 
 
 def test_ten_degrees_about_z():
-    assert rotation_error_deg(_rz(10.0), np.eye(3)) == pytest.approx(10.0, abs=1e-9)
-    assert rotation_error_deg(np.eye(3), _rz(10.0)) == pytest.approx(10.0, abs=1e-9)
+    assert rotation_error_deg(rz(10.0), np.eye(3)) == pytest.approx(10.0, abs=1e-9)
+    assert rotation_error_deg(np.eye(3), rz(10.0)) == pytest.approx(10.0, abs=1e-9)
     # composed with a common rotation the relative angle is unchanged
     Q = Rotation.from_euler("xyz", [20, -35, 50], degrees=True).as_matrix()
-    assert rotation_error_deg(Q @ _rz(10.0), Q) == pytest.approx(10.0, abs=1e-9)
-    rre, rte = relative_pose_errors(_T(_rz(10.0), [1.0, 2.0, 2.0]), np.eye(4))
+    assert rotation_error_deg(Q @ rz(10.0), Q) == pytest.approx(10.0, abs=1e-9)
+    rre, rte = relative_pose_errors(homogeneous(rz(10.0), [1.0, 2.0, 2.0]), np.eye(4))
     assert rre == pytest.approx(10.0, abs=1e-9)
     assert rte == pytest.approx(3.0)
 
@@ -61,11 +45,11 @@ def test_ten_degrees_about_z():
 def test_rotation_error_is_clipped_and_handles_180():
     # a matrix whose trace slightly exceeds 3 must give 0, not NaN
     assert rotation_error_deg(np.eye(3) * (1 + 1e-12), np.eye(3)) == 0.0
-    assert rotation_error_deg(_rz(180.0), np.eye(3)) == pytest.approx(180.0, abs=1e-6)
+    assert rotation_error_deg(rz(180.0), np.eye(3)) == pytest.approx(180.0, abs=1e-6)
 
 
 def test_batched_errors():
-    R_est = np.stack([_rz(a) for a in (0.0, 10.0, 90.0)])
+    R_est = np.stack([rz(a) for a in (0.0, 10.0, 90.0)])
     rre = rotation_error_deg(R_est, np.stack([np.eye(3)] * 3))
     assert rre.shape == (3,)
     np.testing.assert_allclose(rre, [0.0, 10.0, 90.0], atol=1e-9)
@@ -87,10 +71,10 @@ def test_rre_matches_scipy_relative_angle(seed_a, seed_b):
 # --------------------------------------------------------------------------- success rule
 def test_registration_success():
     T_gt = np.eye(4)
-    assert registration_success(_T(_rz(14.0), [0.29, 0, 0]), T_gt) is True
-    assert registration_success(_T(_rz(16.0), [0.0, 0, 0]), T_gt) is False
-    assert registration_success(_T(_rz(1.0), [0.0, 0.31, 0]), T_gt) is False
-    batch = np.stack([_T(_rz(1.0)), _T(_rz(20.0))])
+    assert registration_success(homogeneous(rz(14.0), [0.29, 0, 0]), T_gt) is True
+    assert registration_success(homogeneous(rz(16.0), [0.0, 0, 0]), T_gt) is False
+    assert registration_success(homogeneous(rz(1.0), [0.0, 0.31, 0]), T_gt) is False
+    batch = np.stack([homogeneous(rz(1.0)), homogeneous(rz(20.0))])
     np.testing.assert_array_equal(registration_success(batch, np.stack([T_gt] * 2)), [True, False])
 
 
@@ -124,7 +108,7 @@ def test_non_finite_input_raises():
 
 def test_pose_errors_take_a_registration_result():
     class Result:
-        transformation = _T(_rz(10.0), [0.0, 0.0, 0.2])
+        transformation = homogeneous(rz(10.0), [0.0, 0.0, 0.2])
 
     rre, rte = relative_pose_errors(Result(), np.eye(4))
     assert rre == pytest.approx(10.0, abs=1e-9) and rte == pytest.approx(0.2)
@@ -134,13 +118,13 @@ def test_pose_errors_take_a_registration_result():
 def test_the_success_rule_is_15_degrees_and_0_3():
     assert (SUCCESS_RRE_DEG, SUCCESS_RTE) == (15.0, 0.3)
     assert (demo.SUCCESS_RRE_DEG, demo.SUCCESS_RTE_M) == (SUCCESS_RRE_DEG, SUCCESS_RTE)
-    assert registration_success(_T(_rz(14.99)), np.eye(4)) and not registration_success(_T(_rz(15.01)), np.eye(4))
-    assert registration_success(_T(t=[0.299, 0, 0]), np.eye(4)) and not registration_success(_T(t=[0.3, 0, 0]), np.eye(4))
+    assert registration_success(homogeneous(rz(14.99)), np.eye(4)) and not registration_success(homogeneous(rz(15.01)), np.eye(4))
+    assert registration_success(homogeneous(t=[0.299, 0, 0]), np.eye(4)) and not registration_success(homogeneous(t=[0.3, 0, 0]), np.eye(4))
 
 
 # --------------------------------------------------------------------------- the one 4x4 check
 def test_check_transformation():
-    T = _T(_rz(5.0), [1.0, 2.0, 3.0])
+    T = homogeneous(rz(5.0), [1.0, 2.0, 3.0])
     out = check_transformation(T.tolist())
     assert out.dtype == np.float64 and out.shape == (4, 4) and np.array_equal(out, T)
     out[0, 0] = 7.0

@@ -18,20 +18,12 @@ from graphite_bench.protocols import (
     load_3dmatch_pair,
     make_object_pair,
 )
-from graphite_train.meshes import list_mesh_files, load_unit_mesh
+from graphite_train.meshes import load_unit_mesh
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 MESH_DIR = DATA / "meshes"
 PAIR_DIR = DATA / "scans" / "3dmatch_pair"
 
-
-@pytest.fixture(scope="module")
-def mesh_files():
-    if not MESH_DIR.is_dir():
-        pytest.fail(f"shared mesh data missing: expected {MESH_DIR}")
-    files = list_mesh_files(MESH_DIR)
-    assert len(files) == 28, f"expected 28 meshes in {MESH_DIR}, found {len(files)}"
-    return files
 
 
 @pytest.fixture(scope="module")
