@@ -31,7 +31,6 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 SELECTIONS = ("score", "random", "fps")
 #: A source patch is in the overlap when a target point lies this close under the true pose (1.5 voxels).
 OVERLAP_DISTANCE = 0.0375
@@ -148,20 +147,16 @@ def markdown(result: dict, ks: list[int], lists: list[str]) -> str:
 
 
 def main(argv=None) -> int:
-    from .threedmatch import PAIR_LISTS, find_scenes
+    from .seed_curve import add_pair_options, scenes_of
+    from .threedmatch import PAIR_LISTS
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", default=str(DATA))
-    ap.add_argument("--scenes", nargs="+", default=None)
-    ap.add_argument("--lists", nargs="+", default=list(PAIR_LISTS), choices=list(PAIR_LISTS))
-    ap.add_argument("--pairs", type=int, default=12, help="pairs per scene and list, spread over the list (default 12)")
+    add_pair_options(ap, list(PAIR_LISTS))
     ap.add_argument("--k", type=int, nargs="+", default=[250, 500, 1000, 2500])
     ap.add_argument("--cache", default=None, help="folder for the described fragments (default: none)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    scenes = args.scenes or find_scenes(args.data)
-    if not scenes:
-        raise SystemExit(f"no 3dmatch_* scenes under {args.data}")
+    scenes = scenes_of(args)
     print(f"scenes {', '.join(scenes)}; lists {', '.join(args.lists)}; {args.pairs} pairs each; k {args.k}; "
           f"load {os.getloadavg()[0]:.1f}")
     result = run(Path(args.data), scenes, args.lists, args.pairs, args.k, None if args.cache is None else Path(args.cache))

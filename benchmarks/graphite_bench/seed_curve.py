@@ -35,6 +35,26 @@ def spread_pairs(records: list, count: int) -> list:
     return [records[k] for k in np.linspace(0, len(records) - 1, count).round().astype(int)]
 
 
+def add_pair_options(ap: argparse.ArgumentParser, lists: list[str]) -> None:
+    """``--data``, ``--scenes``, ``--lists`` (default ``lists``) and ``--pairs``: which validation pairs a run takes."""
+    from .threedmatch import PAIR_LISTS
+
+    ap.add_argument("--data", default=str(DATA))
+    ap.add_argument("--scenes", nargs="+", default=None, help="scene folders (default: every 3dmatch_* scene)")
+    ap.add_argument("--lists", nargs="+", default=lists, choices=list(PAIR_LISTS))
+    ap.add_argument("--pairs", type=int, default=12, help="pairs per scene and list, spread over the list (default 12)")
+
+
+def scenes_of(args: argparse.Namespace) -> list[str]:
+    """The scenes of :func:`add_pair_options`' arguments; exits naming the folder when there are none."""
+    from .threedmatch import find_scenes
+
+    scenes = args.scenes or find_scenes(args.data)
+    if not scenes:
+        raise SystemExit(f"no 3dmatch_* scenes under {args.data}")
+    return scenes
+
+
 def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: int, seed_counts: list[int],
               score_seeds: list[int], threads: int, log=print, fpfh: bool = True) -> list[dict]:
     """One row per (setting, list): ``recall`` (mean over scenes), ``per_scene``, times, successes."""
@@ -81,13 +101,8 @@ def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: i
 
 
 def main(argv=None) -> int:
-    from .threedmatch import PAIR_LISTS, find_scenes
-
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", default=str(DATA))
-    ap.add_argument("--scenes", nargs="+", default=None, help="scene folders (default: every 3dmatch_* scene)")
-    ap.add_argument("--lists", nargs="+", default=["3DMatch"], choices=list(PAIR_LISTS))
-    ap.add_argument("--pairs", type=int, default=12, help="pairs per scene and list, spread over the list (default 12)")
+    add_pair_options(ap, ["3DMatch"])
     ap.add_argument("--no-fpfh", action="store_true", help="skip the FPFH reference row")
     ap.add_argument("--seeds", type=int, nargs="+", default=[500, 1000, 2000])
     ap.add_argument("--score-seeds", type=int, nargs="*", default=[2000],
@@ -95,9 +110,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="threads for every setting (default 1)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    scenes = args.scenes or find_scenes(args.data)
-    if not scenes:
-        raise SystemExit(f"no 3dmatch_* scenes under {args.data}")
+    scenes = scenes_of(args)
     print(f"scenes {', '.join(scenes)}; lists {', '.join(args.lists)}; {args.pairs} pairs each; threads {args.threads}; "
           f"load {os.getloadavg()[0]:.1f}")
     rows = run_curve(Path(args.data), scenes, args.lists, args.pairs, args.seeds, args.score_seeds, args.threads,
