@@ -7,7 +7,6 @@ import pytest
 
 import graphite_features as gf
 from graphite_features import pipeline
-from graphite_features.patches import select_seeds
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,9 +26,8 @@ def _compose(src, tgt, voxel, features, seed=0, viewpoint=None, icp=True):
     """register's composition, written out as a caller of the stages writes it."""
     cfg = gf.RegistrationConfig()
     s, t = gf.prepare_cloud(src, voxel, name="source"), gf.prepare_cloud(tgt, voxel, name="target")
-    count, method = (cfg.num_seeds, "fps") if features == "fpfh" else (features.num_seeds, features.seed_method)
-    described = [gf.describe_cloud(c, select_seeds(c.points, None, default_count=count, method=method, rng_seed=seed + k),
-                                   features=features, voxel_size=voxel, viewpoint=viewpoint) for k, c in enumerate((s, t))]
+    described = [gf.describe_cloud(c, gf.pick_seeds(c, features, seed=seed + k), features=features, voxel_size=voxel,
+                                   viewpoint=viewpoint) for k, c in enumerate((s, t))]
     corres = gf.match_correspondences(*described[0], *described[1])
     result = gf.solve_ransac(s, t, corres, cfg.ransac_distance_factor * voxel, seed=seed)
     return gf.refine_icp(s, t, result.transformation, cfg.icp_distance_factor * voxel, seed=seed) if icp else result
@@ -58,7 +56,7 @@ def test_prepare_cloud_keeps_the_input_and_refuses_an_oversized_voxel(object_pai
         gf.prepare_cloud(src, -1.0)
 
 
-def test_describe_cloud_refuses_what_fpfh_has_not(object_pair):
+def test_describe_cloud_refuses_what_fpfh_has_not(object_pair, object_extractor):
     ps = gf.prepare_cloud(object_pair[0], 0.05)
     seeds = np.arange(10)
     desc, where = gf.describe_cloud(ps, seeds, features="fpfh", voxel_size=0.05)
@@ -68,6 +66,9 @@ def test_describe_cloud_refuses_what_fpfh_has_not(object_pair):
             gf.describe_cloud(ps, seeds, features="fpfh", voxel_size=0.05, **bad)
     with pytest.raises(gf.InvalidArgumentError, match="GraphiteExtractor or 'fpfh'"):
         gf.describe_cloud(ps, seeds, features="shot", voxel_size=0.05)
+    for bad, message in ((dict(min_score=1.5), r"min_score must lie in \[0, 1\)"), (dict(anchor="centre"), "anchor must be")):
+        with pytest.raises(gf.InvalidArgumentError, match=message):
+            gf.describe_cloud(ps, seeds, features=object_extractor, voxel_size=0.05, **bad)
 
 
 def test_match_correspondences_falls_back_aloud_and_fails_below_three():

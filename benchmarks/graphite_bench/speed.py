@@ -150,7 +150,6 @@ def register_stages(src, ref, voxel: float, features, num_threads: int, viewpoin
     """
     from graphite_features import pipeline
     from graphite_features.config import RegistrationConfig
-    from graphite_features.patches import select_seeds
     from graphite_features.threads import limit_threads
 
     cfg, times = RegistrationConfig(), {}
@@ -165,8 +164,7 @@ def register_stages(src, ref, voxel: float, features, num_threads: int, viewpoin
         src_d, tgt_d = (timed("downsample + normals", lambda c=c: pipeline.prepare_cloud(c, voxel, config=cfg))
                         for c in (src, ref))
         describer = features if features == "fpfh" else features.replace(num_threads=num_threads)
-        count, method = (cfg.num_seeds, "fps") if features == "fpfh" else (describer.num_seeds, describer.seed_method)
-        seeds = [timed("seeds", lambda d=d, k=k: select_seeds(d.points, None, default_count=count, method=method, rng_seed=k))
+        seeds = [timed("seeds", lambda d=d, k=k: pipeline.pick_seeds(d, describer, config=cfg, seed=k))
                  for d, k in ((src_d, 0), (tgt_d, 1))]
         desc = [timed("describe", lambda d=d, s=s: pipeline.describe_cloud(d, s, features=describer, voxel_size=voxel,
                                                                             config=cfg, viewpoint=viewpoint))

@@ -139,14 +139,12 @@ def register_record(source, target, *, voxel_size: float | None = None, device: 
     one-way matches; ``register_many`` also re-issues them, prefixed with the pair).
     """
     from .io.conversion import as_point_set
-    from .registration import default_extractor, estimate_voxel_size, register
+    from .registration import estimate_voxel_size, features_on_device, register
 
     src, tgt = as_point_set(source, name="source"), as_point_set(target, name="target")
     voxel = estimate_voxel_size(src) if voxel_size is None else voxel_size
-    features = register_options.get("features", "graphite")
-    if device != "cpu" and isinstance(features, str | os.PathLike) and features != "fpfh":
-        register_options["features"] = default_extractor(voxel, None if features == "graphite" else features,
-                                                         config=register_options.get("config"), device=device)
+    register_options["features"] = features_on_device(register_options.get("features", "graphite"), voxel, device,
+                                                      register_options.get("config"))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", GraphiteWarning)
         result = register(src, tgt, voxel_size=voxel_size, **register_options)

@@ -206,7 +206,7 @@ def _cmd_register(args) -> int:
     from .assessment import failure_message
     from .batch import result_record
     from .io.conversion import read_point_cloud
-    from .registration import default_extractor, estimate_voxel_size, register
+    from .registration import estimate_voxel_size, features_on_device, register
 
     if args.weights is not None and args.features != "graphite":
         raise InvalidArgumentError("--weights applies to --features graphite only")
@@ -234,9 +234,7 @@ def _cmd_register(args) -> int:
             bar.refresh()
 
         options = _register_options(args)
-        if args.device != "cpu" and options["features"] != "fpfh":
-            options["features"] = default_extractor(voxel, None if options["features"] == "graphite" else options["features"],
-                                                    config=options["config"], device=args.device)
+        options["features"] = features_on_device(options["features"], voxel, args.device, options["config"])
         t0 = time.perf_counter()
         result = register(source, target, voxel_size=args.voxel_size, progress=advance, **options)
         elapsed = time.perf_counter() - t0

@@ -5,7 +5,7 @@ without RANSAC, timing each stage, a custom solver) calls them directly and gets
 results::
 
     src_d = prepare_cloud(src, voxel)                      # voxel-downsample, unit normals
-    seeds = select_seeds(src_d.points, None, default_count=2000)
+    seeds = pick_seeds(src_d, extractor)                   # the extractor's num_seeds, farthest points
     desc, where = describe_cloud(src_d, seeds, features=extractor, voxel_size=voxel)
     corres = match_correspondences(desc_s, where_s, desc_t, where_t)   # (K, 2) int32 point indices
     result = solve_ransac(src_d, tgt_d, corres, 1.5 * voxel)          # Open3D correspondence RANSAC
@@ -26,6 +26,7 @@ from .errors import GraphiteWarning, InvalidArgumentError, check_positive
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
 from .io.conversion import PointSet, as_point_set, estimate_normals, orient_normals, to_legacy_point_cloud
 from .matching import match
+from .patches import select_seeds
 
 reg = o3d.pipelines.registration
 
@@ -108,6 +109,30 @@ def _downsample_with_normals(ps: PointSet, voxel: float, cfg: RegistrationConfig
     return PointSet(points, estimate_normals(points, radius=cfg.normal_radius_factor * voxel, max_nn=cfg.normal_max_nn), ps.viewpoint)
 
 
+def check_describe_options(features, min_score: float | None, anchor: str) -> None:
+    """Refuse ``min_score`` / ``anchor`` values :func:`describe_cloud` cannot honour for ``features``
+    (``"fpfh"`` or an extractor): an anchor other than "seeds" / "keypoints", a ``min_score``
+    outside [0, 1), and either of them with FPFH, which has no score and no keypoints."""
+    if anchor not in ("seeds", "keypoints"):
+        raise InvalidArgumentError(f"anchor must be 'seeds' or 'keypoints', got {anchor!r}")
+    if min_score is not None and not 0 <= min_score < 1:
+        raise InvalidArgumentError(f"min_score must lie in [0, 1), got {min_score}")
+    if isinstance(features, str) and features == "fpfh" and (min_score is not None or anchor != "seeds"):
+        raise InvalidArgumentError("min_score and anchor='keypoints' apply to Graphite only: FPFH has no score and no keypoints")
+
+
+def pick_seeds(ps: PointSet, features: GraphiteExtractor | str, *, config: RegistrationConfig | None = None,
+               seed: int = 0) -> np.ndarray:
+    """The points of a prepared cloud ``register`` describes: the extractor's ``num_seeds`` by its
+    ``seed_method``, or ``config.num_seeds`` farthest points for ``"fpfh"`` (every point of a
+    smaller cloud); ``seed`` seeds the choice. Returns (S,) int64 indices into ``ps.points``."""
+    if isinstance(features, str):
+        count, method = (config or RegistrationConfig()).num_seeds, "fps"
+    else:
+        count, method = features.num_seeds, features.seed_method
+    return select_seeds(ps.points, None, default_count=count, method=method, rng_seed=seed)
+
+
 def describe_cloud(ps: PointSet, seeds: np.ndarray, *, features: GraphiteExtractor | str, voxel_size: float,
                    config: RegistrationConfig | None = None, min_score: float | None = None, anchor: str = "seeds",
                    viewpoint=None, progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -121,7 +146,7 @@ def describe_cloud(ps: PointSet, seeds: np.ndarray, *, features: GraphiteExtract
             ``"fpfh"`` (radius ``config.fpfh_radius_factor * voxel_size``, ``fpfh_max_nn``).
         voxel_size: the voxel ``ps`` was prepared with, in its units.
         config: FPFH's factors (default ``RegistrationConfig()``).
-        min_score: Graphite only: keep the patches whose score exceeds it.
+        min_score: Graphite only: keep the patches whose score exceeds it (in [0, 1)).
         anchor: Graphite only: a descriptor stands for its seed ("seeds") or for its patch's
             keypoint ("keypoints").
         viewpoint: the sensor position (3,) in ``ps``'s coordinates, or None. Graphite: patch
@@ -133,14 +158,11 @@ def describe_cloud(ps: PointSet, seeds: np.ndarray, *, features: GraphiteExtract
         Descriptors (S', D) (float32 Graphite, D = 32; float64 FPFH, D = 33) and the cloud index
         (S',) int64 of the point each one stands for (S' = S unless ``min_score`` drops some).
     """
+    if isinstance(features, str) and features != "fpfh":
+        raise InvalidArgumentError(f"features must be a GraphiteExtractor or 'fpfh', got {features!r}")
+    check_describe_options(features, min_score, anchor)
     if isinstance(features, str):
-        if features != "fpfh":
-            raise InvalidArgumentError(f"features must be a GraphiteExtractor or 'fpfh', got {features!r}")
-        if min_score is not None or anchor != "seeds":
-            raise InvalidArgumentError("min_score and anchor='keypoints' apply to Graphite only: FPFH has no score and no keypoints")
         return _describe_fpfh(ps, seeds, voxel_size, config or RegistrationConfig(), viewpoint, progress)
-    if anchor not in ("seeds", "keypoints"):
-        raise InvalidArgumentError(f"anchor must be 'seeds' or 'keypoints', got {anchor!r}")
     # Seed-anchored matching without a score filter needs no keypoint branch.
     result = features.describe(ps, seeds, keypoints=anchor == "keypoints" or min_score is not None, progress=progress,
                                viewpoint=viewpoint)

@@ -20,8 +20,18 @@ from .errors import GraphiteWarning, InvalidArgumentError, check_positive, check
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
 from .io.conversion import as_point_set
 from .models import MODEL_NAMES, is_model_name
-from .patches import point_spacing, select_seeds
-from .pipeline import RegistrationFailed, TooFewPointsError, describe_cloud, match_correspondences, prepare_cloud, refine_icp, solve_ransac
+from .patches import point_spacing
+from .pipeline import (
+    RegistrationFailed,
+    TooFewPointsError,
+    check_describe_options,
+    describe_cloud,
+    match_correspondences,
+    pick_seeds,
+    prepare_cloud,
+    refine_icp,
+    solve_ransac,
+)
 from .threads import limit_threads, resolve_num_threads
 
 reg = o3d.pipelines.registration
@@ -114,6 +124,15 @@ def default_extractor(voxel_size: float, weights=None, *, config: RegistrationCo
     radius = "model" if cfg.patch_radius_factor is None else cfg.patch_radius_factor * voxel
     return GraphiteExtractor(weights, patch_radius=radius, voxel_size=voxel, num_seeds=cfg.graphite_num_seeds,
                              num_threads=num_threads, device=device)
+
+
+def features_on_device(features, voxel_size: float, device: str = "cpu", config: RegistrationConfig | None = None):
+    """``features`` for :func:`register` with its network on ``device``: a model name, a weights file
+    or "graphite" becomes that model's :func:`default_extractor` on ``device``; "fpfh", an
+    extractor (which has its own device) and anything on the CPU are returned as they are."""
+    if device == "cpu" or features == "fpfh" or not isinstance(features, str | os.PathLike):
+        return features
+    return default_extractor(voxel_size, None if features == "graphite" else features, config=config, device=device)
 
 
 def _describer(features, voxel: float, threads: int, cfg: RegistrationConfig) -> GraphiteExtractor | str:
@@ -235,12 +254,7 @@ def register(
     """
     cfg = config or RegistrationConfig()
     check_features(features)
-    if anchor not in ("seeds", "keypoints"):
-        raise InvalidArgumentError(f"anchor must be 'seeds' or 'keypoints', got {anchor!r}")
-    if min_score is not None and not 0 <= min_score < 1:
-        raise InvalidArgumentError(f"min_score must lie in [0, 1), got {min_score}")
-    if features == "fpfh" and (min_score is not None or anchor != "seeds"):
-        raise InvalidArgumentError("min_score and anchor='keypoints' apply to Graphite only: FPFH has no score and no keypoints")
+    check_describe_options(features, min_score, anchor)
     sensors = _viewpoints(viewpoint)
     src = as_point_set(source, name="source", min_points=MIN_CLOUD_POINTS)
     tgt = as_point_set(target, name="target", min_points=MIN_CLOUD_POINTS)
@@ -260,12 +274,8 @@ def register(
             raise
         describer = _describer(features, voxel, threads, cfg)
         seed = int(seed)
-        if describer == "fpfh":
-            seed_count, seed_method = cfg.num_seeds, "fps"
-        else:
-            seed_count, seed_method = describer.num_seeds, describer.seed_method
-        seeds_s = select_seeds(src_d.points, None, default_count=seed_count, method=seed_method, rng_seed=seed)
-        seeds_t = select_seeds(tgt_d.points, None, default_count=seed_count, method=seed_method, rng_seed=seed + 1)
+        seeds_s = pick_seeds(src_d, describer, config=cfg, seed=seed)
+        seeds_t = pick_seeds(tgt_d, describer, config=cfg, seed=seed + 1)
         common = dict(features=describer, voxel_size=voxel, config=cfg, min_score=min_score, anchor=anchor)
         report = progress or (lambda stage, done, total: None)
         desc_s, kp_s = describe_cloud(src_d, seeds_s, **common, viewpoint=sensors[0],
