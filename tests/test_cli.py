@@ -313,3 +313,20 @@ def test_describe_viewpoint_reaches_the_frames(capsys, tmp_path, pair, weights_f
         assert np.abs(a["descriptors"] - b["descriptors"]).max() > 1e-4  # some frames turned to face the sensor
     status, _, err = run(capsys, "describe", src, "-o", tmp_path / "x.npz", "--viewpoint", 0, "nan", 0, "-q")
     assert status != 0 and "viewpoint" in err
+
+
+def test_register_radius_scales_reach_the_registration_config(capsys, monkeypatch, pair):
+    import open3d as o3d
+
+    from graphite_features import registration
+
+    calls = []
+    monkeypatch.setattr(registration, "register", lambda *a, **kw: calls.append(kw) or
+                        o3d.pipelines.registration.RegistrationResult())
+    src, ref, _ = pair
+    run(capsys, "register", src, ref, "--radius-scales", "1", "0.75", "-q")
+    assert calls[0]["config"].graphite_radius_scales == (1.0, 0.75)
+    run(capsys, "register", src, ref, "-q")
+    assert calls[1]["config"] is None  # no flag: register's own defaults
+    status, _, err = run(capsys, "register", src, ref, "--radius-scales", "1", "0")
+    assert status == 1 and "graphite_radius_scales" in err and "Traceback" not in err

@@ -57,3 +57,19 @@ def test_the_detector_benchmark_runs_on_a_real_pair(tmp_path):
     for cell in result.values():
         assert 0 <= cell["repeatability"] <= 1 and cell["per_scene"]["3dmatch_redkitchen"]["pairs"] == 1
     assert len(list(tmp_path.glob("*.npz"))) == 2  # both fragments cached
+
+
+def test_score_nms_keeps_better_patches_apart_and_fills_up_to_k():
+    from graphite_bench.detector import suppressed_by_score
+
+    rng = np.random.default_rng(2)
+    positions = np.vstack([rng.normal(0, 0.01, (100, 3)), rng.uniform(1, 3, (100, 3))])  # a tight clump, then spread points
+    scores = np.r_[np.full(100, 0.9) + rng.random(100) * 0.01, rng.random(100) * 0.5]  # the clump scores best
+    rows = suppressed_by_score(positions, scores, 20, 0.1)
+    assert len(rows) == 20 and len(set(rows.tolist())) == 20
+    assert rows[0] == np.argmax(scores) and (rows[1:] >= 100).all()  # one patch of the clump, then the spread ones
+    kept = positions[rows]
+    assert cKDTree(kept).query(kept, k=2)[0][:, 1].min() >= 0.1
+    everything = suppressed_by_score(positions, scores, 200, 0.1)  # more than survive: the suppressed fill up, best first
+    assert len(everything) == 200 and sorted(everything.tolist()) == list(range(200))
+    np.testing.assert_array_equal(select("score-nms", 20, positions, scores, 0), rows)

@@ -170,3 +170,18 @@ def test_spread_members_do_not_change_with_the_units():
     np.testing.assert_array_equal(a.index, b.index)
     np.testing.assert_array_equal(a.mask, b.mask)
     assert a.mask.sum(axis=1).min() == 225  # every ball holds more than 225 points: all slots are real members
+
+
+def test_spread_pool_cut_does_not_depend_on_the_search_order_of_tied_points():
+    """Balls of more than SPREAD_POOL_MIN grid points: the pool is cut at a rank where many points
+    are equidistant; which of them stay must follow the point indices, not the search's internal
+    order, so translated and rescaled clouds keep the same members."""
+    rng = np.random.default_rng(1)
+    g = np.stack(np.meshgrid(np.arange(-40, 41), np.arange(-40, 41)), -1).reshape(-1, 2) * 0.025
+    pts = np.column_stack([g, np.zeros(len(g))])
+    seeds = rng.choice(np.flatnonzero(np.abs(g).max(axis=1) < 0.3), 20, replace=False)
+    a = gather_patches(cKDTree(pts), pts, seeds, 0.55, 225, sampling="spread")
+    moved = pts * 1000.0 + np.array([123456.7, -98765.4, 4321.0])
+    b = gather_patches(cKDTree(moved), moved, seeds, 550.0, 225, sampling="spread")
+    assert (np.linalg.norm(pts[:, None] - pts[seeds][None], axis=2) <= 0.55).sum(axis=0).min() > 900
+    np.testing.assert_array_equal(a.index, b.index)

@@ -68,3 +68,18 @@ def test_isolated_nodes_get_only_the_zero_hop_term():
     x = torch.randn(3, 3, dtype=torch.float64)
     out = conv(x, normalized_adjacency(ei, w, 3))
     torch.testing.assert_close(out[2], x[2] @ conv.lins[0].weight.T + conv.bias)
+
+
+@pytest.mark.parametrize("f_in,f_out", [(6, 16), (32, 16)])  # widening and Horner paths
+def test_inference_kernel_equals_the_torch_product(f_in, f_out):
+    """Without autograd the CPU hops run through scipy's CSR kernel; they must give torch's answer."""
+    ei, w = directed_graph(num_nodes=50, num_edges=300, seed=4, dtype=torch.float32)
+    adj = normalized_adjacency(ei, w, 50)
+    layer = TAGConv(f_in, f_out, K=3)
+    torch.nn.init.normal_(layer.bias)
+    x = torch.randn(50, f_in, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        fast = layer(x, adj)
+    slow = layer(x, adj)  # autograd on: torch.sparse.mm
+    assert slow.requires_grad and not fast.requires_grad
+    torch.testing.assert_close(fast, slow.detach(), atol=1e-6, rtol=0)

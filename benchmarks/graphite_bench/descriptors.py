@@ -77,6 +77,8 @@ class GraphiteMethod:
                      "normal_max_nn": extractor.normal_max_nn, "settings": extractor.settings.to_dict()}
         if extractor.viewpoint is not None:
             self._key["viewpoint"] = extractor.viewpoint.tolist()
+        if extractor.radius_scales != (1.0,):  # one radius keeps the keys of the caches written before the option
+            self._key["radius_scales"] = list(extractor.radius_scales)
 
     @property
     def name(self) -> str:

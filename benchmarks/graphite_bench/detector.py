@@ -6,6 +6,9 @@ described once with the sensor given (descriptors, scores, detected keypoints; c
 each k, each fragment keeps k of its 5000 patches three ways:
 
 * ``score``: the k highest scores (the detector);
+* ``score-nms``: by descending score, skipping any patch within 0.1 m of one already kept
+  (non-maximum suppression, as detectors pick keypoints), then, if fewer than k remain, the
+  highest-scored of the skipped ones (asked for with ``--selections``);
 * ``random``: the first k of a seeded shuffle;
 * ``fps``: k farthest-point picks among the 5000 seed positions.
 
@@ -15,7 +18,8 @@ ratio and feature-match recall (0.1 m, 5 %), and Open3D correspondence RANSAC as
 patches lying in the overlap (a target point within 3.75 cm under the true pose) that have a
 kept target patch within 0.1 m. Figures are means over the scenes. Validation data only.
 
-    python -m graphite_bench.detector [--pairs 12] [--k 250 500 1000 2500] [--cache DIR] [--json F]
+    python -m graphite_bench.detector [--weights NAME_OR_FILE] [--selections score score-nms random fps] [--pairs 12]
+        [--k 250 500 1000 2500] [--cache DIR] [--json F]
 """
 
 from __future__ import annotations
@@ -31,7 +35,11 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-SELECTIONS = ("score", "random", "fps")
+SELECTIONS = ("score", "score-nms", "random", "fps")
+#: What a run measures unless told otherwise (``--selections``).
+DEFAULT_SELECTIONS = ("score", "random", "fps")
+#: score-nms keeps no two patches closer than this (the inlier distance tau1, metres).
+NMS_DISTANCE = 0.1
 #: A source patch is in the overlap when a target point lies this close under the true pose (1.5 voxels).
 OVERLAP_DISTANCE = 0.0375
 #: A kept source patch repeats when a kept target patch lies this close (the inlier distance tau1).
@@ -60,9 +68,30 @@ def select(kind: str, k: int, positions: np.ndarray, scores: np.ndarray, rng_see
     k = min(k, len(scores))
     if kind == "score":
         return np.argsort(-scores, kind="stable")[:k]
+    if kind == "score-nms":
+        return suppressed_by_score(positions, scores, k, NMS_DISTANCE)
     if kind == "random":
         return np.random.default_rng(rng_seed).permutation(len(scores))[:k]
     return select_seeds(positions, None, default_count=k, method="fps", rng_seed=rng_seed)
+
+
+def suppressed_by_score(positions: np.ndarray, scores: np.ndarray, k: int, distance: float) -> np.ndarray:
+    """Rows of k patches by descending score, none within ``distance`` of a better one already kept;
+    when fewer than k survive, the best-scored suppressed rows fill the rest. positions (S, 3), scores (S,)."""
+    order = np.argsort(-scores, kind="stable")
+    near = cKDTree(positions).query_ball_point(positions, distance)
+    blocked = np.zeros(len(scores), dtype=bool)
+    kept = []
+    for i in order:
+        if not blocked[i]:
+            kept.append(i)
+            if len(kept) == k:
+                return np.asarray(kept, dtype=np.int64)
+            blocked[near[i]] = True
+    taken = np.zeros(len(scores), dtype=bool)
+    taken[kept] = True
+    rest = order[~taken[order]][: k - len(kept)]
+    return np.concatenate([np.asarray(kept, dtype=np.int64), rest])
 
 
 def repeatability(src_kept: np.ndarray, tgt_kept: np.ndarray, tgt_cloud_tree: cKDTree, T_gt: np.ndarray) -> float:
@@ -76,8 +105,10 @@ def repeatability(src_kept: np.ndarray, tgt_kept: np.ndarray, tgt_cloud_tree: cK
 
 
 def run(data: Path, scenes: list[str], lists: list[str], pairs_per_list: int, ks: list[int], cache: Path | None,
-        log=print) -> dict:
-    """Per (list, selection, k): ``repeatability``, ``inlier_ratio``, ``fmr``, ``rr`` as means over scenes (and per scene)."""
+        log=print, weights=None, selections=DEFAULT_SELECTIONS) -> dict:
+    """Per (list, selection, k): ``repeatability``, ``inlier_ratio``, ``fmr``, ``rr`` as means over scenes (and per scene).
+
+    ``weights``: a bundled model's name or a weights file (None: the default model)."""
     import graphite_features as gf
     from graphite_features.weights import state_dict_checksum
 
@@ -87,7 +118,7 @@ def run(data: Path, scenes: list[str], lists: list[str], pairs_per_list: int, ks
     from .threedmatch import KEYPOINT_SEED, NUM_KEYPOINTS, SCANS, VOXEL, read_gt_log
 
     th, ransac = Thresholds(), RansacSettings()
-    ext = gf.default_extractor(VOXEL).replace(viewpoint=(0.0, 0.0, 0.0))
+    ext = gf.default_extractor(VOXEL, weights).replace(viewpoint=(0.0, 0.0, 0.0))
     model_key = state_dict_checksum(ext.model.state_dict())[:16]
     clouds: dict[tuple[str, int], np.ndarray] = {}
     features: dict[tuple[str, int], dict] = {}
@@ -109,7 +140,7 @@ def run(data: Path, scenes: list[str], lists: list[str], pairs_per_list: int, ks
             for i, j, T in spread_pairs(read_gt_log(Path(data) / SCANS / scene / list_name / "gt.log"), pairs_per_list):
                 (src, fs, _), (tgt, ft, tgt_tree) = fragment(scene, j), fragment(scene, i)
                 ps, pt = src[fs["seeds"]], tgt[ft["seeds"]]
-                for kind in SELECTIONS:
+                for kind in selections:
                     for k in ks:
                         a, b = select(kind, k, ps, fs["scores"], j), select(kind, k, pt, ft["scores"], i)
                         m = match_pair(ps[a], pt[b], fs["descriptors"][a], ft["descriptors"][b], T, th.tau1)
@@ -132,14 +163,14 @@ def run(data: Path, scenes: list[str], lists: list[str], pairs_per_list: int, ks
     return out
 
 
-def markdown(result: dict, ks: list[int], lists: list[str]) -> str:
+def markdown(result: dict, ks: list[int], lists: list[str], selections=DEFAULT_SELECTIONS) -> str:
     """One table per list: rows k, columns repeatability / FMR / RR for each selection."""
     lines = []
     for list_name in lists:
         lines += [f"**{list_name}** (mean over scenes): repeatability / FMR / RR, %", "",
-                  "| k | " + " | ".join(SELECTIONS) + " |", "| --- |" + " --- |" * len(SELECTIONS)]
+                  "| k | " + " | ".join(selections) + " |", "| --- |" + " --- |" * len(selections)]
         for k in ks:
-            cells = [result[f"{list_name}/{s}/{k}"] for s in SELECTIONS]
+            cells = [result[f"{list_name}/{s}/{k}"] for s in selections]
             lines.append(f"| {k} | " + " | ".join(f"{100 * c['repeatability']:.1f} / {100 * c['fmr']:.1f} / {100 * c['rr']:.1f}"
                                                    for c in cells) + " |")
         lines.append("")
@@ -155,12 +186,15 @@ def main(argv=None) -> int:
     ap.add_argument("--k", type=int, nargs="+", default=[250, 500, 1000, 2500])
     ap.add_argument("--cache", default=None, help="folder for the described fragments (default: none)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--selections", nargs="+", choices=SELECTIONS, default=list(DEFAULT_SELECTIONS))
+    ap.add_argument("--weights", default=None, help="a bundled model's name or a weights file (default: the default model)")
     args = ap.parse_args(argv)
     scenes = scenes_of(args)
-    print(f"scenes {', '.join(scenes)}; lists {', '.join(args.lists)}; {args.pairs} pairs each; k {args.k}; "
+    print(f"model {args.weights or 'default'}; scenes {', '.join(scenes)}; lists {', '.join(args.lists)}; {args.pairs} pairs each; k {args.k}; "
           f"load {os.getloadavg()[0]:.1f}")
-    result = run(Path(args.data), scenes, args.lists, args.pairs, args.k, None if args.cache is None else Path(args.cache))
-    print(markdown(result, args.k, args.lists))
+    result = run(Path(args.data), scenes, args.lists, args.pairs, args.k, None if args.cache is None else Path(args.cache),
+                 weights=args.weights, selections=tuple(args.selections))
+    print(markdown(result, args.k, args.lists, tuple(args.selections)))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0

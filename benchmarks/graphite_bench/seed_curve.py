@@ -11,7 +11,7 @@ the mean over its scenes (each scene's own recall beside it). Validation data on
 trains.
 
     python -m graphite_bench.seed_curve [--pairs 12] [--lists 3DMatch 3DLoMatch] [--seeds 500 1000 2000]
-        [--score-seeds 2000] [--threads 1] [--scenes NAME ...] [--json F]
+        [--score-seeds 2000] [--radius-scales 1 0.75] [--threads 1] [--scenes NAME ...] [--json F]
 """
 
 from __future__ import annotations
@@ -56,7 +56,8 @@ def scenes_of(args: argparse.Namespace) -> list[str]:
 
 
 def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: int, seed_counts: list[int],
-              score_seeds: list[int], threads: int, log=print, fpfh: bool = True) -> list[dict]:
+              score_seeds: list[int], threads: int, log=print, fpfh: bool = True,
+              radius_scales: tuple[float, ...] | None = None) -> list[dict]:
     """One row per (setting, list): ``recall`` (mean over scenes), ``per_scene``, times, successes."""
     import graphite_features as gf
     from graphite_features.metrics import registration_success
@@ -77,6 +78,9 @@ def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: i
     settings += [(f"graphite {n} patches", dict(features=ext.replace(num_seeds=n))) for n in seed_counts]
     settings += [(f"graphite {n} patches, S > 0.2", dict(features=ext.replace(num_seeds=n), min_score=0.2))
                  for n in score_seeds]
+    if radius_scales is not None:
+        settings += [(f"graphite {n} patches, radii x {' '.join(f'{r:g}' for r in radius_scales)}",
+                      dict(features=ext.replace(num_seeds=n, radius_scales=radius_scales))) for n in seed_counts]
     rows = []
     for name, options in settings:
         for list_name in lists:
@@ -107,6 +111,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[500, 1000, 2000])
     ap.add_argument("--score-seeds", type=int, nargs="*", default=[2000],
                     help="patch counts also run with the paper's score filter S > 0.2")
+    ap.add_argument("--radius-scales", type=float, nargs="+", default=None, metavar="S",
+                    help="also run every patch count with these patch radii side by side (multiples of the model's)")
     ap.add_argument("--threads", type=int, default=1, help="threads for every setting (default 1)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -114,7 +120,7 @@ def main(argv=None) -> int:
     print(f"scenes {', '.join(scenes)}; lists {', '.join(args.lists)}; {args.pairs} pairs each; threads {args.threads}; "
           f"load {os.getloadavg()[0]:.1f}")
     rows = run_curve(Path(args.data), scenes, args.lists, args.pairs, args.seeds, args.score_seeds, args.threads,
-                     fpfh=not args.no_fpfh)
+                     fpfh=not args.no_fpfh, radius_scales=None if args.radius_scales is None else tuple(args.radius_scales))
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0

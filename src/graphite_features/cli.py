@@ -167,7 +167,10 @@ def _register_options(args) -> dict:
     """``register``'s keywords from the register command's flags (``device`` aside: see :func:`_cmd_register`)."""
     from .config import RegistrationConfig
 
-    config = None if args.num_seeds is None else RegistrationConfig(num_seeds=args.num_seeds, graphite_num_seeds=args.num_seeds)
+    changes = {} if args.num_seeds is None else dict(num_seeds=args.num_seeds, graphite_num_seeds=args.num_seeds)
+    if args.radius_scales is not None:
+        changes["graphite_radius_scales"] = tuple(args.radius_scales)
+    config = RegistrationConfig(**changes) if changes else None
     both = args.viewpoint
     viewpoint = both if args.source_viewpoint is None and args.target_viewpoint is None else (
         args.source_viewpoint if args.source_viewpoint is not None else both,
@@ -388,6 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     p.add_argument("--device", default="cpu", help="where the Graphite network runs: cpu (default), cuda, cuda:N or auto")
     p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default: 2000 Graphite, 5000 FPFH)")
+    p.add_argument("--radius-scales", type=float, nargs="+", default=None, metavar="S",
+                   help="Graphite: describe at these multiples of the model's patch radius, side by side (e.g. 1 0.75: "
+                        "more matches at low overlap, twice the describing time; default one radius)")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")
     p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="sensor position shared by both clouds' coordinates (0 0 0 for scans in their sensor's frame): patch "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 from .errors import InvalidArgumentError, check_positive, check_positive_int
@@ -145,6 +146,11 @@ class RegistrationConfig:
         num_seeds: patches described per cloud with FPFH (3DMatch convention: 5000).
         graphite_num_seeds: patches per cloud of ``register``'s default Graphite extractor: 2000
             registered as many redkitchen pairs as 5000 in under half the time (docs/benchmarks.md).
+        graphite_radius_scales: patch radii of the default Graphite extractor, as multiples of
+            its patch radius, described side by side (``GraphiteExtractor(radius_scales=)``):
+            ``(1.0, 0.75)`` (16 and 12 voxels with graphite-scans) raised the validation scenes'
+            feature-match recall from 77.8 to 83.5 % (3DMatch) and from 25.3 to 32.2 % (3DLoMatch)
+            for twice the describing time. Default ``(1.0,)``: one radius.
         ransac_distance_factor: RANSAC inlier distance = factor * voxel (tutorial: 1.5).
         icp_distance_factor: ICP correspondence distance = factor * voxel.
         max_iteration / confidence: RANSAC stopping criteria (Open3D defaults 100000, 0.999).
@@ -158,6 +164,7 @@ class RegistrationConfig:
     fpfh_max_nn: int = 100
     num_seeds: int = 5000
     graphite_num_seeds: int = 2000
+    graphite_radius_scales: tuple[float, ...] = (1.0,)
     ransac_distance_factor: float = 1.5
     icp_distance_factor: float = 1.0
     max_iteration: int = 100_000
@@ -168,6 +175,12 @@ class RegistrationConfig:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if v is None and f.name == "patch_radius_factor":
+                continue
+            if f.name == "graphite_radius_scales":
+                if not (isinstance(v, tuple) and v and all(isinstance(x, int | float) and not isinstance(x, bool)
+                                                           and math.isfinite(x) and x > 0 for x in v)):
+                    raise InvalidArgumentError(f"RegistrationConfig.graphite_radius_scales must be a tuple of positive "
+                                               f"numbers, got {v!r}")
                 continue
             if isinstance(v, int) and not isinstance(v, bool):
                 check_positive_int(f"RegistrationConfig.{f.name}", v)

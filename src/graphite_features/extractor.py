@@ -18,6 +18,7 @@ from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudErro
 from .io.conversion import PointSet, as_point_set, estimate_normals
 from .model import GraphiteNet
 from .models import LEGACY_SETTINGS, ModelSettings, settings_from_metadata
+from .neighbours import PointIndex
 from .patches import Patches, canonical_node_features, check_seed_method, gather_patches, point_spacing, select_seeds
 from .threads import limit_threads, resolve_num_threads
 from .weights import load_weights
@@ -42,7 +43,7 @@ class GraphiteFeatures:
 
     Attributes:
         keypoints: (S, 3) float64 keypoint of every patch, in the caller's frame and units.
-        descriptors: (S, 32) float32 unit-norm descriptors.
+        descriptors: (S, 32) float32 unit-norm descriptors ((S, 32 k) with k ``radius_scales``).
         scores: (S,) float32 saliency in [0, 1] (near 0: flat, non-salient patch).
         seeds: (S,) int64 seed index of every patch into the input cloud.
         keypoint_indices: (S,) int64 index of every keypoint into the input cloud.
@@ -88,6 +89,19 @@ def check_prepared(ps: PointSet, seed_idx: np.ndarray) -> None:
         raise InvalidArgumentError(f"seed_idx must lie in [0, {len(points)}), got values from {idx.min()} to {idx.max()}")
 
 
+def check_radius_scales(scales, *, nearest_patches: bool = False) -> tuple[float, ...]:
+    """``scales`` as a tuple of positive finite floats, else InvalidArgumentError naming the problem."""
+    try:
+        values = tuple(float(v) for v in scales)
+    except (TypeError, ValueError):
+        raise InvalidArgumentError(f"radius_scales must be a sequence of positive numbers, got {scales!r}") from None
+    if not values or not all(np.isfinite(v) and v > 0 for v in values):
+        raise InvalidArgumentError(f"radius_scales must be one or more positive finite numbers, got {scales!r}")
+    if nearest_patches and values != (1.0,):
+        raise InvalidArgumentError("radius_scales needs a patch radius: nearest-neighbour patches (patch_radius=None) have none")
+    return values
+
+
 class GraphiteExtractor:
     """Describe point-cloud patches with the Graphite network.
 
@@ -125,6 +139,11 @@ class GraphiteExtractor:
         voxel_size: the voxel the cloud was downsampled with, in its units; with the default
             ``patch_radius`` the radius is then exactly the model's radius in voxels. None: the
             scale is read from the cloud's point spacing.
+        radius_scales: patch radii, as multiples of the patch radius, whose descriptors are set
+            side by side: ``(1.0, 0.75)`` describes every seed at R and at 0.75 R and returns the
+            two unit descriptors concatenated and divided by sqrt(2) (64 numbers, unit length).
+            Keypoints and scores come from the first radius. Default ``(1.0,)``: one radius, 32
+            numbers. Describing takes about as many times longer as there are radii.
 
     Example:
         >>> import numpy as np, graphite_features as gf
@@ -150,6 +169,7 @@ class GraphiteExtractor:
         num_threads: int | None = None,
         viewpoint=None,
         voxel_size: float | None = None,
+        radius_scales: tuple[float, ...] = (1.0,),
     ) -> None:
         if isinstance(weights, GraphiteNet):
             self.model, self.metadata = copy.deepcopy(weights), {}
@@ -159,10 +179,10 @@ class GraphiteExtractor:
         self.model_name: str = str(self.metadata.get("model", {}).get("name", "unnamed weights"))
         self._configure(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
                         num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn,
-                        num_threads=num_threads, viewpoint=viewpoint, voxel_size=voxel_size)
+                        num_threads=num_threads, viewpoint=viewpoint, voxel_size=voxel_size, radius_scales=radius_scales)
 
     def _configure(self, *, patch_radius, patch_size, device, batch_size, num_seeds, seed_method, seed,
-                   normal_max_nn, num_threads, viewpoint, voxel_size) -> None:
+                   normal_max_nn, num_threads, viewpoint, voxel_size, radius_scales) -> None:
         """Validate and set every option but the network (shared by the constructor and :meth:`replace`)."""
         self.voxel_size = None if voxel_size is None else check_positive("voxel_size", voxel_size)
         if isinstance(patch_radius, str):
@@ -183,9 +203,10 @@ class GraphiteExtractor:
         self.normal_max_nn = check_positive_int("normal_max_nn", normal_max_nn, minimum=3)
         self.num_threads = None if num_threads is None else check_positive_int("num_threads", num_threads)
         self.viewpoint = None if viewpoint is None else check_viewpoint(viewpoint)
+        self.radius_scales = check_radius_scales(radius_scales, nearest_patches=radius is None)
         self._options = dict(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
                              num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn,
-                             num_threads=num_threads, viewpoint=viewpoint, voxel_size=voxel_size)
+                             num_threads=num_threads, viewpoint=viewpoint, voxel_size=voxel_size, radius_scales=radius_scales)
 
     @property
     def patch_radius(self) -> float | str | None:
@@ -232,8 +253,9 @@ class GraphiteExtractor:
         return new
 
     def __repr__(self) -> str:
+        scales = "" if self.radius_scales == (1.0,) else f", radius_scales={self.radius_scales}"
         return (f"GraphiteExtractor(weights={self.model_name!r}, patch_radius={self.patch_radius!r}, patch_size={self.patch.num_points}, "
-                f"device='{self.device}', batch_size={self.batch_size}, num_seeds={self.num_seeds})")
+                f"device='{self.device}', batch_size={self.batch_size}, num_seeds={self.num_seeds}{scales})")
 
     def prepare(self, pcd) -> PointSet:
         """Validate and copy ``pcd``, estimating normals if it has none (the input is untouched)."""
@@ -315,30 +337,38 @@ class GraphiteExtractor:
         points = ps.points - centre  # keeps float32 precision for far-from-origin scans
         sensor = self.viewpoint_for(ps) if viewpoint is None else viewpoint
         viewpoint = None if sensor is None else sensor - centre
-        tree = cKDTree(points)
+        search = PointIndex(points)
+        tree = search.tree
         radius = self.radius_for(points, tree)
-        s = len(seed_idx)
-        desc = np.empty((s, self.model.config.descriptor_dim), dtype=np.float32)
+        radii = [radius] if radius is None else [radius * scale for scale in self.radius_scales]
+        s, dim = len(seed_idx), self.model.config.descriptor_dim
+        desc = np.empty((s, dim * len(radii)), dtype=np.float32)
         scores = np.empty(s, dtype=np.float32)
         kp_idx = np.empty(s, dtype=np.int64)
+        done, total = 0, s * len(radii)
         with torch.inference_mode():
             for start in range(0, s, _GATHER_CHUNK):
                 chunk = seed_idx[start:start + _GATHER_CHUNK]
-                with record_function("graphite.gather"):
-                    patches = gather_patches(tree, points, chunk, radius, self.patch.num_points, workers=workers,
-                                             sampling=self.model.graph_config.sampling)
-                if start == 0:
-                    self._check_density(tree, points, patches, radius)
-                # Similar-sized patches share a batch, so the padded width P stays small.
-                order = np.argsort(patches.mask.sum(axis=1), kind="stable")
-                for b0 in range(0, len(chunk), self.batch_size):
-                    sel = order[b0:b0 + self.batch_size]
-                    d, sc, kp = self._forward(points, ps.normals, patches, sel, keypoints, viewpoint)
-                    desc[start + sel] = d
-                    if keypoints:
-                        scores[start + sel], kp_idx[start + sel] = sc, kp
-                    if progress is not None:
-                        progress(min(start + b0 + self.batch_size, start + len(chunk)), s)
+                for r_i, r in enumerate(radii):
+                    with record_function("graphite.gather"):
+                        patches = gather_patches(search, points, chunk, r, self.patch.num_points, workers=workers,
+                                                 sampling=self.model.graph_config.sampling)
+                    if start == 0 and r_i == 0:
+                        self._check_density(tree, points, patches, r)
+                    # Similar-sized patches share a batch, so the padded width P stays small.
+                    order = np.argsort(patches.mask.sum(axis=1), kind="stable")
+                    with_keypoints = keypoints and r_i == 0
+                    for b0 in range(0, len(chunk), self.batch_size):
+                        sel = order[b0:b0 + self.batch_size]
+                        d, sc, kp = self._forward(points, ps.normals, patches, sel, with_keypoints, viewpoint)
+                        desc[start + sel, r_i * dim:(r_i + 1) * dim] = d
+                        if with_keypoints:
+                            scores[start + sel], kp_idx[start + sel] = sc, kp
+                        done += len(sel)
+                        if progress is not None:
+                            progress(done, total)
+        if len(radii) > 1:
+            desc /= np.float32(np.sqrt(len(radii)))  # unit descriptors side by side: unit length again
         if not keypoints:
             return GraphiteFeatures(keypoints=None, descriptors=desc, scores=None, seeds=seed_idx.copy(), keypoint_indices=None)
         return GraphiteFeatures(

@@ -12,6 +12,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from .errors import InvalidArgumentError
+from .neighbours import PointIndex
 
 SEED_METHODS = ("fps", "random")
 
@@ -131,30 +132,41 @@ class Patches:
         return Patches(self.seeds[rows], self.index[rows, :width], self.mask[rows, :width], self.radius[rows])
 
 
-#: "spread" patches choose their members among at most this many times ``num_points`` nearest points.
+#: "spread" patches choose their members among at most this many times ``num_points`` nearest points,
 SPREAD_POOL = 4
+#: and among no fewer than this many, so patches of fewer members still spread over the whole ball
+#: (a 0.4 m ball on a 2.5 cm surface grid holds about 800 points).
+SPREAD_POOL_MIN = 900
+#: Extra neighbours queried beyond a spread pool, so that points tied at its last rank all compete.
+_SPREAD_TIE_MARGIN = 32
 
 
 def _tie_stable_order(dist: np.ndarray, index: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of a KD-tree answer (S, k) re-sorted by distance quantised to 2^-30 radii, ties by point index.
+    """Rows of a ball query (S, k) re-sorted by distance quantised to 2^-30 radii, ties by point index.
 
-    Scans quantised on a grid hold many equidistant neighbours, and the KD-tree orders them by
-    the last bits of their distances, which a change of units or a translation moves; the spread
+    Scans quantised on a grid hold many equidistant neighbours, and a search orders them by the
+    last bits of their distances, which a change of units or a translation moves; the spread
     members are picked by rank, so they would change with the units. The quantised order does not.
+
+    Returns:
+        index (S, k) int64 re-sorted, and found (S, k) bool, False in the unused slots (sorted last).
     """
     finite = np.isfinite(dist)
     # distances reach at most the radius (2^30 steps); misses sort last; key < 2^63, so the shift cannot overflow
     q = np.where(finite, np.rint(np.where(finite, dist, 0.0) * (2.0 ** 30 / radius)), 2.0 ** 31 - 1).astype(np.int64)
-    order = np.argsort((q << 32) | index, axis=1)
-    return np.take_along_axis(dist, order, axis=1), np.take_along_axis(index, order, axis=1)
+    # The rows come nearly sorted (nearest first), which the stable sort (timsort) exploits; the key
+    # holds the point index in its low 32 bits, so sorting the keys alone gives the order.
+    keys = np.sort((q << 32) | index, axis=1, kind="stable")
+    return keys & 0xFFFFFFFF, (keys >> 32) < 2 ** 31 - 1
 
 
-def gather_patches(tree: cKDTree, points: np.ndarray, seeds: np.ndarray, radius: float | None, num_points: int,
+def gather_patches(tree: cKDTree | PointIndex, points: np.ndarray, seeds: np.ndarray, radius: float | None, num_points: int,
                    *, workers: int = -1, sampling: str = "nearest") -> Patches:
     """Cut a patch of at most ``num_points`` points within ``radius`` around each seed.
 
     ``sampling="nearest"`` keeps the nearest points. ``"spread"`` keeps points spread over the
-    ball: of the c points inside it (at most ``SPREAD_POOL * num_points`` nearest are considered),
+    ball: of the c points inside it (at most ``max(SPREAD_POOL * num_points, SPREAD_POOL_MIN)``
+    nearest are considered),
     the members are those of distance ranks round(j (c - 1) / (n - 1)), j = 0..n-1, so the seed
     and the farthest point are always in and, on a surface, the members cover the whole disc as
     evenly as the cloud does (the paper's "n points inside the radius", without randomness).
@@ -163,29 +175,37 @@ def gather_patches(tree: cKDTree, points: np.ndarray, seeds: np.ndarray, radius:
     radius is the distance to the farthest of them.
 
     Args:
-        tree: KD-tree built on ``points``.
+        tree: KD-tree (or a :class:`~graphite_features.neighbours.PointIndex`, which keeps its
+            ball-search index between calls) built on ``points``.
         points: (N, 3) float64 cloud.
         seeds: (S,) int64 indices.
         radius: ball radius, or None for pure kNN patches.
         num_points: P.
-        workers: threads of the KD-tree query (-1: every core).
+        workers: threads of a nearest-neighbour query (-1: every core); ball queries run on
+            Open3D's thread count.
     """
     spread = sampling == "spread" and radius is not None
-    k = min(num_points * (SPREAD_POOL if spread else 1), len(points))
-    bound = np.inf if radius is None else radius * (1 + 1e-9)
-    dist, index = tree.query(points[seeds], k=k, distance_upper_bound=bound, workers=workers)
-    dist = np.asarray(dist, dtype=np.float64).reshape(len(seeds), k)
-    index = np.asarray(index, dtype=np.int64).reshape(len(seeds), k)
+    k = min(max(num_points * SPREAD_POOL, SPREAD_POOL_MIN) if spread else num_points, len(points))
+    # A spread pool is cut after the tie-stable sort, so points tied at its last rank are chosen by
+    # index, not by the search's internal order (which differs between libraries and with the units).
+    queried = min(k + _SPREAD_TIE_MARGIN, len(points)) if spread else k
+    if radius is None:
+        dist, index = (tree.tree if isinstance(tree, PointIndex) else tree).query(points[seeds], k=k, workers=workers)
+    else:
+        search = tree if isinstance(tree, PointIndex) else PointIndex(points, tree)
+        dist, index = search.ball(points[seeds], radius * (1 + 1e-9), queried)
+    dist = np.asarray(dist, dtype=np.float64).reshape(len(seeds), queried)
+    index = np.asarray(index, dtype=np.int64).reshape(len(seeds), queried)
+    mask = np.isfinite(dist)
     if spread and k > num_points:
-        dist, index = _tie_stable_order(dist, index, radius)
-        count = np.isfinite(dist).sum(axis=1)
+        index, mask = (a[:, :k] for a in _tie_stable_order(dist, index, radius))
+        count = mask.sum(axis=1)
         ranks = np.floor(np.arange(num_points)[None, :] * ((count - 1) / (num_points - 1))[:, None] + 0.5).astype(np.int64)
         ranks = np.where((count > num_points)[:, None], ranks, np.arange(num_points)[None, :])
-        dist, index = np.take_along_axis(dist, ranks, axis=1), np.take_along_axis(index, ranks, axis=1)
+        index, mask = np.take_along_axis(index, ranks, axis=1), np.take_along_axis(mask, ranks, axis=1)
     # The seed must be the patch's centre node; duplicated coordinates could put another index first.
     index[:, 0] = seeds
-    dist[:, 0] = 0.0
-    mask = np.isfinite(dist)
+    mask[:, 0] = True
     index = np.where(mask, index, seeds[:, None])
     if radius is None:
         patch_radius = np.maximum(dist.max(axis=1), 1e-12)

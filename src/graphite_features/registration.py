@@ -110,8 +110,9 @@ def default_extractor(voxel_size: float, weights=None, *, config: RegistrationCo
                       device: str = "cpu", num_threads: int | None = None) -> GraphiteExtractor:
     """The extractor ``register(features="graphite")`` describes with at ``voxel_size``.
 
-    The model's own patch radius in voxels (``config.patch_radius_factor`` voxels when set) and
-    ``config.graphite_num_seeds`` farthest-point patches a cloud (2000).
+    The model's own patch radius in voxels (``config.patch_radius_factor`` voxels when set),
+    ``config.graphite_num_seeds`` farthest-point patches a cloud (2000), and the radii
+    ``config.graphite_radius_scales`` side by side (default one radius).
 
     Args:
         voxel_size: the registration's voxel in the clouds' units.
@@ -123,7 +124,7 @@ def default_extractor(voxel_size: float, weights=None, *, config: RegistrationCo
     voxel = check_positive("voxel_size", voxel_size)
     radius = "model" if cfg.patch_radius_factor is None else cfg.patch_radius_factor * voxel
     return GraphiteExtractor(weights, patch_radius=radius, voxel_size=voxel, num_seeds=cfg.graphite_num_seeds,
-                             num_threads=num_threads, device=device)
+                             num_threads=num_threads, device=device, radius_scales=cfg.graphite_radius_scales)
 
 
 def features_on_device(features, voxel_size: float, device: str = "cpu", config: RegistrationConfig | None = None):

@@ -75,6 +75,8 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=None, help="patch pairs per scan step (default: the variant's, 64)")
     p.add_argument("--exclude-radius", type=float, default=None,
                    help="near-positive exclusion in patch radii (default: the variant's, 1.5; 0: hardest over all other patches)")
+    p.add_argument("--patch-size", type=int, default=ScanDataConfig.patch_size,
+                   help=f"members per patch n of the scan pairs (default {ScanDataConfig.patch_size})")
     p.add_argument("--width", type=int, default=1, help="multiply every hidden width of the paper's network by this")
     p.add_argument("--frame-jitter", type=float, default=0.0, metavar="DEG",
                    help="turn every training patch's frame about z by a random angle of this standard deviation (degrees)")
@@ -97,7 +99,8 @@ def main() -> None:
     cfg = TrainConfig(seed=args.seed, graph=GraphConfig(frame=args.frame, sampling=args.sampling), model=model)
     corners = CornerStage(steps=0 if init else args.corner_steps, num_corners=args.replay_corners, batch_size=cfg.batch_size,
                           graph=cfg.graph)
-    data = generator_config(p, args, frame=args.frame, sampling=args.sampling, radius=tuple(args.radius))
+    data = generator_config(p, args, frame=args.frame, sampling=args.sampling, radius=tuple(args.radius),
+                            patch_size=args.patch_size)
     stage = ScanStage(steps=args.steps, mesh_dir=Path(args.mesh_dir), data=data,
                       replay=corners if replay else None, replay_weight=cfg.stage2_score_replay if replay else 0.0,
                       frame_jitter_deg=args.frame_jitter, flat_thickness=args.flat_thickness,
@@ -113,6 +116,7 @@ def main() -> None:
     summary = {"variant": args.variant, "frame": args.frame, "sampling": args.sampling, "radius": list(args.radius),
                "steps": args.steps, "corner_steps": corners.steps,
                "batch_size": stage.batch_size, "exclude_radius": stage.exclude_radius, "scenes": args.scenes, "width": args.width,
+               "patch_size": args.patch_size,
                "frames": args.frames, "drift": list(args.drift), "furniture": list(args.furniture), "clutter": list(args.clutter),
                "frame_jitter_deg": args.frame_jitter, "flat_thickness": args.flat_thickness, "seed": args.seed,
                "init": args.init or ("bundled" if init else None),
