@@ -340,3 +340,21 @@ def test_docs_give_register_s_patch_radius():
         found = re.findall(r"compute_graphite_feature\(.*?radius=voxel_size \* (\d+)", page.read_text())
         assert found and all(float(f) == factor for f in found), (page.name, found)
     assert "(16 for `graphite-scans`, 10 for `graphite-objects`" in (root / "docs" / "api.md").read_text() and factor == 16
+
+
+def test_two_threads_describe_both_clouds_at_once_with_the_one_thread_result(pair, random_net):
+    """With two threads register describes source and target side by side, one thread each, so its
+    result is bit for bit the one-thread result; the progress calls come from the two workers."""
+    import threading
+
+    src, ref = pair
+    ext = gf.GraphiteExtractor(weights=random_net, num_seeds=300)
+    cfg = gf.RegistrationConfig(max_iteration=2000)
+    seen = set()
+    two = gf.register(src, ref, 0.025, features=ext, config=cfg, num_threads=2,
+                      progress=lambda stage, *_: seen.add((stage, threading.current_thread().name)))
+    one = gf.register(src, ref, 0.025, features=ext, config=cfg, num_threads=1)
+    np.testing.assert_array_equal(np.asarray(two.transformation), np.asarray(one.transformation))
+    describing = {name for stage, name in seen if stage.startswith("describing")}
+    assert len(describing) == 2 and all(name.startswith("graphite-describe") for name in describing)
+    assert {name for stage, name in seen if stage == "RANSAC"} == {threading.current_thread().name}

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from graphite_train import TrainConfig, Trainer
+from graphite_train import TrainConfig
 from graphite_train.scenes import ScanDataConfig
-from graphite_train.scenes.score_stage import ScanScoreStage, freeze_descriptor, matchability
+from graphite_train.scenes.score_stage import DetectorTrainer, ScanScoreStage, freeze_descriptor, matchability
 
 
 def test_matchability_is_one_minus_the_distance_ratio():
@@ -46,24 +46,13 @@ def test_frozen_descriptor_path_gets_no_gradient_and_the_score_does(tmp_path, ra
     assert model.keypoint[0].lins[0].weight.grad.abs().sum() > 0
 
 
-class _FromNet(Trainer):
-    def __init__(self, *args, init, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.init = init
-
-    def new_model(self):
-        model = super().new_model()
-        model.load_state_dict(self.init.state_dict())
-        return freeze_descriptor(model)
-
-
 def test_a_trainer_run_changes_scores_and_keeps_descriptors(tmp_path, random_net):
     from graphite_features.weights import load_weights
 
     stage = ScanScoreStage(steps=3, data=ScanDataConfig.tiny(num_scenes=1), batch_size=8)
     cfg = TrainConfig.quick(seed=0, model=random_net.config, graph=random_net.graph_config)
     out = tmp_path / "detector.pt"
-    _FromNet([stage], cfg, device="cpu", progress=False, init=random_net).run(out, cache_dir=tmp_path)
+    DetectorTrainer([stage], cfg, device="cpu", progress=False, init=random_net).run(out, cache_dir=tmp_path)
     tuned, _ = load_weights(out)
     feats = torch.from_numpy(stage.dataset.anchor_feats.astype(np.float32))
     mask = torch.from_numpy(stage.dataset.anchor_mask)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import warnings
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import open3d as o3d
@@ -170,6 +171,32 @@ def _viewpoints(viewpoint) -> tuple[np.ndarray | None, np.ndarray | None]:
     return v, v
 
 
+def _describe_both(clouds, seeds, sensors, common: dict, report, threads: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`describe_cloud` of the source and of the target: ``[(descriptors, indices)] * 2``.
+
+    Graphite on the CPU with two threads or more describes the two clouds at once, each on one
+    thread: much of a cloud's describing time is numpy and scipy code that runs on one core whatever
+    torch's setting, so two clouds side by side use two cores better than one cloud after the
+    other on two threads. The results are those of ``num_threads=1``. Otherwise (FPFH, a GPU, one
+    thread, or a call made inside another thread limit, which keeps that limit: see
+    :func:`~graphite_features.threads.limit_threads`) one cloud after the other on ``threads`` threads.
+    """
+    names = ("describing source", "describing target")
+
+    def describe(i: int):
+        return describe_cloud(clouds[i], seeds[i], **common, viewpoint=sensors[i],
+                              progress=lambda done, total: report(names[i], done, total))
+
+    features = common["features"]
+    if threads >= 2 and isinstance(features, GraphiteExtractor) and features.device.type == "cpu":
+        with limit_threads(1, open3d=True) as in_force:
+            if in_force == 1:
+                with ThreadPoolExecutor(2, thread_name_prefix="graphite-describe") as pool:
+                    return list(pool.map(describe, (0, 1)))
+    with limit_threads(threads, open3d=True):
+        return [describe(0), describe(1)]
+
+
 def register(
     source,
     target,
@@ -238,9 +265,12 @@ def register(
             extractor's ``num_threads`` if ``features`` is one that has it, else the cores not
             kept busy by other processes when the call starts (at most ``torch.get_num_threads()``).
             The caller's torch and Open3D settings are restored afterwards; the result changes
-            with it only by float rounding.
+            with it only by float rounding. With two threads or more, Graphite on the CPU
+            describes the source and the target at once, one thread each (the result is then
+            the one-thread result).
         progress: optional ``progress(stage, done, total)``, called as each stage advances:
             "describing source" and "describing target" (patches), "RANSAC" and "ICP" (0/1, 1/1).
+            The two describing stages may report from two threads at once.
 
     Returns:
         ``open3d.pipelines.registration.RegistrationResult``; ``fitness`` is the share of
@@ -277,12 +307,10 @@ def register(
         seed = int(seed)
         seeds_s = pick_seeds(src_d, describer, config=cfg, seed=seed)
         seeds_t = pick_seeds(tgt_d, describer, config=cfg, seed=seed + 1)
-        common = dict(features=describer, voxel_size=voxel, config=cfg, min_score=min_score, anchor=anchor)
-        report = progress or (lambda stage, done, total: None)
-        desc_s, kp_s = describe_cloud(src_d, seeds_s, **common, viewpoint=sensors[0],
-                                      progress=lambda done, total: report("describing source", done, total))
-        desc_t, kp_t = describe_cloud(tgt_d, seeds_t, **common, viewpoint=sensors[1],
-                                      progress=lambda done, total: report("describing target", done, total))
+    common = dict(features=describer, voxel_size=voxel, config=cfg, min_score=min_score, anchor=anchor)
+    report = progress or (lambda stage, done, total: None)
+    (desc_s, kp_s), (desc_t, kp_t) = _describe_both((src_d, tgt_d), (seeds_s, seeds_t), sensors, common, report, threads)
+    with limit_threads(threads, open3d=True):
         if min_score is not None and (len(desc_s) < 3 or len(desc_t) < 3):
             return _failed_result(f"registration failed: {len(desc_s)} source and {len(desc_t)} target patches have a score "
                                   f"above min_score={min_score} (3 needed in each); lower min_score")

@@ -22,22 +22,9 @@ import torch
 
 from graphite_features.threads import limit_threads
 from graphite_features.weights import load_weights, save_weights
-from graphite_train import TrainConfig, Trainer
+from graphite_train import TrainConfig
 from graphite_train.scenes import ScanDataConfig
-from graphite_train.scenes.score_stage import ScanScoreStage, freeze_descriptor
-
-
-class _Detector(Trainer):
-    """A Trainer whose network starts from given weights with its descriptor path frozen."""
-
-    def __init__(self, *args, init, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self.init = init
-
-    def new_model(self):
-        model = super().new_model()
-        model.load_state_dict(self.init.state_dict())
-        return freeze_descriptor(model)
+from graphite_train.scenes.score_stage import DetectorTrainer, ScanScoreStage
 
 
 def scan_config_of(metadata: dict) -> ScanDataConfig:
@@ -78,7 +65,7 @@ def main() -> None:
                            value_weight=args.value_weight)
     t0 = time.perf_counter()
     with limit_threads(1):
-        history = _Detector([stage], cfg, device="cpu", init=init).run(args.output, cache_dir=args.cache_dir)
+        history = DetectorTrainer([stage], cfg, device="cpu", init=init).run(args.output, cache_dir=args.cache_dir)
     tuned, tuned_meta = load_weights(args.output)
     if not same_descriptors(init, tuned, stage):
         raise SystemExit("the fine-tuned network's descriptors differ from --init's: the descriptor path was not frozen")

@@ -15,11 +15,25 @@ import numpy as np
 import torch
 
 from graphite_features.model import GraphiteNet
-from graphite_train.batches import pad, to_device, trim
-from graphite_train.losses import score_loss, value_triplet
+from graphite_train.batches import to_device
+from graphite_train.losses import score_loss
+from graphite_train.trainer import Trainer
 
 from .dataset import ScanDataConfig, ScanPatchSet, load_or_build_scan_set
-from .stage import not_negative_mask
+from .stage import check_patch_rules, draw_pairs, not_negative_mask, stack_pairs, value_term
+
+
+class DetectorTrainer(Trainer):
+    """A Trainer whose network starts from ``init``'s weights with the descriptor path frozen."""
+
+    def __init__(self, *args, init: GraphiteNet, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.init = init
+
+    def new_model(self) -> GraphiteNet:
+        model = super().new_model()
+        model.load_state_dict(self.init.state_dict())
+        return freeze_descriptor(model)
 
 
 def freeze_descriptor(model: GraphiteNet) -> GraphiteNet:
@@ -89,27 +103,17 @@ class ScanScoreStage:
         data = self.dataset
         if data is None:
             raise RuntimeError("ScanScoreStage.loss called before prepare")
-        g = model.graph_config
-        if (g.frame, g.sampling) != (self.data.frame, self.data.sampling):
-            raise RuntimeError(f"the network uses the {g.frame!r} frame and {g.sampling!r} patches, the scan data "
-                               f"the {self.data.frame!r} frame and {self.data.sampling!r} patches")
-        b = min(self.batch_size, len(data))
-        idx = np.sort(rng.choice(len(data), size=b, replace=False))
-        am, af, ax = trim(data.anchor_mask[idx], data.anchor_feats[idx], data.anchor_xyz[idx])
-        pm, pf, px = trim(data.pos_mask[idx], data.pos_feats[idx], data.pos_xyz[idx])
-        width = max(am.shape[1], pm.shape[1])
-        feats = np.concatenate([pad(af, width), pad(pf, width)]).astype(np.float32)
-        mask = np.concatenate([pad(am, width), pad(pm, width)])
-        feats_t, mask_t = to_device(device, feats, mask)
-        out = model.forward_patches(feats_t, mask_t)
+        check_patch_rules(model, self.data)
+        idx, anchors, positives = draw_pairs(data, self.batch_size, rng)
+        b = len(idx)
+        out = model.forward_patches(*stack_pairs(anchors[1], anchors[0], positives[1], positives[0], device))
         not_neg = to_device(device, not_negative_mask(data.scene[idx], data.seeds_world[idx], data.radius[idx],
                                                       self.exclude_radius))[0]
         target_a, target_p = matchability(out.descriptors[:b], out.descriptors[b:], not_neg)
-        l_s = score_loss(out.scores, torch.cat([target_a, target_p]))
-        loss, parts = l_s, {"L_S": float(l_s.item()), "match": float(torch.cat([target_a, target_p]).mean().item())}
+        target = torch.cat([target_a, target_p])
+        l_s = score_loss(out.scores, target)
+        loss, parts = l_s, {"L_S": float(l_s.item()), "match": float(target.mean().item())}
         if self.value_weight > 0:
-            angle = rng.uniform(np.pi / 3, 5 * np.pi / 3, b).astype(np.float32)
-            tensors = to_device(device, ax.astype(np.float32), px.astype(np.float32), am, pm, data.pos_axis[idx], angle)
-            l_v = value_triplet(out.values[:b, : am.shape[1]], out.values[b:, : pm.shape[1]], *tensors, self.margin)
+            l_v = value_term(out.values, data, idx, anchors, positives, rng, device, self.margin)
             loss, parts["L_Vt"] = loss + self.value_weight * l_v, float(l_v.item())
         return loss, parts

@@ -47,6 +47,51 @@ def turn_about_z(feats: np.ndarray, angles: np.ndarray) -> np.ndarray:
     return out
 
 
+def check_patch_rules(model: GraphiteNet, data: ScanDataConfig) -> None:
+    """RuntimeError unless the network's frame and patch-member rules are those the scan data was cut with."""
+    g = model.graph_config
+    if (g.frame, g.sampling) != (data.frame, data.sampling):
+        raise RuntimeError(f"the network uses the {g.frame!r} frame and {g.sampling!r} patches, the scan data "
+                           f"the {data.frame!r} frame and {data.sampling!r} patches")
+
+
+def draw_pairs(data: ScanPatchSet, batch_size: int, rng: np.random.Generator):
+    """``batch_size`` patch pairs drawn with ``rng`` (one ``rng.choice``), trimmed to their widest patch.
+
+    Returns:
+        idx (B,) sorted rows of ``data``; (mask, feats, xyz) of the anchors and of the positives.
+    """
+    b = min(batch_size, len(data))
+    idx = np.sort(rng.choice(len(data), size=b, replace=False))
+    anchors = trim(data.anchor_mask[idx], data.anchor_feats[idx], data.anchor_xyz[idx])
+    positives = trim(data.pos_mask[idx], data.pos_feats[idx], data.pos_xyz[idx])
+    return idx, anchors, positives
+
+
+def stack_pairs(anchor_feats: np.ndarray, anchor_mask: np.ndarray, pos_feats: np.ndarray, pos_mask: np.ndarray,
+                device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Anchors then positives as one padded batch on ``device``: feats (2B, P, 6) float32, mask (2B, P)."""
+    width = max(anchor_mask.shape[1], pos_mask.shape[1])
+    feats = np.concatenate([pad(anchor_feats, width), pad(pos_feats, width)]).astype(np.float32)
+    mask = np.concatenate([pad(anchor_mask, width), pad(pos_mask, width)])
+    feats_t, mask_t = to_device(device, feats, mask)
+    return feats_t, mask_t
+
+
+def value_term(values: torch.Tensor, data: ScanPatchSet, idx: np.ndarray, anchors, positives, rng: np.random.Generator,
+               device: torch.device, margin: float) -> torch.Tensor:
+    """The value triplet of a pair batch (wrong rotations drawn with one ``rng.uniform``).
+
+    ``values`` (2B, P): the network's keypoint values of the anchors then the positives;
+    ``anchors``, ``positives``: the (mask, feats, xyz) of :func:`draw_pairs`.
+    """
+    (am, _, ax), (pm, _, px) = anchors, positives
+    b = len(idx)
+    angle = rng.uniform(np.pi / 3, 5 * np.pi / 3, b).astype(np.float32)
+    tensors = to_device(device, ax.astype(np.float32), px.astype(np.float32), am, pm, data.pos_axis[idx], angle)
+    return value_triplet(values[:b, : am.shape[1]], values[b:, : pm.shape[1]], *tensors, margin)
+
+
 @dataclass
 class ScanStage:
     """Stage over the scan-like set, for the Trainer (``prepare`` then ``loss`` per step).
@@ -121,30 +166,19 @@ class ScanStage:
         data = self.dataset
         if data is None:
             raise RuntimeError("ScanStage.loss called before prepare")
-        g = model.graph_config
-        if (g.frame, g.sampling) != (self.data.frame, self.data.sampling):
-            raise RuntimeError(f"the network uses the {g.frame!r} frame and {g.sampling!r} patches, the scan data "
-                               f"the {self.data.frame!r} frame and {self.data.sampling!r} patches")
-        b = min(self.batch_size, len(data))
-        idx = np.sort(rng.choice(len(data), size=b, replace=False))
-        am, af, ax = trim(data.anchor_mask[idx], data.anchor_feats[idx], data.anchor_xyz[idx])
-        pm, pf, px = trim(data.pos_mask[idx], data.pos_feats[idx], data.pos_xyz[idx])
+        check_patch_rules(model, self.data)
+        idx, anchors, positives = draw_pairs(data, self.batch_size, rng)
+        b, af, pf = len(idx), anchors[1], positives[1]
         if self.frame_jitter_deg > 0:
             af, pf = (turn_about_z(f, rng.normal(0.0, np.radians(self.frame_jitter_deg), b)) for f in (af, pf))
-        width = max(am.shape[1], pm.shape[1])
-        feats = np.concatenate([pad(af, width), pad(pf, width)]).astype(np.float32)
-        mask = np.concatenate([pad(am, width), pad(pm, width)])
-        feats_t, mask_t = to_device(device, feats, mask)
-        out = model.forward_patches(feats_t, mask_t, keypoints=self.value_weight > 0)
+        out = model.forward_patches(*stack_pairs(af, anchors[0], pf, positives[0], device), keypoints=self.value_weight > 0)
         not_neg = not_negative_mask(data.scene[idx], data.seeds_world[idx], data.radius[idx], self.exclude_radius)
         use = ~self.flat_pairs()[idx] if self.flat_thickness > 0 else None
         l_d = descriptor_triplet(out.descriptors[:b], out.descriptors[b:], *to_device(device, not_neg), self.margin,
                                  use_anchor=None if use is None else to_device(device, use)[0])
         loss, parts = l_d, {"L_D": float(l_d.item())}
         if self.value_weight > 0:
-            angle = rng.uniform(np.pi / 3, 5 * np.pi / 3, b).astype(np.float32)
-            tensors = to_device(device, ax.astype(np.float32), px.astype(np.float32), am, pm, data.pos_axis[idx], angle)
-            l_v = value_triplet(out.values[:b, : am.shape[1]], out.values[b:, : pm.shape[1]], *tensors, self.margin)
+            l_v = value_term(out.values, data, idx, anchors, positives, rng, device, self.margin)
             loss, parts["L_Vt"] = loss + self.value_weight * l_v, float(l_v.item())
         if self.replay is not None and self.replay_weight > 0:
             l_s = self.replay.score_replay(model, rng, device, self.batch_size // 2)
