@@ -187,7 +187,8 @@ def test_register_same_transformation_across_runs_and_thread_counts(cloud, objec
         seen_threads.clear()
         results.append(gf.register(cloud[:, :3], tgt, 0.05, features=object_extractor.replace(num_seeds=200), seed=4,
                                    num_threads=n).transformation)
-        assert set(seen_threads) == {n}
+        # With two threads the two clouds are described at once, on one thread each.
+        assert set(seen_threads) == {1}
     for r in results[1:]:
         np.testing.assert_array_equal(r, results[0])
 

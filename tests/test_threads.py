@@ -181,7 +181,7 @@ def test_cli_threads_option(capsys, tmp_path, caller_threads, monkeypatch):
                        "--voxel-size", "0.05", "--threads", "1", "--json"])
     out, err = capsys.readouterr()
     assert status == 0, err
-    assert inside == [1]  # register ran on the one thread asked for
+    assert inside and set(inside) == {1}  # every stage of register ran on the one thread asked for
     assert np.array(json.loads(out)["transformation"]).shape == (4, 4)
     assert torch.get_num_threads() == caller_threads
     status = cli.main(["describe", str(folder / "src.npy"), "-o", str(tmp_path / "d.npz"), "--threads", "0"])
