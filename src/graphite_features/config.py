@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 
-from .errors import InvalidArgumentError, check_positive, check_positive_int
+from .errors import InvalidArgumentError, check_positive, check_positive_int, check_radius_scales
 
 #: Local-reference-frame rules (see :func:`graphite_features.patches.local_reference_frames`).
 FRAMES = ("shot", "toldi", "axial")
@@ -177,10 +176,9 @@ class RegistrationConfig:
             if v is None and f.name == "patch_radius_factor":
                 continue
             if f.name == "graphite_radius_scales":
-                if not (isinstance(v, tuple) and v and all(isinstance(x, int | float) and not isinstance(x, bool)
-                                                           and math.isfinite(x) and x > 0 for x in v)):
-                    raise InvalidArgumentError(f"RegistrationConfig.graphite_radius_scales must be a tuple of positive "
-                                               f"numbers, got {v!r}")
+                if not isinstance(v, tuple):  # the config is frozen and hashable
+                    raise InvalidArgumentError(f"RegistrationConfig.graphite_radius_scales must be a tuple, got {v!r}")
+                check_radius_scales(f"RegistrationConfig.{f.name}", v)
                 continue
             if isinstance(v, int) and not isinstance(v, bool):
                 check_positive_int(f"RegistrationConfig.{f.name}", v)

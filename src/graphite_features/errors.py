@@ -57,6 +57,19 @@ def check_positive_int(name: str, value: object, *, minimum: int = 1) -> int:
     return int(value)
 
 
+def check_radius_scales(name: str, value: object) -> tuple[float, ...]:
+    """``value`` as a tuple of positive finite floats (patch radii as multiples of one), else
+    InvalidArgumentError naming ``name``; booleans are not numbers here."""
+    try:
+        items = tuple(value)
+    except TypeError:
+        items = None
+    if not items or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) and np.isfinite(v) and v > 0
+                            for v in items):
+        raise InvalidArgumentError(f"{name} must be one or more positive finite numbers, got {value!r}")
+    return tuple(float(v) for v in items)
+
+
 def check_viewpoint(value: object, name: str = "viewpoint") -> np.ndarray:
     """Return ``value`` as a (3,) float64 array if it is three finite numbers, else raise InvalidArgumentError."""
     try:

@@ -14,7 +14,15 @@ from torch.profiler import record_function
 
 from .config import PatchConfig
 from .device import resolve_device
-from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudError, check_positive, check_positive_int, check_viewpoint
+from .errors import (
+    GraphiteWarning,
+    InvalidArgumentError,
+    InvalidPointCloudError,
+    check_positive,
+    check_positive_int,
+    check_radius_scales,
+    check_viewpoint,
+)
 from .io.conversion import PointSet, as_point_set, estimate_normals
 from .model import GraphiteNet
 from .models import LEGACY_SETTINGS, ModelSettings, settings_from_metadata
@@ -87,19 +95,6 @@ def check_prepared(ps: PointSet, seed_idx: np.ndarray) -> None:
         raise InvalidArgumentError(f"seed_idx must be a 1-D integer array, got dtype {idx.dtype} and shape {idx.shape}")
     if len(idx) and (idx.min() < 0 or idx.max() >= len(points)):
         raise InvalidArgumentError(f"seed_idx must lie in [0, {len(points)}), got values from {idx.min()} to {idx.max()}")
-
-
-def check_radius_scales(scales, *, nearest_patches: bool = False) -> tuple[float, ...]:
-    """``scales`` as a tuple of positive finite floats, else InvalidArgumentError naming the problem."""
-    try:
-        values = tuple(float(v) for v in scales)
-    except (TypeError, ValueError):
-        raise InvalidArgumentError(f"radius_scales must be a sequence of positive numbers, got {scales!r}") from None
-    if not values or not all(np.isfinite(v) and v > 0 for v in values):
-        raise InvalidArgumentError(f"radius_scales must be one or more positive finite numbers, got {scales!r}")
-    if nearest_patches and values != (1.0,):
-        raise InvalidArgumentError("radius_scales needs a patch radius: nearest-neighbour patches (patch_radius=None) have none")
-    return values
 
 
 class GraphiteExtractor:
@@ -203,7 +198,9 @@ class GraphiteExtractor:
         self.normal_max_nn = check_positive_int("normal_max_nn", normal_max_nn, minimum=3)
         self.num_threads = None if num_threads is None else check_positive_int("num_threads", num_threads)
         self.viewpoint = None if viewpoint is None else check_viewpoint(viewpoint)
-        self.radius_scales = check_radius_scales(radius_scales, nearest_patches=radius is None)
+        self.radius_scales = check_radius_scales("radius_scales", radius_scales)
+        if radius is None and self.radius_scales != (1.0,):
+            raise InvalidArgumentError("radius_scales needs a patch radius: nearest-neighbour patches (patch_radius=None) have none")
         self._options = dict(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
                              num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn,
                              num_threads=num_threads, viewpoint=viewpoint, voxel_size=voxel_size, radius_scales=radius_scales)

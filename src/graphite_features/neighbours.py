@@ -24,7 +24,6 @@ class PointIndex:
         self.points = points
         self._tree = tree
         self._ball = None
-        self._ball_radius = None
 
     @property
     def tree(self) -> cKDTree:
@@ -46,10 +45,9 @@ class PointIndex:
         """
         n = len(self.points)
         k = min(int(k), n)
-        if self._ball is None or self._ball_radius != radius:
+        if self._ball is None:  # on the CPU the index does not depend on the radius: one serves every query
             self._ball = o3c.nns.NearestNeighborSearch(o3c.Tensor(self.points))
-            self._ball.hybrid_index(float(radius))
-            self._ball_radius = radius
+            self._ball.hybrid_index()
         index, dist2, counts = self._ball.hybrid_search(o3c.Tensor(np.ascontiguousarray(queries)), float(radius), k)
         index, dist2, counts = index.numpy().astype(np.int64, copy=False), dist2.numpy(), counts.numpy()
         used = np.arange(k)[None, :] < counts.astype(np.int64)[:, None]
