@@ -296,9 +296,11 @@ def test_drifted_fusion_keeps_the_poses_and_blurs_the_surface(clean_room):
 
 
 def test_scan_data_config_refuses_bad_generator_settings():
-    for bad in (dict(drift=(-0.001, 0.0)), dict(drift=(0.0, float("nan"))), dict(clutter=(10, 5)),
-                dict(furniture=(-1, 3)), dict(frames_per_fragment=0)):
-        with pytest.raises(ValueError, match=next(iter(bad)).split("_")[0]):
+    for bad, message in ((dict(drift=(-0.001, 0.0)), "drift"), (dict(drift=(0.0, float("nan"))), "drift"),
+                         (dict(clutter=(10, 5)), "clutter"), (dict(furniture=(-1, 3)), "furniture"),
+                         (dict(frames_per_fragment=0), "frames_per_fragment"), (dict(depth_bias=(0.004, 0.002)), "depth_bias"),
+                         (dict(depth_bias=(0.0, float("inf"))), "depth_bias"), (dict(width=8), "depth image")):
+        with pytest.raises(ValueError, match=message):
             ScanDataConfig(**bad)
 
 
@@ -320,3 +322,40 @@ def test_fusion_skips_frames_without_returns():
     assert len(both) > 100
     assert np.array_equal(fuse_frames([depths[0], empty, depths[1]], E[[0, 2, 1]], TINY), both)
     assert len(fuse_frames([empty, empty], E[:2], TINY)) == 0
+
+
+def test_depth_bias_field_is_smooth_with_unit_spread():
+    model = DepthNoise(bias_sd=0.004, bias_cells=4)
+    field = model.bias_field((120, 160), np.random.default_rng(0))
+    assert field.shape == (120, 160)
+    assert abs(field.mean()) < 1e-9 and field.std() == pytest.approx(1.0)
+    step = np.abs(np.diff(field, axis=1)).mean()
+    assert step < 0.1 * np.abs(field - field.mean()).mean()  # neighbours nearly equal: low frequency
+    other = model.bias_field((120, 160), np.random.default_rng(1))
+    assert abs(np.corrcoef(field.ravel(), other.ravel())[0, 1]) < 0.5
+
+
+def test_depth_bias_scales_depth_before_the_noise():
+    model = DepthNoise(sigma_a=0.0, sigma_b=0.0, subpixel=0, random_drop=0.0, edge_drop=0.0, bias_sd=0.004)
+    depth = np.full((60, 80), 2.0, dtype=np.float32)
+    bias = model.bias_sd * model.bias_field(depth.shape, np.random.default_rng(3))
+    out = model.apply(depth, np.ones_like(depth), np.random.default_rng(0), bias=bias)
+    assert np.allclose(out, 2.0 * (1.0 + bias), atol=1e-6)
+    assert np.array_equal(model.apply(depth, np.ones_like(depth), np.random.default_rng(0)), depth)
+
+
+def test_biased_fragments_are_seeded_and_leave_unbiased_ones_unchanged(clean_room):
+    room, _ = clean_room
+    plain = DepthNoise(random_drop=0.0)
+
+    def frags(noise, seed=9):
+        return room_fragments(room, np.random.default_rng(seed), num_fragments=3, frames=2, intrinsics=TINY, noise=noise)
+
+    zero = frags(DepthNoise(random_drop=0.0, bias_sd=0.0))
+    assert all(np.array_equal(a.points, b.points) for a, b in zip(zero, frags(plain)))
+    biased, again = frags(DepthNoise(random_drop=0.0, bias_sd=0.01)), frags(DepthNoise(random_drop=0.0, bias_sd=0.01))
+    assert all(np.array_equal(a.points, b.points) for a, b in zip(biased, again))
+    renderer = DepthRenderer(room.mesh)
+    off = [np.median(renderer.distance(transform(f.pose, f.points))) for f in biased]
+    off_plain = [np.median(renderer.distance(transform(f.pose, f.points))) for f in zero]
+    assert np.mean(off) > 1.5 * np.mean(off_plain)  # a 1 % bias moves surfaces by centimetres at 2-4 m

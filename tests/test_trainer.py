@@ -206,6 +206,8 @@ def test_generator_options_build_the_config_or_exit_with_its_message(capsys):
     cfg = generator_config(p, p.parse_args(["--frames", "12", "--drift", "0.001", "0.05", "--clutter", "50", "100"]), frame="toldi")
     assert cfg == ScanDataConfig(num_scenes=7, frames_per_fragment=12, drift=(0.001, 0.05), clutter=(50, 100), frame="toldi")
     assert generator_config(p, p.parse_args([])) == ScanDataConfig(num_scenes=7)
+    realistic = generator_config(p, p.parse_args(["--resolution", "320", "240", "--depth-bias", "0.001", "0.005"]))
+    assert (realistic.width, realistic.height, realistic.depth_bias) == (320, 240, (0.001, 0.005))
     with pytest.raises(SystemExit) as exit_info:
         generator_config(p, p.parse_args(["--clutter", "50", "10"]))
     assert exit_info.value.code == 2 and "clutter must be a range" in capsys.readouterr().err

@@ -43,6 +43,8 @@ class ScanDataConfig:
         furniture / clutter: inclusive ranges of the number of furniture pieces and clutter objects per room.
         drift: tracking drift of the fusion, metres and degrees per frame (standard deviation per
             axis of a random walk; (0, 0): frames fused at their true poses).
+        depth_bias: each room's sensor gets a smooth relative depth error (``DepthNoise.bias_sd``)
+            drawn uniformly in this range; (0, 0): none, and nothing drawn.
         frame: the LRF rule of the patches (``GraphConfig.frame`` of the network trained on them);
             ``"toldi"`` and ``"axial"`` patches face their fragment's first camera, as 3DMatch fragments are described.
         sampling: the patch-member rule (``GraphConfig.sampling``).
@@ -63,6 +65,7 @@ class ScanDataConfig:
     furniture: tuple[int, int] = FURNITURE_COUNT
     clutter: tuple[int, int] = CLUTTER_COUNT
     drift: tuple[float, float] = (0.0, 0.0)
+    depth_bias: tuple[float, float] = (0.0, 0.0)
     frame: str = "shot"
     sampling: str = "nearest"
 
@@ -73,6 +76,11 @@ class ScanDataConfig:
                 raise InvalidArgumentError(f"{name} must be a range 0 <= min <= max, got {getattr(self, name)}")
         if len(self.drift) != 2 or not all(np.isfinite(d) and d >= 0 for d in self.drift):
             raise InvalidArgumentError(f"drift must be two finite non-negative numbers (m, deg per frame), got {self.drift}")
+        if len(self.depth_bias) != 2 or not all(np.isfinite(b) for b in self.depth_bias) \
+                or not 0 <= self.depth_bias[0] <= self.depth_bias[1] < 0.1:
+            raise InvalidArgumentError(f"depth_bias must be a range 0 <= min <= max < 0.1 (relative depth error), got {self.depth_bias}")
+        if self.width < 16 or self.height < 12:
+            raise InvalidArgumentError(f"the depth image must be at least 16x12 pixels, got {self.width}x{self.height}")
         if self.frames_per_fragment < 1:
             raise InvalidArgumentError(f"frames_per_fragment must be at least 1, got {self.frames_per_fragment}")
 
@@ -140,7 +148,8 @@ def build_scan_set(cfg: ScanDataConfig, seed: int, mesh_dir: Path | None = None,
         rng = np.random.default_rng([seed, s])
         room = make_room(rng, meshes, furniture=cfg.furniture, clutter=cfg.clutter)
         k = rng.uniform(*cfg.noise_scale)
-        noise = DepthNoise(sigma_a=DepthNoise.sigma_a * k, sigma_b=DepthNoise.sigma_b * k)
+        bias = rng.uniform(*cfg.depth_bias) if cfg.depth_bias[1] > 0 else 0.0
+        noise = DepthNoise(sigma_a=DepthNoise.sigma_a * k, sigma_b=DepthNoise.sigma_b * k, bias_sd=bias)
         frags = room_fragments(room, rng, num_fragments=cfg.fragments_per_scene, frames=cfg.frames_per_fragment,
                                intrinsics=intr, noise=noise, drift=cfg.drift)
         pairs = select_pairs(frags, cfg.overlap)
@@ -170,8 +179,10 @@ def build_scan_set(cfg: ScanDataConfig, seed: int, mesh_dir: Path | None = None,
 
 def cache_path(cfg: ScanDataConfig, seed: int, cache_dir: Path, mesh_names: list[str]) -> Path:
     """Cache file name: a hash of everything that determines the set."""
-    key = json.dumps({"cfg": dataclasses.asdict(cfg), "seed": seed, "meshes": mesh_names, "v": GENERATOR_VERSION},
-                     sort_keys=True)
+    fields = dataclasses.asdict(cfg)
+    if fields["depth_bias"] == (0.0, 0.0):
+        del fields["depth_bias"]  # the sets built before the option existed keep their names
+    key = json.dumps({"cfg": fields, "seed": seed, "meshes": mesh_names, "v": GENERATOR_VERSION}, sort_keys=True)
     return Path(cache_dir) / f"scan-{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
 
 

@@ -62,8 +62,10 @@ def room_fragments(room: Room, rng: np.random.Generator, *, num_fragments: int =
     ``drift`` (metres, degrees per frame; see :func:`tracking_drift`) fuses the frames at the poses
     a drifting tracker would report, while the fragment keeps its exact pose, as real fragments
     fused from tracked frames and posed by a later global alignment do; (0, 0) fuses at the true
-    poses and draws nothing from ``rng``. Fragments with fewer than ``min_points`` points after
-    voxelisation are dropped.
+    poses and draws nothing from ``rng``. With ``noise.bias_sd > 0`` each frame's depth carries a
+    smooth relative error of that standard deviation, half of its variance a field fixed for the
+    room's sensor (a calibration error, which moves with the camera) and half drawn per frame.
+    Fragments with fewer than ``min_points`` points after voxelisation are dropped.
     """
     intrinsics = intrinsics or Intrinsics()
     renderer = DepthRenderer(room.mesh)
@@ -71,12 +73,21 @@ def room_fragments(room: Room, rng: np.random.Generator, *, num_fragments: int =
     spans = rng.uniform(*span, num_fragments)
     phases = (starts[:, None] + spans[:, None] * np.linspace(0, 1, frames)[None]).reshape(-1)
     extrinsics = room_trajectory(rng, room.size, phases).reshape(num_fragments, frames, 4, 4)
+    shape = (intrinsics.height, intrinsics.width)
+    biased = noise is not None and noise.bias_sd > 0
+    sensor_bias = noise.bias_field(shape, rng) if biased else None
     out = []
     for E in extrinsics:
         depths = []
         for e in E:
             depth, incidence = renderer.render(intrinsics, e)
-            depths.append(depth if noise is None else noise.apply(depth, incidence, rng))
+            if noise is None:
+                depths.append(depth)
+                continue
+            bias = None
+            if biased:
+                bias = noise.bias_sd * (sensor_bias + noise.bias_field(shape, rng)) / np.sqrt(2.0)
+            depths.append(noise.apply(depth, incidence, rng, bias=bias))
         max_depth = noise.max_depth if noise is not None else 4.0
         fused_at = E
         if drift[0] > 0 or drift[1] > 0:

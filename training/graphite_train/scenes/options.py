@@ -10,8 +10,8 @@ from .dataset import ScanDataConfig
 
 
 def add_generator_options(parser: argparse.ArgumentParser, scenes: int = ScanDataConfig.num_scenes) -> None:
-    """Add ``--scenes`` (default ``scenes``), ``--frames``, ``--drift``, ``--furniture`` and ``--clutter``
-    (defaults: ScanDataConfig's)."""
+    """Add ``--scenes`` (default ``scenes``), ``--frames``, ``--drift``, ``--furniture``, ``--clutter``,
+    ``--resolution`` and ``--depth-bias`` (defaults: ScanDataConfig's)."""
     d = ScanDataConfig
     parser.add_argument("--scenes", type=int, default=scenes, help=f"rooms of scan data (default {scenes})")
     parser.add_argument("--frames", type=int, default=d.frames_per_fragment,
@@ -22,6 +22,10 @@ def add_generator_options(parser: argparse.ArgumentParser, scenes: int = ScanDat
                         help="furniture pieces per room (default {} {})".format(*d.furniture))
     parser.add_argument("--clutter", type=int, nargs=2, default=d.clutter, metavar=("MIN", "MAX"),
                         help="clutter objects per room (default {} {})".format(*d.clutter))
+    parser.add_argument("--resolution", type=int, nargs=2, default=(d.width, d.height), metavar=("W", "H"),
+                        help=f"depth image size in pixels (default {d.width} {d.height})")
+    parser.add_argument("--depth-bias", type=float, nargs=2, default=d.depth_bias, metavar=("MIN", "MAX"),
+                        help="range of each room's smooth relative depth error s.d. (0.003: 3 mm at 1 m; default 0 0: none)")
 
 
 def generator_config(parser: argparse.ArgumentParser, args: argparse.Namespace, **fixed) -> ScanDataConfig:
@@ -29,6 +33,7 @@ def generator_config(parser: argparse.ArgumentParser, args: argparse.Namespace, 
     a bad combination exits through ``parser.error`` with the config's message."""
     try:
         return ScanDataConfig(num_scenes=args.scenes, frames_per_fragment=args.frames, drift=tuple(args.drift),
-                              furniture=tuple(args.furniture), clutter=tuple(args.clutter), **fixed)
+                              furniture=tuple(args.furniture), clutter=tuple(args.clutter), width=args.resolution[0],
+                              height=args.resolution[1], depth_bias=tuple(args.depth_bias), **fixed)
     except InvalidArgumentError as e:
         parser.error(str(e))
