@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import warnings
 from pathlib import Path
 
@@ -101,14 +102,27 @@ def rigid(seed: int = 3, translation=(0.3, -1.0, 2.0)) -> np.ndarray:
     return T
 
 
+class _SeenThreads(list):
+    """torch's thread count at each network run; ``names``: the Python thread each ran on."""
+
+    def __init__(self):
+        super().__init__()
+        self.names = []
+
+    def clear(self):
+        super().clear()
+        self.names.clear()
+
+
 @pytest.fixture()
 def seen_threads(monkeypatch):
-    """Records torch's thread count each time the network runs."""
-    seen = []
+    """Records torch's thread count (and the Python thread) each time the network runs."""
+    seen = _SeenThreads()
     forward = gf.GraphiteNet.forward_patches
 
     def spy(self, *args, **kwargs):
         seen.append(torch.get_num_threads())
+        seen.names.append(threading.current_thread().name)
         return forward(self, *args, **kwargs)
 
     monkeypatch.setattr(gf.GraphiteNet, "forward_patches", spy)

@@ -166,12 +166,15 @@ def test_registration_never_raises_on_unregistrable_pairs(cloud):
 
 def test_bit_identical_across_runs_and_thread_counts(object_extractor, cloud, seen_threads):
     # Explicit counts: the default follows the machine's load, and on a busy machine it is 1
-    # whatever torch is set to, so "1 vs 2" would compare 1 with 1. The spy shows what ran.
+    # whatever torch is set to, so "1 vs 2" would compare 1 with 1. The spy shows what ran:
+    # with two threads, two batches at a time, each on one torch thread.
     runs = []
     for n in (1, 2, 2):
         seen_threads.clear()
-        runs.append(object_extractor.replace(num_threads=n).compute(cloud, seeds=SEEDS).descriptors)
-        assert set(seen_threads) == {n}
+        runs.append(object_extractor.replace(num_threads=n, batch_size=8).compute(cloud, seeds=SEEDS).descriptors)
+        assert set(seen_threads) == {1}
+        batch_threads = {name for name in seen_threads.names if name.startswith("graphite-batch")}
+        assert len(batch_threads) == (0 if n == 1 else 2), seen_threads.names
     one, two, again = runs
     np.testing.assert_array_equal(one, two)
     np.testing.assert_array_equal(two, again)
@@ -260,16 +263,18 @@ def test_peak_measure_sees_a_transient_allocation():
 @pytest.mark.slow
 @_needs_peak_reset
 def test_two_million_points_memory_bounded():
-    """2M points, 5000 seeds: the call's own peak RSS stays under 0.75 GiB (batching bounds the patches).
+    """2M points, 5000 seeds, two threads: the call's own peak RSS stays under 0.75 GiB (batching
+    bounds the patches).
 
-    Measured on 2 cores: 0.37 GiB at the default batch_size=512 (the cloud, its tree and
-    normals, one batch of patches); the same call in one pass of all 5000 patches
-    (batch_size=5000) peaks at 1.18 GiB, so the bound fails where batching is lost.
+    Measured on 2 cores: 0.55 GiB at the default batch_size=512 with two batches in flight (0.43
+    GiB on one thread: the cloud, its tree and normals, one batch of patches); the same call in
+    one pass of all 5000 patches (batch_size=5000) peaks at 1.18 GiB, so the bound fails where
+    batching is lost.
     """
     setup = (
         "import numpy as np, torch, graphite_features as gf\n"
         "torch.manual_seed(1234)\n"
-        "ext = gf.GraphiteExtractor(weights=gf.GraphiteNet().eval(), patch_radius=0.15, patch_size=225)\n"
+        "ext = gf.GraphiteExtractor(weights=gf.GraphiteNet().eval(), patch_radius=0.15, patch_size=225, num_threads=2)\n"
         "pts = np.random.default_rng(0).random((2_000_000, 3)) * np.array([10.0, 10.0, 0.1])\n"
     )
     grown_gib, shape = _peak_growth(setup, "result = list(ext.compute(pts).descriptors.shape)")

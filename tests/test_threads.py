@@ -70,8 +70,8 @@ def test_results_do_not_depend_on_the_thread_count(random_net, duck_cloud):
                 .compute(duck_cloud) for n in (1, 2))
     np.testing.assert_array_equal(one.seeds, two.seeds)
     np.testing.assert_array_equal(one.keypoint_indices, two.keypoint_indices)
-    np.testing.assert_allclose(one.descriptors, two.descriptors, atol=1e-6)
-    np.testing.assert_allclose(one.scores, two.scores, atol=1e-6)
+    np.testing.assert_array_equal(one.descriptors, two.descriptors)  # two threads: two one-thread batches at once
+    np.testing.assert_array_equal(one.scores, two.scores)
 
 
 @pytest.mark.slow
@@ -220,3 +220,25 @@ def test_the_harness_runs_pairs_on_one_thread_and_restores_the_callers_count():
     with realscan._job_runner(("context",), workers=1):
         assert torch.get_num_threads() == 1 and realscan._CONTEXT == ("context",)
     assert torch.get_num_threads() == previous and realscan._CONTEXT == ()
+
+
+def test_open3d_count_of_its_own_and_the_limit_seen_from_inside(caller_threads):
+    assert not threads.inside_thread_limit()
+    with threads.limit_threads(1, open3d_threads=2) as in_force:
+        assert in_force == 1 and torch.get_num_threads() == 1 and o3d.utility.get_max_threads() == 2
+        assert threads.inside_thread_limit()
+    assert not threads.inside_thread_limit()
+    assert torch.get_num_threads() == caller_threads and o3d.utility.get_max_threads() == caller_threads
+
+
+def test_two_threads_run_batches_side_by_side_unless_inside_a_limit(random_net, duck_cloud, caller_threads, seen_threads):
+    ext = gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, patch_size=128, num_seeds=64, batch_size=8, num_threads=2)
+    alone = ext.compute(duck_cloud)
+    pool_threads = {name for name in seen_threads.names if name.startswith("graphite-batch")}
+    assert len(pool_threads) == 2 and set(seen_threads) == {1}
+    seen_threads.clear()
+    with threads.limit_threads(1):
+        inside = ext.compute(duck_cloud)
+    assert not any(name.startswith("graphite-batch") for name in seen_threads.names)  # the caller's limit holds
+    np.testing.assert_array_equal(alone.descriptors, inside.descriptors)
+    assert torch.get_num_threads() == caller_threads and o3d.utility.get_max_threads() == caller_threads

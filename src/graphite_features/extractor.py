@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import os
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,7 +30,7 @@ from .model import GraphiteNet
 from .models import LEGACY_SETTINGS, ModelSettings, settings_from_metadata
 from .neighbours import PointIndex
 from .patches import Patches, canonical_node_features, check_seed_method, gather_patches, point_spacing, select_seeds
-from .threads import limit_threads, resolve_num_threads
+from .threads import inside_thread_limit, limit_threads, resolve_num_threads
 from .weights import load_weights
 
 #: Fewest points a cloud may have: fewer cannot form a patch graph worth describing.
@@ -121,7 +123,11 @@ class GraphiteExtractor:
         num_threads: CPU threads for a call (torch, Open3D and the KD-tree); None (default) takes
             the cores not kept busy by other processes when the call starts, at most
             ``torch.get_num_threads()``. The caller's torch and Open3D settings are restored
-            afterwards, and the results change with it only by float rounding (under 1e-6).
+            afterwards. On the CPU with two threads or more, that many batches of patches are
+            described at once, each on one torch thread, so the descriptors are those of
+            ``num_threads=1`` whatever the count (and one batch per thread is in memory at a time).
+            A call made inside another thread limit (``graphite_features.threads.limit_threads``,
+            as ``register`` uses) keeps that limit and describes one batch at a time.
         viewpoint: the sensor position (3,) in the cloud's coordinates, e.g. ``(0, 0, 0)`` for a
             depth or lidar scan in its sensor's frame (3DMatch fragments are in their first
             camera's frame). Each patch's frame then faces the sensor, which makes it repeatable
@@ -301,15 +307,31 @@ class GraphiteExtractor:
         return self._compute(pcd, seeds, progress, keypoints=False).descriptors
 
     def _compute(self, pcd, seeds, progress, *, keypoints: bool) -> GraphiteFeatures:
-        """:meth:`prepare`, seed selection and :meth:`describe` under one thread setting."""
-        with self._threads() as workers:
+        """:meth:`prepare`, seed selection and :meth:`_describe` under one :meth:`_threads` block."""
+        with self._threads(resolve_num_threads(self.num_threads)) as (workers, pool):
             ps = self.prepare(pcd)
             seed_idx = select_seeds(ps.points, seeds, default_count=self.num_seeds, method=self.seed_method, rng_seed=self.seed)
-            return self._describe(ps, seed_idx, progress, keypoints, workers)
+            return self._describe(ps, seed_idx, progress, keypoints, workers, pool=pool)
 
-    def _threads(self):
-        """Context running a call on this extractor's thread count (see ``num_threads``)."""
-        return limit_threads(resolve_num_threads(self.num_threads), open3d=True)
+    @contextlib.contextmanager
+    def _threads(self, threads: int):
+        """A call's thread block on ``threads`` threads; yields ``(workers, pool)``.
+
+        On the CPU with two or more threads, outside another thread limit: torch on one thread,
+        Open3D and the KD-tree on ``threads``, and a pool that runs ``threads`` batches at once
+        (much of a batch's time is numpy and scipy work on one core whatever torch's setting).
+        Otherwise torch and Open3D on ``threads`` (or the enclosing limit's count) and no pool.
+        """
+        if threads >= 2 and self.device.type == "cpu" and not inside_thread_limit():
+            with limit_threads(1, open3d_threads=threads) as in_force:
+                if in_force != 1:  # another Python thread's call set the count first
+                    yield in_force, None
+                    return
+                with ThreadPoolExecutor(threads, thread_name_prefix="graphite-batch") as pool:
+                    yield threads, pool
+            return
+        with limit_threads(threads, open3d=True) as workers:
+            yield workers, None
 
     def describe(self, ps: PointSet, seed_idx: np.ndarray, *, progress=None, keypoints: bool = True,
                  viewpoint=None) -> GraphiteFeatures:
@@ -324,12 +346,14 @@ class GraphiteExtractor:
                 (N, 3) normals), or ``seed_idx`` is not 1-D integers in [0, N).
         """
         check_prepared(ps, seed_idx)
-        with self._threads() as workers:
-            return self._describe(ps, seed_idx, progress, keypoints, workers,
-                                  None if viewpoint is None else check_viewpoint(viewpoint))
+        viewpoint = None if viewpoint is None else check_viewpoint(viewpoint)
+        with self._threads(resolve_num_threads(self.num_threads)) as (workers, pool):
+            return self._describe(ps, seed_idx, progress, keypoints, workers, viewpoint, pool=pool)
 
     def _describe(self, ps: PointSet, seed_idx: np.ndarray, progress, keypoints: bool, workers: int,
-                  viewpoint: np.ndarray | None = None) -> GraphiteFeatures:
+                  viewpoint: np.ndarray | None = None, pool: ThreadPoolExecutor | None = None) -> GraphiteFeatures:
+        """Describe ``seed_idx`` of ``ps``; ``workers`` threads for the KD-tree, and each chunk's
+        batches run on ``pool`` where given (the same batches, so the same results, as without)."""
         centre = ps.points.mean(axis=0)
         points = ps.points - centre  # keeps float32 precision for far-from-origin scans
         sensor = self.viewpoint_for(ps) if viewpoint is None else viewpoint
@@ -355,9 +379,13 @@ class GraphiteExtractor:
                     # Similar-sized patches share a batch, so the padded width P stays small.
                     order = np.argsort(patches.mask.sum(axis=1), kind="stable")
                     with_keypoints = keypoints and r_i == 0
-                    for b0 in range(0, len(chunk), self.batch_size):
-                        sel = order[b0:b0 + self.batch_size]
-                        d, sc, kp = self._forward(points, ps.normals, patches, sel, with_keypoints, viewpoint)
+                    batches = [order[b0:b0 + self.batch_size] for b0 in range(0, len(chunk), self.batch_size)]
+
+                    def forward(sel, patches=patches, with_keypoints=with_keypoints):
+                        with torch.inference_mode():  # thread-local: the pool's threads need their own
+                            return self._forward(points, ps.normals, patches, sel, with_keypoints, viewpoint)
+
+                    for sel, (d, sc, kp) in zip(batches, map(forward, batches) if pool is None else pool.map(forward, batches)):
                         desc[start + sel, r_i * dim:(r_i + 1) * dim] = d
                         if with_keypoints:
                             scores[start + sel], kp_idx[start + sel] = sc, kp

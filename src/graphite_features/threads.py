@@ -125,9 +125,9 @@ _saved: tuple[int, int] = (0, 0)
 
 
 @contextlib.contextmanager
-def limit_threads(num_threads: int, *, open3d: bool = False):
-    """Run the block with torch (and optionally Open3D) on ``num_threads`` threads, restoring
-    the caller's settings afterwards, also when the block raises.
+def limit_threads(num_threads: int, *, open3d: bool = False, open3d_threads: int | None = None):
+    """Run the block with torch (and with ``open3d``, Open3D) on ``num_threads`` threads, or Open3D on
+    ``open3d_threads`` where given, restoring the caller's settings afterwards, also when the block raises.
 
     Thread counts are process-wide, so calls that overlap (nested, or from several Python threads
     at once) share the setting of the first of them, and the caller's settings come back when the
@@ -143,7 +143,9 @@ def limit_threads(num_threads: int, *, open3d: bool = False):
             _saved = (torch.get_num_threads(), o3d.utility.get_max_threads())
             if num_threads != _saved[0]:
                 torch.set_num_threads(num_threads)
-            if open3d:
+            if open3d_threads is not None:
+                o3d.utility.set_max_threads(open3d_threads)
+            elif open3d:
                 o3d.utility.set_max_threads(num_threads)
         in_force = torch.get_num_threads()
         _active += 1
@@ -158,3 +160,10 @@ def limit_threads(num_threads: int, *, open3d: bool = False):
                     torch.set_num_threads(previous)
                 if o3d.utility.get_max_threads() != previous_o3d:
                     o3d.utility.set_max_threads(previous_o3d)
+
+
+def inside_thread_limit() -> bool:
+    """Whether a :func:`limit_threads` block is running (in any Python thread of this process):
+    a call made inside one keeps that block's setting."""
+    with _lock:
+        return _active > 0
