@@ -144,12 +144,15 @@ def _pair(data: Path):
 
 def register_stages(src, ref, voxel: float, features, num_threads: int, viewpoint=SENSOR) -> dict:
     """Seconds per stage of ``register(src, ref, voxel, features=features, viewpoint=viewpoint)``,
-    its stages (:mod:`graphite_features.pipeline`) called one by one in ``register``'s order.
+    its stages (:mod:`graphite_features.pipeline`) called one by one in ``register``'s order and
+    thread blocks (the two clouds described as ``register`` describes them: at once on two
+    threads or more with Graphite on the CPU).
 
     ``features``: "fpfh" or a GraphiteExtractor (e.g. ``default_extractor(voxel)``).
     """
     from graphite_features import pipeline
     from graphite_features.config import RegistrationConfig
+    from graphite_features.registration import _describe_both
     from graphite_features.threads import limit_threads
 
     cfg, times = RegistrationConfig(), {}
@@ -166,9 +169,10 @@ def register_stages(src, ref, voxel: float, features, num_threads: int, viewpoin
         describer = features if features == "fpfh" else features.replace(num_threads=num_threads)
         seeds = [timed("seeds", lambda d=d, k=k: pipeline.pick_seeds(d, describer, config=cfg, seed=k))
                  for d, k in ((src_d, 0), (tgt_d, 1))]
-        desc = [timed("describe", lambda d=d, s=s: pipeline.describe_cloud(d, s, features=describer, voxel_size=voxel,
-                                                                            config=cfg, viewpoint=viewpoint))
-                for d, s in ((src_d, seeds[0]), (tgt_d, seeds[1]))]
+    common = dict(features=describer, voxel_size=voxel, config=cfg, min_score=None, anchor="seeds")
+    desc = timed("describe", lambda: _describe_both((src_d, tgt_d), seeds, (viewpoint, viewpoint), common,
+                                                    lambda stage, done, total: None, num_threads))
+    with limit_threads(num_threads, open3d=True):
         corres = timed("match", lambda: pipeline.match_correspondences(*desc[0], *desc[1]))
         result = timed("RANSAC", lambda: pipeline.solve_ransac(src_d, tgt_d, corres, cfg.ransac_distance_factor * voxel,
                                                                config=cfg))
