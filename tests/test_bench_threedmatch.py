@@ -275,6 +275,26 @@ def test_quick_3dmatch_cli_run(tmp_path):
     assert len(list((tmp_path / "cache").rglob("*.npz"))) == 4 * 3
 
 
+def test_a_model_beside_itself_with_two_radii(tmp_path, capsys):
+    """`--radius-scales`: one entry per model, so one network runs with one radius and with two in one run."""
+    data_path("scans", "3dmatch_redkitchen")
+    args = ["bench", "--data", str(DATA), "--parts", "3dmatch", "--quick", "--keypoints", "300", "--fpfh-radii", "0.3",
+            "--workers", "1", "-q", "--out", str(tmp_path), "--sensor", "given", "--no-ransac", "--no-cache",
+            "--weights", "graphite-scans", "graphite-scans", "--radius-scales", "1", "1,0.75"]
+    assert main(args) == 0
+    result = json.loads((tmp_path / "3dmatch.json").read_text())
+    assert result["settings"]["radius_scales"] == [[1.0], [1.0, 0.75]]
+    summary = result["summary"]["3DMatch"]
+    assert {"graphite graphite-scans", "graphite graphite-scans radii 1+0.75"} <= set(summary)
+    one, two = summary["graphite graphite-scans"], summary["graphite graphite-scans radii 1+0.75"]
+    assert one["inlier_ratio"] != two["inlier_ratio"]
+    capsys.readouterr()
+    assert main(args[:-1]) != 0
+    assert "one entry per --weights model" in capsys.readouterr().err
+    assert main(args[:-1] + ["1;0.75"]) != 0
+    assert "comma-separated numbers" in capsys.readouterr().err
+
+
 def test_fpfh_with_a_viewpoint_orients_normals_towards_it(box_cloud, monkeypatch):
     kp = draw_keypoints(len(box_cloud), 100, 0, 1)
     seen = []

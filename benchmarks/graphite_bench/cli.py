@@ -8,6 +8,8 @@ from pathlib import Path
 
 from graphite_features.errors import InvalidArgumentError
 
+from .threedmatch import FPFH_RADII
+
 PARTS = ("objects", "scans", "speed", "3dmatch", "dragon")
 #: Parts run when --parts is not given.
 DEFAULT_PARTS = ("objects", "scans", "speed")
@@ -31,7 +33,10 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
     p.add_argument("--sensor", choices=("given", "not-given", "both"), default="both",
                    help="3dmatch: tell both methods the sensor is at each fragment's origin, not, or both in turn (default both)")
     p.add_argument("--fpfh-radii", type=float, nargs="+", default=None, metavar="R",
-                   help="3dmatch: FPFH radii swept, metres (default 0.10 0.15 0.20 0.25 0.30)")
+                   help="3dmatch: FPFH radii swept, metres (default {})".format(" ".join(f"{r:.2f}" for r in FPFH_RADII)))
+    p.add_argument("--radius-scales", nargs="+", default=None, metavar="S[,S...]",
+                   help="3dmatch: patch radii of each --weights model, as comma-separated multiples of its radius, one "
+                        "entry per model (e.g. --weights graphite-scans graphite-scans --radius-scales 1 1,0.75); default: one radius each")
     p.add_argument("--viewpoint", action="store_true", help="3dmatch: the same as --sensor given")
     p.add_argument("--no-ransac", action="store_true", help="3dmatch: feature matching only (FMR, inlier ratio), no registration recall")
     p.add_argument("--keypoints", type=int, default=5000, help="3dmatch: random keypoints per fragment (default 5000)")
@@ -59,6 +64,10 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
         raise InvalidArgumentError(f"--patch-radius must be > 0, got {args.patch_radius}")
     if args.fpfh_radii is not None and not all(r > 0 for r in args.fpfh_radii):
         raise InvalidArgumentError(f"--fpfh-radii must all be > 0, got {args.fpfh_radii}")
+    scales = None if args.radius_scales is None else [_scales(text) for text in args.radius_scales]
+    if scales is not None and len(scales) != len(args.weights or [None]):
+        raise InvalidArgumentError(f"--radius-scales needs one entry per --weights model, got {len(scales)} for "
+                                   f"{len(args.weights or [None])}")
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     cache = None if args.no_cache else (args.cache or "default")
     run_suite(args.out, quick=args.quick, data=args.data, weights=args.weights, log=log, parts=tuple(args.parts),
@@ -67,10 +76,19 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
                                 viewpoint=True if args.viewpoint else {"given": True, "not-given": False, "both": "both"}[args.sensor],
                                 register=not args.no_ransac,
                                 cache=cache, workers=args.workers,
-                                progress=not args.quiet, **({} if args.fpfh_radii is None else {"fpfh_radii": tuple(args.fpfh_radii)})))
+                                progress=not args.quiet, **({} if args.fpfh_radii is None else {"fpfh_radii": tuple(args.fpfh_radii)}),
+                                **({} if scales is None else {"radius_scales": scales})))
     if not args.quiet:
         print(f"wrote {Path(args.out) / 'benchmarks.md'} and results.json")
     return 0
+
+
+def _scales(text: str) -> tuple[float, ...]:
+    """``"1,0.75"`` -> (1.0, 0.75); a bad number is an InvalidArgumentError naming the entry."""
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise InvalidArgumentError(f"--radius-scales entries are comma-separated numbers, got {text!r}") from None
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from graphite_features.errors import InvalidArgumentError
+from graphite_features.errors import InvalidArgumentError, check_radius_scales
 from graphite_features.extractor import GraphiteExtractor
 from graphite_features.models import DEFAULT_MODEL
 
@@ -142,7 +142,7 @@ def evaluate(weights=None, data: str | os.PathLike = "../shared/data", out: str 
              num_keypoints: int = NUM_KEYPOINTS, keypoint_seed: int = KEYPOINT_SEED,
              max_pairs: int | None = None, ransac_pairs: int | None = None, viewpoint: bool | str = False, register: bool = True,
              cache: str | os.PathLike | None = "default", workers: int = 2, progress: bool = True,
-             log: Callable[[str], None] = print) -> dict:
+             log: Callable[[str], None] = print, radius_scales: Sequence[Sequence[float]] | None = None) -> dict:
     """Score Graphite models and the FPFH radius sweep on the 3DMatch / 3DLoMatch lists of the scenes found.
 
     Args:
@@ -165,6 +165,8 @@ def evaluate(weights=None, data: str | os.PathLike = "../shared/data", out: str 
         cache: descriptor cache folder; "default" is ``<out>/cache`` (or no cache without ``out``), None disables it.
         workers: processes for matching and RANSAC.
         progress: tqdm bars on stderr; log: where progress lines go.
+        radius_scales: one ``GraphiteExtractor.radius_scales`` per model (None: one radius each); a
+            model with several radii is labelled with them, so a model can run beside itself.
 
     Returns:
         dict with ``conditions`` (sensor condition -> {``scenes``: scene -> list -> method -> figures,
@@ -199,7 +201,11 @@ def evaluate(weights=None, data: str | os.PathLike = "../shared/data", out: str 
                                    f"(found: {found or 'none'}): pass the shared data folder as data")
     fragments = QUICK_FRAGMENTS if quick else None
     models = list(weights) if isinstance(weights, (list, tuple)) else [weights]
+    scales = [(1.0,)] * len(models) if radius_scales is None else [check_radius_scales("radius_scales", r) for r in radius_scales]
+    if len(scales) != len(models):
+        raise InvalidArgumentError(f"radius_scales needs one entry per model: {len(scales)} for {len(models)} models")
     labels = ["graphite"] if len(models) == 1 else [f"graphite {model_label(w)}" for w in models]
+    labels = [label if r == (1.0,) else f"{label} radii {'+'.join(f'{x:g}' for x in r)}" for label, r in zip(labels, scales)]
     if len(set(labels)) != len(labels):
         raise InvalidArgumentError(f"two models share a label: {labels}")
 
@@ -229,9 +235,9 @@ def evaluate(weights=None, data: str | os.PathLike = "../shared/data", out: str 
         sensor = (0.0, 0.0, 0.0) if SENSORS[condition] else None
         chosen = []
         if "graphite" in methods:
-            for w, label in zip(models, labels):
+            for w, label, r in zip(models, labels, scales):
                 options = {"voxel_size": VOXEL} if patch_radius is None else {"patch_radius": patch_radius}
-                ext = GraphiteExtractor(weights=w, viewpoint=sensor, **options)
+                ext = GraphiteExtractor(weights=w, viewpoint=sensor, radius_scales=r, **options)
                 radii[label] = ext.patch_radius
                 chosen.append(GraphiteMethod(ext, label))
         if "fpfh" in methods:
@@ -247,7 +253,8 @@ def evaluate(weights=None, data: str | os.PathLike = "../shared/data", out: str 
     first = conditions[sensors[0]]
     settings = {"data": str(Path(data) / SCANS), "scenes": list(scenes), "quick": quick, "max_pairs": max_pairs,
                 "ransac_pairs": ransac_pairs, "fragments": len(clouds), "num_keypoints": num_keypoints, "keypoint_seed": keypoint_seed,
-                "weights": [model_label(w) for w in models], "patch_radius": radii, "sensors": sensors, "register": register,
+                "weights": [model_label(w) for w in models], "radius_scales": [list(r) for r in scales], "patch_radius": radii,
+                "sensors": sensors, "register": register,
                 "fpfh_radii": list(fpfh_radii), "fpfh_max_nn": fpfh_max_nn, "normal_radius": 2 * VOXEL, "thresholds": th, "ransac": ransac}
     result = {"conditions": conditions, "summary": first["mean"], "sweep": first["sweep"], "fpfh_best_radius": first["fpfh_best_radius"],
               "records": [{**row, "sensor": c} for c, v in conditions.items() for row in v.pop("records")], "settings": settings,
