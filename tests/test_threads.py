@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -38,8 +39,10 @@ def test_extractor_runs_on_the_asked_threads_and_restores_the_callers(random_net
     assert o3d.utility.get_max_threads() == caller_threads
 
 
-def test_settings_restored_after_an_exception(random_net, duck_cloud, caller_threads):
-    ext = gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, patch_size=128, num_seeds=40, num_threads=1)
+@pytest.mark.parametrize("num_threads", [1, 2])
+def test_settings_restored_after_an_exception(random_net, duck_cloud, caller_threads, num_threads):
+    ext = gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, patch_size=128, num_seeds=40, num_threads=num_threads,
+                               batch_size=4)
 
     def fail(done, total):
         raise KeyboardInterrupt  # e.g. the user pressing Ctrl-C in a progress callback
@@ -48,6 +51,7 @@ def test_settings_restored_after_an_exception(random_net, duck_cloud, caller_thr
         ext.compute(duck_cloud, progress=fail)
     assert torch.get_num_threads() == caller_threads
     assert o3d.utility.get_max_threads() == caller_threads
+    assert not [t.name for t in threading.enumerate() if t.name.startswith("graphite-batch")]  # the pool is gone
 
 
 def test_register_restores_settings_also_after_an_exception(random_net, duck_cloud, caller_threads, monkeypatch):

@@ -327,8 +327,11 @@ class GraphiteExtractor:
                 if in_force != 1:  # another Python thread's call set the count first
                     yield in_force, None
                     return
-                with ThreadPoolExecutor(threads, thread_name_prefix="graphite-batch") as pool:
+                pool = ThreadPoolExecutor(threads, thread_name_prefix="graphite-batch")
+                try:
                     yield threads, pool
+                finally:  # on an error (a Ctrl-C in a progress callback) the queued batches are dropped
+                    pool.shutdown(cancel_futures=True)
             return
         with limit_threads(threads, open3d=True) as workers:
             yield workers, None
