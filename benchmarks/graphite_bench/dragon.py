@@ -89,10 +89,11 @@ def load_dragon_pairs(folder: Path, quick: bool = False) -> tuple[dict[str, np.n
 def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike = "../shared/data", out: str | os.PathLike | None = None,
              methods: Sequence[str] = ("graphite", "fpfh"), quick: bool = False, *, cache: str | os.PathLike | None = "default",
              workers: int = 2, progress: bool = True, log: Callable[[str], None] = print,
-             patch_radius_voxels: float | None = None) -> dict:
+             patch_radius_voxels: float | None = None, radius_scales: Sequence[float] = (1.0,)) -> dict:
     """Score Graphite (a weights file) and the FPFH sweep on the dragon pairs; arguments as
     :func:`graphite_bench.threedmatch.evaluate` (``quick``: the first 2 pairs), with Graphite's
-    patch radius in voxels (None: the model's own, as ``register`` uses it).
+    patch radius in voxels (None: the model's own, as ``register`` uses it) and its
+    ``GraphiteExtractor.radius_scales``.
 
     Returns:
         dict with ``summary`` ({"dragon": {"graphite": {...}, "fpfh": {...}}}), ``sweep``, ``fpfh_best_radius``
@@ -110,7 +111,7 @@ def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike =
     chosen = []
     if "graphite" in methods:
         radius = "model" if patch_radius_voxels is None else patch_radius_voxels * VOXEL
-        extractor = GraphiteExtractor(weights=weights, patch_radius=radius, voxel_size=VOXEL)
+        extractor = GraphiteExtractor(weights=weights, patch_radius=radius, voxel_size=VOXEL, radius_scales=radius_scales)
         chosen.append(GraphiteMethod(extractor))
     if "fpfh" in methods:
         chosen += [FpfhMethod(radius=f * VOXEL, normal_radius=2 * VOXEL, max_nn=FPFH_MAX_NN) for f in FPFH_RADII_VOXELS]
@@ -122,6 +123,7 @@ def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike =
     settings = {"data": str(folder), "quick": quick, "pairs": len(pairs), "voxel": VOXEL, "num_keypoints": NUM_KEYPOINTS,
                 "keypoint_seed": KEYPOINT_SEED, "rotation_seed": ROTATION_SEED, "weights": "bundled" if weights is None else str(weights),
                 "patch_radius": extractor.patch_radius if "graphite" in methods else None,
+                "radius_scales": list(extractor.radius_scales) if "graphite" in methods else None,
                 "fpfh_radii_voxels": list(FPFH_RADII_VOXELS), "fpfh_max_nn": FPFH_MAX_NN,
                 "thresholds": THRESHOLDS, "ransac": ransac}
     result.update(settings=settings, machine=machine_line(), wall_s=time.perf_counter() - t0)

@@ -5,7 +5,7 @@ points, DCP poses (<= 45 deg per axis, translation in [-0.5, 0.5]), target resam
 independently with gaussian noise sigma 0.01 clipped at 0.05. FPFH's radius is swept and its best
 used. Scans: inlier ratio of descriptor matches on ../shared/data/scans/3dmatch_pair.
 
-    python -m graphite_bench.heldout [--weights PATH] [--pairs-per-mesh 10]
+    python -m graphite_bench.heldout [--weights PATH] [--pairs-per-mesh 10] [--radius-scales 1 0.75]
 """
 
 from __future__ import annotations
@@ -31,10 +31,12 @@ def main(argv=None) -> int:
     ap.add_argument("--pairs-per-mesh", type=int, default=10)
     ap.add_argument("--data", default=str(DATA))
     ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument("--radius-scales", type=float, nargs="+", default=[1.0], metavar="S",
+                    help="Graphite patch radii as multiples of the model's (default 1: one radius)")
     args = ap.parse_args(argv)
     data = Path(args.data)
     held_out = read_mesh_split(data / "meshes").held_out
-    ext = gf.GraphiteExtractor(weights=args.weights)
+    ext = gf.GraphiteExtractor(weights=args.weights, radius_scales=tuple(args.radius_scales))
     common = dict(pairs_per_mesh=args.pairs_per_mesh, seed=0, noise_sigma=0.01, resample_target=True)
     print(f"held-out meshes ({len(held_out)}): {', '.join(p.stem for p in held_out)}")
     best, sweep = best_fpfh_radius(held_out, **common)
