@@ -295,6 +295,19 @@ def test_a_model_beside_itself_with_two_radii(tmp_path, capsys):
     assert "comma-separated numbers" in capsys.readouterr().err
 
 
+@pytest.mark.slow
+def test_dragon_with_two_radii_describes_both():
+    from graphite_bench import dragon
+
+    data_path("scans", "dragon_range")
+    quiet = dict(quick=True, methods=("graphite",), cache=None, progress=False, log=lambda message: None, workers=1)
+    one = dragon.evaluate("graphite-scans", DATA, **quiet)
+    two = dragon.evaluate("graphite-scans", DATA, radius_scales=(1.0, 0.75), **quiet)
+    assert one["settings"]["radius_scales"] == [1.0] and two["settings"]["radius_scales"] == [1.0, 0.75]
+    a, b = one["summary"]["dragon"]["graphite"], two["summary"]["dragon"]["graphite"]
+    assert 0 <= b["fmr"] <= 1 and a["inlier_ratio"] != b["inlier_ratio"]
+
+
 def test_fpfh_with_a_viewpoint_orients_normals_towards_it(box_cloud, monkeypatch):
     kp = draw_keypoints(len(box_cloud), 100, 0, 1)
     seen = []
