@@ -376,3 +376,26 @@ def test_harness_reports_each_scene_and_their_mean_with_and_without_the_sensor(t
     # given and not given describe differently (the FPFH normals and the Graphite frames face the sensor or not)
     g, n = (r["conditions"][c]["scenes"]["3dmatch_a"]["3DMatch"]["fpfh"]["inlier_ratio"] for c in ("given", "not given"))
     assert g != n
+
+
+def test_heldout_passes_its_radius_scales_to_the_extractor(monkeypatch, capsys):
+    from graphite_bench import heldout
+
+    seen = []
+    row = {k: 0.0 for k in ("rot_mse", "rot_rmse", "rot_mae", "trans_rmse", "trans_mae", "success_rate",
+                            "adds_success_rate", "seconds_per_pair")}
+
+    def registration(meshes, features, extractor, **kwargs):
+        seen.append(extractor.radius_scales)
+        return {**row, "per_mesh": {}}
+
+    def matching(src, ref, gt, features, extractor=None):
+        return {"inlier_ratio": 0.0, "num_matches": 0, "describe_seconds": 0.0}
+
+    monkeypatch.setattr(heldout, "best_fpfh_radius", lambda meshes, **kwargs: (7.5, {7.5: {**row, "per_mesh": {}}}))
+    monkeypatch.setattr(heldout, "object_registration", registration)
+    monkeypatch.setattr(heldout, "scan_descriptor_matching", matching)
+    monkeypatch.setattr(heldout, "load_3dmatch_pair", lambda folder: (None, None, None))
+    assert heldout.main(["--data", str(DATA), "--radius-scales", "1", "0.75"]) == 0
+    assert heldout.main(["--data", str(DATA)]) == 0
+    assert seen == [(1.0, 0.75), (1.0,)]
