@@ -6,7 +6,7 @@ import contextlib
 import copy
 import os
 import warnings
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +30,7 @@ from .model import GraphiteNet
 from .models import LEGACY_SETTINGS, ModelSettings, settings_from_metadata
 from .neighbours import PointIndex
 from .patches import Patches, canonical_node_features, check_seed_method, gather_patches, point_spacing, select_seeds
-from .threads import inside_thread_limit, limit_threads, resolve_num_threads
+from .threads import limit_threads, one_thread_workers, resolve_num_threads
 from .weights import load_weights
 
 #: Fewest points a cloud may have: fewer cannot form a patch graph worth describing.
@@ -308,31 +308,24 @@ class GraphiteExtractor:
 
     def _compute(self, pcd, seeds, progress, *, keypoints: bool) -> GraphiteFeatures:
         """:meth:`prepare`, seed selection and :meth:`_describe` under one :meth:`_threads` block."""
-        with self._threads(resolve_num_threads(self.num_threads)) as (workers, pool):
+        with self._threads() as (workers, pool):
             ps = self.prepare(pcd)
             seed_idx = select_seeds(ps.points, seeds, default_count=self.num_seeds, method=self.seed_method, rng_seed=self.seed)
             return self._describe(ps, seed_idx, progress, keypoints, workers, pool=pool)
 
     @contextlib.contextmanager
-    def _threads(self, threads: int):
-        """A call's thread block on ``threads`` threads; yields ``(workers, pool)``.
-
-        On the CPU with two or more threads, outside another thread limit: torch on one thread,
-        Open3D and the KD-tree on ``threads``, and a pool that runs ``threads`` batches at once
-        (much of a batch's time is numpy and scipy work on one core whatever torch's setting).
-        Otherwise torch and Open3D on ``threads`` (or the enclosing limit's count) and no pool.
-        """
-        if threads >= 2 and self.device.type == "cpu" and not inside_thread_limit():
-            with limit_threads(1, open3d_threads=threads) as in_force:
-                if in_force != 1:  # another Python thread's call set the count first
-                    yield in_force, None
-                    return
-                pool = ThreadPoolExecutor(threads, thread_name_prefix="graphite-batch")
-                try:
+    def _threads(self):
+        """A call's thread block on this extractor's thread count (``num_threads``); yields
+        ``(workers, pool)``: on the CPU with two or more threads, outside another thread limit,
+        a :func:`~graphite_features.threads.one_thread_workers` pool that runs that many batches
+        at once (Open3D and the KD-tree on all of them); otherwise no pool, torch and Open3D on
+        the count (or the enclosing limit's)."""
+        threads = resolve_num_threads(self.num_threads)
+        if self.device.type == "cpu":
+            with one_thread_workers(threads, open3d_threads=threads, name="graphite-batch") as pool:
+                if pool is not None:
                     yield threads, pool
-                finally:  # on an error (a Ctrl-C in a progress callback) the queued batches are dropped
-                    pool.shutdown(cancel_futures=True)
-            return
+                    return
         with limit_threads(threads, open3d=True) as workers:
             yield workers, None
 
@@ -350,11 +343,11 @@ class GraphiteExtractor:
         """
         check_prepared(ps, seed_idx)
         viewpoint = None if viewpoint is None else check_viewpoint(viewpoint)
-        with self._threads(resolve_num_threads(self.num_threads)) as (workers, pool):
+        with self._threads() as (workers, pool):
             return self._describe(ps, seed_idx, progress, keypoints, workers, viewpoint, pool=pool)
 
     def _describe(self, ps: PointSet, seed_idx: np.ndarray, progress, keypoints: bool, workers: int,
-                  viewpoint: np.ndarray | None = None, pool: ThreadPoolExecutor | None = None) -> GraphiteFeatures:
+                  viewpoint: np.ndarray | None = None, pool: Executor | None = None) -> GraphiteFeatures:
         """Describe ``seed_idx`` of ``ps``; ``workers`` threads for the KD-tree, and each chunk's
         batches run on ``pool`` where given (the same batches, so the same results, as without)."""
         centre = ps.points.mean(axis=0)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import os
 import warnings
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import open3d as o3d
@@ -33,7 +32,7 @@ from .pipeline import (
     refine_icp,
     solve_ransac,
 )
-from .threads import limit_threads, resolve_num_threads
+from .threads import limit_threads, one_thread_workers, resolve_num_threads
 
 reg = o3d.pipelines.registration
 
@@ -189,10 +188,9 @@ def _describe_both(clouds, seeds, sensors, common: dict, report, threads: int) -
 
     features = common["features"]
     if threads >= 2 and isinstance(features, GraphiteExtractor) and features.device.type == "cpu":
-        with limit_threads(1, open3d=True) as in_force:
-            if in_force == 1:
-                with ThreadPoolExecutor(2, thread_name_prefix="graphite-describe") as pool:
-                    return list(pool.map(describe, (0, 1)))
+        with one_thread_workers(2, open3d_threads=1, name="graphite-describe") as pool:
+            if pool is not None:
+                return list(pool.map(describe, (0, 1)))
     with limit_threads(threads, open3d=True):
         return [describe(0), describe(1)]
 

@@ -13,6 +13,7 @@ import functools
 import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import open3d as o3d
@@ -167,3 +168,32 @@ def inside_thread_limit() -> bool:
     a call made inside one keeps that block's setting."""
     with _lock:
         return _active > 0
+
+
+@contextlib.contextmanager
+def one_thread_workers(workers: int, *, open3d_threads: int, name: str):
+    """A pool of ``workers`` Python threads with torch on one thread, or None where there is none.
+
+    Much of describing is numpy and scipy code that uses one core whatever torch's setting, so
+    whole one-thread jobs side by side use the cores better than one job on all of them, and each
+    job gives the one-thread result. Yields None (run one job after the other, in the caller's
+    block) for fewer than two workers, or inside another :func:`limit_threads` block, whose
+    setting holds (also when another Python thread's call set it first). Queued jobs are dropped
+    when the block raises.
+
+    Args:
+        workers: pool size. open3d_threads: Open3D's thread count in the block. name: the pool
+            threads' name prefix.
+    """
+    if workers < 2 or inside_thread_limit():
+        yield None
+        return
+    with limit_threads(1, open3d_threads=open3d_threads) as in_force:
+        if in_force != 1:
+            yield None
+            return
+        pool = ThreadPoolExecutor(workers, thread_name_prefix=name)
+        try:
+            yield pool
+        finally:  # on an error (a Ctrl-C in a progress callback) the queued jobs are dropped
+            pool.shutdown(cancel_futures=True)
