@@ -26,3 +26,23 @@ def test_markdown_has_a_row_per_list():
     table = markdown(result, (16.0, 12.0)).splitlines()
     assert table[0] == "| list | 16 voxels | 12 voxels | both, side by side |"
     assert table[2].startswith("| 3DMatch | 50.0 / 10.0") and table[3].startswith("| 3DLoMatch")
+
+
+def test_three_radii_side_by_side_is_unit_and_its_table_names_them():
+    rng = np.random.default_rng(1)
+    d = side_by_side(*(_unit(rng, 20, 32) for _ in range(3)))
+    assert d.shape == (20, 96)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0)
+    cell = {"fmr": 0.25, "inlier_ratio": 0.05}
+    result = {f"{n}/{w}": {"list": n, "way": w, **cell} for n in ("3DMatch", "3DLoMatch") for w in ("R1", "R2", "R3", "both")}
+    assert markdown(result, (20.0, 16.0, 12.0)).splitlines()[0] == "| list | 20 voxels | 16 voxels | 12 voxels | all 3, side by side |"
+
+
+def test_one_radius_is_refused(capsys):
+    import pytest
+
+    from graphite_bench.two_radii import main
+
+    with pytest.raises(SystemExit):
+        main(["--radii-voxels", "16"])
+    assert "two or more distinct" in capsys.readouterr().err

@@ -1,14 +1,14 @@
-"""Two patch radii matched together: feature matching on the three validation scenes (issue 22, item 3).
+"""Patch radii matched together: feature matching on the three validation scenes (issue 22, item 3).
 
 Every fragment's 5000 harness keypoints (``draw_keypoints``, as ``graphite bench --parts 3dmatch``)
-are described with the sensor given at two patch radii (the harness's descriptor cache), and
-each pair of both official lists is matched three ways: with either radius alone, and with the
-two descriptors of a patch side by side, (d_R1, d_R2) / sqrt(2) (64 numbers, unit length). The
+are described with the sensor given at two or more patch radii (the harness's descriptor cache),
+and each pair of both official lists is matched with each radius alone and with the k descriptors
+of a patch side by side, (d_R1, ..., d_Rk) / sqrt(k) (32 k numbers, unit length). The
 figures are the harness's feature-match recall and inlier ratio (plain nearest neighbours, 0.1 m,
 5 %) as means over the scenes. No RANSAC: this screens whether the pairing raises low-overlap
 matching before any registration option is built on it. Validation data only.
 
-    python -m graphite_bench.two_radii [--weights NAME_OR_FILE] [--radii-voxels 16 12] [--cache runs/bench/cache] [--json F]
+    python -m graphite_bench.two_radii [--weights NAME_OR_FILE] [--radii-voxels 16 12 [R3 ...]] [--cache runs/bench/cache] [--json F]
 """
 
 from __future__ import annotations
@@ -21,13 +21,18 @@ from pathlib import Path
 import numpy as np
 
 
-def side_by_side(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Two unit descriptors of each patch, (S, D1) and (S, D2), as one unit descriptor (S, D1 + D2)."""
-    return np.concatenate([a, b], axis=1) / np.sqrt(2.0)
+def side_by_side(*descriptors: np.ndarray) -> np.ndarray:
+    """k unit descriptors of each patch, (S, D1) ... (S, Dk), as one unit descriptor (S, D1 + ... + Dk)."""
+    return np.concatenate(descriptors, axis=1) / np.sqrt(len(descriptors))
 
 
-def run(data: Path, weights, radii_voxels: tuple[float, float], cache: Path, log=print) -> dict:
-    """Per list and way (``"R1"``, ``"R2"``, ``"both"``): mean FMR and inlier ratio over the scenes (and per scene)."""
+def _ways(count: int) -> dict:
+    """``"R1"`` ... ``"Rk"``: one radius alone; ``"both"``: all ``count`` side by side."""
+    return {**{f"R{i + 1}": (lambda d, i=i: d[i]) for i in range(count)}, "both": lambda d: side_by_side(*d)}
+
+
+def run(data: Path, weights, radii_voxels: tuple[float, ...], cache: Path, log=print) -> dict:
+    """Per list and way (``"R1"`` ... ``"Rk"``, ``"both"``): mean FMR and inlier ratio over the scenes (and per scene)."""
     from graphite_features import GraphiteExtractor
 
     from .descriptors import DescriptorCache, GraphiteMethod
@@ -39,7 +44,7 @@ def run(data: Path, weights, radii_voxels: tuple[float, float], cache: Path, log
     store = DescriptorCache(cache)
     methods = [GraphiteMethod(GraphiteExtractor(weights=weights, patch_radius=r * VOXEL, voxel_size=VOXEL,
                                                 viewpoint=(0.0, 0.0, 0.0))) for r in radii_voxels]
-    ways = {"R1": lambda d: d[0], "R2": lambda d: d[1], "both": lambda d: side_by_side(*d)}
+    ways = _ways(len(radii_voxels))
     per_scene: dict[tuple[str, str], dict[str, dict]] = {}
     for scene in find_scenes(data):
         folder = Path(data) / SCANS / scene
@@ -62,9 +67,10 @@ def run(data: Path, weights, radii_voxels: tuple[float, float], cache: Path, log
             for (name, way), scenes in per_scene.items()}
 
 
-def markdown(result: dict, radii_voxels: tuple[float, float]) -> str:
+def markdown(result: dict, radii_voxels: tuple[float, ...]) -> str:
     """One row per list: FMR / inlier ratio (%) of each way."""
-    names = {"R1": f"{radii_voxels[0]:g} voxels", "R2": f"{radii_voxels[1]:g} voxels", "both": "both, side by side"}
+    names = {**{f"R{i + 1}": f"{r:g} voxels" for i, r in enumerate(radii_voxels)},
+             "both": "both, side by side" if len(radii_voxels) == 2 else f"all {len(radii_voxels)}, side by side"}
     lines = ["| list | " + " | ".join(names.values()) + " |", "| --- |" + " --- |" * len(names)]
     for name in sorted({r["list"] for r in result.values()}, key=lambda n: n != "3DMatch"):
         cells = [result[f"{name}/{w}"] for w in names]
@@ -76,11 +82,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default="../shared/data")
     ap.add_argument("--weights", default=None, help="a bundled model's name or a weights file (default: the default model)")
-    ap.add_argument("--radii-voxels", type=float, nargs=2, default=[16.0, 12.0], metavar=("R1", "R2"))
+    ap.add_argument("--radii-voxels", type=float, nargs="+", default=[16.0, 12.0], metavar="R",
+                    help="two or more patch radii in voxels (default 16 12)")
     ap.add_argument("--cache", default="runs/bench/cache")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     radii = tuple(args.radii_voxels)
+    if len(radii) < 2 or len(set(radii)) != len(radii) or min(radii) <= 0:
+        ap.error(f"--radii-voxels needs two or more distinct positive radii, got {args.radii_voxels}")
     result = run(Path(args.data), args.weights, radii, Path(args.cache))
     print("mean over scenes, FMR / inlier ratio (%), sensor given\n" + markdown(result, radii))
     if args.json:
