@@ -69,14 +69,14 @@ def test_explicit_arguments_override_the_file(scan):
     knn = gf.GraphiteExtractor(weights="graphite-scans", patch_radius=None)
     assert knn.patch_radius is None and knn.radius_for(scan) is None
     seen = []
-    original = extractor_module.gather_patches
+    original = extractor_module.gather_patches_at_radii
     try:
-        extractor_module.gather_patches = lambda tree, pts, seeds, radius, n, **kw: seen.append((radius, n)) or original(
-            tree, pts, seeds, radius, n, **kw)
+        extractor_module.gather_patches_at_radii = lambda tree, pts, seeds, radii, n, **kw: seen.append((list(radii), n)) or original(
+            tree, pts, seeds, radii, n, **kw)
         ext.compute(scan, seeds=np.arange(10))
     finally:
-        extractor_module.gather_patches = original
-    assert seen == [(0.3, 100)]
+        extractor_module.gather_patches_at_radii = original
+    assert seen == [([0.3], 100)]
     with pytest.raises(gf.InvalidArgumentError, match="patch_radius"):
         gf.GraphiteExtractor(weights="graphite-scans", patch_radius="auto")
 
@@ -125,6 +125,18 @@ def test_settings_round_trip_and_refuse_bad_values():
         ModelSettings(patch_radius_voxels=0)
     with pytest.raises(WeightsError, match="inference settings"):
         settings_from_metadata({"inference": {"patch_radius_voxels": 16, "colour": "red"}})
+
+
+def test_register_radius_scales_come_from_the_file_and_are_checked():
+    two = ModelSettings(register_radius_scales=[1.0, 0.75])  # as a weights file stores them
+    assert two.register_radius_scales == (1.0, 0.75) and ModelSettings.from_dict(two.to_dict()) == two
+    assert ModelSettings().register_radius_scales == (1.0,)  # a file that does not say: one radius
+    for bad in ((), (1.0, 0.0), "wide"):
+        with pytest.raises(gf.InvalidArgumentError, match="register_radius_scales"):
+            ModelSettings(register_radius_scales=bad)
+    assert gf.GraphiteExtractor(weights="graphite-scans").settings.register_radius_scales == (1.0, 0.75)
+    assert gf.GraphiteExtractor(weights="graphite-objects").settings.register_radius_scales == (1.0,)
+    assert gf.GraphiteExtractor(weights="graphite-scans").radius_scales == (1.0,)  # the extractor itself: one radius
 
 
 def test_scan_model_warns_once_without_a_sensor_position(scan, monkeypatch):

@@ -11,6 +11,7 @@ from graphite_features.patches import (
     canonical_node_features,
     farthest_point_seeds,
     gather_patches,
+    gather_patches_at_radii,
     local_reference_frames,
     select_seeds,
 )
@@ -185,3 +186,30 @@ def test_spread_pool_cut_does_not_depend_on_the_search_order_of_tied_points():
     b = gather_patches(cKDTree(moved), moved, seeds, 550.0, 225, sampling="spread")
     assert (np.linalg.norm(pts[:, None] - pts[seeds][None], axis=2) <= 0.55).sum(axis=0).min() > 900
     np.testing.assert_array_equal(a.index, b.index)
+
+
+@pytest.mark.parametrize("sampling", ["spread", "nearest"])
+def test_radii_from_one_search_are_the_patches_of_each_radius_alone(sampling):
+    """A dense grid (1 cm: pools cut at every radius) beside a sparse one (5 cm: balls short of
+    the pool), with quantised heights so that many neighbours tie: one search at the largest
+    radius gives, for every radius, exactly the patches its own search gives."""
+    rng = np.random.default_rng(3)
+    dense = np.stack(np.meshgrid(np.arange(-50, 51), np.arange(-50, 51)), -1).reshape(-1, 2) * 0.01
+    sparse = np.stack(np.meshgrid(np.arange(-12, 13), np.arange(-12, 13)), -1).reshape(-1, 2) * 0.05 + [2.0, 0.0]
+    xy = np.concatenate([dense, sparse])
+    pts = np.column_stack([xy, 0.01 * rng.integers(0, 3, len(xy))])
+    seeds = np.concatenate([rng.choice(len(dense), 20, replace=False), len(dense) + rng.choice(len(sparse), 20, replace=False)])
+    radii = [0.3, 0.4, 0.15]
+    together = gather_patches_at_radii(cKDTree(pts), pts, seeds, radii, 225, sampling=sampling)
+    for r, p in zip(radii, together):
+        alone = gather_patches(cKDTree(pts), pts, seeds, r, 225, sampling=sampling)
+        np.testing.assert_array_equal(p.index, alone.index)
+        np.testing.assert_array_equal(p.mask, alone.mask)
+        np.testing.assert_array_equal(p.radius, alone.radius)
+    assert together[1].mask[:20].all() and not together[2].mask[20:].all()  # cut pools and short balls both met
+
+
+def test_knn_patches_have_one_radius_only():
+    pts = np.random.default_rng(4).random((200, 3))
+    with pytest.raises(InvalidArgumentError, match="one radius"):
+        gather_patches_at_radii(cKDTree(pts), pts, np.arange(5), [None, 0.2], 20)

@@ -31,6 +31,16 @@ def test_side_by_side_blocks_are_the_single_radius_descriptors(cloud):
     assert calls[-1] == (80, 80)  # every radius's patches count
 
 
+def test_radii_sharing_one_search_describe_as_each_radius_alone(cloud):
+    """The smaller radius's patches are cut from the larger one's search; the descriptors are
+    those of each radius described alone, bit for bit (one thread: the same float rounding)."""
+    one = gf.GraphiteExtractor(patch_radius=0.2, num_seeds=40, viewpoint=(0, 0, 5), num_threads=1)
+    three = one.replace(radius_scales=(0.75, 1.0, 0.5)).compute_descriptors(cloud)
+    for i, r in enumerate((0.15, 0.2, 0.1)):
+        alone = one.replace(patch_radius=r).compute_descriptors(cloud)
+        np.testing.assert_array_equal(three[:, 32 * i:32 * (i + 1)], alone / np.float32(np.sqrt(3)))
+
+
 @pytest.mark.parametrize("bad", [(), (0.0,), (1.0, -0.5), (1.0, float("nan")), ("wide",), 1.0])
 def test_bad_radius_scales_are_refused(bad):
     with pytest.raises(InvalidArgumentError, match="radius_scales"):
@@ -46,7 +56,10 @@ def test_radius_scales_need_a_radius():
 def test_registration_config_carries_the_scales_to_the_default_extractor():
     ext = gf.default_extractor(0.025, config=RegistrationConfig(graphite_radius_scales=(1.0, 0.75)))
     assert ext.radius_scales == (1.0, 0.75)
-    assert gf.default_extractor(0.025).radius_scales == (1.0,)
+    assert gf.default_extractor(0.025).radius_scales == (1.0, 0.75)  # graphite-scans's own register radii
+    assert gf.default_extractor(0.025, "graphite-objects").radius_scales == (1.0,)
+    one = RegistrationConfig(graphite_radius_scales=(1.0,))
+    assert gf.default_extractor(0.025, config=one).radius_scales == (1.0,)
     for bad in ((), (1.0, 0.0), [1.0, 0.75], (True,)):
         with pytest.raises(InvalidArgumentError, match="graphite_radius_scales"):
             RegistrationConfig(graphite_radius_scales=bad)

@@ -299,7 +299,8 @@ def test_scan_data_config_refuses_bad_generator_settings():
     for bad, message in ((dict(drift=(-0.001, 0.0)), "drift"), (dict(drift=(0.0, float("nan"))), "drift"),
                          (dict(clutter=(10, 5)), "clutter"), (dict(furniture=(-1, 3)), "furniture"),
                          (dict(frames_per_fragment=0), "frames_per_fragment"), (dict(depth_bias=(0.004, 0.002)), "depth_bias"),
-                         (dict(depth_bias=(0.0, float("inf"))), "depth_bias"), (dict(width=8), "depth image")):
+                         (dict(depth_bias=(0.0, float("inf"))), "depth_bias"), (dict(width=8), "depth image"),
+                         (dict(room_kinds=()), "room_kinds"), (dict(room_kinds=("kitchen", "garage")), "room_kinds")):
         with pytest.raises(ValueError, match=message):
             ScanDataConfig(**bad)
 
@@ -309,6 +310,42 @@ def test_room_clutter_counts_set_how_full_the_room_is():
     full = make_room(np.random.default_rng(2), furniture=(2, 2), clutter=(60, 60))
     assert len(full.mesh.faces) > len(sparse.mesh.faces) + 60 * 12  # at least a box's 12 triangles per object
     assert np.array_equal(full.size, sparse.size)
+
+
+def test_room_kinds_furnish_rooms_their_own_way():
+    from graphite_train.scenes.layout import ROOM_KINDS, bookshelf
+
+    for kind, mix in ROOM_KINDS.items():
+        assert abs(sum(mix.values()) - 1.0) < 1e-9, kind
+    rooms = {kind: make_room(np.random.default_rng(5), furniture=(10, 10), clutter=(0, 0), kind=kind) for kind in ROOM_KINDS}
+    assert all(np.array_equal(r.size, rooms["mixed"].size) for r in rooms.values())  # same walls, other furniture
+    faces = {kind: len(r.mesh.faces) for kind, r in rooms.items()}
+    assert len(set(faces.values())) == len(faces)
+    for kind, room in rooms.items():  # every piece inside the room's height, on or above the floor slab
+        assert room.mesh.bounds[0, 2] >= -0.1 - 1e-9 and room.mesh.bounds[1, 2] <= room.size[2] + 0.1 + 1e-9, kind
+    parts, top, ext = bookshelf(np.random.default_rng(0))
+    assert len(parts) > 3 + 4 + 10  # sides, back, shelves and rows of books
+    assert top > 0.9 and ext.shape == (2,)
+    with pytest.raises(KeyError):
+        make_room(np.random.default_rng(0), kind="garage")
+
+
+def test_room_kinds_are_taken_in_turn_and_keep_the_default_sets_names(tmp_path, monkeypatch):
+    from graphite_train.scenes import dataset
+    from graphite_train.scenes.dataset import cache_path
+
+    kinds_built = []
+    monkeypatch.setattr(dataset, "make_room", lambda rng, meshes, kind, **kw: kinds_built.append(kind) or make_room(
+        rng, meshes, kind=kind, furniture=(0, 0), clutter=(0, 0)))
+    monkeypatch.setattr(dataset, "room_fragments", lambda *a, **kw: [])  # no rendering: only the kinds are under test
+    with pytest.raises(RuntimeError, match="no patch pairs"):
+        dataset.build_scan_set(ScanDataConfig.tiny(num_scenes=3, room_kinds=("kitchen", "office")), seed=0)
+    assert kinds_built == ["kitchen", "office", "kitchen"]
+
+    default = ScanDataConfig.tiny()
+    assert cache_path(default, 0, tmp_path, []) == cache_path(ScanDataConfig.tiny(room_kinds=("mixed",)), 0, tmp_path, [])
+    kinds = ScanDataConfig.tiny(room_kinds=("kitchen", "office"))
+    assert cache_path(kinds, 0, tmp_path, []) != cache_path(default, 0, tmp_path, [])
 
 
 def test_fusion_skips_frames_without_returns():

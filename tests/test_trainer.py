@@ -208,6 +208,7 @@ def test_generator_options_build_the_config_or_exit_with_its_message(capsys):
     assert generator_config(p, p.parse_args([])) == ScanDataConfig(num_scenes=7)
     realistic = generator_config(p, p.parse_args(["--resolution", "320", "240", "--depth-bias", "0.001", "0.005"]))
     assert (realistic.width, realistic.height, realistic.depth_bias) == (320, 240, (0.001, 0.005))
+    assert generator_config(p, p.parse_args(["--room-kinds", "kitchen", "hotel"])).room_kinds == ("kitchen", "hotel")
     with pytest.raises(SystemExit) as exit_info:
         generator_config(p, p.parse_args(["--clutter", "50", "10"]))
     assert exit_info.value.code == 2 and "clutter must be a range" in capsys.readouterr().err

@@ -65,6 +65,14 @@ class FpfhMethod:
         return np.asarray(feature.data).T.astype(np.float32)
 
 
+def _describing_settings(extractor: GraphiteExtractor) -> dict:
+    """The model settings that shape the extractor's descriptors: ``register_radius_scales`` is
+    ``register``'s choice of extractor, which the key holds as ``radius_scales`` when it is used."""
+    settings = extractor.settings.to_dict()
+    del settings["register_radius_scales"]
+    return settings
+
+
 class GraphiteMethod:
     """Graphite descriptors from an extractor (its weights and patch radius), reported as ``label``."""
 
@@ -74,7 +82,7 @@ class GraphiteMethod:
         self._key = {"method": "graphite", "weights_sha256": state_dict_checksum(extractor.model.state_dict()),
                      "model_config": extractor.model.config.to_dict(), "graph_config": extractor.model.graph_config.to_dict(),
                      "patch_radius": extractor.patch_radius, "patch_size": extractor.patch.num_points,
-                     "normal_max_nn": extractor.normal_max_nn, "settings": extractor.settings.to_dict()}
+                     "normal_max_nn": extractor.normal_max_nn, "settings": _describing_settings(extractor)}
         if extractor.viewpoint is not None:
             self._key["viewpoint"] = extractor.viewpoint.tolist()
         if extractor.radius_scales != (1.0,):  # one radius keeps the keys of the caches written before the option

@@ -209,7 +209,9 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
        with every core (torch's own default, what ``register`` did before ``num_threads``).
 
     Also ``register`` with ``other_seeds`` patches per cloud (:mod:`graphite_bench.seed_curve`
-    says what they cost in recall), and each stage's seconds for both pipelines. Best of
+    says what they cost in recall), at one patch radius where the model's ``register`` default
+    has several, and each stage's seconds for both pipelines. The drop-in describes at one radius,
+    as ``compute_graphite_feature`` does. Best of
     ``repeats`` after a warm-up; ``os.getloadavg()`` before and after says how loaded the
     machine was.
     """
@@ -244,13 +246,19 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
         t = _best(lambda n=n: gf.register(src, ref, VOXEL, features=ext.replace(num_seeds=n), viewpoint=SENSOR), repeats, warm_up)
         out["register_other_seeds"][n] = {"graphite_s": t[0], "ratio": f[0] / t[0]}
         log(f"register, {n} seeds: graphite {t[0]:.2f} s, ratio {f[0] / t[0]:.3f}")
+    one_radius = ext.replace(radius_scales=(1.0,))
+    if ext.radius_scales != (1.0,):
+        t = _best(lambda: gf.register(src, ref, VOXEL, features=one_radius, viewpoint=SENSOR), repeats, warm_up)
+        out["register_one_radius"] = {"graphite_s": t[0], "ratio": f[0] / t[0], "best_radius_ratio": fw[0] / t[0],
+                                      "radius_scales": list(ext.radius_scales)}
+        log(f"register, one radius: graphite {t[0]:.2f} s, ratios {f[0] / t[0]:.3f} / {fw[0] / t[0]:.3f}")
     out["stages"] = {kind: register_stages(src, ref, VOXEL, describer, quiet_threads)
                      for kind, describer in (("graphite", ext), ("fpfh", "fpfh"))}
 
     pcd = o3d.io.read_point_cloud(str(data / "scans" / "3dmatch_fragments" / "cloud_bin_0.ply")).voxel_down_sample(0.025)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
     hybrid = o3d.geometry.KDTreeSearchParamHybrid
-    g2 = _best(lambda: gf.compute_graphite_feature(pcd, None, extractor=ext, viewpoint=SENSOR), repeats, warm_up)
+    g2 = _best(lambda: gf.compute_graphite_feature(pcd, None, extractor=one_radius, viewpoint=SENSOR), repeats, warm_up)
     f2 = _best(lambda: reg.compute_fpfh_feature(pcd, hybrid(radius=0.125, max_nn=100)), repeats, warm_up)
     f3 = _best(lambda: reg.compute_fpfh_feature(pcd, hybrid(radius=BEST_FPFH_RADIUS, max_nn=BEST_FPFH_MAX_NN)), repeats, warm_up)
     n = len(pcd.points)
@@ -278,6 +286,17 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     return out
 
 
+def _one_radius_rows(r: dict) -> list[str]:
+    """The row of ``register`` at one patch radius, where the default describes at several."""
+    if "register_one_radius" not in r:
+        return []
+    one, reg_ = r["register_one_radius"], r["register"]
+    scales = " ".join(f"{s:g}" for s in one["radius_scales"])
+    return [f"| `register`, one radius (the default: radii x {scales}) | {one['graphite_s']:.2f} s | FPFH + RANSAC + ICP "
+            f"{reg_['fpfh_s']:.2f} s / {reg_['fpfh_best_radius_s']:.2f} s ({BEST_FPFH_RADIUS} m) | "
+            f"{one['ratio']:.2f} / {one['best_radius_ratio']:.2f} | — |"]
+
+
 def ratios_markdown(r: dict) -> str:
     """The ratios and the stage times of :func:`issue_ratios` as Markdown tables."""
     reg_, drop, busy = r["register"], r["drop_in"], r["busy"]
@@ -292,6 +311,7 @@ def ratios_markdown(r: dict) -> str:
                if "fpfh_best_radius_s" in reg_ else []),
              *(f"| `register`, `num_seeds={n}` | {v['graphite_s']:.2f} s | FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s | "
                f"{v['ratio']:.2f} | — |" for n, v in r.get("register_other_seeds", {}).items()),
+             *_one_radius_rows(r),
              f"| `compute_graphite_feature`, all {drop['points']} points at 2.5 cm | {drop['graphite_per_s']:.0f} /s | "
              f"`compute_fpfh_feature` {drop['fpfh_per_s']:.0f} /s (5 voxels) | {drop['ratio']:.3f} | — |",
              *([f"| `compute_graphite_feature`, against FPFH at {BEST_FPFH_RADIUS} m, max_nn {BEST_FPFH_MAX_NN} | "

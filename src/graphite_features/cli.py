@@ -311,7 +311,8 @@ def model_lines() -> list[str]:
         default = " (default)" if name == list_models()[0] else ""
         lines.append(f"{name}{default}  version {card.get('version', '?')}  {params:,} parameters  "
                      f"patches: {settings.get('patch_radius_voxels', '?'):g} voxels, {settings.get('patch_size', '?')} {g.sampling} members, "
-                     f"{g.frame} frame{', sensor position expected' if settings.get('expects_viewpoint') else ''}  "
+                     f"{g.frame} frame{', sensor position expected' if settings.get('expects_viewpoint') else ''}, "
+                     f"register radii x {' '.join(f'{r:g}' for r in settings.get('register_radius_scales', [1.0]))}  "
                      f"trained on: {card.get('trained_on', '?')}  inputs: {card.get('inputs', '?')}  "
                      f"figures: {card.get('headline', '?')}  sha256 {file_sha256(model_path(name))}")
     return lines
@@ -392,8 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="where the Graphite network runs: cpu (default), cuda, cuda:N or auto")
     p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default: 2000 Graphite, 5000 FPFH)")
     p.add_argument("--radius-scales", type=float, nargs="+", default=None, metavar="S",
-                   help="Graphite: describe at these multiples of the model's patch radius, side by side (e.g. 1 0.75: "
-                        "more matches at low overlap, twice the describing time; default one radius)")
+                   help="Graphite: describe at these multiples of the model's patch radius, side by side (default: "
+                        "the model's own, 1 0.75 for graphite-scans; 1: one radius, faster)")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")
     p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="sensor position shared by both clouds' coordinates (0 0 0 for scans in their sensor's frame): patch "

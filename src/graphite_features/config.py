@@ -146,10 +146,12 @@ class RegistrationConfig:
         graphite_num_seeds: patches per cloud of ``register``'s default Graphite extractor: 2000
             registered as many redkitchen pairs as 5000 in under half the time (docs/benchmarks.md).
         graphite_radius_scales: patch radii of the default Graphite extractor, as multiples of
-            its patch radius, described side by side (``GraphiteExtractor(radius_scales=)``):
-            ``(1.0, 0.75)`` (16 and 12 voxels with graphite-scans) raised the validation scenes'
+            its patch radius, described side by side (``GraphiteExtractor(radius_scales=)``).
+            None (default): the model's own (``ModelSettings.register_radius_scales``): for
+            graphite-scans ``(1.0, 0.75)``, 16 and 12 voxels, which raised the validation scenes'
             feature-match recall from 77.8 to 83.5 % (3DMatch) and from 25.3 to 32.2 % (3DLoMatch)
-            for twice the describing time. Default ``(1.0,)``: one radius.
+            and registration recall from 83.3 to 86.5 % and 31.4 to 34.6 % for 1.3x the
+            registration time; ``(1.0,)`` for graphite-objects. ``(1.0,)``: one radius, faster.
         ransac_distance_factor: RANSAC inlier distance = factor * voxel (tutorial: 1.5).
         icp_distance_factor: ICP correspondence distance = factor * voxel.
         max_iteration / confidence: RANSAC stopping criteria (Open3D defaults 100000, 0.999).
@@ -163,7 +165,7 @@ class RegistrationConfig:
     fpfh_max_nn: int = 100
     num_seeds: int = 5000
     graphite_num_seeds: int = 2000
-    graphite_radius_scales: tuple[float, ...] = (1.0,)
+    graphite_radius_scales: tuple[float, ...] | None = None
     ransac_distance_factor: float = 1.5
     icp_distance_factor: float = 1.0
     max_iteration: int = 100_000
@@ -173,7 +175,7 @@ class RegistrationConfig:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if v is None and f.name == "patch_radius_factor":
+            if v is None and f.name in ("patch_radius_factor", "graphite_radius_scales"):
                 continue
             if f.name == "graphite_radius_scales":
                 if not isinstance(v, tuple):  # the config is frozen and hashable

@@ -29,7 +29,7 @@ from .io.conversion import PointSet, as_point_set, estimate_normals
 from .model import GraphiteNet
 from .models import LEGACY_SETTINGS, ModelSettings, settings_from_metadata
 from .neighbours import PointIndex
-from .patches import Patches, canonical_node_features, check_seed_method, gather_patches, point_spacing, select_seeds
+from .patches import Patches, canonical_node_features, check_seed_method, gather_patches_at_radii, point_spacing, select_seeds
 from .threads import limit_threads, one_thread_workers, resolve_num_threads
 from .weights import load_weights
 
@@ -366,10 +366,10 @@ class GraphiteExtractor:
         with torch.inference_mode():
             for start in range(0, s, _GATHER_CHUNK):
                 chunk = seed_idx[start:start + _GATHER_CHUNK]
-                for r_i, r in enumerate(radii):
-                    with record_function("graphite.gather"):
-                        patches = gather_patches(search, points, chunk, r, self.patch.num_points, workers=workers,
-                                                 sampling=self.model.graph_config.sampling)
+                with record_function("graphite.gather"):
+                    chunk_patches = gather_patches_at_radii(search, points, chunk, radii, self.patch.num_points, workers=workers,
+                                                            sampling=self.model.graph_config.sampling)
+                for r_i, (r, patches) in enumerate(zip(radii, chunk_patches)):
                     if start == 0 and r_i == 0:
                         self._check_density(tree, points, patches, r)
                     # Similar-sized patches share a batch, so the padded width P stays small.

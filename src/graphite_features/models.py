@@ -18,7 +18,7 @@ import importlib.resources
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import InvalidArgumentError, WeightsError, check_positive, check_positive_int
+from .errors import InvalidArgumentError, WeightsError, check_positive, check_positive_int, check_radius_scales
 
 #: Bundled models, in the order ``graphite models`` lists them; the first is the default.
 MODEL_NAMES = ("graphite-scans", "graphite-objects")
@@ -39,6 +39,10 @@ class ModelSettings:
         expects_viewpoint: the frames were trained facing the sensor; without a sensor position the
             extractor warns once and signs each frame from the patch's shape.
         voxel_size: the voxel the model was evaluated at, in metres (informational; None: unitless).
+        register_radius_scales: the patch radii :func:`~graphite_features.register` describes with
+            this model, as multiples of its patch radius, side by side
+            (``RegistrationConfig.graphite_radius_scales`` overrides it): ``(1.0, 0.75)`` for
+            graphite-scans, ``(1.0,)`` (one radius) for a file that does not say.
     """
 
     patch_radius_voxels: float = 10.0
@@ -46,6 +50,7 @@ class ModelSettings:
     patch_size: int = 225
     expects_viewpoint: bool = False
     voxel_size: float | None = None
+    register_radius_scales: tuple[float, ...] = (1.0,)
 
     def __post_init__(self) -> None:
         check_positive("ModelSettings.patch_radius_voxels", self.patch_radius_voxels)
@@ -53,10 +58,13 @@ class ModelSettings:
         check_positive_int("ModelSettings.patch_size", self.patch_size, minimum=2)
         if self.voxel_size is not None:
             check_positive("ModelSettings.voxel_size", self.voxel_size)
+        # a weights file stores the scales as a list; the settings are frozen and hashable
+        object.__setattr__(self, "register_radius_scales",
+                           check_radius_scales("ModelSettings.register_radius_scales", self.register_radius_scales))
 
     def to_dict(self) -> dict:
         """Plain-Python form for a weights file's metadata."""
-        return dataclasses.asdict(self)
+        return {**dataclasses.asdict(self), "register_radius_scales": list(self.register_radius_scales)}
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelSettings:

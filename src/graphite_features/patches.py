@@ -184,21 +184,64 @@ def gather_patches(tree: cKDTree | PointIndex, points: np.ndarray, seeds: np.nda
         workers: threads of a nearest-neighbour query (-1: every core); ball queries run on
             Open3D's thread count.
     """
-    spread = sampling == "spread" and radius is not None
-    k = min(max(num_points * SPREAD_POOL, SPREAD_POOL_MIN) if spread else num_points, len(points))
+    return gather_patches_at_radii(tree, points, seeds, [radius], num_points, workers=workers, sampling=sampling)[0]
+
+
+def gather_patches_at_radii(tree: cKDTree | PointIndex, points: np.ndarray, seeds: np.ndarray, radii, num_points: int,
+                            *, workers: int = -1, sampling: str = "nearest") -> list[Patches]:
+    """:func:`gather_patches` at each radius of ``radii``, from one neighbour search.
+
+    For spread patches the search runs once, at the largest radius: a smaller ball's pool is the
+    prefix of that answer within its radius (the answer holds the nearest points first, and a
+    smaller ball's pool holds no more of them), and the pool is cut after the tie-stable sort, so
+    each patch is the one :func:`gather_patches` cuts alone. Nearest-point patches keep the first
+    ``num_points`` in the search's own order of tied points, which depends on the radius searched,
+    so they are searched once per radius.
+
+    Args:
+        radii: one or more ball radii (cloud units), or ``[None]`` for kNN patches.
+        the rest: as :func:`gather_patches`.
+
+    Returns:
+        one :class:`Patches` per radius, in the order of ``radii``.
+    """
+    radii = list(radii)
+    if any(r is None for r in radii):
+        if len(radii) != 1:
+            raise InvalidArgumentError("nearest-neighbour patches (radius None) have one radius only")
+        k = min(num_points, len(points))
+        dist, index = (tree.tree if isinstance(tree, PointIndex) else tree).query(points[seeds], k=k, workers=workers)
+        return [_cut_patches(dist, index, seeds, None, num_points, pool=None)]
+    spread = sampling == "spread"
+    if not spread and len(radii) > 1:
+        return [gather_patches_at_radii(tree, points, seeds, [r], num_points, workers=workers, sampling=sampling)[0] for r in radii]
+    pool = min(max(num_points * SPREAD_POOL, SPREAD_POOL_MIN), len(points)) if spread else None
     # A spread pool is cut after the tie-stable sort, so points tied at its last rank are chosen by
     # index, not by the search's internal order (which differs between libraries and with the units).
-    queried = min(k + _SPREAD_TIE_MARGIN, len(points)) if spread else k
-    if radius is None:
-        dist, index = (tree.tree if isinstance(tree, PointIndex) else tree).query(points[seeds], k=k, workers=workers)
-    else:
-        search = tree if isinstance(tree, PointIndex) else PointIndex(points, tree)
-        dist, index = search.ball(points[seeds], radius * (1 + 1e-9), queried)
-    dist = np.asarray(dist, dtype=np.float64).reshape(len(seeds), queried)
-    index = np.asarray(index, dtype=np.int64).reshape(len(seeds), queried)
+    queried = min(pool + _SPREAD_TIE_MARGIN, len(points)) if spread else min(num_points, len(points))
+    search = tree if isinstance(tree, PointIndex) else PointIndex(points, tree)
+    widest = max(radii)
+    dist, index = search.ball(points[seeds], widest * (1 + 1e-9), queried)
+    out = []
+    for r in radii:
+        if r == widest:
+            out.append(_cut_patches(dist, index, seeds, r, num_points, pool=pool))
+            continue
+        inside = dist <= r * (1 + 1e-9)
+        out.append(_cut_patches(np.where(inside, dist, np.inf), np.where(inside, index, len(points)), seeds, r,
+                                num_points, pool=pool))
+    return out
+
+
+def _cut_patches(dist: np.ndarray, index: np.ndarray, seeds: np.ndarray, radius: float | None, num_points: int,
+                 pool: int | None) -> Patches:
+    """Patches from a neighbour search's answer, (S, k) nearest first with inf / N in unused slots;
+    ``pool``: the spread pool's size, None for the nearest ``num_points``."""
+    dist = np.asarray(dist, dtype=np.float64).reshape(len(seeds), -1)
+    index = np.array(index, dtype=np.int64).reshape(len(seeds), -1)  # a copy: its first column is set below
     mask = np.isfinite(dist)
-    if spread and k > num_points:
-        index, mask = (a[:, :k] for a in _tie_stable_order(dist, index, radius))
+    if pool is not None and pool > num_points:
+        index, mask = (a[:, :pool] for a in _tie_stable_order(dist, index, radius))
         count = mask.sum(axis=1)
         ranks = np.floor(np.arange(num_points)[None, :] * ((count - 1) / (num_points - 1))[:, None] + 0.5).astype(np.int64)
         ranks = np.where((count > num_points)[:, None], ranks, np.arange(num_points)[None, :])

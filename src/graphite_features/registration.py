@@ -112,7 +112,8 @@ def default_extractor(voxel_size: float, weights=None, *, config: RegistrationCo
 
     The model's own patch radius in voxels (``config.patch_radius_factor`` voxels when set),
     ``config.graphite_num_seeds`` farthest-point patches a cloud (2000), and the radii
-    ``config.graphite_radius_scales`` side by side (default one radius).
+    ``config.graphite_radius_scales`` side by side (default: the model's own,
+    ``ModelSettings.register_radius_scales``; 16 and 12 voxels for graphite-scans).
 
     Args:
         voxel_size: the registration's voxel in the clouds' units.
@@ -123,8 +124,10 @@ def default_extractor(voxel_size: float, weights=None, *, config: RegistrationCo
     cfg = config or RegistrationConfig()
     voxel = check_positive("voxel_size", voxel_size)
     radius = "model" if cfg.patch_radius_factor is None else cfg.patch_radius_factor * voxel
-    return GraphiteExtractor(weights, patch_radius=radius, voxel_size=voxel, num_seeds=cfg.graphite_num_seeds,
-                             num_threads=num_threads, device=device, radius_scales=cfg.graphite_radius_scales)
+    ext = GraphiteExtractor(weights, patch_radius=radius, voxel_size=voxel, num_seeds=cfg.graphite_num_seeds,
+                            num_threads=num_threads, device=device)
+    scales = ext.settings.register_radius_scales if cfg.graphite_radius_scales is None else cfg.graphite_radius_scales
+    return ext if scales == ext.radius_scales else ext.replace(radius_scales=scales)
 
 
 def features_on_device(features, voxel_size: float, device: str = "cpu", config: RegistrationConfig | None = None):

@@ -13,7 +13,7 @@ on, so that describing without a voxel size gives the radius the model was evalu
 Example (from the repository root)::
 
     python training/scripts/package_model.py runs/graphite-scans.pt --name graphite-scans --version 1.0 \\
-        --radius-voxels 16 --voxel 0.025 --expects-viewpoint --calibrate scans \\
+        --radius-voxels 16 --voxel 0.025 --expects-viewpoint --calibrate scans --register-radius-scales 1 0.75 \\
         --trained-on "..." --inputs "..." --headline "..." -o src/graphite_features/data/graphite-scans.pt
 """
 
@@ -64,6 +64,8 @@ def main() -> None:
     p.add_argument("--patch-size", type=int, default=225)
     p.add_argument("--voxel", type=float, default=None, help="the voxel it was evaluated at, metres (scans)")
     p.add_argument("--expects-viewpoint", action="store_true", help="frames trained facing the sensor")
+    p.add_argument("--register-radius-scales", type=float, nargs="+", default=[1.0], metavar="SCALE",
+                   help="patch radii register describes side by side, as multiples of the patch radius (default 1: one)")
     p.add_argument("--calibrate", choices=("scans", "objects"), required=True)
     p.add_argument("--mesh-dir", default="../shared/data/meshes")
     p.add_argument("--trained-on", required=True)
@@ -72,7 +74,8 @@ def main() -> None:
     args = p.parse_args()
     ratio = scan_voxel_per_spacing() if args.calibrate == "scans" else object_voxel_per_spacing(Path(args.mesh_dir))
     settings = ModelSettings(patch_radius_voxels=args.radius_voxels, patch_radius_spacings=round(args.radius_voxels * ratio, 2),
-                             patch_size=args.patch_size, expects_viewpoint=args.expects_viewpoint, voxel_size=args.voxel)
+                             patch_size=args.patch_size, expects_viewpoint=args.expects_viewpoint, voxel_size=args.voxel,
+                             register_radius_scales=tuple(args.register_radius_scales))
     model, metadata = load_weights(args.weights)
     card = {"name": args.name, "version": args.version, "trained_on": args.trained_on, "inputs": args.inputs,
             "headline": args.headline, "voxel_per_spacing": round(ratio, 4), "calibrated_on": args.calibrate}

@@ -118,7 +118,7 @@ def main() -> None:
                "batch_size": stage.batch_size, "exclude_radius": stage.exclude_radius, "scenes": args.scenes, "width": args.width,
                "patch_size": args.patch_size,
                "frames": args.frames, "drift": list(args.drift), "furniture": list(args.furniture), "clutter": list(args.clutter),
-               "resolution": list(args.resolution), "depth_bias": list(args.depth_bias),
+               "resolution": list(args.resolution), "depth_bias": list(args.depth_bias), "room_kinds": list(args.room_kinds),
                "frame_jitter_deg": args.frame_jitter, "flat_thickness": args.flat_thickness, "seed": args.seed,
                "init": args.init or ("bundled" if init else None),
                "seconds": history["seconds"], "wall_s": time.perf_counter() - t0,

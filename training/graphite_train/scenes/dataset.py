@@ -18,7 +18,7 @@ from ..cache import save_npz_atomic
 from ..meshes import load_unit_mesh, read_mesh_split
 from .camera import Intrinsics
 from .fragments import room_fragments
-from .layout import CLUTTER_COUNT, FURNITURE_COUNT, make_room
+from .layout import CLUTTER_COUNT, FURNITURE_COUNT, ROOM_KINDS, make_room
 from .noise import DepthNoise
 from .pairs import pair_patches, select_pairs, transform
 
@@ -45,6 +45,8 @@ class ScanDataConfig:
             axis of a random walk; (0, 0): frames fused at their true poses).
         depth_bias: each room's sensor gets a smooth relative depth error (``DepthNoise.bias_sd``)
             drawn uniformly in this range; (0, 0): none, and nothing drawn.
+        room_kinds: the kinds of room (``layout.ROOM_KINDS``: their furniture), taken in turn, room
+            s of kind ``room_kinds[s % len(room_kinds)]``; ``("mixed",)``: the shipped generator's.
         frame: the LRF rule of the patches (``GraphConfig.frame`` of the network trained on them);
             ``"toldi"`` and ``"axial"`` patches face their fragment's first camera, as 3DMatch fragments are described.
         sampling: the patch-member rule (``GraphConfig.sampling``).
@@ -66,6 +68,7 @@ class ScanDataConfig:
     clutter: tuple[int, int] = CLUTTER_COUNT
     drift: tuple[float, float] = (0.0, 0.0)
     depth_bias: tuple[float, float] = (0.0, 0.0)
+    room_kinds: tuple[str, ...] = ("mixed",)
     frame: str = "shot"
     sampling: str = "nearest"
 
@@ -81,6 +84,8 @@ class ScanDataConfig:
             raise InvalidArgumentError(f"depth_bias must be a range 0 <= min <= max < 0.1 (relative depth error), got {self.depth_bias}")
         if self.width < 16 or self.height < 12:
             raise InvalidArgumentError(f"the depth image must be at least 16x12 pixels, got {self.width}x{self.height}")
+        if not self.room_kinds or not all(k in ROOM_KINDS for k in self.room_kinds):
+            raise InvalidArgumentError(f"room_kinds must be one or more of {sorted(ROOM_KINDS)}, got {self.room_kinds}")
         if self.frames_per_fragment < 1:
             raise InvalidArgumentError(f"frames_per_fragment must be at least 1, got {self.frames_per_fragment}")
 
@@ -146,7 +151,7 @@ def build_scan_set(cfg: ScanDataConfig, seed: int, mesh_dir: Path | None = None,
     parts: dict[str, list[np.ndarray]] = {f.name: [] for f in dataclasses.fields(ScanPatchSet)}
     for s in tqdm(range(cfg.num_scenes), desc="scan scenes", disable=not progress, leave=False):
         rng = np.random.default_rng([seed, s])
-        room = make_room(rng, meshes, furniture=cfg.furniture, clutter=cfg.clutter)
+        room = make_room(rng, meshes, furniture=cfg.furniture, clutter=cfg.clutter, kind=cfg.room_kinds[s % len(cfg.room_kinds)])
         k = rng.uniform(*cfg.noise_scale)
         bias = rng.uniform(*cfg.depth_bias) if cfg.depth_bias[1] > 0 else 0.0
         noise = DepthNoise(sigma_a=DepthNoise.sigma_a * k, sigma_b=DepthNoise.sigma_b * k, bias_sd=bias)
@@ -177,11 +182,17 @@ def build_scan_set(cfg: ScanDataConfig, seed: int, mesh_dir: Path | None = None,
     return ScanPatchSet(**{k: np.concatenate(v) for k, v in parts.items()})
 
 
+#: Fields added after sets were cached, and their defaults: a set built at a field's default keeps
+#: the name it had before the field existed (the field is left out of the key).
+_ADDED_LATER = {"depth_bias": (0.0, 0.0), "room_kinds": ("mixed",)}
+
+
 def cache_path(cfg: ScanDataConfig, seed: int, cache_dir: Path, mesh_names: list[str]) -> Path:
     """Cache file name: a hash of everything that determines the set."""
     fields = dataclasses.asdict(cfg)
-    if fields["depth_bias"] == (0.0, 0.0):
-        del fields["depth_bias"]  # the sets built before the option existed keep their names
+    for name, default in _ADDED_LATER.items():
+        if fields[name] == default:
+            del fields[name]
     key = json.dumps({"cfg": fields, "seed": seed, "meshes": mesh_names, "v": GENERATOR_VERSION}, sort_keys=True)
     return Path(cache_dir) / f"scan-{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
 

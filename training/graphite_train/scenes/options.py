@@ -7,11 +7,12 @@ import argparse
 from graphite_features.errors import InvalidArgumentError
 
 from .dataset import ScanDataConfig
+from .layout import ROOM_KINDS
 
 
 def add_generator_options(parser: argparse.ArgumentParser, scenes: int = ScanDataConfig.num_scenes) -> None:
     """Add ``--scenes`` (default ``scenes``), ``--frames``, ``--drift``, ``--furniture``, ``--clutter``,
-    ``--resolution`` and ``--depth-bias`` (defaults: ScanDataConfig's)."""
+    ``--resolution``, ``--depth-bias`` and ``--room-kinds`` (defaults: ScanDataConfig's)."""
     d = ScanDataConfig
     parser.add_argument("--scenes", type=int, default=scenes, help=f"rooms of scan data (default {scenes})")
     parser.add_argument("--frames", type=int, default=d.frames_per_fragment,
@@ -26,6 +27,8 @@ def add_generator_options(parser: argparse.ArgumentParser, scenes: int = ScanDat
                         help=f"depth image size in pixels (default {d.width} {d.height})")
     parser.add_argument("--depth-bias", type=float, nargs=2, default=d.depth_bias, metavar=("MIN", "MAX"),
                         help="range of each room's smooth relative depth error s.d. (0.003: 3 mm at 1 m; default 0 0: none)")
+    parser.add_argument("--room-kinds", nargs="+", default=list(d.room_kinds), choices=sorted(ROOM_KINDS), metavar="KIND",
+                        help=f"kinds of room, taken in turn ({', '.join(sorted(ROOM_KINDS))}; default mixed: the shipped mix)")
 
 
 def generator_config(parser: argparse.ArgumentParser, args: argparse.Namespace, **fixed) -> ScanDataConfig:
@@ -34,6 +37,7 @@ def generator_config(parser: argparse.ArgumentParser, args: argparse.Namespace, 
     try:
         return ScanDataConfig(num_scenes=args.scenes, frames_per_fragment=args.frames, drift=tuple(args.drift),
                               furniture=tuple(args.furniture), clutter=tuple(args.clutter), width=args.resolution[0],
-                              height=args.resolution[1], depth_bias=tuple(args.depth_bias), **fixed)
+                              height=args.resolution[1], depth_bias=tuple(args.depth_bias), room_kinds=tuple(args.room_kinds),
+                              **fixed)
     except InvalidArgumentError as e:
         parser.error(str(e))
