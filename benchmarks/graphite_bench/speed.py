@@ -224,9 +224,10 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     from .tasks import at_voxel
 
     reg = o3d.pipelines.registration
-    # register's default extractor (the model's radius in voxels, graphite_num_seeds patches) for the given weights
+    # register's default extractor (the model's radius in voxels and register radii, graphite_num_seeds patches)
+    # for the given weights
     ext = gf.default_extractor(VOXEL) if extractor is None else at_voxel(extractor, VOXEL).replace(
-        num_seeds=RegistrationConfig().graphite_num_seeds)
+        num_seeds=RegistrationConfig().graphite_num_seeds, radius_scales=extractor.settings.register_radius_scales)
     src, ref = _pair(data)
     out = {"load_before": os.getloadavg(), "cores": usable_cores(), "busy_elsewhere_at_start": busy_cores_elsewhere()}
     quiet_threads = resolve_num_threads(None)

@@ -66,8 +66,11 @@ def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, feature
         print(f"sample pair: source {len(src)} points, target {len(tgt)} points (3DMatch, metres, each in its own "
               f"camera's frame, so the sensor is at the origin of both)")
         if extractor is not None:
-            print(f"Graphite model: {extractor.model_name} (patches of {extractor.settings.patch_radius_voxels:g} voxels = "
-                  f"{extractor.patch_radius:g} m, {extractor.patch.num_points} members)")
+            scales = extractor.radius_scales
+            voxels = " and ".join(f"{extractor.settings.patch_radius_voxels * s:g}" for s in scales)
+            metres = " and ".join(f"{extractor.patch_radius * s:g}" for s in scales)
+            print(f"Graphite model: {extractor.model_name} (patches of {voxels} voxels = {metres} m, "
+                  f"{extractor.patch.num_points} members)")
     bar = tqdm(kinds, desc="registering", unit="run", disable=True if quiet else None, file=sys.stderr, leave=False)
     for i, kind in enumerate(bar):
         bar.set_postfix_str(kind)
