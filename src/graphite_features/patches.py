@@ -238,7 +238,7 @@ def _cut_patches(dist: np.ndarray, index: np.ndarray, seeds: np.ndarray, radius:
     """Patches from a neighbour search's answer, (S, k) nearest first with inf / N in unused slots;
     ``pool``: the spread pool's size, None for the nearest ``num_points``."""
     dist = np.asarray(dist, dtype=np.float64).reshape(len(seeds), -1)
-    index = np.array(index, dtype=np.int64).reshape(len(seeds), -1)  # a copy: its first column is set below
+    index = np.asarray(index, dtype=np.int64).reshape(len(seeds), -1)  # shared between radii: read, never written
     mask = np.isfinite(dist)
     if pool is not None and pool > num_points:
         index, mask = (a[:, :pool] for a in _tie_stable_order(dist, index, radius))
@@ -246,10 +246,10 @@ def _cut_patches(dist: np.ndarray, index: np.ndarray, seeds: np.ndarray, radius:
         ranks = np.floor(np.arange(num_points)[None, :] * ((count - 1) / (num_points - 1))[:, None] + 0.5).astype(np.int64)
         ranks = np.where((count > num_points)[:, None], ranks, np.arange(num_points)[None, :])
         index, mask = np.take_along_axis(index, ranks, axis=1), np.take_along_axis(mask, ranks, axis=1)
+    index = np.where(mask, index, seeds[:, None])
     # The seed must be the patch's centre node; duplicated coordinates could put another index first.
     index[:, 0] = seeds
     mask[:, 0] = True
-    index = np.where(mask, index, seeds[:, None])
     if radius is None:
         patch_radius = np.maximum(dist.max(axis=1), 1e-12)
     else:
