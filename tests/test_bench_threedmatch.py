@@ -194,6 +194,24 @@ def test_graphite_cache_key_follows_the_weights(random_net):
     assert a != GraphiteMethod(gf.GraphiteExtractor(weights=random_net, patch_radius=0.2)).key()
 
 
+def test_cache_composes_several_radii_from_each_radius_entry(tmp_path, box_cloud):
+    """A several-radius method is read as its radii's one-radius entries side by side: what the
+    extractor computes describing them together (one thread: the same float rounding)."""
+    kp = draw_keypoints(len(box_cloud), 60, 0, 1)
+    ext = gf.GraphiteExtractor(weights="graphite-scans", voxel_size=0.01, viewpoint=(0, 0, 2), num_threads=1)
+    three = GraphiteMethod(ext.replace(radius_scales=(1.0, 0.75, 0.5)))
+    cache = DescriptorCache(tmp_path)
+    desc, seconds = cache.get(three, box_cloud, kp)
+    assert desc.dtype == np.float32 and desc.shape == (60, 96) and seconds > 0
+    np.testing.assert_array_equal(desc, three.describe(box_cloud, kp))
+    assert cache.misses == 3 and len(list(tmp_path.rglob("*.npz"))) == 3  # one entry per radius
+    again = DescriptorCache(tmp_path)
+    two = again.get(GraphiteMethod(ext.replace(radius_scales=(1.0, 0.5))), box_cloud, kp)[0]
+    assert (again.hits, again.misses) == (2, 0)  # another set of the same radii: read, not computed
+    np.testing.assert_allclose(two * np.sqrt(2), np.hstack([desc[:, :32], desc[:, 64:]]) * np.sqrt(3), atol=1e-6)
+    assert GraphiteMethod(ext).radius_parts() == []
+
+
 def test_dragon_poses_parse():
     poses = read_poses(data_path("scans", "dragon_range", "poses.txt"))
     assert len(poses) == 15

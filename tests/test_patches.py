@@ -33,6 +33,25 @@ def test_select_seeds_forms():
         select_seeds(pts, 5, default_count=5, method="grid")
 
 
+def test_fps_on_a_large_cloud_samples_a_random_pool_and_still_covers_it():
+    """Past FPS_POOL_PER_SEED points per seed, FPS runs on a random pool of that size: distinct,
+    seeded seeds that cover the cloud nearly as well as FPS on every point."""
+    from graphite_features.patches import FPS_POOL_PER_SEED
+
+    pts = np.random.default_rng(2).random((FPS_POOL_PER_SEED * 20 + 1, 3)) * [4.0, 4.0, 0.1]
+    idx = select_seeds(pts, 20, default_count=20, rng_seed=5)
+    assert idx.dtype == np.int64 and len(np.unique(idx)) == 20
+    np.testing.assert_array_equal(idx, select_seeds(pts, 20, default_count=20, rng_seed=5))
+    assert not np.array_equal(idx, select_seeds(pts, 20, default_count=20, rng_seed=6))
+    full = farthest_point_seeds(pts, 20, start=int(idx[0]))
+    cover = lambda seeds: cKDTree(pts[seeds]).query(pts)[0].max()  # noqa: E731
+    assert cover(idx) < 1.15 * cover(full)
+    small = pts[: FPS_POOL_PER_SEED * 20]  # at the pool size: FPS on every point, as before
+    rng = np.random.default_rng(5)
+    np.testing.assert_array_equal(select_seeds(small, 20, default_count=20, rng_seed=5),
+                                  farthest_point_seeds(small, 20, start=int(rng.integers(len(small)))))
+
+
 def test_farthest_point_seeds_are_distinct_and_spread():
     pts = np.random.default_rng(1).random((2000, 3))
     idx = farthest_point_seeds(pts, 50, start=0)

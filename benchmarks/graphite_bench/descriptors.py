@@ -92,6 +92,19 @@ class GraphiteMethod:
     def name(self) -> str:
         return self.label
 
+    def radius_parts(self) -> list[GraphiteMethod]:
+        """One single-radius method per patch radius where the extractor has several, else none.
+
+        The extractor's descriptor at radii r1 ... rk is their single-radius descriptors side by
+        side, divided by sqrt(k) (``test_radii_sharing_one_search_describe_as_each_radius_alone``),
+        so the cache holds each radius once and composes the rest.
+        """
+        ext = self.extractor
+        if ext.radius_scales == (1.0,) or not isinstance(ext.patch_radius, float):
+            return []  # one radius, or one that follows each cloud's spacing
+        return [GraphiteMethod(ext.replace(patch_radius=ext.patch_radius * s, radius_scales=(1.0,)), self.label)
+                for s in ext.radius_scales]
+
     def key(self) -> dict:
         return dict(self._key)
 
@@ -119,7 +132,17 @@ class DescriptorCache:
         return h.hexdigest()
 
     def get(self, method, points: np.ndarray, keypoints: np.ndarray) -> tuple[np.ndarray, float]:
-        """``(descriptors (K, D) float32, seconds the computation took)``, read from the cache when there."""
+        """``(descriptors (K, D) float32, seconds the computation took)``, read from the cache when there.
+
+        A several-radius Graphite method is composed from its radii's entries; its seconds are
+        their sum (describing them together shares one neighbour search, so it takes less).
+        """
+        parts = method.radius_parts() if isinstance(method, GraphiteMethod) else []
+        if parts:
+            got = [self.get(part, points, keypoints) for part in parts]
+            desc = np.concatenate([d for d, _ in got], axis=1)
+            desc /= np.float32(np.sqrt(len(parts)))
+            return desc, float(sum(t for _, t in got))
         path = None
         if self.folder is not None:
             path = self.folder / method.key()["method"] / f"{self.cache_key(method, points, keypoints)[:32]}.npz"

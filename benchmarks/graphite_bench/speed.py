@@ -199,7 +199,8 @@ def _competitor() -> subprocess.Popen:
 
 
 def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print, warm_up: bool = True,
-                 other_seeds: tuple[int, ...] = (5000, 1000)) -> dict:
+                 other_seeds: tuple[int, ...] = (5000, 1000),
+                 other_radius_scales: tuple[tuple[float, ...], ...] = ((1.0,),)) -> dict:
     """The three ratios of issue 12, measured in one run with Open3D side by side.
 
     1. ``register`` on the 3DMatch pair (defaults, 2.5 cm): FPFH + RANSAC + ICP time / Graphite time.
@@ -209,8 +210,9 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
        with every core (torch's own default, what ``register`` did before ``num_threads``).
 
     Also ``register`` with ``other_seeds`` patches per cloud (:mod:`graphite_bench.seed_curve`
-    says what they cost in recall), at one patch radius where the model's ``register`` default
-    has several, and each stage's seconds for both pipelines. The drop-in describes at one radius,
+    says what they cost in recall), at each of ``other_radius_scales`` (patch radii as multiples of
+    the model's; those equal to its ``register`` default are skipped), and each stage's seconds for
+    both pipelines. The drop-in describes at one radius,
     as ``compute_graphite_feature`` does. Best of
     ``repeats`` after a warm-up; ``os.getloadavg()`` before and after says how loaded the
     machine was.
@@ -239,6 +241,7 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     out["model"] = ext.model_name
     out["register"] = {"graphite_s": g[0], "graphite_median_s": g[1], "fpfh_s": f[0], "fpfh_median_s": f[1],
                        "ratio": f[0] / g[0], "threads": quiet_threads, "seeds": default_seeds,
+                       "radius_scales": list(ext.radius_scales),
                        "fpfh_best_radius_s": fw[0], "best_radius_ratio": fw[0] / g[0]}
     log(f"register: graphite {g[0]:.2f} s, fpfh {f[0]:.2f} s (5 voxels), {fw[0]:.2f} s ({BEST_FPFH_RADIUS} m), ratios "
         f"{f[0] / g[0]:.3f} / {fw[0] / g[0]:.3f} ({quiet_threads} threads)")
@@ -247,12 +250,16 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
         t = _best(lambda n=n: gf.register(src, ref, VOXEL, features=ext.replace(num_seeds=n), viewpoint=SENSOR), repeats, warm_up)
         out["register_other_seeds"][n] = {"graphite_s": t[0], "ratio": f[0] / t[0]}
         log(f"register, {n} seeds: graphite {t[0]:.2f} s, ratio {f[0] / t[0]:.3f}")
+    out["register_other_radii"] = {}
+    for scales in other_radius_scales:
+        if tuple(scales) == ext.radius_scales:
+            continue
+        other = ext.replace(radius_scales=tuple(scales))
+        t = _best(lambda other=other: gf.register(src, ref, VOXEL, features=other, viewpoint=SENSOR), repeats, warm_up)
+        name = ",".join(f"{x:g}" for x in other.radius_scales)
+        out["register_other_radii"][name] = {"graphite_s": t[0], "ratio": f[0] / t[0], "best_radius_ratio": fw[0] / t[0]}
+        log(f"register, radii x {name}: graphite {t[0]:.2f} s, ratios {f[0] / t[0]:.3f} / {fw[0] / t[0]:.3f}")
     one_radius = ext.replace(radius_scales=(1.0,))
-    if ext.radius_scales != (1.0,):
-        t = _best(lambda: gf.register(src, ref, VOXEL, features=one_radius, viewpoint=SENSOR), repeats, warm_up)
-        out["register_one_radius"] = {"graphite_s": t[0], "ratio": f[0] / t[0], "best_radius_ratio": fw[0] / t[0],
-                                      "radius_scales": list(ext.radius_scales)}
-        log(f"register, one radius: graphite {t[0]:.2f} s, ratios {f[0] / t[0]:.3f} / {fw[0] / t[0]:.3f}")
     out["stages"] = {kind: register_stages(src, ref, VOXEL, describer, quiet_threads)
                      for kind, describer in (("graphite", ext), ("fpfh", "fpfh"))}
 
@@ -287,15 +294,13 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     return out
 
 
-def _one_radius_rows(r: dict) -> list[str]:
-    """The row of ``register`` at one patch radius, where the default describes at several."""
-    if "register_one_radius" not in r:
-        return []
-    one, reg_ = r["register_one_radius"], r["register"]
-    scales = " ".join(f"{s:g}" for s in one["radius_scales"])
-    return [f"| `register`, one radius (the default: radii x {scales}) | {one['graphite_s']:.2f} s | FPFH + RANSAC + ICP "
-            f"{reg_['fpfh_s']:.2f} s / {reg_['fpfh_best_radius_s']:.2f} s ({BEST_FPFH_RADIUS} m) | "
-            f"{one['ratio']:.2f} / {one['best_radius_ratio']:.2f} | — |"]
+def _other_radii_rows(r: dict) -> list[str]:
+    """The rows of ``register`` at patch radii other than the model's default ones."""
+    reg_ = r["register"]
+    default = " ".join(f"{s:g}" for s in reg_.get("radius_scales", [1.0]))
+    return [f"| `register`, radii x {name.replace(',', ' ')} (the default: x {default}) | {v['graphite_s']:.2f} s | "
+            f"FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s / {reg_['fpfh_best_radius_s']:.2f} s ({BEST_FPFH_RADIUS} m) | "
+            f"{v['ratio']:.2f} / {v['best_radius_ratio']:.2f} | — |" for name, v in r.get("register_other_radii", {}).items()]
 
 
 def ratios_markdown(r: dict) -> str:
@@ -312,7 +317,7 @@ def ratios_markdown(r: dict) -> str:
                if "fpfh_best_radius_s" in reg_ else []),
              *(f"| `register`, `num_seeds={n}` | {v['graphite_s']:.2f} s | FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s | "
                f"{v['ratio']:.2f} | — |" for n, v in r.get("register_other_seeds", {}).items()),
-             *_one_radius_rows(r),
+             *_other_radii_rows(r),
              f"| `compute_graphite_feature`, all {drop['points']} points at 2.5 cm | {drop['graphite_per_s']:.0f} /s | "
              f"`compute_fpfh_feature` {drop['fpfh_per_s']:.0f} /s (5 voxels) | {drop['ratio']:.3f} | — |",
              *([f"| `compute_graphite_feature`, against FPFH at {BEST_FPFH_RADIUS} m, max_nn {BEST_FPFH_MAX_NN} | "
@@ -339,13 +344,20 @@ def main(argv=None) -> int:
     ap.add_argument("--radius-voxels", type=float, nargs="+", default=[None], metavar="R",
                     help="Graphite patch radii timed with keypoints, in voxels (default: the model's own)")
     ap.add_argument("--profile", action="store_true", help="also print where Graphite's time goes (the model's radius)")
+    ap.add_argument("--register-radii", nargs="+", default=["1"], metavar="S[,S...]",
+                    help="--ratios: also time register at these patch radii, comma-separated multiples of the "
+                         "model's (default: 1, one radius)")
     ap.add_argument("--ratios", action="store_true",
                     help="only the ratios of issue 12 and the register stages, for --weights (default: the default model)")
     args = ap.parse_args(argv)
     if args.ratios:
         import graphite_features as gf
 
-        r = issue_ratios(DATA, args.repeats, extractor=gf.GraphiteExtractor(weights=args.weights))
+        try:
+            other = tuple(tuple(float(x) for x in text.split(",")) for text in args.register_radii)
+        except ValueError:
+            ap.error(f"--register-radii takes comma-separated numbers, got {args.register_radii}")
+        r = issue_ratios(DATA, args.repeats, extractor=gf.GraphiteExtractor(weights=args.weights), other_radius_scales=other)
         print(ratios_markdown(r))
         if args.json:
             Path(args.json).write_text(json.dumps(r, indent=2))

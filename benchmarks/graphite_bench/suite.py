@@ -72,11 +72,11 @@ def run_objects(data: Path, extractor: GraphiteExtractor, quick: bool, log) -> t
 def run_scans(data: Path, extractor: GraphiteExtractor, quick: bool, log) -> tuple[str, list[dict]]:
     src, ref, gt = load_3dmatch_pair(data / "scans" / "3dmatch_pair")
     rows, records = [], []
-    seeds = range(2) if quick else range(10)
+    seeds = range(1) if quick else range(10)
     for method, anchor in (("fpfh", "seeds"), ("graphite", "seeds"), ("graphite", "keypoints")):
         ext = extractor if method == "graphite" else None
         m = scan_descriptor_matching(src, ref, gt, features=method, extractor=ext, anchor=anchor)
-        mm = scan_descriptor_matching(src, ref, gt, features=method, extractor=ext, mutual=True, anchor=anchor)
+        mm = m.pop("mutual")
         r = scan_registration(src, ref, gt, features=method, seeds=seeds, extractor=ext, anchor=anchor)
         label = method if method == "fpfh" else f"graphite ({anchor})"
         records.append({"method": label, "matching": m, "mutual": mm, "registration": r})

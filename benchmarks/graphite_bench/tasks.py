@@ -13,7 +13,7 @@ import open3d as o3d
 
 from graphite_features.config import RegistrationConfig
 from graphite_features.extractor import GraphiteExtractor
-from graphite_features.matching import match
+from graphite_features.matching import match_plain_and_mutual
 from graphite_features.metrics import registration_success, relative_pose_errors, rotation_error_deg
 from graphite_features.patches import select_seeds
 from graphite_features.pipeline import describe_cloud, prepare_cloud
@@ -93,15 +93,15 @@ def best_fpfh_radius(mesh_paths, factors=(2.5, 5.0, 7.5, 10.0), **kwargs) -> tup
 
 def scan_descriptor_matching(src: np.ndarray, ref: np.ndarray, T_gt: np.ndarray, *, features: str, voxel: float = 0.025,
                              num_seeds: int = 5000, seed: int = 0, tau1: float = 0.1, tau2: float = 0.05,
-                             extractor: GraphiteExtractor | None = None, mutual: bool = False,
+                             extractor: GraphiteExtractor | None = None,
                              fpfh_radius_factor: float = 5.0, patch_radius_factor: float | None = None,
                              anchor: str = "seeds") -> dict:
     """Inlier ratio of descriptor matches on a scan pair (3DMatch convention: tau1 0.1 m, tau2 0.05).
 
     Both clouds are voxelised at ``voxel``, ``num_seeds`` random seeds are described, descriptors
-    are matched by nearest neighbour (``mutual`` optional) and a match is an inlier when the
-    ground-truth-aligned points lie within ``tau1``. For Graphite, ``anchor`` picks the point a
-    descriptor stands for: its seed (patch centre) or its detected keypoint.
+    are matched by nearest neighbour, plain and mutual (under ``"mutual"``), and a match is an
+    inlier when the ground-truth-aligned points lie within ``tau1``. For Graphite, ``anchor`` picks
+    the point a descriptor stands for: its seed (patch centre) or its detected keypoint.
     """
     cfg = dataclasses.replace(RegistrationConfig(), fpfh_radius_factor=fpfh_radius_factor)
     s, r = prepare_cloud(src, voxel, config=cfg, name="src"), prepare_cloud(ref, voxel, config=cfg, name="ref")
@@ -115,10 +115,14 @@ def scan_descriptor_matching(src: np.ndarray, ref: np.ndarray, T_gt: np.ndarray,
     fr, idx_r = describe_cloud(r, seeds_r, features=describer, voxel_size=voxel, config=cfg, anchor=anchor)
     kp_s, kp_r = s.points[idx_s], r.points[idx_r]
     seconds = time.perf_counter() - t0
-    pairs = match(fs, fr, mutual=mutual)
-    ir = inlier_ratio(kp_s[pairs[:, 0]], kp_r[pairs[:, 1]], T_gt, tau1=tau1)
-    return {"inlier_ratio": float(ir), "feature_match_recall": float(feature_match_recall([ir], tau2=tau2)),
-            "num_matches": int(len(pairs)), "describe_seconds": seconds}
+
+    def scored(pairs: np.ndarray) -> dict:
+        ir = inlier_ratio(kp_s[pairs[:, 0]], kp_r[pairs[:, 1]], T_gt, tau1=tau1)
+        return {"inlier_ratio": float(ir), "feature_match_recall": float(feature_match_recall([ir], tau2=tau2)),
+                "num_matches": int(len(pairs))}
+
+    plain, mutual = match_plain_and_mutual(fs, fr)
+    return {**scored(plain), "describe_seconds": seconds, "mutual": scored(mutual)}
 
 
 def scan_registration(src, ref, T_gt, *, features: str, seeds=range(10), voxel: float = 0.025,

@@ -15,6 +15,9 @@ from .errors import InvalidArgumentError
 from .neighbours import PointIndex
 
 SEED_METHODS = ("fps", "random")
+#: Farthest-point sampling of ``count`` seeds runs on at most this many random points per seed:
+#: its cost is N x count, and on a larger cloud a random subset that size covers it as well.
+FPS_POOL_PER_SEED = 64
 
 
 def check_seed_method(method: str) -> str:
@@ -56,7 +59,9 @@ def select_seeds(points: np.ndarray, seeds, *, default_count: int, method: str =
             seeds by ``method``), ``"all"`` (every point, in order), or a 1-D sequence of indices
             (used as given; duplicates are allowed and give identical rows).
         default_count: seed count when ``seeds`` is None.
-        method: ``"fps"`` (farthest point) or ``"random"`` (uniform without replacement).
+        method: ``"fps"`` (farthest point; on a cloud of more than :data:`FPS_POOL_PER_SEED`
+            points per seed, among that many random ones) or ``"random"`` (uniform without
+            replacement).
         rng_seed: seeds the random choice and FPS's start point.
 
     Returns:
@@ -80,7 +85,11 @@ def select_seeds(points: np.ndarray, seeds, *, default_count: int, method: str =
         rng = np.random.default_rng(rng_seed)
         if method == "random":
             return np.sort(rng.choice(n, size=int(count), replace=False)).astype(np.int64)
-        return farthest_point_seeds(points, int(count), start=int(rng.integers(n)))
+        pool_size = FPS_POOL_PER_SEED * int(count)
+        if n <= pool_size:
+            return farthest_point_seeds(points, int(count), start=int(rng.integers(n)))
+        pool = np.sort(rng.choice(n, size=pool_size, replace=False))
+        return pool[farthest_point_seeds(points[pool], int(count), start=int(rng.integers(pool_size)))]
     idx = np.asarray(seeds)
     if idx.ndim != 1 or idx.size == 0:
         raise InvalidArgumentError(f"seeds as indices must be a non-empty 1-D sequence, got shape {idx.shape}")
