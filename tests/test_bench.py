@@ -34,3 +34,22 @@ def test_quick_bench_writes_tables(tmp_path):
     fpfh_scan = next(r for r in scans if r["method"] == "fpfh")
     assert fpfh_scan["registration"]["success_rate"] == 1.0  # the real pair registers with FPFH
     assert (tmp_path / "speed.png").is_file()
+
+
+def test_speed_ratios_refuses_malformed_register_radii(capsys):
+    from graphite_bench import speed
+
+    with pytest.raises(SystemExit):
+        speed.main(["--ratios", "--register-radii", "1;0.75"])
+    assert "--register-radii takes comma-separated numbers" in capsys.readouterr().err
+
+
+def test_ratio_table_names_each_other_set_of_radii():
+    from graphite_bench.speed import _other_radii_rows
+
+    r = {"register": {"radius_scales": [1.0, 0.75], "fpfh_s": 2.0, "fpfh_best_radius_s": 5.0},
+         "register_other_radii": {"1": {"graphite_s": 2.5, "ratio": 0.8, "best_radius_ratio": 2.0},
+                                  "1,0.75,0.5": {"graphite_s": 4.0, "ratio": 0.5, "best_radius_ratio": 1.25}}}
+    rows = _other_radii_rows(r)
+    assert rows[0].startswith("| `register`, radii x 1 (the default: x 1 0.75) | 2.50 s |") and "0.80 / 2.00" in rows[0]
+    assert rows[1].startswith("| `register`, radii x 1 0.75 0.5 (the default: x 1 0.75) | 4.00 s |") and "0.50 / 1.25" in rows[1]
