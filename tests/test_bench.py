@@ -27,8 +27,8 @@ def test_quick_bench_writes_tables(tmp_path):
     for part in ("register", "drop_in", "busy"):
         assert ratios[part]["ratio"] > 0
     assert ratios["drop_in"]["points"] > 19_000  # every point of the 2.5 cm fragment
-    assert ratios["register"]["radius_scales"] == [1.0, 0.75] and set(ratios["register_other_radii"]) == {"1"}
-    assert "| `register`, radii x 1 (the default: x 1 0.75) |" in text  # register's default beside one radius
+    assert ratios["register"]["radius_scales"] == [1.0, 0.75, 0.5] and set(ratios["register_other_radii"]) == {"1"}
+    assert "| `register`, radii x 1 (the default: x 1 0.75 0.5) |" in text  # register's default beside one radius
     assert set(ratios["stages"]["graphite"]) >= {"describe", "RANSAC", "ICP", "total"}
     assert "The ratios of issue 12" in text
     fpfh_scan = next(r for r in scans if r["method"] == "fpfh")

@@ -136,7 +136,7 @@ def test_register_radius_scales_come_from_the_file_and_are_checked():
             ModelSettings(register_radius_scales=bad)
     with pytest.raises(WeightsError, match="register_radius_scales"):
         settings_from_metadata({"inference": {"register_radius_scales": [1.0, -1.0]}})
-    assert gf.GraphiteExtractor(weights="graphite-scans").settings.register_radius_scales == (1.0, 0.75)
+    assert gf.GraphiteExtractor(weights="graphite-scans").settings.register_radius_scales == (1.0, 0.75, 0.5)
     assert gf.GraphiteExtractor(weights="graphite-objects").settings.register_radius_scales == (1.0,)
     assert gf.GraphiteExtractor(weights="graphite-scans").radius_scales == (1.0,)  # the extractor itself: one radius
 

@@ -56,7 +56,7 @@ def test_radius_scales_need_a_radius():
 def test_registration_config_carries_the_scales_to_the_default_extractor():
     ext = gf.default_extractor(0.025, config=RegistrationConfig(graphite_radius_scales=(1.0, 0.75)))
     assert ext.radius_scales == (1.0, 0.75)
-    assert gf.default_extractor(0.025).radius_scales == (1.0, 0.75)  # graphite-scans's own register radii
+    assert gf.default_extractor(0.025).radius_scales == (1.0, 0.75, 0.5)  # graphite-scans's own register radii
     assert gf.default_extractor(0.025, "graphite-objects").radius_scales == (1.0,)
     one = RegistrationConfig(graphite_radius_scales=(1.0,))
     assert gf.default_extractor(0.025, config=one).radius_scales == (1.0,)

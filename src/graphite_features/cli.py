@@ -394,7 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default: 2000 Graphite, 5000 FPFH)")
     p.add_argument("--radius-scales", type=float, nargs="+", default=None, metavar="S",
                    help="Graphite: describe at these multiples of the model's patch radius, side by side (default: "
-                        "the model's own, 1 0.75 for graphite-scans; 1: one radius, faster)")
+                        "the model's own, 1 0.75 0.5 for graphite-scans; 1: one radius, faster)")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")
     p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="sensor position shared by both clouds' coordinates (0 0 0 for scans in their sensor's frame): patch "

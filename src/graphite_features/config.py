@@ -148,10 +148,11 @@ class RegistrationConfig:
         graphite_radius_scales: patch radii of the default Graphite extractor, as multiples of
             its patch radius, described side by side (``GraphiteExtractor(radius_scales=)``).
             None (default): the model's own (``ModelSettings.register_radius_scales``): for
-            graphite-scans ``(1.0, 0.75)``, 16 and 12 voxels, which raised the validation scenes'
-            feature-match recall from 77.8 to 83.5 % (3DMatch) and from 25.3 to 32.2 % (3DLoMatch)
-            and registration recall from 83.3 to 86.5 % and 31.4 to 34.6 % for 1.3x the
-            registration time; ``(1.0,)`` for graphite-objects. ``(1.0,)``: one radius, faster.
+            graphite-scans ``(1.0, 0.75, 0.5)``, 16, 12 and 8 voxels, which raise the validation
+            scenes' feature-match recall from 77.8 to 86.6 % (3DMatch) and from 25.3 to 35.2 %
+            (3DLoMatch) and registration recall from 83.3 to 91.7 % and 31.4 to 37.2 % over one
+            radius, for 1.7x the registration time; ``(1.0,)`` for graphite-objects. ``(1.0,)``:
+            one radius, faster.
         ransac_distance_factor: RANSAC inlier distance = factor * voxel (tutorial: 1.5).
         icp_distance_factor: ICP correspondence distance = factor * voxel.
         max_iteration / confidence: RANSAC stopping criteria (Open3D defaults 100000, 0.999).

@@ -67,8 +67,8 @@ def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, feature
               f"camera's frame, so the sensor is at the origin of both)")
         if extractor is not None:
             scales = extractor.radius_scales
-            voxels = " and ".join(f"{extractor.settings.patch_radius_voxels * s:g}" for s in scales)
-            metres = " and ".join(f"{extractor.patch_radius * s:g}" for s in scales)
+            voxels = _spoken_list([f"{extractor.settings.patch_radius_voxels * s:g}" for s in scales])
+            metres = _spoken_list([f"{extractor.patch_radius * s:g}" for s in scales])
             print(f"Graphite model: {extractor.model_name} (patches of {voxels} voxels = {metres} m, "
                   f"{extractor.patch.num_points} members)")
     bar = tqdm(kinds, desc="registering", unit="run", disable=True if quiet else None, file=sys.stderr, leave=False)
@@ -97,3 +97,8 @@ def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, feature
     if not quiet:
         print(f"wrote {', '.join(written)} in {out_dir}")
     return 0 if ok else 1
+
+
+def _spoken_list(items: list[str]) -> str:
+    """``["16", "12", "8"]`` -> ``"16, 12 and 8"``."""
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]

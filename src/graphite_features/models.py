@@ -41,7 +41,7 @@ class ModelSettings:
         voxel_size: the voxel the model was evaluated at, in metres (informational; None: unitless).
         register_radius_scales: the patch radii :func:`~graphite_features.register` describes with
             this model, as multiples of its patch radius, side by side
-            (``RegistrationConfig.graphite_radius_scales`` overrides it): ``(1.0, 0.75)`` for
+            (``RegistrationConfig.graphite_radius_scales`` overrides it): ``(1.0, 0.75, 0.5)`` for
             graphite-scans, ``(1.0,)`` (one radius) for a file that does not say.
     """
 

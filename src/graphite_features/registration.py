@@ -113,7 +113,7 @@ def default_extractor(voxel_size: float, weights=None, *, config: RegistrationCo
     The model's own patch radius in voxels (``config.patch_radius_factor`` voxels when set),
     ``config.graphite_num_seeds`` farthest-point patches a cloud (2000), and the radii
     ``config.graphite_radius_scales`` side by side (default: the model's own,
-    ``ModelSettings.register_radius_scales``; 16 and 12 voxels for graphite-scans).
+    ``ModelSettings.register_radius_scales``; 16, 12 and 8 voxels for graphite-scans).
 
     Args:
         voxel_size: the registration's voxel in the clouds' units.
