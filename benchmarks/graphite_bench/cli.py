@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
         raise InvalidArgumentError(f"--patch-radius must be > 0, got {args.patch_radius}")
     if args.fpfh_radii is not None and not all(r > 0 for r in args.fpfh_radii):
         raise InvalidArgumentError(f"--fpfh-radii must all be > 0, got {args.fpfh_radii}")
-    scales = None if args.radius_scales is None else [_scales(text) for text in args.radius_scales]
+    scales = None if args.radius_scales is None else [parse_scales(text) for text in args.radius_scales]
     if scales is not None and len(scales) != len(args.weights or [None]):
         raise InvalidArgumentError(f"--radius-scales needs one entry per --weights model, got {len(scales)} for "
                                    f"{len(args.weights or [None])}")
@@ -83,12 +83,12 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
     return 0
 
 
-def _scales(text: str) -> tuple[float, ...]:
-    """``"1,0.75"`` -> (1.0, 0.75); a bad number is an InvalidArgumentError naming the entry."""
+def parse_scales(text: str, option: str = "--radius-scales") -> tuple[float, ...]:
+    """``"1,0.75"`` -> (1.0, 0.75); a bad number is an InvalidArgumentError naming ``option`` and the entry."""
     try:
         return tuple(float(x) for x in text.split(","))
     except ValueError:
-        raise InvalidArgumentError(f"--radius-scales entries are comma-separated numbers, got {text!r}") from None
+        raise InvalidArgumentError(f"{option} takes comma-separated numbers, got {text!r}") from None
 
 
 if __name__ == "__main__":  # pragma: no cover

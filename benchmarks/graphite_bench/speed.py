@@ -352,11 +352,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.ratios:
         import graphite_features as gf
+        from graphite_features.errors import InvalidArgumentError
+
+        from .cli import parse_scales
 
         try:
-            other = tuple(tuple(float(x) for x in text.split(",")) for text in args.register_radii)
-        except ValueError:
-            ap.error(f"--register-radii takes comma-separated numbers, got {args.register_radii}")
+            other = tuple(parse_scales(text, "--register-radii") for text in args.register_radii)
+        except InvalidArgumentError as error:
+            ap.error(str(error))
         r = issue_ratios(DATA, args.repeats, extractor=gf.GraphiteExtractor(weights=args.weights), other_radius_scales=other)
         print(ratios_markdown(r))
         if args.json:
