@@ -182,6 +182,7 @@ def test_cache_entries_written_side_by_side_both_land(tmp_path):
 @pytest.mark.parametrize("args, message", [  # a process each, importing torch: slow
     pytest.param(["--init", "w.pt"], "--init is read by the mixed variants only", marks=pytest.mark.slow),
     pytest.param(["--drift", "-0.001", "0"], "drift must be two finite non-negative numbers", marks=pytest.mark.slow),
+    pytest.param(["--lr", "0"], "--lr must be positive", marks=pytest.mark.slow),
 ])
 def test_train_scan_refuses_bad_options_before_it_trains(tmp_path, args, message):
     import subprocess

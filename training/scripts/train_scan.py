@@ -77,6 +77,8 @@ def main() -> None:
                    help="near-positive exclusion in patch radii (default: the variant's, 1.5; 0: hardest over all other patches)")
     p.add_argument("--patch-size", type=int, default=ScanDataConfig.patch_size,
                    help=f"members per patch n of the scan pairs (default {ScanDataConfig.patch_size})")
+    p.add_argument("--lr", type=float, default=TrainConfig.lr,
+                   help=f"AdamW's peak learning rate, cosine-decayed over the steps (default {TrainConfig.lr:g}; lower to fine-tune an --init)")
     p.add_argument("--width", type=int, default=1, help="multiply every hidden width of the paper's network by this")
     p.add_argument("--frame-jitter", type=float, default=0.0, metavar="DEG",
                    help="turn every training patch's frame about z by a random angle of this standard deviation (degrees)")
@@ -88,6 +90,8 @@ def main() -> None:
     init, replay = v.pop("init"), v.pop("replay")
     if args.init and not init:
         p.error(f"--init is read by the mixed variants only; --variant {args.variant} starts from a fresh network")
+    if not args.lr > 0:
+        p.error(f"--lr must be positive, got {args.lr:g}")
     if args.batch_size is not None:
         v["batch_size"] = args.batch_size
     if args.exclude_radius is not None:
@@ -96,7 +100,7 @@ def main() -> None:
     model = ModelConfig(trunk=tuple((w * args.width, k) for w, k in base.trunk),
                         keypoint=tuple((w * args.width if i < len(base.keypoint) - 1 else w, k) for i, (w, k) in enumerate(base.keypoint)),
                         descriptor_hidden=base.descriptor_hidden * args.width)
-    cfg = TrainConfig(seed=args.seed, graph=GraphConfig(frame=args.frame, sampling=args.sampling), model=model)
+    cfg = TrainConfig(seed=args.seed, lr=args.lr, graph=GraphConfig(frame=args.frame, sampling=args.sampling), model=model)
     corners = CornerStage(steps=0 if init else args.corner_steps, num_corners=args.replay_corners, batch_size=cfg.batch_size,
                           graph=cfg.graph)
     data = generator_config(p, args, frame=args.frame, sampling=args.sampling, radius=tuple(args.radius),
@@ -119,7 +123,7 @@ def main() -> None:
                "patch_size": args.patch_size,
                "frames": args.frames, "drift": list(args.drift), "furniture": list(args.furniture), "clutter": list(args.clutter),
                "resolution": list(args.resolution), "depth_bias": list(args.depth_bias), "room_kinds": list(args.room_kinds),
-               "frame_jitter_deg": args.frame_jitter, "flat_thickness": args.flat_thickness, "seed": args.seed,
+               "lr": args.lr, "frame_jitter_deg": args.frame_jitter, "flat_thickness": args.flat_thickness, "seed": args.seed,
                "init": args.init or ("bundled" if init else None),
                "seconds": history["seconds"], "wall_s": time.perf_counter() - t0,
                "final_losses": history["final_running_losses"]}
