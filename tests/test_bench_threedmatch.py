@@ -16,9 +16,9 @@ from scipy.spatial.transform import Rotation
 import graphite_features as gf
 from graphite_bench.descriptors import DescriptorCache, FpfhMethod, GraphiteMethod
 from graphite_bench.dragon import read_poses
-from graphite_bench.pair_protocol import RansacSettings, Thresholds, match_pair, nearest_matches, pose_errors, ransac_pose, summarize
+from graphite_bench.pair_protocol import RansacSettings, Thresholds, match_pair, nearest_matches, pose_errors, ransac_pose, registration_fields, summarize
 from graphite_bench.realscan import draw_keypoints
-from graphite_bench.threedmatch import _scene_mean_key, evaluate, find_scenes, load_pairs, read_gt_log, scene_mean
+from graphite_bench.threedmatch import _scene_mean_key, evaluate, find_scenes, load_pairs, mean_table, read_gt_log, scene_mean
 from graphite_features.cli import main
 from graphite_features.errors import InvalidArgumentError
 from graphite_features.matching import match
@@ -140,6 +140,49 @@ def test_ransac_recovers_the_pose_from_70_percent_correct_matches():
     e = pose_errors(est, T, TH)
     assert e["rre"] < 0.5 and e["rte"] < 0.01
     np.testing.assert_array_equal(est, ransac_pose(src, tgt, corres, 0.05, RansacSettings(max_iteration=5000)))  # seeded
+
+
+def test_mutual_registration_uses_the_mutual_matches_and_falls_back_to_plain():
+    rng = np.random.default_rng(5)
+    tgt = rng.uniform(-1, 1, (200, 3))
+    T = rigid(11, translation=(0.3, 0.1, -0.2))
+    src = _apply(np.linalg.inv(T), tgt)
+    right = np.stack([np.arange(200), np.arange(200)], 1).astype(np.int32)
+    wrong = np.stack([np.arange(200), (np.arange(200) * 7 + 13) % 200], 1).astype(np.int32)  # no correct match
+    settings = RansacSettings(max_iteration=2000, mutual=True)
+    f = registration_fields(src, tgt, {"corres": right, "corres_mutual": wrong}, T, TH, settings)
+    assert f["success"] and not f["success_mutual"] and {"rre_mutual", "rte_mutual"} <= set(f)
+    f = registration_fields(src, tgt, {"corres": wrong, "corres_mutual": right}, T, TH, settings)
+    assert not f["success"] and f["success_mutual"]
+    # fewer than 3 mutual matches: register falls back to the plain ones, and so does the protocol
+    f = registration_fields(src, tgt, {"corres": right, "corres_mutual": wrong[:2]}, T, TH, settings)
+    assert f["success_mutual"]
+    plain_only = registration_fields(src, tgt, {"corres": right, "corres_mutual": wrong}, T, TH, RansacSettings(max_iteration=2000))
+    assert plain_only["success"] and not any(k.endswith("_mutual") for k in plain_only)
+
+
+def test_mutual_registration_recall_is_summarised_and_averaged_beside_rr():
+    row = {"inlier_ratio": 0.1, "inlier_ratio_mutual": 0.1, "matches_mutual": 1, "rre": 1.0, "rte": 0.1}
+    records = [{**row, "success": True, "success_mutual": False}, {**row, "success": False, "success_mutual": True},
+               {**row, "success": True, "success_mutual": True}, {"inlier_ratio": 0.0, "inlier_ratio_mutual": 0.0, "matches_mutual": 1}]
+    s = summarize(records, TH)
+    assert s["rr"] == pytest.approx(2 / 3) and s["rr_mutual"] == pytest.approx(2 / 3) and s["rr_pairs"] == 3
+    assert "rr_mutual" not in summarize([{k: v for k, v in r.items() if k != "success_mutual"} for r in records], TH)
+    big = {"pairs": 300, "fmr": 0.9, "fmr_mutual": 0.9, "inlier_ratio": 0.2, "inlier_ratio_mutual": 0.3, "matches_mutual": 10,
+           "rr": 0.9, "rr_pairs": 50, "rr_mutual": 0.8}
+    small = {**big, "rr_pairs": 20, "rr_mutual": 0.4}
+    m = scene_mean([big, small])
+    assert m["rr_mutual"] == pytest.approx(0.6)
+    assert m["rr_mutual_se"] == pytest.approx(np.sqrt(0.8 * 0.2 / 50 + 0.4 * 0.6 / 20) / 2)
+    with_column = mean_table({"3DMatch": {"graphite": {**m, "method": "graphite"}}})
+    assert "RR mutual %" in with_column and "| 60.0 +- " in with_column
+    plain = {k: v for k, v in m.items() if not k.startswith("rr_mutual")}
+    assert "RR mutual" not in mean_table({"3DMatch": {"graphite": {**plain, "method": "graphite"}}})
+
+
+def test_ransac_mutual_needs_ransac(capsys):
+    assert main(["bench", "--data", str(DATA), "--parts", "3dmatch", "--ransac-mutual", "--no-ransac"]) == 1
+    assert "--ransac-mutual" in capsys.readouterr().err
 
 
 # --------------------------------------------------------------------------- keypoints, methods, cache
@@ -377,7 +420,7 @@ def test_harness_reports_each_scene_and_their_mean_with_and_without_the_sensor(t
     _tiny_scene(tmp_path, "3dmatch_a", [(0, 1), (0, 2)])
     _tiny_scene(tmp_path, "3dmatch_b", [(0, 1)])
     r = evaluate(["graphite-objects"], tmp_path, tmp_path / "out", viewpoint="both", num_keypoints=300, fpfh_radii=(0.25, 0.3),
-                 ransac_pairs=1, workers=1, progress=False, log=lambda m: None)
+                 ransac_pairs=1, workers=1, progress=False, log=lambda m: None, ransac_mutual=True)
     assert list(r["conditions"]) == ["given", "not given"]
     for c in r["conditions"].values():
         a, b = (c["scenes"][s]["3DMatch"] for s in ("3dmatch_a", "3dmatch_b"))
@@ -386,11 +429,12 @@ def test_harness_reports_each_scene_and_their_mean_with_and_without_the_sensor(t
             assert (a[label]["pairs"], b[label]["pairs"], mean[label]["pairs"]) == (2, 1, 3)
             assert mean[label]["fmr"] == pytest.approx((a[label]["fmr"] + b[label]["fmr"]) / 2)
             assert (a[label]["rr_pairs"], b[label]["rr_pairs"]) == (1, 1)  # RANSAC on one pair per list and scene
+            assert 0 <= mean[label]["rr_mutual"] <= 1  # and again from its mutual matches
         assert set(c["sweep"]) == {"fpfh r=0.25", "fpfh r=0.3"} and set(c["sweep"]["fpfh r=0.25"]) == {"mean", "3dmatch_a", "3dmatch_b"}
     rows = list(csv.DictReader(open(tmp_path / "out" / "3dmatch_pairs.csv")))
     assert {r["sensor"] for r in rows} == {"given", "not given"} and {r["group"] for r in rows} == {"3dmatch_a", "3dmatch_b"}
     text = (tmp_path / "out" / "3dmatch.md").read_text()
-    assert "Sensor given: mean over 2 scenes" in text and "Sensor not given: mean over 2 scenes" in text
+    assert "Sensor given: mean over 2 scenes" in text and "Sensor not given: mean over 2 scenes" in text and "RR mutual %" in text
     # given and not given describe differently (the FPFH normals and the Graphite frames face the sensor or not)
     g, n = (r["conditions"][c]["scenes"]["3dmatch_a"]["3DMatch"]["fpfh"]["inlier_ratio"] for c in ("given", "not given"))
     assert g != n

@@ -39,6 +39,8 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
                         "entry per model (e.g. --weights graphite-scans graphite-scans --radius-scales 1 1,0.75); default: one radius each")
     p.add_argument("--viewpoint", action="store_true", help="3dmatch: the same as --sensor given")
     p.add_argument("--no-ransac", action="store_true", help="3dmatch: feature matching only (FMR, inlier ratio), no registration recall")
+    p.add_argument("--ransac-mutual", action="store_true",
+                   help="3dmatch: also register from the mutual matches, as register matches (an RR mutual column beside RR)")
     p.add_argument("--keypoints", type=int, default=5000, help="3dmatch: random keypoints per fragment (default 5000)")
     p.add_argument("--max-pairs", type=int, default=None, metavar="N",
                    help="3dmatch: score at most N pairs per list and scene, a seeded random subset (default: all)")
@@ -60,6 +62,8 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
         raise InvalidArgumentError(f"--data {args.data!r} is not a folder (it should hold meshes/ and scans/)")
     if args.keypoints < 3 or args.workers < 1:
         raise InvalidArgumentError(f"--keypoints must be >= 3 and --workers >= 1, got {args.keypoints} and {args.workers}")
+    if args.ransac_mutual and args.no_ransac:
+        raise InvalidArgumentError("--ransac-mutual registers from the mutual matches; it cannot go with --no-ransac")
     if args.patch_radius is not None and not args.patch_radius > 0:
         raise InvalidArgumentError(f"--patch-radius must be > 0, got {args.patch_radius}")
     if args.fpfh_radii is not None and not all(r > 0 for r in args.fpfh_radii):
@@ -74,7 +78,7 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
               scan_options=dict(patch_radius=args.patch_radius, num_keypoints=args.keypoints, max_pairs=args.max_pairs,
                                 ransac_pairs=args.ransac_pairs, scenes=args.scenes,
                                 viewpoint=True if args.viewpoint else {"given": True, "not-given": False, "both": "both"}[args.sensor],
-                                register=not args.no_ransac,
+                                register=not args.no_ransac, ransac_mutual=args.ransac_mutual,
                                 cache=cache, workers=args.workers,
                                 progress=not args.quiet, **({} if args.fpfh_radii is None else {"fpfh_radii": tuple(args.fpfh_radii)}),
                                 **({} if scales is None else {"radius_scales": scales})))

@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
             for q in pairs:
                 r = match_pair(clouds[q.source][kps[q.source]], clouds[q.target][kps[q.target]], desc[q.source],
                                desc[q.target], q.T_gt, th.tau1)
-                r.pop("corres")
+                del r["corres"], r["corres_mutual"]
                 rows.append(r)
             s = summarize(rows, th)
             out[label][name] = {k: s[k] for k in KEYS}

@@ -46,12 +46,16 @@ class RansacSettings:
     Point-to-point estimation without scaling, ``ransac_n`` = 3, edge-length (0.9) and distance
     checkers, at most ``max_iteration`` iterations with ``confidence``; seeded and single-threaded
     through ``graphite_features.pipeline.reproducible_open3d`` so every run gives the same poses.
+    With ``mutual``, RANSAC also runs on the mutual matches (``register``'s default matching; the
+    plain ones where fewer than 3 are mutual, as ``register`` falls back), giving ``rr_mutual``
+    beside ``rr``.
     """
 
     max_iteration: int = 50_000
     confidence: float = 0.999
     edge_length: float = 0.9
     seed: int = 0
+    mutual: bool = False
 
     @property
     def ransac_n(self) -> int:
@@ -89,12 +93,13 @@ def match_pair(src_kp: np.ndarray, tgt_kp: np.ndarray, src_desc: np.ndarray, tgt
 
     Returns:
         ``inlier_ratio`` and ``inlier_ratio_mutual`` (floats), ``matches`` and ``matches_mutual``
-        (counts) and ``corres`` ((S, 2) int32 plain matches, for RANSAC).
+        (counts), ``corres`` ((S, 2) int32 plain matches, for RANSAC) and ``corres_mutual``
+        ((K, 2) int32, the mutual subset).
     """
     plain, mutual = nearest_matches(src_desc, tgt_desc)
     ir = lambda m: inlier_ratio(src_kp[m[:, 0]], tgt_kp[m[:, 1]], T_gt, tau1) if len(m) else 0.0  # noqa: E731
     return {"inlier_ratio": ir(plain), "inlier_ratio_mutual": ir(mutual), "matches": len(plain),
-            "matches_mutual": len(mutual), "corres": plain}
+            "matches_mutual": len(mutual), "corres": plain, "corres_mutual": mutual}
 
 
 def ransac_pose(src_kp: np.ndarray, tgt_kp: np.ndarray, corres: np.ndarray, distance: float,
@@ -114,6 +119,19 @@ def pose_errors(T_est: np.ndarray, T_gt: np.ndarray, th: Thresholds) -> dict:
     return {"rre": float(rre), "rte": float(rte), "success": bool(registration_success(T_est, T_gt, th.rre_deg, th.rte))}
 
 
+def registration_fields(src_kp: np.ndarray, tgt_kp: np.ndarray, matches: dict, T_gt: np.ndarray, th: Thresholds,
+                        settings: RansacSettings) -> dict:
+    """RANSAC on one pair's matches (from :func:`match_pair`) and the pose errors: ``rre``, ``rte``,
+    ``success`` on the plain matches, and with ``settings.mutual`` ``rre_mutual``, ``rte_mutual``,
+    ``success_mutual`` on the mutual ones (the plain ones where fewer than 3 are mutual)."""
+    out = pose_errors(ransac_pose(src_kp, tgt_kp, matches["corres"], th.ransac_distance, settings), T_gt, th)
+    if settings.mutual:
+        corres = matches["corres_mutual"] if len(matches["corres_mutual"]) >= settings.ransac_n else matches["corres"]
+        errors = pose_errors(ransac_pose(src_kp, tgt_kp, corres, th.ransac_distance, settings), T_gt, th)
+        out.update({f"{k}_mutual": v for k, v in errors.items()})
+    return out
+
+
 def summarize(records: Sequence[dict], th: Thresholds) -> dict:
     """Benchmark figures from per-pair records of one method (see :func:`match_pair`, :func:`pose_errors`).
 
@@ -122,7 +140,7 @@ def summarize(records: Sequence[dict], th: Thresholds) -> dict:
         ``inlier_ratio`` / ``inlier_ratio_mutual`` (means over pairs), ``matches_mutual`` (mean),
         and when poses were estimated for some pairs ``rr`` (registration recall over those
         ``rr_pairs`` pairs) with ``median_rre`` / ``median_rte`` over the successful pairs (None
-        if there are none).
+        if there are none), and ``rr_mutual`` where they were also estimated from mutual matches.
     """
     ir = np.array([r["inlier_ratio"] for r in records])
     irm = np.array([r["inlier_ratio_mutual"] for r in records])
@@ -136,4 +154,7 @@ def summarize(records: Sequence[dict], th: Thresholds) -> dict:
         out["rr_pairs"] = len(registered)
         out["median_rre"] = float(np.median([r["rre"] for r in ok])) if ok else None
         out["median_rte"] = float(np.median([r["rte"] for r in ok])) if ok else None
+    mutual = [r for r in registered if r.get("success_mutual") is not None]
+    if mutual:
+        out["rr_mutual"] = sum(r["success_mutual"] for r in mutual) / len(mutual)
     return out

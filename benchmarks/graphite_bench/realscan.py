@@ -30,7 +30,7 @@ from tqdm import tqdm
 from graphite_features.threads import limit_threads
 
 from .descriptors import DescriptorCache, FpfhMethod, GraphiteMethod
-from .pair_protocol import RansacSettings, Thresholds, match_pair, pose_errors, ransac_pose, summarize
+from .pair_protocol import RansacSettings, Thresholds, match_pair, registration_fields, summarize
 
 
 @dataclass(frozen=True)
@@ -129,7 +129,7 @@ def run_benchmark(clouds: dict[str, np.ndarray], keypoints: dict[str, np.ndarray
             poses = _run_jobs(run, [(first, p, [best.name], [best.name]) for p in todo], f"{first}: RANSAC {best.name}", show_progress)
             rows_of = {r["pair"]: r for r in matched[first][best.name]}
             for (r,) in poses:
-                rows_of[r["pair"]].update(rre=r["rre"], rte=r["rte"], success=r["success"])
+                rows_of[r["pair"]].update({k: v for k, v in r.items() if k.startswith(("rre", "rte", "success"))})
         for name in others:
             collect(_run_jobs(run, [(name, p, registered, on(p, registered) if register else []) for p in pair_lists[name]],
                               f"{name}: match{' + RANSAC' if register else ''}", show_progress))
@@ -162,9 +162,9 @@ def _pair_job(job: tuple) -> list[dict]:
     rows = []
     for name in names:
         r = match_pair(kp[p.source], kp[p.target], desc[name, p.source], desc[name, p.target], p.T_gt, th.tau1)
-        corres = r.pop("corres")
         if name in register:
-            r.update(pose_errors(ransac_pose(kp[p.source], kp[p.target], corres, th.ransac_distance, ransac), p.T_gt, th))
+            r.update(registration_fields(kp[p.source], kp[p.target], r, p.T_gt, th, ransac))
+        del r["corres"], r["corres_mutual"]
         rows.append({"benchmark": list_name, "group": p.group, "pair": p.name, "overlap": p.overlap, "method": name, **r})
     return rows
 

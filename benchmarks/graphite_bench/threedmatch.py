@@ -142,7 +142,8 @@ def evaluate(weights=None, data: str | os.PathLike = "../shared/data", out: str 
              num_keypoints: int = NUM_KEYPOINTS, keypoint_seed: int = KEYPOINT_SEED,
              max_pairs: int | None = None, ransac_pairs: int | None = None, viewpoint: bool | str = False, register: bool = True,
              cache: str | os.PathLike | None = "default", workers: int = 2, progress: bool = True,
-             log: Callable[[str], None] = print, radius_scales: Sequence[Sequence[float]] | None = None) -> dict:
+             log: Callable[[str], None] = print, radius_scales: Sequence[Sequence[float]] | None = None,
+             ransac_mutual: bool = False) -> dict:
     """Score Graphite models and the FPFH radius sweep on the 3DMatch / 3DLoMatch lists of the scenes found.
 
     Args:
@@ -167,6 +168,8 @@ def evaluate(weights=None, data: str | os.PathLike = "../shared/data", out: str 
         progress: tqdm bars on stderr; log: where progress lines go.
         radius_scales: one ``GraphiteExtractor.radius_scales`` per model (None: one radius each); a
             model with several radii is labelled with them, so a model can run beside itself.
+        ransac_mutual: also run RANSAC on the mutual matches, as ``register`` matches (``rr_mutual``
+            beside ``rr``, on the same pairs).
 
     Returns:
         dict with ``conditions`` (sensor condition -> {``scenes``: scene -> list -> method -> figures,
@@ -227,7 +230,7 @@ def evaluate(weights=None, data: str | os.PathLike = "../shared/data", out: str 
             clouds[f"{scene}/{c}"] = np.load(folder / f"{c}.npy").astype(np.float64)
             keypoints[f"{scene}/{c}"] = draw_keypoints(len(clouds[f"{scene}/{c}"]), num_keypoints, keypoint_seed, int(c.rsplit("_", 1)[1]))
 
-    th, ransac = Thresholds(), RansacSettings()
+    th, ransac = Thresholds(), RansacSettings(mutual=ransac_mutual)
     cache_dir = (None if out is None else Path(out) / "cache") if cache == "default" else cache
     sensors = ["given", "not given"] if viewpoint == "both" else ["given" if viewpoint else "not given"]
     conditions, radii = {}, {}
@@ -280,6 +283,10 @@ def scene_mean(per_scene: Sequence[dict]) -> dict:
         out["rr"] = float(np.mean([s["rr"] for s in per_scene]))
         out["rr_pairs"] = int(sum(s["rr_pairs"] for s in per_scene))
         out["rr_se"] = float(np.sqrt(sum(s["rr"] * (1 - s["rr"]) / s["rr_pairs"] for s in per_scene)) / len(per_scene))
+    if all("rr_mutual" in s for s in per_scene):
+        out["rr_mutual"] = float(np.mean([s["rr_mutual"] for s in per_scene]))
+        out["rr_mutual_se"] = float(np.sqrt(sum(s["rr_mutual"] * (1 - s["rr_mutual"]) / s["rr_pairs"] for s in per_scene))
+                                    / len(per_scene))
     return out
 
 
@@ -316,7 +323,9 @@ def markdown(result: dict) -> str:
             f"Inlier: tau1 = {th.tau1:g} m; FMR: inlier ratio >= tau2 = {th.tau2:g}; "
             f"RR: Open3D correspondence RANSAC on the plain matches (distance {th.ransac_distance:g} m, ransac_n {rs.ransac_n}, "
             f"edge length {rs.edge_length:g}, {rs.max_iteration} iterations, confidence {rs.confidence:g}, seed {rs.seed}), "
-            f"success when RRE < {th.rre_deg:g} deg and RTE < {th.rte:g} m. Means are over the scenes; +- is one standard error. "
+            f"success when RRE < {th.rre_deg:g} deg and RTE < {th.rte:g} m"
+            f"{'; RR mutual: the same RANSAC on the mutual matches, as register matches' if rs.mutual else ''}. "
+            f"Means are over the scenes; +- is one standard error. "
             f"Wall time {result['wall_s']:.0f} s ({result['machine']}).\n")
     for condition, c in result["conditions"].items():
         text += f"\n### Sensor {condition}: mean over {len(c['scenes'])} scenes\n\n" + mean_table(c["mean"]) + "\n"
@@ -328,14 +337,18 @@ def markdown(result: dict) -> str:
 
 
 def mean_table(mean: dict) -> str:
-    """Markdown: one row per pair list and method of the means over scenes."""
-    lines = ["| benchmark | method | pairs | FMR % | FMR mutual % | IR % | IR mutual % | RR % (pairs) |", "|---|---|---|---|---|---|---|---|"]
+    """Markdown: one row per pair list and method of the means over scenes (an "RR mutual" column
+    where RANSAC also ran on the mutual matches)."""
+    mutual = any("rr_mutual" in m for methods in mean.values() for m in methods.values())
+    lines = ["| benchmark | method | pairs | FMR % | FMR mutual % | IR % | IR mutual % | RR % (pairs) |" + (" RR mutual % |" if mutual else ""),
+             "|---|---|---|---|---|---|---|---|" + ("---|" if mutual else "")]
     for name, methods in mean.items():
         for label, m in methods.items():
             shown = label if label != "fpfh" else f"FPFH (best: {m['method'].split('=')[1]})"
             rr = "—" if "rr" not in m else f"{pct(m['rr'])} +- {pct(m['rr_se'])} ({m['rr_pairs']})"
+            rr_mutual = "—" if "rr_mutual" not in m else f"{pct(m['rr_mutual'])} +- {pct(m['rr_mutual_se'])}"
             lines.append(f"| {name} | {shown} | {m['pairs']} | {pct(m['fmr'])} +- {pct(m['fmr_se'])} | {pct(m['fmr_mutual'])} | "
-                         f"{pct(m['inlier_ratio'])} | {pct(m['inlier_ratio_mutual'])} | {rr} |")
+                         f"{pct(m['inlier_ratio'])} | {pct(m['inlier_ratio_mutual'])} | {rr} |" + (f" {rr_mutual} |" if mutual else ""))
     return "\n".join(lines)
 
 
