@@ -17,7 +17,7 @@ import graphite_features as gf
 from graphite_bench.descriptors import DescriptorCache, FpfhMethod, GraphiteMethod
 from graphite_bench.dragon import read_poses
 from graphite_bench.pair_protocol import RansacSettings, Thresholds, match_pair, nearest_matches, pose_errors, ransac_pose, registration_fields, summarize
-from graphite_bench.realscan import draw_keypoints
+from graphite_bench.realscan import draw_keypoints, summary_table
 from graphite_bench.threedmatch import _scene_mean_key, evaluate, find_scenes, load_pairs, mean_table, read_gt_log, scene_mean
 from graphite_features.cli import main
 from graphite_features.errors import InvalidArgumentError
@@ -178,6 +178,10 @@ def test_mutual_registration_recall_is_summarised_and_averaged_beside_rr():
     assert "RR mutual %" in with_column and "| 60.0 +- " in with_column
     plain = {k: v for k, v in m.items() if not k.startswith("rr_mutual")}
     assert "RR mutual" not in mean_table({"3DMatch": {"graphite": {**plain, "method": "graphite"}}})
+    scene = summary_table({"summary": {"3DMatch": {"graphite": {**s, "method": "graphite"}}}})
+    assert scene.splitlines()[0].endswith("RR mutual % |") and scene.splitlines()[2].endswith("| 66.7 |")
+    plain_scene = {k: v for k, v in s.items() if k != "rr_mutual"}
+    assert "RR mutual" not in summary_table({"summary": {"3DMatch": {"graphite": {**plain_scene, "method": "graphite"}}}})
 
 
 def test_ransac_mutual_needs_ransac(capsys):

@@ -230,16 +230,20 @@ def pct(v) -> str:
 
 
 def summary_table(result: dict) -> str:
-    """Markdown: one row per pair list and method (Graphite beside the chosen FPFH)."""
-    lines = ["| benchmark | method | pairs | FMR % | FMR mutual % | IR % | IR mutual % | mutual matches | RR % | median RRE deg | median RTE |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    """Markdown: one row per pair list and method (Graphite beside the chosen FPFH); an "RR mutual"
+    column where RANSAC also ran on the mutual matches."""
+    mutual = any("rr_mutual" in s for methods in result["summary"].values() for s in methods.values())
+    lines = ["| benchmark | method | pairs | FMR % | FMR mutual % | IR % | IR mutual % | mutual matches | RR % | median RRE deg | median RTE |"
+             + (" RR mutual % |" if mutual else ""),
+             "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if mutual else "")]
     for name, methods in result["summary"].items():
         for label, s in methods.items():
             shown = label if label != "fpfh" else f"FPFH (best: {s['method'].split('=')[1]})"
             rre = "—" if s.get("median_rre") is None else f"{s['median_rre']:.2f}"
             rte = "—" if s.get("median_rte") is None else f"{s['median_rte']:.3g}"
             lines.append(f"| {name} | {shown} | {s['pairs']} | {pct(s['fmr'])} | {pct(s['fmr_mutual'])} | {pct(s['inlier_ratio'])} | "
-                         f"{pct(s['inlier_ratio_mutual'])} | {s['matches_mutual']:.0f} | {pct(s.get('rr'))} | {rre} | {rte} |")
+                         f"{pct(s['inlier_ratio_mutual'])} | {s['matches_mutual']:.0f} | {pct(s.get('rr'))} | {rre} | {rte} |"
+                         + (f" {pct(s.get('rr_mutual'))} |" if mutual else ""))
     return "\n".join(lines)
 
 
