@@ -278,16 +278,20 @@ def scene_mean(per_scene: Sequence[dict]) -> dict:
     out = {"pairs": int(sum(s["pairs"] for s in per_scene)), "scenes": len(per_scene)}
     for key in ("fmr", "fmr_mutual", "inlier_ratio", "inlier_ratio_mutual", "matches_mutual"):
         out[key] = float(np.mean([s[key] for s in per_scene]))
-    out["fmr_se"] = float(np.sqrt(sum(s["fmr"] * (1 - s["fmr"]) / s["pairs"] for s in per_scene)) / len(per_scene))
+    out["fmr_se"] = _binomial_se_of_mean(per_scene, "fmr", "pairs")
     if all("rr" in s for s in per_scene):
         out["rr"] = float(np.mean([s["rr"] for s in per_scene]))
         out["rr_pairs"] = int(sum(s["rr_pairs"] for s in per_scene))
-        out["rr_se"] = float(np.sqrt(sum(s["rr"] * (1 - s["rr"]) / s["rr_pairs"] for s in per_scene)) / len(per_scene))
+        out["rr_se"] = _binomial_se_of_mean(per_scene, "rr", "rr_pairs")
     if all("rr_mutual" in s for s in per_scene):
         out["rr_mutual"] = float(np.mean([s["rr_mutual"] for s in per_scene]))
-        out["rr_mutual_se"] = float(np.sqrt(sum(s["rr_mutual"] * (1 - s["rr_mutual"]) / s["rr_pairs"] for s in per_scene))
-                                    / len(per_scene))
+        out["rr_mutual_se"] = _binomial_se_of_mean(per_scene, "rr_mutual", "rr_pairs")
     return out
+
+
+def _binomial_se_of_mean(per_scene: Sequence[dict], rate: str, count: str) -> float:
+    """Standard error of the mean over scenes of ``rate``, each scene's a binomial share of its ``count`` pairs."""
+    return float(np.sqrt(sum(s[rate] * (1 - s[rate]) / s[count] for s in per_scene)) / len(per_scene))
 
 
 def _by_scene(r: dict, scenes: Sequence[str], th: Thresholds) -> dict:
