@@ -13,6 +13,9 @@ Variants:
                   score replayed.
     mixed-hard    as mixed, near-positive exclusion off (hardest negative over all other patches).
     mixed-wide    as mixed, 128 patch pairs per step (more negatives).
+    distill       as mixed, plus L_KD: the student's descriptors pulled towards a teacher's
+                  (``--teacher``, default the bundled graphite-scans) on ``--teacher-patch-size``-member
+                  patches around the same seeds, e.g. a 128-member student of the 225-member network.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from graphite_features.model import GraphiteNet
 from graphite_features.threads import limit_threads
 from graphite_features.weights import load_weights, save_weights
 from graphite_train import CornerStage, TrainConfig, Trainer
-from graphite_train.scenes import ScanDataConfig, ScanStage
+from graphite_train.scenes import DistillStage, ScanDataConfig, ScanStage
 from graphite_train.scenes.options import add_generator_options, generator_config
 
 VARIANTS = {
@@ -37,6 +40,7 @@ VARIANTS = {
     "mixed": dict(init=True, replay=True),
     "mixed-hard": dict(init=True, replay=True, exclude_radius=0.0),
     "mixed-wide": dict(init=True, replay=True, batch_size=128),
+    "distill": dict(init=True, replay=True, distill=True),
 }
 
 
@@ -79,6 +83,10 @@ def main() -> None:
                    help=f"members per patch n of the scan pairs (default {ScanDataConfig.patch_size})")
     p.add_argument("--lr", type=float, default=TrainConfig.lr,
                    help=f"AdamW's peak learning rate, cosine-decayed over the steps (default {TrainConfig.lr:g}; lower to fine-tune an --init)")
+    p.add_argument("--teacher", default=None, help="distill: the teacher's weights file or bundled name (default graphite-scans)")
+    p.add_argument("--teacher-patch-size", type=int, default=None,
+                   help="distill: members per patch the teacher describes (default 225, the shipped scan network's)")
+    p.add_argument("--distill-weight", type=float, default=None, help="distill: weight of L_KD (default 1)")
     p.add_argument("--width", type=int, default=1, help="multiply every hidden width of the paper's network by this")
     p.add_argument("--frame-jitter", type=float, default=0.0, metavar="DEG",
                    help="turn every training patch's frame about z by a random angle of this standard deviation (degrees)")
@@ -87,9 +95,21 @@ def main() -> None:
     add_generator_options(p)
     args = p.parse_args()
     v = dict(VARIANTS[args.variant])
-    init, replay = v.pop("init"), v.pop("replay")
+    init, replay, distill = v.pop("init"), v.pop("replay"), v.pop("distill", False)
     if args.init and not init:
         p.error(f"--init is read by the mixed variants only; --variant {args.variant} starts from a fresh network")
+    distill_options = {"--teacher": args.teacher, "--teacher-patch-size": args.teacher_patch_size,
+                       "--distill-weight": args.distill_weight}
+    if not distill and any(value is not None for value in distill_options.values()):
+        given = [name for name, value in distill_options.items() if value is not None]
+        p.error(f"{', '.join(given)}: read by --variant distill only")
+    if distill:
+        v.update(teacher=args.teacher or "graphite-scans", teacher_patch_size=args.teacher_patch_size or 225,
+                 distill_weight=1.0 if args.distill_weight is None else args.distill_weight)
+        if not v["distill_weight"] > 0:
+            p.error(f"--distill-weight must be positive, got {v['distill_weight']:g}")
+        if v["teacher_patch_size"] < 4:
+            p.error(f"--teacher-patch-size must be at least 4, got {v['teacher_patch_size']}")
     if not args.lr > 0:
         p.error(f"--lr must be positive, got {args.lr:g}")
     if args.batch_size is not None:
@@ -105,7 +125,7 @@ def main() -> None:
                           graph=cfg.graph)
     data = generator_config(p, args, frame=args.frame, sampling=args.sampling, radius=tuple(args.radius),
                             patch_size=args.patch_size)
-    stage = ScanStage(steps=args.steps, mesh_dir=Path(args.mesh_dir), data=data,
+    stage = (DistillStage if distill else ScanStage)(steps=args.steps, mesh_dir=Path(args.mesh_dir), data=data,
                       replay=corners if replay else None, replay_weight=cfg.stage2_score_replay if replay else 0.0,
                       frame_jitter_deg=args.frame_jitter, flat_thickness=args.flat_thickness,
                       **{"batch_size": cfg.batch_size, **v})
@@ -125,6 +145,8 @@ def main() -> None:
                "resolution": list(args.resolution), "depth_bias": list(args.depth_bias), "room_kinds": list(args.room_kinds),
                "lr": args.lr, "frame_jitter_deg": args.frame_jitter, "flat_thickness": args.flat_thickness, "seed": args.seed,
                "init": args.init or ("bundled" if init else None),
+               **({"teacher": v["teacher"], "teacher_patch_size": v["teacher_patch_size"], "distill_weight": v["distill_weight"]}
+                  if distill else {}),
                "seconds": history["seconds"], "wall_s": time.perf_counter() - t0,
                "final_losses": history["final_running_losses"]}
     model, metadata = load_weights(args.output)

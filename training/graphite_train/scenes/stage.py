@@ -163,6 +163,12 @@ class ScanStage:
 
     def loss(self, model: GraphiteNet, rng: np.random.Generator, device: torch.device) -> tuple[torch.Tensor, dict[str, float]]:
         """Loss of one batch drawn with ``rng``; returns (total, parts)."""
+        _, _, loss, parts = self.batch_loss(model, rng, device)
+        return loss, parts
+
+    def batch_loss(self, model: GraphiteNet, rng: np.random.Generator, device: torch.device):
+        """One batch drawn with ``rng``: (idx (B,) rows of the set, the network's output on the B anchors
+        then the B positives, total loss, parts)."""
         data = self.dataset
         if data is None:
             raise RuntimeError("ScanStage.loss called before prepare")
@@ -183,4 +189,4 @@ class ScanStage:
         if self.replay is not None and self.replay_weight > 0:
             l_s = self.replay.score_replay(model, rng, device, self.batch_size // 2)
             loss, parts["L_S"] = loss + self.replay_weight * l_s, float(l_s.item())
-        return loss, parts
+        return idx, out, loss, parts
