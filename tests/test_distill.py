@@ -105,9 +105,9 @@ def test_distill_stage_runs_in_the_trainer_and_records_its_teacher(tmp_path, ran
 
 @pytest.mark.slow
 @pytest.mark.parametrize("args, message", [
-    (["--variant", "mixed", "--teacher", "graphite-scans"], "--teacher: read by --variant distill only"),
-    (["--variant", "scan-score", "--distill-weight", "2"], "--distill-weight: read by --variant distill only"),
-    (["--variant", "distill", "--distill-weight", "0"], "--distill-weight must be positive"),
+    (["--variant", "mixed", "--teacher", "graphite-scans", "--distill-weight", "2"],
+     "--teacher, --distill-weight: read by --variant distill only"),
+    (["--variant", "distill", "--teacher-patch-size", "0"], "teacher_patch_size must be at least 4"),
 ])
 def test_train_scan_refuses_distill_options_where_they_do_not_apply(tmp_path, args, message):
     import subprocess

@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 from graphite_features.config import FRAMES, SAMPLINGS, GraphConfig, ModelConfig
+from graphite_features.errors import InvalidArgumentError
 from graphite_features.model import GraphiteNet
 from graphite_features.threads import limit_threads
 from graphite_features.weights import load_weights, save_weights
@@ -104,12 +105,9 @@ def main() -> None:
         given = [name for name, value in distill_options.items() if value is not None]
         p.error(f"{', '.join(given)}: read by --variant distill only")
     if distill:
-        v.update(teacher=args.teacher or "graphite-scans", teacher_patch_size=args.teacher_patch_size or 225,
+        v.update(teacher=args.teacher or "graphite-scans",
+                 teacher_patch_size=225 if args.teacher_patch_size is None else args.teacher_patch_size,
                  distill_weight=1.0 if args.distill_weight is None else args.distill_weight)
-        if not v["distill_weight"] > 0:
-            p.error(f"--distill-weight must be positive, got {v['distill_weight']:g}")
-        if v["teacher_patch_size"] < 4:
-            p.error(f"--teacher-patch-size must be at least 4, got {v['teacher_patch_size']}")
     if not args.lr > 0:
         p.error(f"--lr must be positive, got {args.lr:g}")
     if args.batch_size is not None:
@@ -125,10 +123,13 @@ def main() -> None:
                           graph=cfg.graph)
     data = generator_config(p, args, frame=args.frame, sampling=args.sampling, radius=tuple(args.radius),
                             patch_size=args.patch_size)
-    stage = (DistillStage if distill else ScanStage)(steps=args.steps, mesh_dir=Path(args.mesh_dir), data=data,
-                      replay=corners if replay else None, replay_weight=cfg.stage2_score_replay if replay else 0.0,
-                      frame_jitter_deg=args.frame_jitter, flat_thickness=args.flat_thickness,
-                      **{"batch_size": cfg.batch_size, **v})
+    try:
+        stage = (DistillStage if distill else ScanStage)(
+            steps=args.steps, mesh_dir=Path(args.mesh_dir), data=data, replay=corners if replay else None,
+            replay_weight=cfg.stage2_score_replay if replay else 0.0, frame_jitter_deg=args.frame_jitter,
+            flat_thickness=args.flat_thickness, **{"batch_size": cfg.batch_size, **v})
+    except InvalidArgumentError as error:
+        p.error(str(error))
     stages = [corners, stage] if corners.steps > 0 else [stage]
     t0 = time.perf_counter()
     with limit_threads(1):
