@@ -106,8 +106,8 @@ def main() -> None:
         p.error(f"{', '.join(given)}: read by --variant distill only")
     if distill:
         v.update(teacher=args.teacher or "graphite-scans",
-                 teacher_patch_size=225 if args.teacher_patch_size is None else args.teacher_patch_size,
-                 distill_weight=1.0 if args.distill_weight is None else args.distill_weight)
+                 teacher_patch_size=DistillStage.teacher_patch_size if args.teacher_patch_size is None else args.teacher_patch_size,
+                 distill_weight=DistillStage.distill_weight if args.distill_weight is None else args.distill_weight)
     if not args.lr > 0:
         p.error(f"--lr must be positive, got {args.lr:g}")
     if args.batch_size is not None:
