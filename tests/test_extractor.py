@@ -109,6 +109,18 @@ def test_deterministic_and_batch_independent(random_net, duck_cloud):
     np.testing.assert_array_equal(a.descriptors, c.descriptors)
 
 
+def test_default_batch_size_is_the_cpu_one_and_follows_replace(random_net, duck_cloud):
+    from graphite_features.extractor import CPU_BATCH_SIZE
+
+    ext = gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, num_seeds=300)
+    assert ext.batch_size == CPU_BATCH_SIZE
+    assert f"batch_size={CPU_BATCH_SIZE}" in repr(ext)
+    fixed = ext.replace(batch_size=512)
+    assert fixed.batch_size == 512 and fixed.replace(batch_size=None).batch_size == CPU_BATCH_SIZE
+    # 300 patches are three batches by default and one at 512: the same descriptors
+    np.testing.assert_allclose(ext.compute(duck_cloud).descriptors, fixed.compute(duck_cloud).descriptors, atol=1e-6)
+
+
 def test_descriptors_only_path_gives_the_same_descriptors(object_extractor, duck_cloud):
     full = object_extractor.compute(duck_cloud, seeds=60)
     only = object_extractor.compute_descriptors(duck_cloud, seeds=60)

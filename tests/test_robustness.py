@@ -266,10 +266,10 @@ def test_two_million_points_memory_bounded():
     """2M points, 5000 seeds, two threads: the call's own peak RSS stays under 0.75 GiB (batching
     bounds the patches).
 
-    Measured on 2 cores: 0.55 GiB at the default batch_size=512 with two batches in flight (0.43
-    GiB on one thread: the cloud, its tree and normals, one batch of patches); the same call in
-    one pass of all 5000 patches (batch_size=5000) peaks at 1.18 GiB, so the bound fails where
-    batching is lost.
+    Measured on 2 cores: 0.41 GiB at the default CPU batch of 128 patches with two batches in
+    flight (0.36 GiB on one thread: the cloud, its tree and normals, one batch of patches; 0.54
+    GiB at batch_size=512); the same call in one pass of all 5000 patches (batch_size=5000)
+    peaks at 1.18 GiB, so the bound fails where batching is lost.
     """
     setup = (
         "import numpy as np, torch, graphite_features as gf\n"

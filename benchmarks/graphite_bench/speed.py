@@ -199,7 +199,7 @@ def _competitor() -> subprocess.Popen:
 
 
 def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print, warm_up: bool = True,
-                 other_seeds: tuple[int, ...] = (5000, 1000),
+                 other_seeds: tuple[int, ...] = (5000, 2000),
                  other_radius_scales: tuple[tuple[float, ...], ...] = ((1.0,),)) -> dict:
     """The three ratios of issue 12, measured in one run with Open3D side by side.
 

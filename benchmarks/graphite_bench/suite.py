@@ -226,7 +226,7 @@ def run_suite(out_dir: str | Path, *, quick: bool = False, data: str | Path = ".
             if part == "speed":
                 text, rec = run_speed(data, extractor, quick, log, out_dir)
                 ratios = issue_ratios(data, repeats=1 if quick else 3, extractor=extractor, log=log, warm_up=not quick,
-                                      other_seeds=() if quick else (5000, 1000))
+                                      other_seeds=() if quick else (5000, 2000))
                 text += "\n\n### The ratios of issue 12 (one run, Open3D side by side)\n\n" + ratios_markdown(ratios)
                 results.setdefault("speed_ratios", {})[label] = ratios
             elif part in real_scan:

@@ -367,7 +367,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--patch-size", type=int, default=None, help="points per patch (default: the model's, 225)")
     p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="sensor position in the clouds' coordinates (0 0 0 for scans in their sensor's frame): patch frames face it")
-    p.add_argument("--batch-size", type=int, default=512, help="patches per forward pass (default 512)")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="patches per forward pass (default: 128 on the CPU, 512 on a GPU)")
     p.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     p.add_argument("--device", default="cpu", help="where the network runs: cpu (default), cuda, cuda:N or auto")
     p.add_argument("--seed", type=int, default=0)
@@ -391,7 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", choices=("graphite", "fpfh"), default="graphite")
     p.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     p.add_argument("--device", default="cpu", help="where the Graphite network runs: cpu (default), cuda, cuda:N or auto")
-    p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default: 2000 Graphite, 5000 FPFH)")
+    p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default: 1000 Graphite, 5000 FPFH)")
     p.add_argument("--radius-scales", type=float, nargs="+", default=None, metavar="S",
                    help="Graphite: describe at these multiples of the model's patch radius, side by side (default: "
                         "the model's own, 1 0.75 0.5 for graphite-scans; 1: one radius, faster)")

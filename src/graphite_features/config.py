@@ -143,8 +143,10 @@ class RegistrationConfig:
             10 for graphite-objects).
         fpfh_radius_factor / fpfh_max_nn: FPFH search (Open3D tutorial: 5 v, 100).
         num_seeds: patches described per cloud with FPFH (3DMatch convention: 5000).
-        graphite_num_seeds: patches per cloud of ``register``'s default Graphite extractor: 2000
-            registered as many redkitchen pairs as 5000 in under half the time (docs/benchmarks.md).
+        graphite_num_seeds: patches per cloud of ``register``'s default Graphite extractor: 1000
+            registered as many validation pairs as 2000 at the model's three radii (96.7 / 45.6 %
+            against 95.6 / 46.7 % on 90 pairs of each list) in two thirds of the time
+            (docs/benchmarks.md).
         graphite_radius_scales: patch radii of the default Graphite extractor, as multiples of
             its patch radius, described side by side (``GraphiteExtractor(radius_scales=)``).
             None (default): the model's own (``ModelSettings.register_radius_scales``): for
@@ -165,7 +167,7 @@ class RegistrationConfig:
     fpfh_radius_factor: float = 5.0
     fpfh_max_nn: int = 100
     num_seeds: int = 5000
-    graphite_num_seeds: int = 2000
+    graphite_num_seeds: int = 1000
     graphite_radius_scales: tuple[float, ...] | None = None
     ransac_distance_factor: float = 1.5
     icp_distance_factor: float = 1.0

@@ -41,6 +41,12 @@ MAX_RADIUS_TO_EXTENT = 10.0
 _GATHER_CHUNK = 8192
 #: Warn when most patches are cut at ``patch_size`` points inside this share of the patch radius.
 _CROWDED_REACH = 0.5
+#: Patches per forward pass on the CPU when ``batch_size`` is None: a batch's layer activations
+#: (about 30 MB at n = 225) then stay in the processor's cache, and the network runs 1.8x faster per
+#: patch than at 512 (measured, one thread); smaller batches gain nothing more.
+CPU_BATCH_SIZE = 128
+#: Patches per forward pass on a GPU when ``batch_size`` is None.
+GPU_BATCH_SIZE = 512
 #: ``patch_radius`` value meaning "the model's radius, scaled by the cloud" (the default).
 MODEL_RADIUS = "model"
 #: Models whose missing-sensor warning was given in this process (it is given once per model).
@@ -115,7 +121,9 @@ class GraphiteExtractor:
             farthest distance.
         patch_size: points per patch n (None: the model's, 225 for the bundled ones). Smaller patches are masked.
         device: "cpu" (default), "cuda", "cuda:N" or "auto".
-        batch_size: patches per forward pass; bounds memory (about 0.5 MB per patch at n = 225).
+        batch_size: patches per forward pass; None (default): :data:`CPU_BATCH_SIZE` (128) on the
+            CPU, where that keeps a batch in cache, and :data:`GPU_BATCH_SIZE` (512) on a GPU. It
+            bounds memory (about 0.5 MB per patch at n = 225); descriptors do not depend on it.
         num_seeds: seeds when ``compute`` gets ``seeds=None`` (every point if the cloud is smaller).
         seed_method: "fps" (farthest point) or "random".
         seed: seeds the seed selection, so results are repeatable.
@@ -161,7 +169,7 @@ class GraphiteExtractor:
         patch_radius: float | str | None = MODEL_RADIUS,
         patch_size: int | None = None,
         device: str = "cpu",
-        batch_size: int = 512,
+        batch_size: int | None = None,
         *,
         num_seeds: int = 5000,
         seed_method: str = "fps",
@@ -197,7 +205,10 @@ class GraphiteExtractor:
         self.patch = PatchConfig(radius=radius, num_points=size)
         self.device = resolve_device(device)
         self.model = self.model.to(self.device).eval()
-        self.batch_size = check_positive_int("batch_size", batch_size)
+        if batch_size is None:
+            self.batch_size = CPU_BATCH_SIZE if self.device.type == "cpu" else GPU_BATCH_SIZE
+        else:
+            self.batch_size = check_positive_int("batch_size", batch_size)
         self.num_seeds = check_positive_int("num_seeds", num_seeds)
         self.seed_method = check_seed_method(seed_method)
         self.seed = int(seed)

@@ -111,7 +111,7 @@ def default_extractor(voxel_size: float, weights=None, *, config: RegistrationCo
     """The extractor ``register(features="graphite")`` describes with at ``voxel_size``.
 
     The model's own patch radius in voxels (``config.patch_radius_factor`` voxels when set),
-    ``config.graphite_num_seeds`` farthest-point patches a cloud (2000), and the radii
+    ``config.graphite_num_seeds`` farthest-point patches a cloud (1000), and the radii
     ``config.graphite_radius_scales`` side by side (default: the model's own,
     ``ModelSettings.register_radius_scales``; 16, 12 and 8 voxels for graphite-scans).
 
@@ -236,7 +236,7 @@ def register(
             * ``"graphite"`` (default): the default model (:data:`~graphite_features.DEFAULT_MODEL`)
               with its own patch radius in voxels of ``voxel_size``
               (:class:`~graphite_features.models.ModelSettings`; ``config.patch_radius_factor``
-              overrides it), ``config.graphite_num_seeds`` (2000) patches a cloud, on the CPU;
+              overrides it), ``config.graphite_num_seeds`` (1000) patches a cloud, on the CPU;
             * a bundled model's name (``"graphite-objects"``, see :func:`~graphite_features.list_models`)
               or a weights file: the same with that model (:func:`default_extractor`);
             * a :class:`~graphite_features.GraphiteExtractor`, used as configured (its weights,
