@@ -24,3 +24,20 @@ def test_run_curve_registers_real_pairs_and_means_over_scenes():
     assert set(row["per_scene"]) == {"3dmatch_redkitchen", "3dmatch_home_at"}
     assert row["recall"] == np.mean(list(row["per_scene"].values()))
     assert all(isinstance(ok, bool) for oks in row["successes"].values() for ok in oks)
+
+
+def test_ransac_options_change_only_the_stopping_criteria_and_refuse_bad_values(capsys):
+    import argparse
+
+    import graphite_features as gf
+    from graphite_bench.seed_curve import main, ransac_config
+
+    ap = argparse.ArgumentParser()
+    cfg = ransac_config(ap, 1_000_000, 0.9999)
+    assert (cfg.max_iteration, cfg.confidence) == (1_000_000, 0.9999)
+    assert ransac_config(ap, None, None) == gf.RegistrationConfig()
+    for bad in (["--ransac-confidence", "1.5"], ["--ransac-iterations", "0"]):
+        with pytest.raises(SystemExit) as exit_info:
+            main(bad)
+        assert exit_info.value.code == 2
+    assert "max_iteration must be an integer >= 1" in capsys.readouterr().err

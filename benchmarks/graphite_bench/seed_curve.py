@@ -11,7 +11,11 @@ the mean over its scenes (each scene's own recall beside it). Validation data on
 trains.
 
     python -m graphite_bench.seed_curve [--pairs 12] [--lists 3DMatch 3DLoMatch] [--seeds 500 1000 2000]
-        [--score-seeds 2000] [--radius-scales 1 0.75] [--threads 1] [--scenes NAME ...] [--json F]
+        [--score-seeds 2000] [--radius-scales 1 0.75] [--ransac-iterations N] [--ransac-confidence C]
+        [--threads 1] [--scenes NAME ...] [--json F]
+
+``--ransac-iterations`` / ``--ransac-confidence`` change RANSAC's stopping criteria for every setting,
+FPFH's included (``RegistrationConfig.max_iteration`` / ``confidence``).
 """
 
 from __future__ import annotations
@@ -57,8 +61,9 @@ def scenes_of(args: argparse.Namespace) -> list[str]:
 
 def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: int, seed_counts: list[int],
               score_seeds: list[int], threads: int, log=print, fpfh: bool = True,
-              radius_scales: tuple[float, ...] | None = None) -> list[dict]:
-    """One row per (setting, list): ``recall`` (mean over scenes), ``per_scene``, times, successes."""
+              radius_scales: tuple[float, ...] | None = None, config=None) -> list[dict]:
+    """One row per (setting, list): ``recall`` (mean over scenes), ``per_scene``, times, successes.
+    ``config``: the :class:`~graphite_features.RegistrationConfig` of every ``register`` call (None: the default)."""
     import graphite_features as gf
     from graphite_features.metrics import registration_success
 
@@ -90,7 +95,7 @@ def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: i
                 for i, j, T in pairs[scene, list_name]:
                     t0 = time.perf_counter()
                     result = gf.register(cloud(scene, j), cloud(scene, i), voxel_size=VOXEL, num_threads=threads,
-                                         viewpoint=(0.0, 0.0, 0.0), **options)
+                                         viewpoint=(0.0, 0.0, 0.0), config=config, **options)
                     times.append(time.perf_counter() - t0)
                     ok.append(registration_success(result, T))
                 per_scene[scene], successes[scene] = float(np.mean(ok)), ok
@@ -104,6 +109,20 @@ def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: i
     return rows
 
 
+def ransac_config(ap: argparse.ArgumentParser, iterations: int | None, confidence: float | None):
+    """The default RegistrationConfig with RANSAC's stopping criteria changed where given; a bad value is a usage error."""
+    import dataclasses
+
+    from graphite_features import RegistrationConfig
+    from graphite_features.errors import InvalidArgumentError
+
+    changes = {k: v for k, v in (("max_iteration", iterations), ("confidence", confidence)) if v is not None}
+    try:
+        return dataclasses.replace(RegistrationConfig(), **changes)
+    except InvalidArgumentError as error:
+        ap.error(str(error))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_pair_options(ap, ["3DMatch"])
@@ -113,14 +132,20 @@ def main(argv=None) -> int:
                     help="patch counts also run with the paper's score filter S > 0.2")
     ap.add_argument("--radius-scales", type=float, nargs="+", default=None, metavar="S",
                     help="also run every patch count with these patch radii side by side (multiples of the model's)")
+    ap.add_argument("--ransac-iterations", type=int, default=None, metavar="N",
+                    help="RANSAC's iteration cap for every setting (default: RegistrationConfig's, 100000)")
+    ap.add_argument("--ransac-confidence", type=float, default=None, metavar="C",
+                    help="RANSAC's confidence for every setting (default: RegistrationConfig's, 0.999)")
     ap.add_argument("--threads", type=int, default=1, help="threads for every setting (default 1)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    config = ransac_config(ap, args.ransac_iterations, args.ransac_confidence)
     scenes = scenes_of(args)
     print(f"scenes {', '.join(scenes)}; lists {', '.join(args.lists)}; {args.pairs} pairs each; threads {args.threads}; "
           f"load {os.getloadavg()[0]:.1f}")
     rows = run_curve(Path(args.data), scenes, args.lists, args.pairs, args.seeds, args.score_seeds, args.threads,
-                     fpfh=not args.no_fpfh, radius_scales=None if args.radius_scales is None else tuple(args.radius_scales))
+                     fpfh=not args.no_fpfh, radius_scales=None if args.radius_scales is None else tuple(args.radius_scales),
+                     config=config)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0
