@@ -123,7 +123,8 @@ class GraphiteExtractor:
         device: "cpu" (default), "cuda", "cuda:N" or "auto".
         batch_size: patches per forward pass; None (default): :data:`CPU_BATCH_SIZE` (128) on the
             CPU, where that keeps a batch in cache, and :data:`GPU_BATCH_SIZE` (512) on a GPU. It
-            bounds memory (about 0.5 MB per patch at n = 225); descriptors do not depend on it.
+            bounds memory (about 0.5 MB per patch at n = 225); descriptors depend on it only by float
+            rounding (under 1e-7).
         num_seeds: seeds when ``compute`` gets ``seeds=None`` (every point if the cloud is smaller).
         seed_method: "fps" (farthest point) or "random".
         seed: seeds the seed selection, so results are repeatable.
