@@ -198,8 +198,13 @@ def _competitor() -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
 
 
+#: Patches per cloud ``issue_ratios`` also times ``register`` at, beside the default (1000): the benchmark's
+#: 5000 and the default before it, 2000.
+OTHER_SEEDS = (5000, 2000)
+
+
 def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print, warm_up: bool = True,
-                 other_seeds: tuple[int, ...] = (5000, 2000),
+                 other_seeds: tuple[int, ...] = OTHER_SEEDS,
                  other_radius_scales: tuple[tuple[float, ...], ...] = ((1.0,),)) -> dict:
     """The three ratios of issue 12, measured in one run with Open3D side by side.
 
