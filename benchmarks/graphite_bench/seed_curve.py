@@ -12,10 +12,11 @@ trains.
 
     python -m graphite_bench.seed_curve [--pairs 12] [--lists 3DMatch 3DLoMatch] [--seeds 500 1000 2000]
         [--score-seeds 2000] [--radius-scales 1 0.75] [--ransac-iterations N] [--ransac-confidence C]
-        [--threads 1] [--scenes NAME ...] [--json F]
+        [--consistency-filter] [--threads 1] [--scenes NAME ...] [--json F]
 
 ``--ransac-iterations`` / ``--ransac-confidence`` change RANSAC's stopping criteria for every setting,
-FPFH's included (``RegistrationConfig.max_iteration`` / ``confidence``).
+FPFH's included (``RegistrationConfig.max_iteration`` / ``confidence``). ``--consistency-filter`` runs
+every setting twice, as it is and with ``RegistrationConfig.consistency_filter`` on (a row each).
 """
 
 from __future__ import annotations
@@ -61,9 +62,12 @@ def scenes_of(args: argparse.Namespace) -> list[str]:
 
 def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: int, seed_counts: list[int],
               score_seeds: list[int], threads: int, log=print, fpfh: bool = True,
-              radius_scales: tuple[float, ...] | None = None, config=None) -> list[dict]:
+              radius_scales: tuple[float, ...] | None = None, config=None, consistency_rows: bool = False) -> list[dict]:
     """One row per (setting, list): ``recall`` (mean over scenes), ``per_scene``, times, successes.
-    ``config``: the :class:`~graphite_features.RegistrationConfig` of every ``register`` call (None: the default)."""
+    ``config``: the :class:`~graphite_features.RegistrationConfig` of every ``register`` call (None: the default);
+    ``consistency_rows``: every setting also with ``consistency_filter=True`` (its name ending in ", filtered")."""
+    import dataclasses
+
     import graphite_features as gf
     from graphite_features.metrics import registration_success
 
@@ -86,6 +90,10 @@ def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: i
     if radius_scales is not None:
         settings += [(f"graphite {n} patches, radii x {' '.join(f'{r:g}' for r in radius_scales)}",
                       dict(features=ext.replace(num_seeds=n, radius_scales=radius_scales))) for n in seed_counts]
+    if consistency_rows:
+        filtered = dataclasses.replace(config or gf.RegistrationConfig(), consistency_filter=True)
+        settings = [row for name, options in settings
+                    for row in ((name, options), (f"{name}, filtered", dict(options, config=filtered)))]
     rows = []
     for name, options in settings:
         for list_name in lists:
@@ -95,7 +103,7 @@ def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: i
                 for i, j, T in pairs[scene, list_name]:
                     t0 = time.perf_counter()
                     result = gf.register(cloud(scene, j), cloud(scene, i), voxel_size=VOXEL, num_threads=threads,
-                                         viewpoint=(0.0, 0.0, 0.0), config=config, **options)
+                                         viewpoint=(0.0, 0.0, 0.0), **{"config": config, **options})
                     times.append(time.perf_counter() - t0)
                     ok.append(registration_success(result, T))
                 per_scene[scene], successes[scene] = float(np.mean(ok)), ok
@@ -136,6 +144,8 @@ def main(argv=None) -> int:
                     help="RANSAC's iteration cap for every setting (default: RegistrationConfig's, 100000)")
     ap.add_argument("--ransac-confidence", type=float, default=None, metavar="C",
                     help="RANSAC's confidence for every setting (default: RegistrationConfig's, 0.999)")
+    ap.add_argument("--consistency-filter", action="store_true",
+                    help="run every setting also with RegistrationConfig.consistency_filter on")
     ap.add_argument("--threads", type=int, default=1, help="threads for every setting (default 1)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -145,7 +155,7 @@ def main(argv=None) -> int:
           f"load {os.getloadavg()[0]:.1f}")
     rows = run_curve(Path(args.data), scenes, args.lists, args.pairs, args.seeds, args.score_seeds, args.threads,
                      fpfh=not args.no_fpfh, radius_scales=None if args.radius_scales is None else tuple(args.radius_scales),
-                     config=config)
+                     config=config, consistency_rows=args.consistency_filter)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0

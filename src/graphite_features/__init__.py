@@ -17,7 +17,7 @@ from .io import PointSet, read_point_cloud, to_open3d_feature
 from .matching import match
 from .model import GraphiteNet
 from .models import DEFAULT_MODEL, ModelSettings, list_models
-from .pipeline import describe_cloud, match_correspondences, pick_seeds, prepare_cloud, refine_icp, solve_ransac
+from .pipeline import describe_cloud, filter_consistent, match_correspondences, pick_seeds, prepare_cloud, refine_icp, solve_ransac
 from .registration import default_extractor, estimate_voxel_size, register
 from .weights import load_weights, save_weights
 
@@ -51,6 +51,7 @@ __all__ = [
     "describe_cloud",
     "describe_many",
     "estimate_voxel_size",
+    "filter_consistent",
     "match",
     "match_correspondences",
     "pick_seeds",

@@ -155,6 +155,11 @@ class RegistrationConfig:
             (3DLoMatch) and registration recall from 83.3 to 91.7 % and 31.4 to 37.2 % over one
             radius, for 1.7x the registration time; ``(1.0,)`` for graphite-objects. ``(1.0,)``:
             one radius, faster.
+        consistency_filter: before RANSAC, keep only the correspondences the best-supported pose of
+            the spatial-consistency filter explains (:func:`~graphite_features.pipeline.filter_consistent`,
+            second-order spatial compatibility after SC2-PCR); False (default): RANSAC sees every match.
+        consistency_distance_factor: that filter's compatibility and inlier distance = factor * voxel
+            (4: 0.1 m at 3DMatch's 2.5 cm, the 3DMatch inlier distance).
         ransac_distance_factor: RANSAC inlier distance = factor * voxel (tutorial: 1.5).
         icp_distance_factor: ICP correspondence distance = factor * voxel.
         max_iteration / confidence: RANSAC stopping criteria (Open3D defaults 100000, 0.999).
@@ -169,6 +174,8 @@ class RegistrationConfig:
     num_seeds: int = 5000
     graphite_num_seeds: int = 1000
     graphite_radius_scales: tuple[float, ...] | None = None
+    consistency_filter: bool = False
+    consistency_distance_factor: float = 4.0
     ransac_distance_factor: float = 1.5
     icp_distance_factor: float = 1.0
     max_iteration: int = 100_000
@@ -179,6 +186,10 @@ class RegistrationConfig:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if v is None and f.name in ("patch_radius_factor", "graphite_radius_scales"):
+                continue
+            if f.name == "consistency_filter":
+                if not isinstance(v, bool):
+                    raise InvalidArgumentError(f"RegistrationConfig.consistency_filter must be True or False, got {v!r}")
                 continue
             if f.name == "graphite_radius_scales":
                 if not isinstance(v, tuple):  # the config is frozen and hashable

@@ -8,6 +8,7 @@ results::
     seeds = pick_seeds(src_d, extractor)                   # the extractor's num_seeds, farthest points
     desc, where = describe_cloud(src_d, seeds, features=extractor, voxel_size=voxel)
     corres = match_correspondences(desc_s, where_s, desc_t, where_t)   # (K, 2) int32 point indices
+    corres = filter_consistent(src_d, tgt_d, corres, 4 * voxel)        # optional: the consistent ones
     result = solve_ransac(src_d, tgt_d, corres, 1.5 * voxel)          # Open3D correspondence RANSAC
     result = refine_icp(src_d, tgt_d, result.transformation, voxel)   # point-to-plane ICP
 """
@@ -22,6 +23,7 @@ import numpy as np
 import open3d as o3d
 
 from .config import RegistrationConfig
+from .consistency import consistent_correspondences
 from .errors import GraphiteWarning, InvalidArgumentError, check_positive
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
 from .io.conversion import PointSet, as_point_set, estimate_normals, orient_normals, to_legacy_point_cloud
@@ -212,6 +214,42 @@ def match_correspondences(source_descriptors: np.ndarray, source_indices: np.nda
     if len(pairs) < MIN_CORRESPONDENCES:
         raise RegistrationFailed(f"{len(pairs)} correspondences ({MIN_CORRESPONDENCES} needed)")
     return np.ascontiguousarray(np.stack([source_indices[pairs[:, 0]], target_indices[pairs[:, 1]]], axis=1), dtype=np.int32)
+
+
+def filter_consistent(source, target, correspondences: np.ndarray, distance: float, *, seed: int = 0) -> np.ndarray:
+    """The correspondences that the best-supported pose of the spatial-consistency filter explains.
+
+    :func:`~graphite_features.consistency.consistent_correspondences` fits a pose to a consensus set
+    of mutually compatible correspondences around each of a few seed correspondences and keeps the
+    pose with the most inliers; the rows within ``distance`` of it are returned for
+    :func:`solve_ransac`. ``register`` runs it when ``RegistrationConfig.consistency_filter`` is set.
+
+    Args:
+        source, target: prepared PointSets, legacy Open3D clouds or (N, 3) arrays.
+        correspondences: (K, 2) int (source point index, target point index), K >= 3.
+        distance: compatibility and inlier distance in the clouds' units.
+        seed: seeds the subsample of a set larger than
+            :data:`~graphite_features.consistency.MAX_CORRESPONDENCES`.
+
+    Returns:
+        (K', 2) int32 rows of ``correspondences``; all K of them when fewer than 3 are consistent.
+    """
+    corres = np.asarray(correspondences)
+    src, tgt = _points(source), _points(target)
+    if len(corres) < MIN_CORRESPONDENCES:
+        raise RegistrationFailed(f"{len(corres)} correspondences ({MIN_CORRESPONDENCES} needed)")
+    keep = consistent_correspondences(src[corres[:, 0]], tgt[corres[:, 1]], check_positive("distance", distance),
+                                      seed=seed).inliers
+    chosen = corres[keep] if keep.sum() >= MIN_CORRESPONDENCES else corres
+    return np.ascontiguousarray(chosen, dtype=np.int32)
+
+
+def _points(cloud) -> np.ndarray:
+    if isinstance(cloud, PointSet):
+        return cloud.points
+    if isinstance(cloud, o3d.geometry.PointCloud):
+        return np.asarray(cloud.points)
+    return np.asarray(cloud, dtype=np.float64)
 
 
 def _legacy(cloud) -> o3d.geometry.PointCloud:

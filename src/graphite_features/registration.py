@@ -26,6 +26,7 @@ from .pipeline import (
     TooFewPointsError,
     check_describe_options,
     describe_cloud,
+    filter_consistent,
     match_correspondences,
     pick_seeds,
     prepare_cloud,
@@ -219,7 +220,8 @@ def register(
     Pipeline (the stages of :mod:`graphite_features.pipeline`): voxel-downsample both clouds
     and give them normals (:func:`~graphite_features.pipeline.prepare_cloud`), pick
     farthest-point seeds, describe them with Graphite or FPFH (``describe_cloud``), match
-    descriptors (mutual nearest neighbours, ``match_correspondences``), Open3D
+    descriptors (mutual nearest neighbours, ``match_correspondences``), optionally keep the
+    spatially consistent matches (``filter_consistent``, with ``config.consistency_filter``), Open3D
     ``registration_ransac_based_on_correspondence`` with edge-length and distance checkers
     (``solve_ransac``), then point-to-plane ICP on the downsampled clouds (``refine_icp``).
 
@@ -319,6 +321,8 @@ def register(
             corres = match_correspondences(desc_s, kp_s, desc_t, kp_t, mutual=mutual_filter)
         except RegistrationFailed as exc:
             return _failed_result(f"registration failed: {exc}")
+        if cfg.consistency_filter:
+            corres = filter_consistent(src_d, tgt_d, corres, cfg.consistency_distance_factor * voxel, seed=seed)
         report("RANSAC", 0, 1)
         result = solve_ransac(src_d, tgt_d, corres, cfg.ransac_distance_factor * voxel, config=cfg, seed=seed)
         report("RANSAC", 1, 1)
