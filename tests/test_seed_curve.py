@@ -18,8 +18,9 @@ def test_spread_pairs_takes_both_ends_and_never_repeats():
 def test_run_curve_registers_real_pairs_and_means_over_scenes():
     data = data_path()
     rows = run_curve(data, ["3dmatch_redkitchen", "3dmatch_home_at"], ["3DMatch"], 1, [300], [], 1, log=lambda *_: None,
-                     fpfh=False)
-    (row,) = rows
+                     fpfh=False, consistency_factors=(4.0,))
+    row, filtered = rows
+    assert filtered["setting"] == "graphite 300 patches, filtered 4 v" and filtered["pairs"] == 2
     assert row["setting"] == "graphite 300 patches" and row["list"] == "3DMatch" and row["pairs"] == 2
     assert set(row["per_scene"]) == {"3dmatch_redkitchen", "3dmatch_home_at"}
     assert row["recall"] == np.mean(list(row["per_scene"].values()))
@@ -41,3 +42,17 @@ def test_ransac_options_change_only_the_stopping_criteria_and_refuse_bad_values(
             main(bad)
         assert exit_info.value.code == 2
     assert "max_iteration must be an integer >= 1" in capsys.readouterr().err
+
+
+def test_consistency_filter_factors_default_to_the_config_s_and_refuse_bad_ones(capsys):
+    import argparse
+
+    from graphite_bench.seed_curve import consistency_factors, main
+
+    ap = argparse.ArgumentParser()
+    assert consistency_factors(ap, None) == () and consistency_factors(ap, []) == (4.0,)
+    assert consistency_factors(ap, [4, 8]) == (4, 8)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--consistency-filter", "-1"])
+    assert exit_info.value.code == 2
+    assert "consistency_distance_factor" in capsys.readouterr().err

@@ -12,11 +12,12 @@ trains.
 
     python -m graphite_bench.seed_curve [--pairs 12] [--lists 3DMatch 3DLoMatch] [--seeds 500 1000 2000]
         [--score-seeds 2000] [--radius-scales 1 0.75] [--ransac-iterations N] [--ransac-confidence C]
-        [--consistency-filter] [--threads 1] [--scenes NAME ...] [--json F]
+        [--consistency-filter [F ...]] [--threads 1] [--scenes NAME ...] [--json F]
 
 ``--ransac-iterations`` / ``--ransac-confidence`` change RANSAC's stopping criteria for every setting,
-FPFH's included (``RegistrationConfig.max_iteration`` / ``confidence``). ``--consistency-filter`` runs
-every setting twice, as it is and with ``RegistrationConfig.consistency_filter`` on (a row each).
+FPFH's included (``RegistrationConfig.max_iteration`` / ``confidence``). ``--consistency-filter F ...`` runs
+every setting also with ``RegistrationConfig.consistency_filter`` on at each distance factor F (voxels;
+none given: the config's, 4), a row each.
 """
 
 from __future__ import annotations
@@ -62,10 +63,11 @@ def scenes_of(args: argparse.Namespace) -> list[str]:
 
 def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: int, seed_counts: list[int],
               score_seeds: list[int], threads: int, log=print, fpfh: bool = True,
-              radius_scales: tuple[float, ...] | None = None, config=None, consistency_rows: bool = False) -> list[dict]:
+              radius_scales: tuple[float, ...] | None = None, config=None, consistency_factors: tuple[float, ...] = ()) -> list[dict]:
     """One row per (setting, list): ``recall`` (mean over scenes), ``per_scene``, times, successes.
     ``config``: the :class:`~graphite_features.RegistrationConfig` of every ``register`` call (None: the default);
-    ``consistency_rows``: every setting also with ``consistency_filter=True`` (its name ending in ", filtered")."""
+    ``consistency_factors``: every setting also with ``consistency_filter=True`` at each of these
+    ``consistency_distance_factor`` values (its name ending in ", filtered F v")."""
     import dataclasses
 
     import graphite_features as gf
@@ -90,10 +92,11 @@ def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: i
     if radius_scales is not None:
         settings += [(f"graphite {n} patches, radii x {' '.join(f'{r:g}' for r in radius_scales)}",
                       dict(features=ext.replace(num_seeds=n, radius_scales=radius_scales))) for n in seed_counts]
-    if consistency_rows:
-        filtered = dataclasses.replace(config or gf.RegistrationConfig(), consistency_filter=True)
+    if consistency_factors:
+        filtered = [(f, dataclasses.replace(config or gf.RegistrationConfig(), consistency_filter=True,
+                                            consistency_distance_factor=f)) for f in consistency_factors]
         settings = [row for name, options in settings
-                    for row in ((name, options), (f"{name}, filtered", dict(options, config=filtered)))]
+                    for row in [(name, options)] + [(f"{name}, filtered {f:g} v", dict(options, config=c)) for f, c in filtered]]
     rows = []
     for name, options in settings:
         for list_name in lists:
@@ -131,6 +134,22 @@ def ransac_config(ap: argparse.ArgumentParser, iterations: int | None, confidenc
         ap.error(str(error))
 
 
+def consistency_factors(ap: argparse.ArgumentParser, given: list[float] | None) -> tuple[float, ...]:
+    """``--consistency-filter``'s distance factors: () when absent, the config's default when given bare."""
+    from graphite_features import RegistrationConfig
+    from graphite_features.errors import InvalidArgumentError
+
+    if given is None:
+        return ()
+    factors = tuple(given) or (RegistrationConfig().consistency_distance_factor,)
+    for f in factors:
+        try:
+            RegistrationConfig(consistency_distance_factor=f)
+        except InvalidArgumentError as error:
+            ap.error(str(error))
+    return factors
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_pair_options(ap, ["3DMatch"])
@@ -144,8 +163,9 @@ def main(argv=None) -> int:
                     help="RANSAC's iteration cap for every setting (default: RegistrationConfig's, 100000)")
     ap.add_argument("--ransac-confidence", type=float, default=None, metavar="C",
                     help="RANSAC's confidence for every setting (default: RegistrationConfig's, 0.999)")
-    ap.add_argument("--consistency-filter", action="store_true",
-                    help="run every setting also with RegistrationConfig.consistency_filter on")
+    ap.add_argument("--consistency-filter", type=float, nargs="*", default=None, metavar="F",
+                    help="run every setting also with RegistrationConfig.consistency_filter on, at each distance "
+                         "factor F in voxels (none given: the config's)")
     ap.add_argument("--threads", type=int, default=1, help="threads for every setting (default 1)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -155,7 +175,7 @@ def main(argv=None) -> int:
           f"load {os.getloadavg()[0]:.1f}")
     rows = run_curve(Path(args.data), scenes, args.lists, args.pairs, args.seeds, args.score_seeds, args.threads,
                      fpfh=not args.no_fpfh, radius_scales=None if args.radius_scales is None else tuple(args.radius_scales),
-                     config=config, consistency_rows=args.consistency_filter)
+                     config=config, consistency_factors=consistency_factors(ap, args.consistency_filter))
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0
