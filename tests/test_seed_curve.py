@@ -18,10 +18,10 @@ def test_spread_pairs_takes_both_ends_and_never_repeats():
 def test_run_curve_registers_real_pairs_and_means_over_scenes():
     data = data_path()
     rows = run_curve(data, ["3dmatch_redkitchen", "3dmatch_home_at"], ["3DMatch"], 1, [300], [], 1, log=lambda *_: None,
-                     fpfh=False, consistency_factors=(4.0,))
+                     fpfh=False, consistency_factors=(4.0,), mutual=False)
     row, filtered = rows
-    assert filtered["setting"] == "graphite 300 patches, filtered 4 v" and filtered["pairs"] == 2
-    assert row["setting"] == "graphite 300 patches" and row["list"] == "3DMatch" and row["pairs"] == 2
+    assert filtered["setting"] == "graphite 300 patches, filtered 4 v, one-way" and filtered["pairs"] == 2
+    assert row["setting"] == "graphite 300 patches, one-way" and row["list"] == "3DMatch" and row["pairs"] == 2
     assert set(row["per_scene"]) == {"3dmatch_redkitchen", "3dmatch_home_at"}
     assert row["recall"] == np.mean(list(row["per_scene"].values()))
     assert all(isinstance(ok, bool) for oks in row["successes"].values() for ok in oks)

@@ -12,12 +12,13 @@ trains.
 
     python -m graphite_bench.seed_curve [--pairs 12] [--lists 3DMatch 3DLoMatch] [--seeds 500 1000 2000]
         [--score-seeds 2000] [--radius-scales 1 0.75] [--ransac-iterations N] [--ransac-confidence C]
-        [--consistency-filter [F ...]] [--threads 1] [--scenes NAME ...] [--json F]
+        [--consistency-filter [F ...]] [--one-way] [--threads 1] [--scenes NAME ...] [--json F]
 
 ``--ransac-iterations`` / ``--ransac-confidence`` change RANSAC's stopping criteria for every setting,
 FPFH's included (``RegistrationConfig.max_iteration`` / ``confidence``). ``--consistency-filter F ...`` runs
 every setting also with ``RegistrationConfig.consistency_filter`` on at each distance factor F (voxels;
-none given: the config's, 4), a row each.
+none given: the config's, 4), a row each. ``--one-way`` runs every setting on one-way matches instead of
+mutual ones (``register(mutual_filter=False)``).
 """
 
 from __future__ import annotations
@@ -63,11 +64,12 @@ def scenes_of(args: argparse.Namespace) -> list[str]:
 
 def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: int, seed_counts: list[int],
               score_seeds: list[int], threads: int, log=print, fpfh: bool = True,
-              radius_scales: tuple[float, ...] | None = None, config=None, consistency_factors: tuple[float, ...] = ()) -> list[dict]:
+              radius_scales: tuple[float, ...] | None = None, config=None, consistency_factors: tuple[float, ...] = (), mutual: bool = True) -> list[dict]:
     """One row per (setting, list): ``recall`` (mean over scenes), ``per_scene``, times, successes.
     ``config``: the :class:`~graphite_features.RegistrationConfig` of every ``register`` call (None: the default);
     ``consistency_factors``: every setting also with ``consistency_filter=True`` at each of these
-    ``consistency_distance_factor`` values (its name ending in ", filtered F v")."""
+    ``consistency_distance_factor`` values (its name ending in ", filtered F v"); ``mutual``: ``register``'s
+    ``mutual_filter`` for every setting (False: names end in ", one-way")."""
     import dataclasses
 
     import graphite_features as gf
@@ -97,6 +99,8 @@ def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: i
                                             consistency_distance_factor=f)) for f in consistency_factors]
         settings = [row for name, options in settings
                     for row in [(name, options)] + [(f"{name}, filtered {f:g} v", dict(options, config=c)) for f, c in filtered]]
+    if not mutual:
+        settings = [(f"{name}, one-way", dict(options, mutual_filter=False)) for name, options in settings]
     rows = []
     for name, options in settings:
         for list_name in lists:
@@ -166,6 +170,7 @@ def main(argv=None) -> int:
     ap.add_argument("--consistency-filter", type=float, nargs="*", default=None, metavar="F",
                     help="run every setting also with RegistrationConfig.consistency_filter on, at each distance "
                          "factor F in voxels (none given: the config's)")
+    ap.add_argument("--one-way", action="store_true", help="one-way matches for every setting (mutual_filter=False)")
     ap.add_argument("--threads", type=int, default=1, help="threads for every setting (default 1)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -175,7 +180,7 @@ def main(argv=None) -> int:
           f"load {os.getloadavg()[0]:.1f}")
     rows = run_curve(Path(args.data), scenes, args.lists, args.pairs, args.seeds, args.score_seeds, args.threads,
                      fpfh=not args.no_fpfh, radius_scales=None if args.radius_scales is None else tuple(args.radius_scales),
-                     config=config, consistency_factors=consistency_factors(ap, args.consistency_filter))
+                     config=config, consistency_factors=consistency_factors(ap, args.consistency_filter), mutual=not args.one_way)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0
