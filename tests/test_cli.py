@@ -330,3 +330,17 @@ def test_register_radius_scales_reach_the_registration_config(capsys, monkeypatc
     assert calls[1]["config"] is None  # no flag: register's own defaults
     status, _, err = run(capsys, "register", src, ref, "--radius-scales", "1", "0")
     assert status == 1 and "graphite_radius_scales" in err and "Traceback" not in err
+
+
+def test_register_consistency_filter_flag_turns_the_filter_on_and_off(capsys, monkeypatch, pair):
+    import open3d as o3d
+
+    from graphite_features import registration
+
+    calls = []
+    monkeypatch.setattr(registration, "register", lambda *a, **kw: calls.append(kw) or
+                        o3d.pipelines.registration.RegistrationResult())
+    src, ref, _ = pair
+    run(capsys, "register", src, ref, "--consistency-filter", "-q")
+    run(capsys, "register", src, ref, "--no-consistency-filter", "-q")
+    assert [c["config"].consistency_filter for c in calls] == [True, False]

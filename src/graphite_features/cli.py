@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .config import RegistrationConfig
 from .errors import GraphiteError, GraphiteWarning, InvalidArgumentError, WeightsError
 
 #: Exit status of a registration or demo run that did not succeed (fitness 0 / ground-truth check).
@@ -165,11 +166,11 @@ def read_pairs_file(path) -> list[tuple[str, str]]:
 
 def _register_options(args) -> dict:
     """``register``'s keywords from the register command's flags (``device`` aside: see :func:`_cmd_register`)."""
-    from .config import RegistrationConfig
-
     changes = {} if args.num_seeds is None else dict(num_seeds=args.num_seeds, graphite_num_seeds=args.num_seeds)
     if args.radius_scales is not None:
         changes["graphite_radius_scales"] = tuple(args.radius_scales)
+    if args.consistency_filter is not None:
+        changes["consistency_filter"] = args.consistency_filter
     config = RegistrationConfig(**changes) if changes else None
     both = args.viewpoint
     viewpoint = both if args.source_viewpoint is None and args.target_viewpoint is None else (
@@ -396,6 +397,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--radius-scales", type=float, nargs="+", default=None, metavar="S",
                    help="Graphite: describe at these multiples of the model's patch radius, side by side (default: "
                         "the model's own, 1 0.75 0.5 for graphite-scans; 1: one radius, faster)")
+    p.add_argument("--consistency-filter", action=argparse.BooleanOptionalAction, default=None,
+                   help="keep only the spatially consistent matches before RANSAC (default: "
+                        f"{'on' if RegistrationConfig().consistency_filter else 'off'})")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")
     p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="sensor position shared by both clouds' coordinates (0 0 0 for scans in their sensor's frame): patch "
