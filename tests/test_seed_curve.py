@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from conftest import data_path
 
-from graphite_bench.seed_curve import run_curve, spread_pairs
+from graphite_bench.seed_curve import curve_settings, run_curve, spread_pairs
 
 
 def test_spread_pairs_takes_both_ends_and_never_repeats():
@@ -12,6 +12,21 @@ def test_spread_pairs_takes_both_ends_and_never_repeats():
     assert spread_pairs(list(range(4)), 10) == [0, 1, 2, 3]
     picked = spread_pairs(list(range(506)), 12)
     assert len(set(picked)) == 12 and picked[0] == 0 and picked[-1] == 505
+
+
+def test_settings_run_fpfh_first_and_filtered_only_drops_graphite_s_unfiltered_rows():
+    import graphite_features as gf
+
+    ext = gf.GraphiteExtractor(num_seeds=10)
+    names = [name for name, _ in curve_settings(ext, [1000, 1250], [], consistency_factors=(4.0,))]
+    assert names == ["fpfh (5 voxels)", "fpfh (5 voxels), filtered 4 v", "graphite 1000 patches",
+                     "graphite 1000 patches, filtered 4 v", "graphite 1250 patches", "graphite 1250 patches, filtered 4 v"]
+    rows = curve_settings(ext, [1250], [], consistency_factors=(4.0, 8.0), filtered_only=True)
+    assert [name for name, _ in rows] == ["fpfh (5 voxels)", "fpfh (5 voxels), filtered 4 v", "fpfh (5 voxels), filtered 8 v",
+                                          "graphite 1250 patches, filtered 4 v", "graphite 1250 patches, filtered 8 v"]
+    config = rows[-1][1]["config"]
+    assert config.consistency_filter and config.consistency_distance_factor == 8.0
+    assert rows[-1][1]["features"].num_seeds == 1250
 
 
 @pytest.mark.slow

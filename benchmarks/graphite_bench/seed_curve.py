@@ -12,12 +12,13 @@ trains.
 
     python -m graphite_bench.seed_curve [--pairs 12] [--lists 3DMatch 3DLoMatch] [--seeds 500 1000 2000]
         [--score-seeds 2000] [--radius-scales 1 0.75] [--ransac-iterations N] [--ransac-confidence C]
-        [--consistency-filter [F ...]] [--one-way] [--threads 1] [--scenes NAME ...] [--json F]
+        [--consistency-filter [F ...] [--filtered-only]] [--one-way] [--threads 1] [--scenes NAME ...] [--json F]
 
 ``--ransac-iterations`` / ``--ransac-confidence`` change RANSAC's stopping criteria for every setting,
 FPFH's included (``RegistrationConfig.max_iteration`` / ``confidence``). ``--consistency-filter F ...`` runs
 every setting also with ``RegistrationConfig.consistency_filter`` on at each distance factor F (voxels;
-none given: the config's, 4), a row each. ``--one-way`` runs every setting on one-way matches instead of
+none given: the config's, 4), a row each; ``--filtered-only`` drops the unfiltered rows of the Graphite
+settings. ``--one-way`` runs every setting on one-way matches instead of
 mutual ones (``register(mutual_filter=False)``).
 """
 
@@ -62,16 +63,43 @@ def scenes_of(args: argparse.Namespace) -> list[str]:
     return scenes
 
 
+def curve_settings(ext, seed_counts: list[int], score_seeds: list[int], *, fpfh: bool = True,
+                   radius_scales: tuple[float, ...] | None = None, config=None,
+                   consistency_factors: tuple[float, ...] = (), mutual: bool = True,
+                   filtered_only: bool = False) -> list[tuple[str, dict]]:
+    """(name, ``register`` keyword arguments) of every row of :func:`run_curve`, in run order; ``ext``: the
+    Graphite extractor the patch counts are set on."""
+    import dataclasses
+
+    import graphite_features as gf
+
+    settings = [("fpfh (5 voxels)", dict(features="fpfh"))] if fpfh else []
+    settings += [(f"graphite {n} patches", dict(features=ext.replace(num_seeds=n))) for n in seed_counts]
+    settings += [(f"graphite {n} patches, S > 0.2", dict(features=ext.replace(num_seeds=n), min_score=0.2))
+                 for n in score_seeds]
+    if radius_scales is not None:
+        settings += [(f"graphite {n} patches, radii x {' '.join(f'{r:g}' for r in radius_scales)}",
+                      dict(features=ext.replace(num_seeds=n, radius_scales=radius_scales))) for n in seed_counts]
+    if consistency_factors:
+        filtered = [(f, dataclasses.replace(config or gf.RegistrationConfig(), consistency_filter=True,
+                                            consistency_distance_factor=f)) for f in consistency_factors]
+        settings = [row for name, options in settings
+                    for row in ([] if filtered_only and name.startswith("graphite") else [(name, options)])
+                    + [(f"{name}, filtered {f:g} v", dict(options, config=c)) for f, c in filtered]]
+    if not mutual:
+        settings = [(f"{name}, one-way", dict(options, mutual_filter=False)) for name, options in settings]
+    return settings
+
+
 def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: int, seed_counts: list[int],
               score_seeds: list[int], threads: int, log=print, fpfh: bool = True,
-              radius_scales: tuple[float, ...] | None = None, config=None, consistency_factors: tuple[float, ...] = (), mutual: bool = True) -> list[dict]:
+              radius_scales: tuple[float, ...] | None = None, config=None, consistency_factors: tuple[float, ...] = (), mutual: bool = True,
+              filtered_only: bool = False) -> list[dict]:
     """One row per (setting, list): ``recall`` (mean over scenes), ``per_scene``, times, successes.
     ``config``: the :class:`~graphite_features.RegistrationConfig` of every ``register`` call (None: the default);
     ``consistency_factors``: every setting also with ``consistency_filter=True`` at each of these
-    ``consistency_distance_factor`` values (its name ending in ", filtered F v"); ``mutual``: ``register``'s
-    ``mutual_filter`` for every setting (False: names end in ", one-way")."""
-    import dataclasses
-
+    ``consistency_distance_factor`` values (its name ending in ", filtered F v"; ``filtered_only``: the
+    Graphite settings without their unfiltered rows); ``mutual``: ``register``'s ``mutual_filter`` for every setting (False: names end in ", one-way")."""
     import graphite_features as gf
     from graphite_features.metrics import registration_success
 
@@ -86,21 +114,9 @@ def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: i
 
     pairs = {(scene, name): spread_pairs(read_gt_log(Path(data) / SCANS / scene / name / "gt.log"), pairs_per_list)
              for scene in scenes for name in lists}
-    ext = gf.default_extractor(VOXEL, num_threads=threads)
-    settings = [("fpfh (5 voxels)", dict(features="fpfh"))] if fpfh else []
-    settings += [(f"graphite {n} patches", dict(features=ext.replace(num_seeds=n))) for n in seed_counts]
-    settings += [(f"graphite {n} patches, S > 0.2", dict(features=ext.replace(num_seeds=n), min_score=0.2))
-                 for n in score_seeds]
-    if radius_scales is not None:
-        settings += [(f"graphite {n} patches, radii x {' '.join(f'{r:g}' for r in radius_scales)}",
-                      dict(features=ext.replace(num_seeds=n, radius_scales=radius_scales))) for n in seed_counts]
-    if consistency_factors:
-        filtered = [(f, dataclasses.replace(config or gf.RegistrationConfig(), consistency_filter=True,
-                                            consistency_distance_factor=f)) for f in consistency_factors]
-        settings = [row for name, options in settings
-                    for row in [(name, options)] + [(f"{name}, filtered {f:g} v", dict(options, config=c)) for f, c in filtered]]
-    if not mutual:
-        settings = [(f"{name}, one-way", dict(options, mutual_filter=False)) for name, options in settings]
+    settings = curve_settings(gf.default_extractor(VOXEL, num_threads=threads), seed_counts, score_seeds, fpfh=fpfh,
+                              radius_scales=radius_scales, config=config, consistency_factors=consistency_factors,
+                              mutual=mutual, filtered_only=filtered_only)
     rows = []
     for name, options in settings:
         for list_name in lists:
@@ -170,6 +186,8 @@ def main(argv=None) -> int:
     ap.add_argument("--consistency-filter", type=float, nargs="*", default=None, metavar="F",
                     help="run every setting also with RegistrationConfig.consistency_filter on, at each distance "
                          "factor F in voxels (none given: the config's)")
+    ap.add_argument("--filtered-only", action="store_true",
+                    help="with --consistency-filter: only the filtered rows of the Graphite settings (FPFH keeps both)")
     ap.add_argument("--one-way", action="store_true", help="one-way matches for every setting (mutual_filter=False)")
     ap.add_argument("--threads", type=int, default=1, help="threads for every setting (default 1)")
     ap.add_argument("--json", default=None)
@@ -180,7 +198,8 @@ def main(argv=None) -> int:
           f"load {os.getloadavg()[0]:.1f}")
     rows = run_curve(Path(args.data), scenes, args.lists, args.pairs, args.seeds, args.score_seeds, args.threads,
                      fpfh=not args.no_fpfh, radius_scales=None if args.radius_scales is None else tuple(args.radius_scales),
-                     config=config, consistency_factors=consistency_factors(ap, args.consistency_filter), mutual=not args.one_way)
+                     config=config, consistency_factors=consistency_factors(ap, args.consistency_filter), mutual=not args.one_way,
+                     filtered_only=args.filtered_only)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0
