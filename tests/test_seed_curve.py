@@ -26,6 +26,9 @@ def test_settings_run_fpfh_first_and_filtered_only_drops_graphite_s_unfiltered_r
                                           "graphite 1250 patches, filtered 4 v", "graphite 1250 patches, filtered 8 v"]
     config = rows[-1][1]["config"]
     assert config.consistency_filter and config.consistency_distance_factor == 8.0
+    on = gf.RegistrationConfig(consistency_filter=True, max_iteration=7)
+    plain = dict(curve_settings(ext, [1000], [], config=on))["graphite 1000 patches"]["config"]
+    assert not plain.consistency_filter and plain.max_iteration == 7  # unnamed rows run unfiltered, other settings kept
     assert rows[-1][1]["features"].num_seeds == 1250
 
 

@@ -73,16 +73,19 @@ def curve_settings(ext, seed_counts: list[int], score_seeds: list[int], *, fpfh:
 
     import graphite_features as gf
 
-    settings = [("fpfh (5 voxels)", dict(features="fpfh"))] if fpfh else []
-    settings += [(f"graphite {n} patches", dict(features=ext.replace(num_seeds=n))) for n in seed_counts]
-    settings += [(f"graphite {n} patches, S > 0.2", dict(features=ext.replace(num_seeds=n), min_score=0.2))
+    base = config or gf.RegistrationConfig()
+    plain = dataclasses.replace(base, consistency_filter=False)  # rows not named "filtered" are not, whatever the default
+    settings = [("fpfh (5 voxels)", dict(features="fpfh", config=plain))] if fpfh else []
+    settings += [(f"graphite {n} patches", dict(features=ext.replace(num_seeds=n), config=plain)) for n in seed_counts]
+    settings += [(f"graphite {n} patches, S > 0.2", dict(features=ext.replace(num_seeds=n), min_score=0.2, config=plain))
                  for n in score_seeds]
     if radius_scales is not None:
         settings += [(f"graphite {n} patches, radii x {' '.join(f'{r:g}' for r in radius_scales)}",
-                      dict(features=ext.replace(num_seeds=n, radius_scales=radius_scales))) for n in seed_counts]
+                      dict(features=ext.replace(num_seeds=n, radius_scales=radius_scales), config=plain))
+                     for n in seed_counts]
     if consistency_factors:
-        filtered = [(f, dataclasses.replace(config or gf.RegistrationConfig(), consistency_filter=True,
-                                            consistency_distance_factor=f)) for f in consistency_factors]
+        filtered = [(f, dataclasses.replace(base, consistency_filter=True, consistency_distance_factor=f))
+                    for f in consistency_factors]
         settings = [row for name, options in settings
                     for row in ([] if filtered_only and name.startswith("graphite") else [(name, options)])
                     + [(f"{name}, filtered {f:g} v", dict(options, config=c)) for f, c in filtered]]
@@ -126,7 +129,7 @@ def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: i
                 for i, j, T in pairs[scene, list_name]:
                     t0 = time.perf_counter()
                     result = gf.register(cloud(scene, j), cloud(scene, i), voxel_size=VOXEL, num_threads=threads,
-                                         viewpoint=(0.0, 0.0, 0.0), **{"config": config, **options})
+                                         viewpoint=(0.0, 0.0, 0.0), **options)
                     times.append(time.perf_counter() - t0)
                     ok.append(registration_success(result, T))
                 per_scene[scene], successes[scene] = float(np.mean(ok)), ok
