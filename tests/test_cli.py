@@ -342,5 +342,7 @@ def test_register_consistency_filter_flag_turns_the_filter_on_and_off(capsys, mo
                         o3d.pipelines.registration.RegistrationResult())
     src, ref, _ = pair
     run(capsys, "register", src, ref, "--consistency-filter", "-q")
-    run(capsys, "register", src, ref, "--no-consistency-filter", "-q")
-    assert [c["config"].consistency_filter for c in calls] == [True, False]
+    run(capsys, "register", src, ref, "--no-consistency-filter", "--mutual-filter", "-q")
+    run(capsys, "register", src, ref, "--no-mutual-filter", "-q")
+    assert [c["config"].consistency_filter for c in calls[:2]] == [True, False] and calls[2]["config"] is None
+    assert [c["mutual_filter"] for c in calls] == [None, True, False]  # None: register's own choice

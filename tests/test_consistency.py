@@ -101,3 +101,23 @@ def test_register_with_the_filter_registers_the_real_pair():
     result = gf.register(src, ref, 0.025, features="fpfh", viewpoint=(0, 0, 0), config=cfg, num_threads=1)
     assert _rotation_error_deg(np.asarray(result.transformation), pose) < 5.0
     assert np.linalg.norm(np.asarray(result.transformation)[:3, 3] - pose[:3, 3]) < 0.1
+
+
+def test_register_matches_one_way_only_for_filtered_graphite_unless_told(monkeypatch):
+    from graphite_features import registration
+
+    seen = []
+    real = registration.match_correspondences
+    monkeypatch.setattr(registration, "match_correspondences",
+                        lambda *a, mutual: seen.append(mutual) or real(*a, mutual=mutual))
+    rng = np.random.default_rng(0)
+    cloud = rng.uniform(0, 1, (600, 3))
+    few = gf.RegistrationConfig(num_seeds=60, graphite_num_seeds=40)
+    off = dataclasses.replace(few, consistency_filter=False)
+    for features, config, mutual_filter in [("graphite", few, None), ("fpfh", few, None), ("graphite", off, None),
+                                            ("graphite", few, True), ("fpfh", few, False)]:
+        gf.register(cloud, cloud, 0.05, features=features, config=config, mutual_filter=mutual_filter, icp=False,
+                    num_threads=1)
+    assert seen == [False, True, True, True, False]
+    with pytest.raises(gf.InvalidArgumentError, match="mutual_filter must be True, False or None"):
+        gf.register(cloud, cloud, 0.05, mutual_filter="yes")

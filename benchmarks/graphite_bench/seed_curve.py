@@ -89,8 +89,8 @@ def curve_settings(ext, seed_counts: list[int], score_seeds: list[int], *, fpfh:
         settings = [row for name, options in settings
                     for row in ([] if filtered_only and name.startswith("graphite") else [(name, options)])
                     + [(f"{name}, filtered {f:g} v", dict(options, config=c)) for f, c in filtered]]
-    if not mutual:
-        settings = [(f"{name}, one-way", dict(options, mutual_filter=False)) for name, options in settings]
+    suffix = "" if mutual else ", one-way"
+    settings = [(f"{name}{suffix}", dict(options, mutual_filter=mutual)) for name, options in settings]
     return settings
 
 

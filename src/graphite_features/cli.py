@@ -177,7 +177,8 @@ def _register_options(args) -> dict:
         args.source_viewpoint if args.source_viewpoint is not None else both,
         args.target_viewpoint if args.target_viewpoint is not None else both)
     return dict(features="fpfh" if args.features == "fpfh" else args.weights or "graphite", config=config,
-                icp=not args.no_icp, seed=args.seed, num_threads=args.threads, viewpoint=viewpoint)
+                icp=not args.no_icp, seed=args.seed, num_threads=args.threads, viewpoint=viewpoint,
+                mutual_filter=args.mutual_filter)
 
 
 def _cmd_register_many(args) -> int:
@@ -400,6 +401,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--consistency-filter", action=argparse.BooleanOptionalAction, default=None,
                    help="keep only the spatially consistent matches before RANSAC (default: "
                         f"{'on' if RegistrationConfig().consistency_filter else 'off'})")
+    p.add_argument("--mutual-filter", action=argparse.BooleanOptionalAction, default=None,
+                   help="match mutual nearest neighbours only, or every patch's nearest (default: one-way for Graphite "
+                        "with the consistency filter, mutual otherwise)")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")
     p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="sensor position shared by both clouds' coordinates (0 0 0 for scans in their sensor's frame): patch "

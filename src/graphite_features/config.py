@@ -157,7 +157,10 @@ class RegistrationConfig:
             one radius, faster.
         consistency_filter: before RANSAC, keep only the correspondences the best-supported pose of
             the spatial-consistency filter explains (:func:`~graphite_features.pipeline.filter_consistent`,
-            second-order spatial compatibility after SC2-PCR); False (default): RANSAC sees every match.
+            second-order spatial compatibility after SC2-PCR); True (default). On 90 validation pairs a
+            list it raised Graphite (1000 patches, one-way matches) from 96.7 / 45.6 % to 97.8 / 56.7 %
+            registration recall (3DMatch / 3DLoMatch) and FPFH (mutual matches) from 75.6 / 18.9 % to
+            90.0 / 55.6 %, at no more time (docs/benchmarks.md). False: RANSAC sees every match.
         consistency_distance_factor: that filter's compatibility and inlier distance = factor * voxel
             (4: 0.1 m at 3DMatch's 2.5 cm, the 3DMatch inlier distance).
         ransac_distance_factor: RANSAC inlier distance = factor * voxel (tutorial: 1.5).
@@ -174,7 +177,7 @@ class RegistrationConfig:
     num_seeds: int = 5000
     graphite_num_seeds: int = 1000
     graphite_radius_scales: tuple[float, ...] | None = None
-    consistency_filter: bool = False
+    consistency_filter: bool = True
     consistency_distance_factor: float = 4.0
     ransac_distance_factor: float = 1.5
     icp_distance_factor: float = 1.0

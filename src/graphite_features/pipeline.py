@@ -1,6 +1,6 @@
 """The stages of :func:`~graphite_features.register`, one public function each.
 
-``register`` is these five calls in order; code that needs one stage alone (scoring matches
+``register`` is these calls in order; code that needs one stage alone (scoring matches
 without RANSAC, timing each stage, a custom solver) calls them directly and gets the same
 results::
 
@@ -8,7 +8,7 @@ results::
     seeds = pick_seeds(src_d, extractor)                   # the extractor's num_seeds, farthest points
     desc, where = describe_cloud(src_d, seeds, features=extractor, voxel_size=voxel)
     corres = match_correspondences(desc_s, where_s, desc_t, where_t)   # (K, 2) int32 point indices
-    corres = filter_consistent(src_d, tgt_d, corres, 4 * voxel)        # optional: the consistent ones
+    corres = filter_consistent(src_d, tgt_d, corres, 4 * voxel)        # the consistent ones (config switch)
     result = solve_ransac(src_d, tgt_d, corres, 1.5 * voxel)          # Open3D correspondence RANSAC
     result = refine_icp(src_d, tgt_d, result.transformation, voxel)   # point-to-plane ICP
 """
@@ -222,7 +222,7 @@ def filter_consistent(source, target, correspondences: np.ndarray, distance: flo
     :func:`~graphite_features.consistency.consistent_correspondences` fits a pose to a consensus set
     of mutually compatible correspondences around each of a few seed correspondences and keeps the
     pose with the most inliers; the rows within ``distance`` of it are returned for
-    :func:`solve_ransac`. ``register`` runs it when ``RegistrationConfig.consistency_filter`` is set.
+    :func:`solve_ransac`. ``register`` runs it unless ``RegistrationConfig.consistency_filter`` is off.
 
     Args:
         source, target: prepared PointSets, legacy Open3D clouds or (N, 3) arrays.

@@ -207,7 +207,7 @@ def register(
     features="graphite",
     icp: bool = True,
     seed: int = 0,
-    mutual_filter: bool = True,
+    mutual_filter: bool | None = None,
     min_score: float | None = None,
     anchor: str = "seeds",
     viewpoint=None,
@@ -220,8 +220,8 @@ def register(
     Pipeline (the stages of :mod:`graphite_features.pipeline`): voxel-downsample both clouds
     and give them normals (:func:`~graphite_features.pipeline.prepare_cloud`), pick
     farthest-point seeds, describe them with Graphite or FPFH (``describe_cloud``), match
-    descriptors (mutual nearest neighbours, ``match_correspondences``), optionally keep the
-    spatially consistent matches (``filter_consistent``, with ``config.consistency_filter``), Open3D
+    descriptors (nearest neighbours, ``match_correspondences``), keep the spatially consistent
+    matches (``filter_consistent``, unless ``config.consistency_filter`` is off), Open3D
     ``registration_ransac_based_on_correspondence`` with edge-length and distance checkers
     (``solve_ransac``), then point-to-plane ICP on the downsampled clouds (``refine_icp``).
 
@@ -249,8 +249,12 @@ def register(
         icp: refine with point-to-plane ICP.
         seed: seeds the seed selection and RANSAC. Results repeat for a given seed: RANSAC runs
             single-threaded with Open3D's RNG seeded (see :func:`~graphite_features.pipeline.reproducible_open3d`).
-        mutual_filter: keep only mutual nearest-neighbour matches. With fewer than 3 of them,
-            ``register`` falls back to the one-way matches and says so with a GraphiteWarning.
+        mutual_filter: True keeps only mutual nearest-neighbour matches (with fewer than 3 of them
+            ``register`` falls back to the one-way matches and says so with a GraphiteWarning);
+            False keeps every source patch's nearest match. None (default): one-way for Graphite
+            features when ``config.consistency_filter`` is on (the default), mutual otherwise (FPFH,
+            or the filter off): on the validation scenes each of these registered the most pairs
+            (docs/benchmarks.md, "The filter on one-way matches").
         min_score: keep only Graphite patches whose score exceeds it (the paper uses 0.2); refused
             with ``features="fpfh"`` (FPFH has no score).
         anchor: where a Graphite correspondence is placed: "seeds" (the patch centre the
@@ -288,6 +292,10 @@ def register(
     """
     cfg = config or RegistrationConfig()
     check_features(features)
+    if mutual_filter is not None and not isinstance(mutual_filter, bool):
+        raise InvalidArgumentError(f"mutual_filter must be True, False or None, got {mutual_filter!r}")
+    is_fpfh = isinstance(features, str) and features == "fpfh"
+    mutual = mutual_filter if mutual_filter is not None else not (cfg.consistency_filter and not is_fpfh)
     check_describe_options(features, min_score, anchor)
     sensors = _viewpoints(viewpoint)
     src = as_point_set(source, name="source", min_points=MIN_CLOUD_POINTS)
@@ -318,7 +326,7 @@ def register(
             return _failed_result(f"registration failed: {len(desc_s)} source and {len(desc_t)} target patches have a score "
                                   f"above min_score={min_score} (3 needed in each); lower min_score")
         try:
-            corres = match_correspondences(desc_s, kp_s, desc_t, kp_t, mutual=mutual_filter)
+            corres = match_correspondences(desc_s, kp_s, desc_t, kp_t, mutual=mutual)
         except RegistrationFailed as exc:
             return _failed_result(f"registration failed: {exc}")
         if cfg.consistency_filter:
