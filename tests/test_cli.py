@@ -345,4 +345,4 @@ def test_register_consistency_filter_flag_turns_the_filter_on_and_off(capsys, mo
     run(capsys, "register", src, ref, "--no-consistency-filter", "--mutual-filter", "-q")
     run(capsys, "register", src, ref, "--no-mutual-filter", "-q")
     assert [c["config"].consistency_filter for c in calls[:2]] == [True, False] and calls[2]["config"] is None
-    assert [c["mutual_filter"] for c in calls] == [None, True, False]  # None: register's own choice
+    assert [c.get("mutual_filter") for c in calls] == [None, True, False]  # not given: register's default

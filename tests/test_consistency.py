@@ -103,21 +103,18 @@ def test_register_with_the_filter_registers_the_real_pair():
     assert np.linalg.norm(np.asarray(result.transformation)[:3, 3] - pose[:3, 3]) < 0.1
 
 
-def test_register_matches_one_way_only_for_filtered_graphite_unless_told(monkeypatch):
+
+def test_register_filters_by_default_and_refuses_a_non_bool_mutual_filter(monkeypatch):
     from graphite_features import registration
 
-    seen = []
-    real = registration.match_correspondences
-    monkeypatch.setattr(registration, "match_correspondences",
-                        lambda *a, mutual: seen.append(mutual) or real(*a, mutual=mutual))
-    rng = np.random.default_rng(0)
-    cloud = rng.uniform(0, 1, (600, 3))
+    calls = []
+    real = registration.filter_consistent
+    monkeypatch.setattr(registration, "filter_consistent", lambda *a, **kw: calls.append(a[3]) or real(*a, **kw))
+    cloud = np.random.default_rng(0).uniform(0, 1, (600, 3))
     few = gf.RegistrationConfig(num_seeds=60, graphite_num_seeds=40)
-    off = dataclasses.replace(few, consistency_filter=False)
-    for features, config, mutual_filter in [("graphite", few, None), ("fpfh", few, None), ("graphite", off, None),
-                                            ("graphite", few, True), ("fpfh", few, False)]:
-        gf.register(cloud, cloud, 0.05, features=features, config=config, mutual_filter=mutual_filter, icp=False,
-                    num_threads=1)
-    assert seen == [False, True, True, True, False]
-    with pytest.raises(gf.InvalidArgumentError, match="mutual_filter must be True, False or None"):
-        gf.register(cloud, cloud, 0.05, mutual_filter="yes")
+    gf.register(cloud, cloud, 0.05, features="fpfh", config=few, icp=False, num_threads=1)
+    gf.register(cloud, cloud, 0.05, features="fpfh", config=dataclasses.replace(few, consistency_filter=False), icp=False,
+                num_threads=1)
+    assert calls == [pytest.approx(4 * 0.05)]  # once, at consistency_distance_factor voxels
+    with pytest.raises(gf.InvalidArgumentError, match="mutual_filter must be True or False"):
+        gf.register(cloud, cloud, 0.05, mutual_filter=None)

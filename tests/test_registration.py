@@ -167,7 +167,7 @@ def test_register_default_extractor_follows_the_voxel(object_pair, tmp_path, ran
             gf.register(src, tgt, voxel_size=0.05, features=bad)
 
 
-def test_default_seed_counts_graphite_1000_fpfh_5000(monkeypatch):
+def test_default_seed_counts_graphite_1500_fpfh_5000(monkeypatch):
     """register's default Graphite extractor describes 1000 patches per cloud (the seed curve in
     docs/benchmarks.md), FPFH matches at 5000; an explicit num_seeds wins for both."""
     from graphite_features import registration as registration_module
@@ -188,7 +188,7 @@ def test_default_seed_counts_graphite_1000_fpfh_5000(monkeypatch):
     for kwargs in (dict(), dict(features="fpfh"), dict(config=few), dict(features="fpfh", config=few)):
         with pytest.raises(Stop):
             gf.register(src, ref, voxel_size=0.025, **kwargs)
-    assert seen == [1000, 5000, 400, 300]
+    assert seen == [1500, 5000, 400, 300]
 
 
 def test_device_goes_through_the_extractor(object_pair, random_net):

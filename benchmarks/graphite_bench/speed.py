@@ -240,16 +240,21 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     quiet_threads = resolve_num_threads(None)
     default_seeds = ext.num_seeds  # what register's default extractor describes
     g = _best(lambda: gf.register(src, ref, VOXEL, features=ext, viewpoint=SENSOR), repeats, warm_up)
-    f = _best(lambda: gf.register(src, ref, VOXEL, features="fpfh", viewpoint=SENSOR), repeats, warm_up)
-    wide = dataclasses.replace(RegistrationConfig(), fpfh_radius_factor=BEST_FPFH_RADIUS / VOXEL, fpfh_max_nn=BEST_FPFH_MAX_NN)
+    # the baseline is Open3D's own pipeline, FPFH + RANSAC + ICP, without register's consistency filter
+    plain = RegistrationConfig(consistency_filter=False)
+    f = _best(lambda: gf.register(src, ref, VOXEL, features="fpfh", config=plain, viewpoint=SENSOR), repeats, warm_up)
+    wide = dataclasses.replace(plain, fpfh_radius_factor=BEST_FPFH_RADIUS / VOXEL, fpfh_max_nn=BEST_FPFH_MAX_NN)
     fw = _best(lambda: gf.register(src, ref, VOXEL, features="fpfh", config=wide, viewpoint=SENSOR), repeats, warm_up)
+    ff = _best(lambda: gf.register(src, ref, VOXEL, features="fpfh", viewpoint=SENSOR), repeats, warm_up)
     out["model"] = ext.model_name
     out["register"] = {"graphite_s": g[0], "graphite_median_s": g[1], "fpfh_s": f[0], "fpfh_median_s": f[1],
                        "ratio": f[0] / g[0], "threads": quiet_threads, "seeds": default_seeds,
                        "radius_scales": list(ext.radius_scales),
-                       "fpfh_best_radius_s": fw[0], "best_radius_ratio": fw[0] / g[0]}
+                       "fpfh_best_radius_s": fw[0], "best_radius_ratio": fw[0] / g[0],
+                       "fpfh_filtered_s": ff[0], "filtered_ratio": ff[0] / g[0]}
     log(f"register: graphite {g[0]:.2f} s, fpfh {f[0]:.2f} s (5 voxels), {fw[0]:.2f} s ({BEST_FPFH_RADIUS} m), ratios "
-        f"{f[0] / g[0]:.3f} / {fw[0] / g[0]:.3f} ({quiet_threads} threads)")
+        f"{f[0] / g[0]:.3f} / {fw[0] / g[0]:.3f}; fpfh through register's consistency filter {ff[0]:.2f} s "
+        f"({ff[0] / g[0]:.3f}) ({quiet_threads} threads)")
     out["register_other_seeds"] = {}
     for n in other_seeds:
         t = _best(lambda n=n: gf.register(src, ref, VOXEL, features=ext.replace(num_seeds=n), viewpoint=SENSOR), repeats, warm_up)
@@ -320,6 +325,9 @@ def ratios_markdown(r: dict) -> str:
              *([f"| `register`, against FPFH at {BEST_FPFH_RADIUS} m, max_nn {BEST_FPFH_MAX_NN} | {reg_['graphite_s']:.2f} s | "
                 f"FPFH + RANSAC + ICP {reg_['fpfh_best_radius_s']:.2f} s | {reg_['best_radius_ratio']:.2f} | >= 1.0 |"]
                if "fpfh_best_radius_s" in reg_ else []),
+             *([f"| `register`, against FPFH through the same consistency filter | {reg_['graphite_s']:.2f} s | "
+                f"FPFH + filter + RANSAC + ICP {reg_['fpfh_filtered_s']:.2f} s | {reg_['filtered_ratio']:.2f} | — |"]
+               if "fpfh_filtered_s" in reg_ else []),
              *(f"| `register`, `num_seeds={n}` | {v['graphite_s']:.2f} s | FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s | "
                f"{v['ratio']:.2f} | — |" for n, v in r.get("register_other_seeds", {}).items()),
              *_other_radii_rows(r),

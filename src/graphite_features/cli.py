@@ -178,7 +178,7 @@ def _register_options(args) -> dict:
         args.target_viewpoint if args.target_viewpoint is not None else both)
     return dict(features="fpfh" if args.features == "fpfh" else args.weights or "graphite", config=config,
                 icp=not args.no_icp, seed=args.seed, num_threads=args.threads, viewpoint=viewpoint,
-                mutual_filter=args.mutual_filter)
+                **({} if args.mutual_filter is None else dict(mutual_filter=args.mutual_filter)))
 
 
 def _cmd_register_many(args) -> int:
@@ -394,7 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", choices=("graphite", "fpfh"), default="graphite")
     p.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     p.add_argument("--device", default="cpu", help="where the Graphite network runs: cpu (default), cuda, cuda:N or auto")
-    p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default: 1000 Graphite, 5000 FPFH)")
+    p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default: 1500 Graphite, 5000 FPFH)")
     p.add_argument("--radius-scales", type=float, nargs="+", default=None, metavar="S",
                    help="Graphite: describe at these multiples of the model's patch radius, side by side (default: "
                         "the model's own, 1 0.75 0.5 for graphite-scans; 1: one radius, faster)")
@@ -402,8 +402,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep only the spatially consistent matches before RANSAC (default: "
                         f"{'on' if RegistrationConfig().consistency_filter else 'off'})")
     p.add_argument("--mutual-filter", action=argparse.BooleanOptionalAction, default=None,
-                   help="match mutual nearest neighbours only, or every patch's nearest (default: one-way for Graphite "
-                        "with the consistency filter, mutual otherwise)")
+                   help="match mutual nearest neighbours only (default), or every patch's nearest")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")
     p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="sensor position shared by both clouds' coordinates (0 0 0 for scans in their sensor's frame): patch "

@@ -143,10 +143,10 @@ class RegistrationConfig:
             10 for graphite-objects).
         fpfh_radius_factor / fpfh_max_nn: FPFH search (Open3D tutorial: 5 v, 100).
         num_seeds: patches described per cloud with FPFH (3DMatch convention: 5000).
-        graphite_num_seeds: patches per cloud of ``register``'s default Graphite extractor: 1000
-            registered as many validation pairs as 2000 at the model's three radii (96.7 / 45.6 %
-            against 95.6 / 46.7 % on 90 pairs of each list) in two thirds of the time
-            (docs/benchmarks.md).
+        graphite_num_seeds: patches per cloud of ``register``'s default Graphite extractor: 1500.
+            With the consistency filter, on 90 validation pairs a list, 1500 registered 96.7 / 58.9 %
+            (3DMatch / 3DLoMatch) against 96.7 / 54.4 % with 1250 and 96.7 / 45.6 % with 1000
+            unfiltered, in 0.9x the latter's time (docs/benchmarks.md).
         graphite_radius_scales: patch radii of the default Graphite extractor, as multiples of
             its patch radius, described side by side (``GraphiteExtractor(radius_scales=)``).
             None (default): the model's own (``ModelSettings.register_radius_scales``): for
@@ -158,9 +158,9 @@ class RegistrationConfig:
         consistency_filter: before RANSAC, keep only the correspondences the best-supported pose of
             the spatial-consistency filter explains (:func:`~graphite_features.pipeline.filter_consistent`,
             second-order spatial compatibility after SC2-PCR); True (default). On 90 validation pairs a
-            list it raised Graphite (1000 patches, one-way matches) from 96.7 / 45.6 % to 97.8 / 56.7 %
-            registration recall (3DMatch / 3DLoMatch) and FPFH (mutual matches) from 75.6 / 18.9 % to
-            90.0 / 55.6 %, at no more time (docs/benchmarks.md). False: RANSAC sees every match.
+            list it raised FPFH from 75.6 / 18.9 % to 90.0 / 55.6 % registration recall (3DMatch /
+            3DLoMatch) and, with 1500 patches, Graphite to 96.7 / 58.9 % (1000 unfiltered: 96.7 /
+            45.6 %), in less time a pair (docs/benchmarks.md). False: RANSAC sees every match.
         consistency_distance_factor: that filter's compatibility and inlier distance = factor * voxel
             (4: 0.1 m at 3DMatch's 2.5 cm, the 3DMatch inlier distance).
         ransac_distance_factor: RANSAC inlier distance = factor * voxel (tutorial: 1.5).
@@ -175,7 +175,7 @@ class RegistrationConfig:
     fpfh_radius_factor: float = 5.0
     fpfh_max_nn: int = 100
     num_seeds: int = 5000
-    graphite_num_seeds: int = 1000
+    graphite_num_seeds: int = 1500
     graphite_radius_scales: tuple[float, ...] | None = None
     consistency_filter: bool = True
     consistency_distance_factor: float = 4.0

@@ -112,7 +112,7 @@ def default_extractor(voxel_size: float, weights=None, *, config: RegistrationCo
     """The extractor ``register(features="graphite")`` describes with at ``voxel_size``.
 
     The model's own patch radius in voxels (``config.patch_radius_factor`` voxels when set),
-    ``config.graphite_num_seeds`` farthest-point patches a cloud (1000), and the radii
+    ``config.graphite_num_seeds`` farthest-point patches a cloud (1500), and the radii
     ``config.graphite_radius_scales`` side by side (default: the model's own,
     ``ModelSettings.register_radius_scales``; 16, 12 and 8 voxels for graphite-scans).
 
@@ -207,7 +207,7 @@ def register(
     features="graphite",
     icp: bool = True,
     seed: int = 0,
-    mutual_filter: bool | None = None,
+    mutual_filter: bool = True,
     min_score: float | None = None,
     anchor: str = "seeds",
     viewpoint=None,
@@ -220,7 +220,7 @@ def register(
     Pipeline (the stages of :mod:`graphite_features.pipeline`): voxel-downsample both clouds
     and give them normals (:func:`~graphite_features.pipeline.prepare_cloud`), pick
     farthest-point seeds, describe them with Graphite or FPFH (``describe_cloud``), match
-    descriptors (nearest neighbours, ``match_correspondences``), keep the spatially consistent
+    descriptors (mutual nearest neighbours, ``match_correspondences``), keep the spatially consistent
     matches (``filter_consistent``, unless ``config.consistency_filter`` is off), Open3D
     ``registration_ransac_based_on_correspondence`` with edge-length and distance checkers
     (``solve_ransac``), then point-to-plane ICP on the downsampled clouds (``refine_icp``).
@@ -238,7 +238,7 @@ def register(
             * ``"graphite"`` (default): the default model (:data:`~graphite_features.DEFAULT_MODEL`)
               with its own patch radius in voxels of ``voxel_size``
               (:class:`~graphite_features.models.ModelSettings`; ``config.patch_radius_factor``
-              overrides it), ``config.graphite_num_seeds`` (1000) patches a cloud, on the CPU;
+              overrides it), ``config.graphite_num_seeds`` (1500) patches a cloud, on the CPU;
             * a bundled model's name (``"graphite-objects"``, see :func:`~graphite_features.list_models`)
               or a weights file: the same with that model (:func:`default_extractor`);
             * a :class:`~graphite_features.GraphiteExtractor`, used as configured (its weights,
@@ -249,12 +249,9 @@ def register(
         icp: refine with point-to-plane ICP.
         seed: seeds the seed selection and RANSAC. Results repeat for a given seed: RANSAC runs
             single-threaded with Open3D's RNG seeded (see :func:`~graphite_features.pipeline.reproducible_open3d`).
-        mutual_filter: True keeps only mutual nearest-neighbour matches (with fewer than 3 of them
-            ``register`` falls back to the one-way matches and says so with a GraphiteWarning);
-            False keeps every source patch's nearest match. None (default): one-way for Graphite
-            features when ``config.consistency_filter`` is on (the default), mutual otherwise (FPFH,
-            or the filter off): on the validation scenes each of these registered the most pairs
-            (docs/benchmarks.md, "The filter on one-way matches").
+        mutual_filter: keep only mutual nearest-neighbour matches (default). With fewer than 3 of
+            them, ``register`` falls back to the one-way matches and says so with a GraphiteWarning.
+            False: every source patch's nearest match.
         min_score: keep only Graphite patches whose score exceeds it (the paper uses 0.2); refused
             with ``features="fpfh"`` (FPFH has no score).
         anchor: where a Graphite correspondence is placed: "seeds" (the patch centre the
@@ -292,10 +289,8 @@ def register(
     """
     cfg = config or RegistrationConfig()
     check_features(features)
-    if mutual_filter is not None and not isinstance(mutual_filter, bool):
-        raise InvalidArgumentError(f"mutual_filter must be True, False or None, got {mutual_filter!r}")
-    is_fpfh = isinstance(features, str) and features == "fpfh"
-    mutual = mutual_filter if mutual_filter is not None else not (cfg.consistency_filter and not is_fpfh)
+    if not isinstance(mutual_filter, (bool, np.bool_)):
+        raise InvalidArgumentError(f"mutual_filter must be True or False, got {mutual_filter!r}")
     check_describe_options(features, min_score, anchor)
     sensors = _viewpoints(viewpoint)
     src = as_point_set(source, name="source", min_points=MIN_CLOUD_POINTS)
@@ -326,7 +321,7 @@ def register(
             return _failed_result(f"registration failed: {len(desc_s)} source and {len(desc_t)} target patches have a score "
                                   f"above min_score={min_score} (3 needed in each); lower min_score")
         try:
-            corres = match_correspondences(desc_s, kp_s, desc_t, kp_t, mutual=mutual)
+            corres = match_correspondences(desc_s, kp_s, desc_t, kp_t, mutual=mutual_filter)
         except RegistrationFailed as exc:
             return _failed_result(f"registration failed: {exc}")
         if cfg.consistency_filter:
