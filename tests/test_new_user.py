@@ -94,7 +94,7 @@ def test_near_identity_with_no_fitness_is_a_failure(pair):
     src, ref = pair
     far = ref + np.array([5.0, 0.0, 0.0])  # no overlap at the identity, and RANSAC can accept nothing
     with pytest.warns(gf.GraphiteWarning, match="registration failed: fitness 0.0000 with a near-identity motion"):
-        result = gf.register(src, far, 0.025, features="fpfh", config=gf.RegistrationConfig(ransac_distance_factor=1e-6))
+        result = gf.register(src, far, 0.025, features="fpfh", config=gf.RegistrationConfig(ransac_distance_factor=1e-6, consistency_filter=False))
     assert is_unregistered(result, result.fitness, 0.025)
     verdict = gf.assess_registration(src, far, result, 0.025)
     assert not verdict.success and "near-identity" in verdict.reason

@@ -29,6 +29,8 @@ def _compose(src, tgt, voxel, features, seed=0, viewpoint=None, icp=True):
     described = [gf.describe_cloud(c, gf.pick_seeds(c, features, seed=seed + k), features=features, voxel_size=voxel,
                                    viewpoint=viewpoint) for k, c in enumerate((s, t))]
     corres = gf.match_correspondences(*described[0], *described[1])
+    if cfg.consistency_filter:
+        corres = gf.filter_consistent(s, t, corres, cfg.consistency_distance_factor * voxel, seed=seed)
     result = gf.solve_ransac(s, t, corres, cfg.ransac_distance_factor * voxel, seed=seed)
     return gf.refine_icp(s, t, result.transformation, cfg.icp_distance_factor * voxel, seed=seed) if icp else result
 
