@@ -103,7 +103,6 @@ def test_register_with_the_filter_registers_the_real_pair():
     assert np.linalg.norm(np.asarray(result.transformation)[:3, 3] - pose[:3, 3]) < 0.1
 
 
-
 def test_register_filters_by_default_and_refuses_a_non_bool_mutual_filter(monkeypatch):
     from graphite_features import registration
 

@@ -168,7 +168,7 @@ def test_register_default_extractor_follows_the_voxel(object_pair, tmp_path, ran
 
 
 def test_default_seed_counts_graphite_1500_fpfh_5000(monkeypatch):
-    """register's default Graphite extractor describes 1000 patches per cloud (the seed curve in
+    """register's default Graphite extractor describes 1500 patches per cloud (the filter runs in
     docs/benchmarks.md), FPFH matches at 5000; an explicit num_seeds wins for both."""
     from graphite_features import registration as registration_module
 
