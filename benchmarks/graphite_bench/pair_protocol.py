@@ -63,9 +63,11 @@ class RansacSettings:
         return MIN_CORRESPONDENCES
 
     def config(self) -> RegistrationConfig:
-        """These settings as the SDK's solver (:func:`graphite_features.pipeline.solve_ransac`) takes them."""
+        """These settings as the SDK's solver (:func:`graphite_features.pipeline.solve_ransac`) takes them:
+        every hypothesis scored on every keypoint, whatever ``register``'s default, so the harness's
+        registration recall stays comparable between releases."""
         return RegistrationConfig(max_iteration=self.max_iteration, confidence=self.confidence,
-                                  edge_length_similarity=self.edge_length)
+                                  edge_length_similarity=self.edge_length, ransac_evaluation_points=None)
 
 
 def nearest_matches(src_desc: np.ndarray, tgt_desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

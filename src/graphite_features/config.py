@@ -166,6 +166,12 @@ class RegistrationConfig:
         ransac_distance_factor: RANSAC inlier distance = factor * voxel (tutorial: 1.5).
         icp_distance_factor: ICP correspondence distance = factor * voxel.
         max_iteration / confidence: RANSAC stopping criteria (Open3D defaults 100000, 0.999).
+        ransac_evaluation_points: Open3D's RANSAC scores every hypothesis on every source point
+            (about 10 ms per hypothesis on a 10k-point fragment, most of RANSAC's time); with a
+            count, it scores them on the correspondences' source points plus that many others
+            drawn at random (seeded), and the pose it returns is scored again on the whole
+            cloud (:func:`~graphite_features.pipeline.solve_ransac`). None: every point, as
+            Open3D does.
         edge_length_similarity: CorrespondenceCheckerBasedOnEdgeLength threshold.
     """
 
@@ -183,16 +189,20 @@ class RegistrationConfig:
     icp_distance_factor: float = 1.0
     max_iteration: int = 100_000
     confidence: float = 0.999
+    ransac_evaluation_points: int | None = None
     edge_length_similarity: float = 0.9
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if v is None and f.name in ("patch_radius_factor", "graphite_radius_scales"):
+            if v is None and f.name in ("patch_radius_factor", "graphite_radius_scales", "ransac_evaluation_points"):
                 continue
             if f.name == "consistency_filter":
                 if not isinstance(v, bool):
                     raise InvalidArgumentError(f"RegistrationConfig.consistency_filter must be True or False, got {v!r}")
+                continue
+            if f.name == "ransac_evaluation_points":
+                check_positive_int(f"RegistrationConfig.{f.name}", v)  # refuses floats and bools too
                 continue
             if f.name == "graphite_radius_scales":
                 if not isinstance(v, tuple):  # the config is frozen and hashable

@@ -267,26 +267,66 @@ def solve_ransac(source, target, correspondences: np.ndarray, distance: float, *
     Point-to-point estimation without scaling from 3 correspondences at a time, edge-length
     (``config.edge_length_similarity``) and distance (``distance``) checkers, at most
     ``config.max_iteration`` iterations at ``config.confidence``; seeded and single-threaded so
-    the same inputs give the same pose (:func:`reproducible_open3d`).
+    the same inputs give the same pose (:func:`reproducible_open3d`). With
+    ``config.ransac_evaluation_points`` set, hypotheses are scored on a subsample of the source
+    (:func:`ransac_evaluation_cloud`) and the returned result is scored on the whole source.
 
     Args:
         source, target: prepared PointSets, legacy Open3D clouds or (N, 3) arrays.
         correspondences: (K, 2) int (source point index, target point index).
         distance: inlier distance in the clouds' units.
         config: RANSAC's settings (default ``RegistrationConfig()``).
-        seed: seeds Open3D's RNG.
+        seed: seeds Open3D's RNG and the evaluation subsample.
 
     Returns:
-        Open3D's ``RegistrationResult`` (transformation maps source into target).
+        Open3D's ``RegistrationResult`` (transformation maps source into target; fitness,
+        inlier_rmse and correspondence_set over the whole source).
     """
     cfg = config or RegistrationConfig()
     checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.edge_length_similarity),
                 reg.CorrespondenceCheckerBasedOnDistance(distance)]
-    corres = o3d.utility.Vector2iVector(np.ascontiguousarray(correspondences, dtype=np.int32))
+    corres = np.ascontiguousarray(correspondences, dtype=np.int32)
+    full_source, legacy_target = _legacy(source), _legacy(target)
+    scored, corres = ransac_evaluation_cloud(full_source, corres, cfg.ransac_evaluation_points, seed=seed)
     with reproducible_open3d(seed):
-        return reg.registration_ransac_based_on_correspondence(
-            _legacy(source), _legacy(target), corres, distance, reg.TransformationEstimationPointToPoint(False),
-            MIN_CORRESPONDENCES, checkers, reg.RANSACConvergenceCriteria(cfg.max_iteration, cfg.confidence))
+        result = reg.registration_ransac_based_on_correspondence(
+            scored, legacy_target, o3d.utility.Vector2iVector(corres), distance,
+            reg.TransformationEstimationPointToPoint(False), MIN_CORRESPONDENCES, checkers,
+            reg.RANSACConvergenceCriteria(cfg.max_iteration, cfg.confidence))
+        if scored is full_source:
+            return result
+        return reg.evaluate_registration(full_source, legacy_target, distance, result.transformation)
+
+
+def ransac_evaluation_cloud(source: o3d.geometry.PointCloud, correspondences: np.ndarray, count: int | None, *,
+                            seed: int = 0) -> tuple[o3d.geometry.PointCloud, np.ndarray]:
+    """The source points RANSAC scores its hypotheses on, and the correspondences re-indexed into them.
+
+    Open3D scores every hypothesis by the share of source points within the inlier distance of
+    the target, so its cost per hypothesis is one nearest-neighbour query per source point. On
+    ``count`` points the same share is estimated from a sample: the correspondences' own source
+    points (they must be there to be indexed) followed by ``count`` others drawn uniformly without
+    replacement.
+
+    Args:
+        source: the legacy source cloud of N points.
+        correspondences: (K, 2) int32 (source index, target index).
+        count: points drawn besides the correspondences' own; None (or at least what is left):
+            ``source`` and ``correspondences`` unchanged.
+        seed: seeds the draw.
+
+    Returns:
+        (cloud, (K, 2) int32 correspondences whose source column indexes that cloud).
+    """
+    points = np.asarray(source.points)
+    used, column = np.unique(correspondences[:, 0], return_inverse=True)
+    if count is None or count >= len(points) - len(used):
+        return source, correspondences
+    others = np.setdiff1d(np.arange(len(points)), used, assume_unique=True)
+    drawn = np.sort(np.random.default_rng(seed).choice(others, size=count, replace=False))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[np.concatenate([used, drawn])]))
+    remapped = np.stack([column.reshape(-1), correspondences[:, 1]], axis=1)
+    return cloud, np.ascontiguousarray(remapped, dtype=np.int32)
 
 
 def refine_icp(source, target, transformation, distance: float, *, seed: int = 0) -> reg.RegistrationResult:
