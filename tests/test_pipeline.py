@@ -100,3 +100,47 @@ def test_the_harness_and_the_speed_benchmark_solve_through_the_sdk():
         text = path.read_text()
         for call in (".registration_ransac_based_on_correspondence(", ".registration_icp("):
             assert call not in text, f"{path.name} calls {call} itself"
+
+
+def test_ransac_scored_on_a_sample_finds_the_pose_and_scores_it_on_the_whole_source(object_pair):
+    src, tgt, T = object_pair
+    idx = np.arange(0, len(src), 7)
+    wrong = np.random.default_rng(0).permutation(idx)[: len(idx) // 2]  # half as many outliers as inliers
+    corres = np.concatenate([np.stack([idx, idx], axis=1), np.stack([wrong, np.roll(wrong, 5)], axis=1)])
+    cfg = gf.RegistrationConfig(ransac_evaluation_points=200)
+    sampled = gf.solve_ransac(src, tgt, corres, 0.02, config=cfg, seed=5)
+    np.testing.assert_allclose(np.asarray(sampled.transformation), T, atol=1e-6)
+    legacy = [pipeline.to_legacy_point_cloud(p) for p in (src, tgt)]
+    whole = pipeline.reg.evaluate_registration(*legacy, 0.02, sampled.transformation)
+    assert sampled.fitness == pytest.approx(whole.fitness) and sampled.fitness > 0.99
+    assert np.asarray(sampled.correspondence_set)[:, 0].max() > 200 + len(idx)  # indices into the whole source
+
+
+def test_ransac_evaluation_cloud_puts_the_correspondences_points_first():
+    rng = np.random.default_rng(1)
+    points = rng.random((500, 3))
+    cloud = pipeline.to_legacy_point_cloud(points)
+    corres = np.array([[40, 1], [7, 2], [40, 3], [499, 4]], dtype=np.int32)
+    scored, remapped = pipeline.ransac_evaluation_cloud(cloud, corres, 100, seed=3)
+    scored_points = np.asarray(scored.points)
+    assert len(scored_points) == 3 + 100 and len(np.unique(scored_points, axis=0)) == 103
+    np.testing.assert_array_equal(scored_points[remapped[:, 0]], points[corres[:, 0]])
+    np.testing.assert_array_equal(remapped[:, 1], corres[:, 1])
+    again, _ = pipeline.ransac_evaluation_cloud(cloud, corres, 100, seed=3)
+    np.testing.assert_array_equal(np.asarray(again.points), scored_points)
+    for count in (None, 497, 10_000):  # None, or no fewer points than the cloud has: the inputs themselves
+        same, same_corres = pipeline.ransac_evaluation_cloud(cloud, corres, count)
+        assert same is cloud and same_corres is corres
+
+
+@pytest.mark.parametrize("bad", [0, -5, 2.5, True, "2000"])
+def test_ransac_evaluation_points_must_be_a_positive_integer(bad):
+    with pytest.raises(gf.InvalidArgumentError, match="ransac_evaluation_points must be an integer >= 1"):
+        gf.RegistrationConfig(ransac_evaluation_points=bad)
+
+
+def test_the_harness_scores_ransac_on_every_keypoint():
+    """The harness's registration recall must not move with register's RANSAC default."""
+    from graphite_bench.pair_protocol import RansacSettings
+
+    assert RansacSettings().config().ransac_evaluation_points is None
