@@ -240,8 +240,9 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     quiet_threads = resolve_num_threads(None)
     default_seeds = ext.num_seeds  # what register's default extractor describes
     g = _best(lambda: gf.register(src, ref, VOXEL, features=ext, viewpoint=SENSOR), repeats, warm_up)
-    # the baseline is Open3D's own pipeline, FPFH + RANSAC + ICP, without register's consistency filter
-    plain = RegistrationConfig(consistency_filter=False)
+    # the baseline is Open3D's own pipeline, FPFH + RANSAC + ICP, without register's consistency filter and
+    # with RANSAC scoring every hypothesis on every source point
+    plain = RegistrationConfig(consistency_filter=False, ransac_evaluation_points=None)
     f = _best(lambda: gf.register(src, ref, VOXEL, features="fpfh", config=plain, viewpoint=SENSOR), repeats, warm_up)
     wide = dataclasses.replace(plain, fpfh_radius_factor=BEST_FPFH_RADIUS / VOXEL, fpfh_max_nn=BEST_FPFH_MAX_NN)
     fw = _best(lambda: gf.register(src, ref, VOXEL, features="fpfh", config=wide, viewpoint=SENSOR), repeats, warm_up)
@@ -260,6 +261,11 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
         t = _best(lambda n=n: gf.register(src, ref, VOXEL, features=ext.replace(num_seeds=n), viewpoint=SENSOR), repeats, warm_up)
         out["register_other_seeds"][n] = {"graphite_s": t[0], "ratio": f[0] / t[0]}
         log(f"register, {n} seeds: graphite {t[0]:.2f} s, ratio {f[0] / t[0]:.3f}")
+    every_point = RegistrationConfig(ransac_evaluation_points=None)
+    if RegistrationConfig().ransac_evaluation_points is not None:
+        t = _best(lambda: gf.register(src, ref, VOXEL, features=ext, config=every_point, viewpoint=SENSOR), repeats, warm_up)
+        out["register_every_point_scored"] = {"graphite_s": t[0], "ratio": f[0] / t[0]}
+        log(f"register, RANSAC scoring every source point: graphite {t[0]:.2f} s, ratio {f[0] / t[0]:.3f}")
     out["register_other_radii"] = {}
     for scales in other_radius_scales:
         if tuple(scales) == ext.radius_scales:
@@ -328,6 +334,9 @@ def ratios_markdown(r: dict) -> str:
              *([f"| `register`, against FPFH through the same consistency filter | {reg_['graphite_s']:.2f} s | "
                 f"FPFH + filter + RANSAC + ICP {reg_['fpfh_filtered_s']:.2f} s | {reg_['filtered_ratio']:.2f} | — |"]
                if "fpfh_filtered_s" in reg_ else []),
+             *([f"| `register`, RANSAC scoring every source point (`ransac_evaluation_points=None`) | "
+                f"{r['register_every_point_scored']['graphite_s']:.2f} s | FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s | "
+                f"{r['register_every_point_scored']['ratio']:.2f} | — |"] if "register_every_point_scored" in r else []),
              *(f"| `register`, `num_seeds={n}` | {v['graphite_s']:.2f} s | FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s | "
                f"{v['ratio']:.2f} | — |" for n, v in r.get("register_other_seeds", {}).items()),
              *_other_radii_rows(r),
