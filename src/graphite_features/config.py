@@ -168,10 +168,11 @@ class RegistrationConfig:
         max_iteration / confidence: RANSAC stopping criteria (Open3D defaults 100000, 0.999).
         ransac_evaluation_points: Open3D's RANSAC scores every hypothesis on every source point
             (about 10 ms per hypothesis on a 10k-point fragment, most of RANSAC's time); with a
-            count, it scores them on the correspondences' source points plus that many others
-            drawn at random (seeded), and the pose it returns is scored again on the whole
-            cloud (:func:`~graphite_features.pipeline.solve_ransac`). None: every point, as
-            Open3D does.
+            count (default 2000), it scores them on the correspondences' source points plus that
+            many others drawn at random (seeded), and the pose it returns is scored again on the
+            whole cloud (:func:`~graphite_features.pipeline.solve_ransac`). On 90 validation pairs
+            a list every pair registered as with every point scored, for FPFH and Graphite alike.
+            None: every point, as Open3D does.
         edge_length_similarity: CorrespondenceCheckerBasedOnEdgeLength threshold.
     """
 
@@ -189,7 +190,7 @@ class RegistrationConfig:
     icp_distance_factor: float = 1.0
     max_iteration: int = 100_000
     confidence: float = 0.999
-    ransac_evaluation_points: int | None = None
+    ransac_evaluation_points: int | None = 2000
     edge_length_similarity: float = 0.9
 
     def __post_init__(self) -> None:
