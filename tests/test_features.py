@@ -35,6 +35,10 @@ def test_search_param_kinds(down_cloud, object_extractor):
     g = o3d.geometry
     for param in (g.KDTreeSearchParamRadius(0.3), g.KDTreeSearchParamKNN(20)):
         assert gf.compute_graphite_feature(down_cloud, param, extractor=object_extractor).num() == len(down_cloud.points)
+    # a radius alone keeps the model's own patch size
+    by_radius = gf.compute_graphite_feature(down_cloud, g.KDTreeSearchParamRadius(0.3), extractor=object_extractor)
+    own = object_extractor.replace(patch_radius=0.3, patch_size=object_extractor.settings.patch_size)
+    np.testing.assert_allclose(by_radius.data.T, own.compute_descriptors(down_cloud, seeds="all"), atol=1e-7)
     with pytest.raises(gf.InvalidArgumentError, match="search_param"):
         gf.compute_graphite_feature(down_cloud, 0.3, extractor=object_extractor)
 

@@ -19,17 +19,17 @@ def _default_extractor(weights: str | None, radius: float | str | None, max_nn: 
     return GraphiteExtractor(weights, patch_radius=radius, patch_size=max_nn)
 
 
-def search_param_to_patch(search_param) -> tuple[float | None, int]:
+def search_param_to_patch(search_param) -> tuple[float | None, int | None]:
     """Map an Open3D KD-tree search parameter to (patch_radius, patch_size).
 
     ``KDTreeSearchParamHybrid(radius, max_nn)`` -> (radius, max_nn); ``KDTreeSearchParamRadius``
-    -> (radius, 225); ``KDTreeSearchParamKNN(knn)`` -> (None, knn), i.e. kNN patches.
+    -> (radius, None), the model's own patch size; ``KDTreeSearchParamKNN(knn)`` -> (None, knn), i.e. kNN patches.
     """
     g = o3d.geometry
     if isinstance(search_param, g.KDTreeSearchParamHybrid):
         return float(search_param.radius), int(search_param.max_nn)
     if isinstance(search_param, g.KDTreeSearchParamRadius):
-        return float(search_param.radius), 225
+        return float(search_param.radius), None
     if isinstance(search_param, g.KDTreeSearchParamKNN):
         return None, int(search_param.knn)
     raise InvalidArgumentError(
@@ -71,7 +71,7 @@ def compute_graphite_feature(input, search_param=None, indices=None, *, extracto
         radius, max_nn = MODEL_RADIUS, None
     else:
         radius, max_nn = search_param_to_patch(search_param)
-        if max_nn < 2:
+        if max_nn is not None and max_nn < 2:
             raise InvalidArgumentError(f"search_param max_nn/knn must be >= 2, got {max_nn}")
         if radius is not None and not radius > 0:
             raise InvalidArgumentError(f"search_param radius must be > 0, got {radius}")
