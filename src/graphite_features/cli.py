@@ -366,7 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="voxel-downsample the cloud first (cloud units; 3DMatch: 0.025); indices then refer to it")
     p.add_argument("--radius", type=float, default=None,
                    help="patch radius in the cloud's units (default: the model's, in voxels of --voxel-size, else scaled by the point spacing)")
-    p.add_argument("--patch-size", type=int, default=None, help="points per patch (default: the model's, 225)")
+    p.add_argument("--patch-size", type=int, default=None, help="points per patch (default: the model's: 128 for graphite-scans, 225 for graphite-objects)")
     p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="sensor position in the clouds' coordinates (0 0 0 for scans in their sensor's frame): patch frames face it")
     p.add_argument("--batch-size", type=int, default=None,

@@ -119,7 +119,7 @@ class GraphiteExtractor:
             (so a cloud in millimetres gets the same descriptors as in metres). A number fixes it;
             ``None`` makes every patch the ``patch_size`` nearest neighbours, scaled by their
             farthest distance.
-        patch_size: points per patch n (None: the model's, 225 for the bundled ones). Smaller patches are masked.
+        patch_size: points per patch n (None: the model's: 128 for graphite-scans, 225 for graphite-objects). Smaller patches are masked.
         device: "cpu" (default), "cuda", "cuda:N" or "auto".
         batch_size: patches per forward pass; None (default): :data:`CPU_BATCH_SIZE` (128) on the
             CPU, where that keeps a batch in cache, and :data:`GPU_BATCH_SIZE` (512) on a GPU. It
