@@ -198,7 +198,7 @@ def _competitor() -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
 
 
-#: Patches per cloud ``issue_ratios`` also times ``register`` at, beside the default (1000): the benchmark's
+#: Patches per cloud ``issue_ratios`` also times ``register`` at, beside the default (1500): the benchmark's
 #: 5000 and the default before it, 2000.
 OTHER_SEEDS = (5000, 2000)
 
@@ -261,8 +261,8 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
         t = _best(lambda n=n: gf.register(src, ref, VOXEL, features=ext.replace(num_seeds=n), viewpoint=SENSOR), repeats, warm_up)
         out["register_other_seeds"][n] = {"graphite_s": t[0], "ratio": f[0] / t[0]}
         log(f"register, {n} seeds: graphite {t[0]:.2f} s, ratio {f[0] / t[0]:.3f}")
-    every_point = RegistrationConfig(ransac_evaluation_points=None)
     if RegistrationConfig().ransac_evaluation_points is not None:
+        every_point = RegistrationConfig(ransac_evaluation_points=None)
         t = _best(lambda: gf.register(src, ref, VOXEL, features=ext, config=every_point, viewpoint=SENSOR), repeats, warm_up)
         out["register_every_point_scored"] = {"graphite_s": t[0], "ratio": f[0] / t[0]}
         log(f"register, RANSAC scoring every source point: graphite {t[0]:.2f} s, ratio {f[0] / t[0]:.3f}")

@@ -318,9 +318,11 @@ def ransac_evaluation_cloud(source: o3d.geometry.PointCloud, correspondences: np
     Returns:
         (cloud, (K, 2) int32 correspondences whose source column indexes that cloud).
     """
+    if count is None:
+        return source, correspondences
     points = np.asarray(source.points)
     used, column = np.unique(correspondences[:, 0], return_inverse=True)
-    if count is None or count >= len(points) - len(used):
+    if count >= len(points) - len(used):
         return source, correspondences
     others = np.setdiff1d(np.arange(len(points)), used, assume_unique=True)
     drawn = np.sort(np.random.default_rng(seed).choice(others, size=count, replace=False))
