@@ -71,15 +71,16 @@ def test_isolated_nodes_get_only_the_zero_hop_term():
 
 
 @pytest.mark.parametrize("f_in,f_out", [(6, 16), (32, 16)])  # widening and Horner paths
-def test_inference_kernel_equals_the_torch_product(f_in, f_out):
-    """Without autograd the CPU hops run through scipy's CSR kernel; they must give torch's answer."""
+def test_matches_pyg_under_inference_mode(f_in, f_out):
+    """The extractor runs the layer under ``torch.inference_mode``; it must still give PyG's answer."""
     ei, w = directed_graph(num_nodes=50, num_edges=300, seed=4, dtype=torch.float32)
-    adj = normalized_adjacency(ei, w, 50)
-    layer = TAGConv(f_in, f_out, K=3)
-    torch.nn.init.normal_(layer.bias)
+    ref = tg.nn.TAGConv(f_in, f_out, K=3)
+    torch.nn.init.normal_(ref.bias)
+    ours = TAGConv(f_in, f_out, K=3)
+    ours.load_state_dict(ref.state_dict(), strict=True)
     x = torch.randn(50, f_in, generator=torch.Generator().manual_seed(5))
-    with torch.no_grad():
-        fast = layer(x, adj)
-    slow = layer(x, adj)  # autograd on: torch.sparse.mm
-    assert slow.requires_grad and not fast.requires_grad
-    torch.testing.assert_close(fast, slow.detach(), atol=1e-6, rtol=0)
+    expected = ref(x, ei, w).detach()
+    with torch.inference_mode():
+        out = ours(x, normalized_adjacency(ei, w, 50))
+    assert not out.requires_grad
+    torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)

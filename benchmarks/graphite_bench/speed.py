@@ -9,7 +9,7 @@ Descriptor throughput and peak memory, Graphite vs Open3D FPFH, on one cloud:
 
 Default case (issue 2): ../shared/data/scans/3dmatch_fragments/cloud_bin_0.ply voxelised at
 2.5 cm, 5000 farthest-point seeds, Graphite patches of the model's own radius and size (the
-default model: 16 voxels, 225 spread members), FPFH with radius 0.125 m (5 voxels) and max_nn 100
+default model: 16 voxels, 128 spread members), FPFH with radius 0.125 m (5 voxels) and max_nn 100
 at the same 5000 points. Normals are estimated once, before timing, for both. Each method runs in
 its own process so its peak memory is its own. Graphite is timed twice: with keypoints and scores
 (``describe``) and descriptors only (``describe(keypoints=False)``, what
@@ -209,8 +209,8 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     """The three ratios of issue 12, measured in one run with Open3D side by side.
 
     1. ``register`` on the 3DMatch pair (defaults, 2.5 cm): FPFH + RANSAC + ICP time / Graphite time.
-    2. ``compute_graphite_feature`` on every point of ``cloud_bin_0.ply`` at 2.5 cm (radius 10
-       voxels, 225 points) against ``compute_fpfh_feature`` (5 voxels, 100): FPFH time / Graphite time.
+    2. ``compute_graphite_feature`` on every point of ``cloud_bin_0.ply`` at 2.5 cm (the model's
+       radius and patch size, one radius) against ``compute_fpfh_feature`` (5 voxels, 100): FPFH time / Graphite time.
     3. ``register`` with one core kept busy by a process started here, over its quiet time; also
        with every core (torch's own default, what ``register`` did before ``num_threads``).
 

@@ -11,35 +11,12 @@ from __future__ import annotations
 
 import math
 
-import scipy.sparse
 import torch
 from torch import nn
 
 
-def _propagation(adjacency: torch.Tensor):
-    """``propagate(h, out=None)``: ``adjacency @ h`` (+ ``out``), one hop of sparse (V, V) Â on dense (V, F) ``h``.
-
-    On the CPU with no gradient to track (inference), scipy's CSR kernel does the product on views
-    of the same arrays: 2-2.6x faster than ``torch.sparse.mm`` at widths 16-32 with the 3-4 edges
-    per node of patch graphs (measured, one thread). The scipy matrix is built once for all hops
-    (its constructor casts the indices, a pass over every edge). Training, GPUs and COO inputs take torch.
-    """
-    if adjacency.layout == torch.sparse_csr and adjacency.device.type == "cpu" and not torch.is_grad_enabled():
-        v = adjacency.shape[0]
-        a = scipy.sparse.csr_matrix((adjacency.values().numpy(), adjacency.col_indices().numpy(),
-                                     adjacency.crow_indices().numpy()), shape=(v, adjacency.shape[1]))
-
-        def propagate(h: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-            if h.dtype != adjacency.dtype:
-                return _torch_propagate(adjacency, h, out)
-            product = torch.from_numpy(a @ h.contiguous().numpy())
-            return product if out is None else product.add_(out)
-
-        return propagate
-    return lambda h, out=None: _torch_propagate(adjacency, h, out)
-
-
-def _torch_propagate(adjacency: torch.Tensor, h: torch.Tensor, out: torch.Tensor | None) -> torch.Tensor:
+def _propagate(adjacency: torch.Tensor, h: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """One hop, ``adjacency @ h`` (+ ``out``): sparse (V, V) Â on dense (V, F) ``h``."""
     if out is None:
         return torch.sparse.mm(adjacency, h)
     return torch.addmm(out, adjacency, h)
@@ -58,18 +35,17 @@ def tag_conv(x: torch.Tensor, adjacency: torch.Tensor, weights: list[torch.Tenso
     """
     f_out, f_in = weights[0].shape
     k = len(weights) - 1
-    propagate = _propagation(adjacency)
     if f_out < f_in:
         # x W_k^T for every k by one batched product, each (V, F_out) block contiguous.
         xw = torch.matmul(x, torch.stack(weights).transpose(1, 2))  # (K + 1, V, F_out)
         out = xw[k]
         for j in range(k - 1, -1, -1):
-            out = propagate(out, xw[j])  # xw[j] + Â out
+            out = _propagate(adjacency, out, xw[j])  # xw[j] + Â out
     else:
         out = x @ weights[0].T
         hop = x
         for j in range(1, k + 1):
-            hop = propagate(hop)  # Â^j x, (V, F_in)
+            hop = _propagate(adjacency, hop)  # Â^j x, (V, F_in)
             out = out.addmm_(hop, weights[j].T)
     if bias is not None:
         out = out.add_(bias)  # out is always a fresh tensor here
