@@ -358,3 +358,17 @@ def test_two_threads_describe_both_clouds_at_once_with_the_one_thread_result(pai
     describing = {name for stage, name in seen if stage.startswith("describing")}
     assert len(describing) == 2 and all(name.startswith("graphite-describe") for name in describing)
     assert {name for stage, name in seen if stage == "RANSAC"} == {threading.current_thread().name}
+
+
+def test_arrays_and_open3d_clouds_do_not_import_trimesh():
+    """Only a trimesh object or a mesh file needs trimesh; importing it costs a process's first call about 0.5 s."""
+    code = (
+        "import sys, numpy as np, open3d as o3d\n"
+        "from graphite_features.io.conversion import as_point_set\n"
+        "as_point_set(np.random.default_rng(0).random((50, 3)))\n"
+        "as_point_set(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.default_rng(1).random((50, 3)))))\n"
+        "print('trimesh' in sys.modules)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "False"

@@ -12,6 +12,7 @@ is never modified.
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -110,10 +111,9 @@ def _extract_arrays(data, name: str) -> tuple[np.ndarray, np.ndarray | None, np.
         pts = data.point.positions.cpu().numpy() if "positions" in data.point else np.zeros((0, 3))
         nrm = data.point.normals.cpu().numpy() if "normals" in data.point else None
         return pts, nrm, None
-    try:
-        import trimesh
-    except ImportError:  # pragma: no cover - trimesh is a dependency
-        trimesh = None
+    # A trimesh object exists only once trimesh is imported; importing it here for every array would
+    # cost each process's first call about 0.5 s (trimesh pulls in networkx and scipy.optimize).
+    trimesh = sys.modules.get("trimesh")
     if trimesh is not None and isinstance(data, trimesh.Trimesh):
         ps = sample_mesh_surface(data, name)
         return ps.points, ps.normals, None
