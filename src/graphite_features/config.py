@@ -152,7 +152,7 @@ class RegistrationConfig:
             None (default): the model's own (``ModelSettings.register_radius_scales``): for
             graphite-scans ``(1.0, 0.75, 0.5)``, 16, 12 and 8 voxels, which raise the validation
             scenes' feature-match recall from 77.1 to 86.6 % (3DMatch) and from 24.7 to 35.3 %
-            (3DLoMatch) over one radius (version 2.0), for 1.7x the registration time; ``(1.0,)``
+            (3DLoMatch) over one radius (version 2.0), for 1.2-1.5x the registration time; ``(1.0,)``
             for graphite-objects. ``(1.0,)``: one radius, faster.
         consistency_filter: before RANSAC, keep only the correspondences the best-supported pose of
             the spatial-consistency filter explains (:func:`~graphite_features.pipeline.filter_consistent`,
