@@ -7,9 +7,12 @@ A refactor that must not change results is checked by recording before and after
     OMP_NUM_THREADS=1 python -m graphite_bench.fingerprint record after.npz --data ../shared/data
     python -m graphite_bench.fingerprint compare before.npz after.npz
 
-Recorded: keypoints, descriptors, scores and seeds of ``GraphiteExtractor().compute`` (5000
-farthest-point seeds, default radius) and ``compute_descriptors`` for both clouds of the pair, and the
-transformation and fitness of ``register`` on the pair with Graphite and with FPFH (seed 0).
+Recorded for both clouds of the pair: keypoints, descriptors, scores and seeds of
+``GraphiteExtractor().compute`` (5000 farthest-point seeds, default radius), with and without the
+sensor position, and of the objects model; ``compute_descriptors``; the drop-in
+``compute_graphite_feature`` on 2000 points. For the pair: the transformation and fitness of
+``register`` with Graphite and with FPFH (seed 0), with and without the sensor, and with the
+objects model.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from graphite_features import GraphiteExtractor, register
+from graphite_features import GraphiteExtractor, compute_graphite_feature, register
 
 from .protocols import load_3dmatch_pair
 
@@ -29,14 +32,25 @@ def record(out: Path, data: Path, weights=None) -> dict[str, np.ndarray]:
     """Describe both clouds of ``data/scans/3dmatch_pair`` and save the arrays to ``out`` (.npz)."""
     src, ref, _ = load_3dmatch_pair(data / "scans" / "3dmatch_pair")
     ext = GraphiteExtractor(weights=weights)
+    facing = GraphiteExtractor(weights=weights, viewpoint=(0.0, 0.0, 0.0))
+    objects = GraphiteExtractor(weights="graphite-objects", num_seeds=1000)
     arrays: dict[str, np.ndarray] = {}
     for name, points in (("src", src), ("ref", ref)):
-        f = ext.compute(points)
-        arrays.update({f"{name}_kp": f.keypoints, f"{name}_desc": f.descriptors, f"{name}_score": f.scores,
-                       f"{name}_seeds": f.seeds, f"{name}_desc_only": ext.compute_descriptors(points)})
-    for features in ("graphite", "fpfh"):
-        result = register(src, ref, features=(weights or "graphite") if features == "graphite" else features, seed=0)
-        arrays[f"register_{features}"] = np.append(np.asarray(result.transformation).ravel(), result.fitness)
+        for tag, extractor in (("", ext), ("_sensor", facing), ("_objects", objects)):
+            f = extractor.compute(points)
+            arrays.update({f"{name}{tag}_kp": f.keypoints, f"{name}{tag}_desc": f.descriptors,
+                           f"{name}{tag}_score": f.scores, f"{name}{tag}_seeds": f.seeds})
+        arrays[f"{name}_desc_only"] = ext.compute_descriptors(points)
+        drop_in = compute_graphite_feature(points, None, np.arange(0, len(points), max(1, len(points) // 2000)),
+                                           weights=weights, viewpoint=(0.0, 0.0, 0.0))
+        arrays[f"{name}_drop_in"] = np.asarray(drop_in.data)
+    runs = {"graphite": dict(features=weights or "graphite"), "fpfh": dict(features="fpfh"),
+            "graphite_sensor": dict(features=weights or "graphite", viewpoint=(0.0, 0.0, 0.0)),
+            "fpfh_sensor": dict(features="fpfh", viewpoint=(0.0, 0.0, 0.0)),
+            "objects": dict(features="graphite-objects")}
+    for tag, options in runs.items():
+        result = register(src, ref, seed=0, **options)
+        arrays[f"register_{tag}"] = np.append(np.asarray(result.transformation).ravel(), result.fitness)
     np.savez(out, **arrays)
     return arrays
 
