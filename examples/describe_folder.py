@@ -77,7 +77,7 @@ def main(argv=None) -> int:
         parser.error(f"no cloud files ({', '.join(SUPPORTED_SUFFIXES)}) in {folder}")
     out_dir = Path(args.output)
     out_dir.mkdir(parents=True, exist_ok=True)
-    extractor = gf.GraphiteExtractor(weights=args.weights, patch_radius="model" if args.radius is None else args.radius, patch_size=args.patch_size,
+    extractor = gf.GraphiteExtractor(weights=args.weights, patch_radius=args.radius, patch_size=args.patch_size,
                                      batch_size=args.batch_size, num_seeds=args.seeds)
 
     failed = 0

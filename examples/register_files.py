@@ -25,6 +25,7 @@ import numpy as np
 import graphite_features as gf
 from graphite_features.errors import check_transformation
 from graphite_features.metrics import relative_pose_errors
+from graphite_features.registration import estimate_voxel_size
 
 
 def load_matrix(path: str) -> np.ndarray:
@@ -49,7 +50,7 @@ def main(argv=None) -> int:
     source = gf.read_point_cloud(args.source)  # raises InvalidPointCloudError on a missing / empty file
     target = gf.read_point_cloud(args.target)
     gt = load_matrix(args.gt) if args.gt else None
-    voxel = args.voxel_size or gf.estimate_voxel_size(source.points)
+    voxel = args.voxel_size or estimate_voxel_size(source.points)
 
     t0 = time.perf_counter()
     config = gf.RegistrationConfig() if args.num_seeds is None else gf.RegistrationConfig(

@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     points = ps.points
     if args.voxel_size is not None:
         points = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(args.voxel_size).points)
-    extractor = gf.GraphiteExtractor(weights=args.weights, patch_radius="model" if args.radius is None else args.radius, patch_size=args.patch_size)
+    extractor = gf.GraphiteExtractor(weights=args.weights, patch_radius=args.radius, patch_size=args.patch_size)
 
     keypoints, descriptors, scores = extractor.compute(points, seeds=args.seeds)
     name = Path(args.cloud).name

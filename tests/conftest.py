@@ -13,6 +13,7 @@ import torch
 import trimesh
 
 import graphite_features as gf
+from graphite_features.network import GraphiteNet
 from graphite_train.meshes import load_unit_mesh
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -72,10 +73,10 @@ def mesh_files():
 
 
 @pytest.fixture(scope="session")
-def random_net() -> gf.GraphiteNet:
+def random_net() -> GraphiteNet:
     """A GraphiteNet from seeded random initialisation (tests must not depend on trained weights)."""
     torch.manual_seed(1234)
-    return gf.GraphiteNet().eval()
+    return GraphiteNet().eval()
 
 
 @pytest.fixture(scope="session")
@@ -118,12 +119,12 @@ class _SeenThreads(list):
 def seen_threads(monkeypatch):
     """Records torch's thread count (and the Python thread) each time the network runs."""
     seen = _SeenThreads()
-    forward = gf.GraphiteNet.forward_patches
+    forward = GraphiteNet.forward_patches
 
     def spy(self, *args, **kwargs):
         seen.append(torch.get_num_threads())
         seen.names.append(threading.current_thread().name)
         return forward(self, *args, **kwargs)
 
-    monkeypatch.setattr(gf.GraphiteNet, "forward_patches", spy)
+    monkeypatch.setattr(GraphiteNet, "forward_patches", spy)
     return seen

@@ -6,6 +6,7 @@ import trimesh
 from conftest import data_path
 
 import graphite_features as gf
+from graphite_features.errors import InvalidArgumentError
 
 
 def test_real_pair_at_ground_truth_succeeds_and_identity_fails():
@@ -48,5 +49,5 @@ def test_no_overlap():
 
 def test_bad_distance():
     a = np.random.default_rng(0).random((50, 3))
-    with pytest.raises(gf.InvalidArgumentError, match="max_distance"):
+    with pytest.raises(InvalidArgumentError, match="max_distance"):
         gf.assess_registration(a, a, np.eye(4), 0.0)

@@ -14,6 +14,9 @@ from conftest import data_path
 
 import graphite_features as gf
 from graphite_features import cli
+from graphite_features.errors import InvalidArgumentError
+from graphite_features.registration import estimate_voxel_size
+from graphite_features.weights import save_weights
 
 SEEDS = 12
 PATCH = 128
@@ -40,7 +43,7 @@ def extractor(random_net):
 
 @pytest.fixture(scope="module")
 def weights_file(random_net, tmp_path_factory):
-    return gf.save_weights(random_net, tmp_path_factory.mktemp("w") / "random.pt")
+    return save_weights(random_net, tmp_path_factory.mktemp("w") / "random.pt")
 
 
 def assert_same_as_alone(npz_path, extractor, cloud_path):
@@ -73,11 +76,11 @@ def test_describe_many_refuses_clashing_names_and_bad_options(tmp_path, clouds, 
     other = tmp_path / "again"
     other.mkdir()
     (other / "src.npy").write_bytes(good[0].read_bytes())
-    with pytest.raises(gf.InvalidArgumentError, match="would both be written"):
+    with pytest.raises(InvalidArgumentError, match="would both be written"):
         gf.describe_many([good[0], other / "src.npy"], tmp_path / "out", extractor=extractor)
-    with pytest.raises(gf.InvalidArgumentError, match="workers"):
+    with pytest.raises(InvalidArgumentError, match="workers"):
         gf.describe_many(good, tmp_path / "out", workers=0, extractor=extractor)
-    with pytest.raises(gf.InvalidArgumentError, match="at least one input"):
+    with pytest.raises(InvalidArgumentError, match="at least one input"):
         gf.describe_many([], tmp_path / "out")
     assert not (tmp_path / "out").exists()  # refused before any work
 
@@ -127,7 +130,7 @@ def test_register_many_writes_one_json_line_per_pair(tmp_path, clouds):
         record = lines[i]
         alone = gf.register(pairs[i][0], pairs[i][1], features="fpfh")  # same seed, same solver
         np.testing.assert_allclose(record["transformation"], np.asarray(alone.transformation), atol=1e-9)
-        assert record["voxel_size"] == pytest.approx(gf.estimate_voxel_size(pairs[i][0]))
+        assert record["voxel_size"] == pytest.approx(estimate_voxel_size(pairs[i][0]))
         assert isinstance(record["success"], bool) and items[i].summary["fitness"] == record["fitness"]
 
 
@@ -180,7 +183,7 @@ def test_unreachable_scheduler_is_one_clear_error(tmp_path, clouds, monkeypatch)
 
     monkeypatch.setattr(batch, "SCHEDULER_TIMEOUT_S", 1)
     good, _ = clouds
-    with pytest.raises(gf.InvalidArgumentError, match="cannot reach the Dask scheduler"):
+    with pytest.raises(InvalidArgumentError, match="cannot reach the Dask scheduler"):
         gf.describe_many(good, tmp_path, client="tcp://127.0.0.1:1")
 
 

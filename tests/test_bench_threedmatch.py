@@ -22,6 +22,7 @@ from graphite_bench.threedmatch import _scene_mean_key, evaluate, find_scenes, l
 from graphite_features.cli import main
 from graphite_features.errors import InvalidArgumentError
 from graphite_features.matching import match
+from graphite_features.network import GraphiteNet
 
 TH = Thresholds()
 
@@ -234,7 +235,7 @@ def test_graphite_cache_key_follows_the_weights(random_net):
     import torch
 
     torch.manual_seed(99)
-    other = gf.GraphiteNet().eval()
+    other = GraphiteNet().eval()
     a = GraphiteMethod(gf.GraphiteExtractor(weights=random_net)).key()
     assert a == GraphiteMethod(gf.GraphiteExtractor(weights=random_net)).key()
     assert a["weights_sha256"] != GraphiteMethod(gf.GraphiteExtractor(weights=other)).key()["weights_sha256"]
@@ -392,19 +393,6 @@ def test_fpfh_with_a_viewpoint_orients_normals_towards_it(box_cloud, monkeypatch
     assert plain.key() != facing.key()  # cached apart
 
 
-def test_frame_repeatability_counts_x_except_for_axial_frames():
-    from graphite_bench.frames import frame_agreement, summarise
-
-    angles = np.array([[5.0, 3.0], [40.0, 2.0], [3.0, 170.0], [60.0, 30.0]])  # (x, z) degrees
-    shot, axial = summarise(angles, "shot"), summarise(angles, "axial")
-    assert (shot["frame_ok"], axial["frame_ok"]) == (0.25, 0.5)
-    assert shot["z_flipped"] == axial["z_flipped"] == 0.25 and shot["x_ok"] == 0.5
-    pts = np.random.default_rng(0).normal(size=(3000, 3)) * [1.0, 0.6, 0.3]
-    T = rigid()
-    a = frame_agreement(pts, pts @ T[:3, :3].T + T[:3, 3], T, frame="shot", viewpoint=False, radius=0.8, count=50)
-    assert a.shape == (50, 2) and a.max() < 1e-3  # a rigid copy gives the same frames
-
-
 def _tiny_scene(root, name, pairs):
     """A scene folder with redkitchen's fragments 0-2 (every third point) and ``pairs`` of its 3DMatch list in both lists."""
     src = data_path("scans", "3dmatch_redkitchen")
@@ -452,7 +440,7 @@ def test_heldout_passes_its_radius_scales_to_the_extractor(monkeypatch, capsys):
                             "adds_success_rate", "seconds_per_pair")}
 
     def registration(meshes, features, extractor, **kwargs):
-        seen.append(extractor.radius_scales)
+        seen.append(extractor.options.radius_scales)
         return {**row, "per_mesh": {}}
 
     def matching(src, ref, gt, features, extractor=None):

@@ -17,8 +17,11 @@ from conftest import data_path
 
 import graphite_features as gf
 from graphite_features import cli
-from graphite_features.demo import SUCCESS_RRE_DEG, SUCCESS_RTE_M, load_sample_pair
-from graphite_features.metrics import relative_pose_errors
+from graphite_features.demo import load_sample_pair
+from graphite_features.errors import InvalidArgumentError
+from graphite_features.metrics import SUCCESS_RRE_DEG, SUCCESS_RTE, relative_pose_errors
+from graphite_features.registration import default_extractor
+from graphite_features.weights import save_weights
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -36,7 +39,7 @@ def fragment():
 
 @pytest.fixture(scope="module")
 def weights_file(random_net, tmp_path_factory):
-    return gf.save_weights(random_net, tmp_path_factory.mktemp("weights") / "random.pt")
+    return save_weights(random_net, tmp_path_factory.mktemp("weights") / "random.pt")
 
 
 def run(capsys, *argv):
@@ -93,8 +96,8 @@ def test_dump_config_prints_the_defaults(capsys):
     status, out, _ = run(capsys, "dump-config")
     assert status == 0
     cfg = json.loads(out)
-    assert cfg["patch"]["radius"] == "model" and cfg["patch"]["num_points"] == 225
-    assert cfg["model"]["descriptor_dim"] == 32
+    assert cfg["extractor"]["patch_radius"] is None and cfg["extractor"]["patch_size"] is None  # the model's own
+    assert cfg["registration"]["graphite_num_seeds"] == gf.RegistrationConfig().graphite_num_seeds
 
 
 # --- describe --------------------------------------------------------------------------------
@@ -172,7 +175,7 @@ def test_register_fpfh_recovers_the_ground_truth(capsys, tmp_path, pair):
     T = np.array(report["transformation"])
     np.testing.assert_allclose(np.loadtxt(T_file), T, atol=1e-12)
     rre, rte = relative_pose_errors(T, gt)
-    assert rre < SUCCESS_RRE_DEG and rte < SUCCESS_RTE_M
+    assert rre < SUCCESS_RRE_DEG and rte < SUCCESS_RTE
     assert 0 < report["fitness"] <= 1
     assert_png(png)
 
@@ -297,8 +300,8 @@ def test_register_unsupported_device_is_one_clear_line(capsys, pair):
     src, ref, _ = pair
     status, stdout, err = run(capsys, "register", src, ref, "--device", "mps")
     assert status == 1 and err.count("\n") == 1 and "'mps' is not supported" in err and "Traceback" not in err
-    with pytest.raises(gf.InvalidArgumentError, match="not supported"):
-        gf.default_extractor(0.025, device="mps")
+    with pytest.raises(InvalidArgumentError, match="not supported"):
+        default_extractor(0.025, device="mps")
 
 
 def test_describe_viewpoint_reaches_the_frames(capsys, tmp_path, pair, weights_file):

@@ -10,6 +10,8 @@ from scipy.spatial.transform import Rotation
 
 import graphite_features as gf
 from graphite_features import consistency, pipeline
+from graphite_features.errors import InvalidArgumentError
+from graphite_features.pipeline import filter_consistent
 
 
 def _correspondences(count: int, inlier_share: float, seed: int = 0):
@@ -67,7 +69,7 @@ def test_filter_consistent_returns_rows_of_its_input_and_leaves_it_alone():
     src, tgt, _, inlier = _correspondences(300, 0.1, seed=2)
     corres = np.stack([np.arange(300), np.arange(300)], axis=1)
     before = (src.copy(), tgt.copy(), corres.copy())
-    kept = gf.filter_consistent(src, tgt, corres, 0.1)
+    kept = filter_consistent(src, tgt, corres, 0.1)
     assert kept.dtype == np.int32 and kept.shape[1] == 2
     assert set(map(tuple, kept)) <= set(map(tuple, corres)) and set(kept[:, 0]) >= set(np.flatnonzero(inlier))
     for a, b in zip(before, (src, tgt, corres)):
@@ -79,18 +81,18 @@ def test_filter_consistent_keeps_everything_when_nothing_agrees_and_refuses_bad_
     src = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
     tgt = np.array([[0.0, 0, 0], [3, 0, 0], [0, 7, 0]])
     corres = np.array([[0, 0], [1, 1], [2, 2]])
-    np.testing.assert_array_equal(gf.filter_consistent(src, tgt, corres, 0.1), corres)
+    np.testing.assert_array_equal(filter_consistent(src, tgt, corres, 0.1), corres)
     with pytest.raises(pipeline.RegistrationFailed, match="3 needed"):
-        gf.filter_consistent(src, tgt, corres[:2], 0.1)
-    with pytest.raises(gf.InvalidArgumentError, match="distance"):
-        gf.filter_consistent(src, tgt, corres, 0.0)
+        filter_consistent(src, tgt, corres[:2], 0.1)
+    with pytest.raises(InvalidArgumentError, match="distance"):
+        filter_consistent(src, tgt, corres, 0.0)
 
 
 def test_the_config_switch_is_a_bool():
     assert gf.RegistrationConfig().consistency_distance_factor == 4.0
-    with pytest.raises(gf.InvalidArgumentError, match="consistency_filter must be True or False"):
+    with pytest.raises(InvalidArgumentError, match="consistency_filter must be True or False"):
         gf.RegistrationConfig(consistency_filter="yes")
-    with pytest.raises(gf.InvalidArgumentError, match="consistency_distance_factor"):
+    with pytest.raises(InvalidArgumentError, match="consistency_distance_factor"):
         gf.RegistrationConfig(consistency_distance_factor=0.0)
 
 
@@ -115,5 +117,5 @@ def test_register_filters_by_default_and_refuses_a_non_bool_mutual_filter(monkey
     gf.register(cloud, cloud, 0.05, features="fpfh", config=dataclasses.replace(few, consistency_filter=False), icp=False,
                 num_threads=1)
     assert calls == [pytest.approx(4 * 0.05)]  # once, at consistency_distance_factor voxels
-    with pytest.raises(gf.InvalidArgumentError, match="mutual_filter must be True or False"):
+    with pytest.raises(InvalidArgumentError, match="mutual_filter must be True or False"):
         gf.register(cloud, cloud, 0.05, mutual_filter=None)

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 from conftest import data_path
 
-import graphite_features as gf
 from graphite_features.metrics import relative_pose_errors
+from graphite_features.weights import save_weights
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 SCRIPTS = ("fpfh_to_graphite.py", "register_files.py", "describe_folder.py", "visualize_keypoints.py")
@@ -28,7 +28,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 @pytest.fixture(scope="module")
 def weights_file(random_net, tmp_path_factory):
-    return gf.save_weights(random_net, tmp_path_factory.mktemp("weights") / "random.pt")
+    return save_weights(random_net, tmp_path_factory.mktemp("weights") / "random.pt")
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,8 @@ from conftest import rigid
 from scipy.spatial import cKDTree
 
 import graphite_features as gf
+from graphite_features.errors import InvalidArgumentError, InvalidPointCloudError
+from graphite_features.network import GraphConfig, GraphiteNet
 from graphite_features.patches import canonical_node_features, gather_patches
 
 
@@ -110,11 +112,11 @@ def test_deterministic_and_batch_independent(random_net, duck_cloud):
 
 
 def test_default_batch_size_is_the_cpu_one_and_follows_replace(random_net, duck_cloud):
-    from graphite_features.extractor import CPU_BATCH_SIZE
+    from graphite_features.config import CPU_BATCH_SIZE
 
     ext = gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, num_seeds=300)
-    assert ext.batch_size == CPU_BATCH_SIZE
-    assert f"batch_size={CPU_BATCH_SIZE}" in repr(ext)
+    assert ext.batch_size == CPU_BATCH_SIZE and ext.options.batch_size is None
+    assert "batch_size=512" in repr(ext.replace(batch_size=512))  # the repr names the options changed from their defaults
     fixed = ext.replace(batch_size=512)
     assert fixed.batch_size == 512 and fixed.replace(batch_size=None).batch_size == CPU_BATCH_SIZE
     # 300 patches are three batches by default and one at 512: the same descriptors
@@ -133,7 +135,7 @@ def test_descriptors_only_path_gives_the_same_descriptors(object_extractor, duck
 
 
 def test_knn_patches_and_tiny_patches(random_net, duck_cloud):
-    ext = gf.GraphiteExtractor(weights=random_net, patch_radius=None, patch_size=32)
+    ext = gf.GraphiteExtractor(weights=random_net, patch_radius="knn", patch_size=32)
     assert ext.compute(duck_cloud, seeds=10).descriptors.shape == (10, 32)
     tiny = gf.GraphiteExtractor(weights=random_net, patch_radius=1e-6, patch_size=32)  # every patch is the seed alone
     with pytest.warns(gf.GraphiteWarning):
@@ -153,7 +155,7 @@ def test_knn_patches_and_tiny_patches(random_net, duck_cloud):
     ({"points": 1}, "must be an open3d PointCloud"),
 ])
 def test_bad_inputs_raise_clear_errors(object_extractor, bad, match):
-    with pytest.raises(gf.InvalidPointCloudError, match=match):
+    with pytest.raises(InvalidPointCloudError, match=match):
         object_extractor.compute(bad)
 
 
@@ -161,31 +163,31 @@ def test_bad_constructor_arguments(random_net):
     for kwargs, match in [({"patch_radius": 0}, "patch_radius"), ({"patch_radius": -1.0}, "patch_radius"),
                           ({"patch_size": 1}, "patch_size"), ({"batch_size": 0}, "batch_size"),
                           ({"device": "tpu"}, "device"), ({"seed_method": "grid"}, "seed_method")]:
-        with pytest.raises(gf.InvalidArgumentError, match=match):
+        with pytest.raises(InvalidArgumentError, match=match):
             gf.GraphiteExtractor(weights=random_net, **kwargs)
 
 
 def test_replace_keeps_the_network_and_validates_like_the_constructor(random_net):
     ext = gf.GraphiteExtractor(weights=random_net, patch_radius=0.3, num_seeds=10)
-    new = ext.replace(patch_radius=None, num_seeds=20)
+    new = ext.replace(patch_radius="knn", num_seeds=20)
     assert new.model is ext.model and new.metadata is ext.metadata
-    assert (new.patch_radius, new.num_seeds, ext.patch_radius, ext.num_seeds) == (None, 20, 0.3, 10)
-    assert new.patch.radius is None and new.patch.num_points == ext.patch.num_points
-    with pytest.raises(gf.InvalidArgumentError, match="unknown options"):
+    assert (new.patch_radius, new.options.num_seeds, ext.patch_radius, ext.options.num_seeds) == ("knn", 20, 0.3, 10)
+    assert new.patch_radius == "knn" and new.patch_size == ext.patch_size
+    with pytest.raises(InvalidArgumentError, match="unknown extractor options"):
         ext.replace(radius=0.2)
-    with pytest.raises(gf.InvalidArgumentError, match="seed_method"):
+    with pytest.raises(InvalidArgumentError, match="seed_method"):
         ext.replace(seed_method="grid")
-    with pytest.raises(gf.InvalidArgumentError, match="patch_radius"):
+    with pytest.raises(InvalidArgumentError, match="patch_radius"):
         ext.replace(patch_radius=-1.0)
 
 
 def test_axial_networks_ignore_the_frames_x_axis(duck_cloud):
     """An "axial" network's outputs do not change when every patch frame turns about its z axis."""
-    from graphite_features.model import azimuth_invariant_features
+    from graphite_features.network import azimuth_invariant_features
 
     torch.manual_seed(0)
-    axial = gf.GraphiteNet(graph=gf.GraphConfig(frame="axial", sampling="spread")).eval()
-    toldi = gf.GraphiteNet(graph=gf.GraphConfig(frame="toldi", sampling="spread")).eval()
+    axial = GraphiteNet(graph=GraphConfig(frame="axial", sampling="spread")).eval()
+    toldi = GraphiteNet(graph=GraphConfig(frame="toldi", sampling="spread")).eval()
     toldi.load_state_dict(axial.state_dict())
     pts, nrm = duck_cloud[:, :3], duck_cloud[:, 3:]
     patches = gather_patches(cKDTree(pts), pts, np.arange(0, 3000, 100), 0.3, 225, sampling="spread")
@@ -208,7 +210,7 @@ def test_axial_networks_ignore_the_frames_x_axis(duck_cloud):
 
 def test_viewpoint_moves_with_the_cloud_and_bad_viewpoints_are_refused(duck_cloud):
     torch.manual_seed(0)
-    net = gf.GraphiteNet(graph=gf.GraphConfig(frame="toldi"))
+    net = GraphiteNet(graph=GraphConfig(frame="toldi"))
     viewpoint = np.array([0.5, -2.0, 1.0])
     T = rigid()
     moved = np.hstack([duck_cloud[:, :3] @ T[:3, :3].T + T[:3, 3], duck_cloud[:, 3:] @ T[:3, :3].T])
@@ -218,5 +220,5 @@ def test_viewpoint_moves_with_the_cloud_and_bad_viewpoints_are_refused(duck_clou
     c = gf.GraphiteExtractor(weights=net, patch_radius=0.3, viewpoint=-viewpoint).compute(duck_cloud, seeds=a.seeds)
     assert np.abs(c.descriptors - a.descriptors).max() > 1e-3  # the sensor's side changes the frames
     for bad in ((0, 0), (0, 0, np.nan), "origin", [[0, 0, 0]]):
-        with pytest.raises(gf.InvalidArgumentError, match="viewpoint"):
+        with pytest.raises(InvalidArgumentError, match="viewpoint"):
             gf.GraphiteExtractor(weights=net, viewpoint=bad)

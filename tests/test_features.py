@@ -5,6 +5,7 @@ import open3d as o3d
 import pytest
 
 import graphite_features as gf
+from graphite_features.errors import InvalidArgumentError
 from graphite_features.io import to_open3d_feature
 
 reg = o3d.pipelines.registration
@@ -39,7 +40,7 @@ def test_search_param_kinds(down_cloud, object_extractor):
     by_radius = gf.compute_graphite_feature(down_cloud, g.KDTreeSearchParamRadius(0.3), extractor=object_extractor)
     own = object_extractor.replace(patch_radius=0.3, patch_size=object_extractor.settings.patch_size)
     np.testing.assert_allclose(by_radius.data.T, own.compute_descriptors(down_cloud, seeds="all"), atol=1e-7)
-    with pytest.raises(gf.InvalidArgumentError, match="search_param"):
+    with pytest.raises(InvalidArgumentError, match="search_param"):
         gf.compute_graphite_feature(down_cloud, 0.3, extractor=object_extractor)
 
 
@@ -68,14 +69,14 @@ def test_to_open3d_feature_transposes():
 
 
 def test_default_extractor_uses_the_default_model_and_is_cached(down_cloud):
-    from graphite_features.features import _default_extractor
+    from graphite_features.features import _cached_extractor
 
     param = o3d.geometry.KDTreeSearchParamHybrid(radius=0.6, max_nn=64)
     a = gf.compute_graphite_feature(down_cloud, param)
     b = gf.compute_graphite_feature(down_cloud, param)
     assert a.dimension() == 32 and a.num() == len(down_cloud.points)
     np.testing.assert_array_equal(a.data, b.data)
-    assert _default_extractor(None, 0.6, 64) is _default_extractor(None, 0.6, 64)
+    assert _cached_extractor(None, 0.6, 64) is _cached_extractor(None, 0.6, 64)
     bundled = gf.GraphiteExtractor(patch_radius=0.6, patch_size=64).compute(down_cloud, seeds="all")
     np.testing.assert_array_equal(a.data.T.astype(np.float32), bundled.descriptors)
 
@@ -85,5 +86,5 @@ def test_without_a_search_param_the_model_sets_radius_and_size(down_cloud):
     feat = gf.compute_graphite_feature(down_cloud, None, weights="graphite-objects")
     direct = ext.compute_descriptors(down_cloud, seeds="all")
     np.testing.assert_array_equal(np.asarray(feat.data).T.astype(np.float32), direct)
-    with pytest.raises(gf.InvalidArgumentError, match="not both"):
+    with pytest.raises(InvalidArgumentError, match="not both"):
         gf.compute_graphite_feature(down_cloud, None, weights="graphite-objects", extractor=ext)

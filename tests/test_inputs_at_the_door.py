@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import graphite_features as gf
+from graphite_features.errors import InvalidArgumentError, InvalidPointCloudError
 from graphite_features.io.conversion import PointSet
 
 
@@ -20,27 +21,27 @@ def test_describe_refuses_bad_seed_indices(prepared):
     assert ext.describe(ps, np.array([0, 5, 399])).descriptors.shape == (3, 32)
     for bad, match in ((np.array([-1, 3]), r"\[0, 400\)"), (np.array([400]), r"\[0, 400\)"),
                        (np.array([0.0, 1.0]), "integer"), (np.array([[0, 1]]), "1-D")):
-        with pytest.raises(gf.InvalidArgumentError, match=match):
+        with pytest.raises(InvalidArgumentError, match=match):
             ext.describe(ps, bad)
 
 
 def test_describe_refuses_clouds_that_were_not_prepared(prepared):
     ext, ps = prepared
-    with pytest.raises(gf.InvalidArgumentError, match="normals"):
+    with pytest.raises(InvalidArgumentError, match="normals"):
         ext.describe(PointSet(ps.points), np.array([0]))
-    with pytest.raises(gf.InvalidArgumentError, match="unit-length"):
+    with pytest.raises(InvalidArgumentError, match="unit-length"):
         ext.describe(PointSet(ps.points, ps.normals * 2.0), np.array([0]))
-    with pytest.raises(gf.InvalidArgumentError, match="float64"):
+    with pytest.raises(InvalidArgumentError, match="float64"):
         ext.describe(PointSet(ps.points.astype(np.float32), ps.normals), np.array([0]))
-    with pytest.raises(gf.InvalidArgumentError, match="PointSet"):
+    with pytest.raises(InvalidArgumentError, match="PointSet"):
         ext.describe(ps.points, np.array([0]))
 
 
 def test_drop_in_refuses_float_indices_instead_of_truncating():
     pts = np.random.default_rng(1).random((300, 3))
-    with pytest.raises(gf.InvalidArgumentError, match="integers"):
+    with pytest.raises(InvalidArgumentError, match="integers"):
         gf.compute_graphite_feature(pts, None, indices=np.array([1.7, 2.2]), weights="graphite-objects")
-    with pytest.raises(gf.InvalidArgumentError, match="empty"):
+    with pytest.raises(InvalidArgumentError, match="empty"):
         gf.compute_graphite_feature(pts, None, indices=[], weights="graphite-objects")
 
 
@@ -52,7 +53,7 @@ def test_read_point_cloud_returns_float64_and_unit_normals(tmp_path):
     np.testing.assert_allclose(np.linalg.norm(ps.normals, axis=1), 1.0)
     arr[3, 0] = np.nan
     np.save(tmp_path / "nan.npy", arr)
-    with pytest.raises(gf.InvalidPointCloudError, match="nan.npy"):
+    with pytest.raises(InvalidPointCloudError, match="nan.npy"):
         gf.read_point_cloud(tmp_path / "nan.npy")
 
 
@@ -66,9 +67,9 @@ def test_result_indexes_like_the_tuple_it_unpacks_as(prepared):
 
 def test_fpfh_refuses_the_graphite_only_options():
     src = np.random.default_rng(3).random((300, 3))
-    with pytest.raises(gf.InvalidArgumentError, match="Graphite only"):
+    with pytest.raises(InvalidArgumentError, match="Graphite only"):
         gf.register(src, src, 0.05, features="fpfh", min_score=0.2)
-    with pytest.raises(gf.InvalidArgumentError, match="Graphite only"):
+    with pytest.raises(InvalidArgumentError, match="Graphite only"):
         gf.register(src, src, 0.05, features="fpfh", anchor="keypoints")
 
 

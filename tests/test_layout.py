@@ -65,23 +65,6 @@ def test_train_and_bench_delegate_to_their_packages(capsys):
     assert "--data" in capsys.readouterr().err
 
 
-def test_the_evaluation_tools_are_harness_modules(capsys, tmp_path):
-    """evaluate_candidate and match_only moved from training/scripts to graphite_bench."""
-    from graphite_bench import evaluate_candidate, match_only
-
-    root = Path(__file__).resolve().parents[1]
-    assert not (root / "training" / "scripts" / "evaluate_candidate.py").exists()
-    assert not (root / "training" / "scripts" / "match_only.py").exists()
-    for module in (evaluate_candidate, match_only):
-        with pytest.raises(SystemExit) as exc:
-            module.main(["--help"])
-        assert exc.value.code == 0
-        assert f"python -m {module.__name__}" in capsys.readouterr().out
-    # nothing cached and no method asked for: loads the scene's pairs, scores nothing
-    data = root.parent / "shared" / "data"
-    assert match_only.main(["--fpfh-radii", "--data", str(data), "--cache", str(tmp_path)]) == 0
-
-
 # --- each package owns its code (issue 23) ---------------------------------------------------
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -125,6 +108,6 @@ def test_the_mesh_split_is_package_data_and_the_harness_reads_it():
     assert '[tool.setuptools.package-data]' in train_project and 'graphite_train = ["mesh_split.json"]' in train_project
     assert "graphite-bench" not in train_project
     assert '"graphite-train"' in (ROOT / "benchmarks" / "pyproject.toml").read_text()
-    for module in ("heldout", "suite", "evaluate_candidate"):
+    for module in ("heldout", "suite"):
         text = (ROOT / "benchmarks" / "graphite_bench" / f"{module}.py").read_text()
         assert "read_mesh_split" in text and "split_meshes" not in text, module

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from graphite_features import match
 from graphite_features.errors import InvalidArgumentError
-from graphite_features.matching import BLOCK_BYTES
+from graphite_features.matching import BLOCK_BYTES, match
 
 
 def reference(a, b, mutual):

@@ -9,9 +9,8 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 import graphite_features as gf
-from graphite_features import demo
 from graphite_features.assessment import as_transformation
-from graphite_features.errors import check_transformation
+from graphite_features.errors import InvalidArgumentError, check_transformation
 from graphite_features.metrics import (
     SUCCESS_RRE_DEG,
     SUCCESS_RTE,
@@ -117,7 +116,6 @@ def test_pose_errors_take_a_registration_result():
 
 def test_the_success_rule_is_15_degrees_and_0_3():
     assert (SUCCESS_RRE_DEG, SUCCESS_RTE) == (15.0, 0.3)
-    assert (demo.SUCCESS_RRE_DEG, demo.SUCCESS_RTE_M) == (SUCCESS_RRE_DEG, SUCCESS_RTE)
     assert registration_success(homogeneous(rz(14.99)), np.eye(4)) and not registration_success(homogeneous(rz(15.01)), np.eye(4))
     assert registration_success(homogeneous(t=[0.299, 0, 0]), np.eye(4)) and not registration_success(homogeneous(t=[0.3, 0, 0]), np.eye(4))
 
@@ -142,7 +140,7 @@ def test_check_transformation():
                                   (T, True, "B, 4, 4"), (np.zeros((0, 4, 4)), True, "B >= 1"),
                                   (np.eye(3), None, "shape"), (np.full((4, 4), np.inf), False, "NaN or inf"),
                                   ("abc", False, "str"), ([[1, 2], [3]], False, "list")]:
-        with pytest.raises(gf.InvalidArgumentError, match=match):
+        with pytest.raises(InvalidArgumentError, match=match):
             check_transformation(value, "T", batched=batched)
 
 
@@ -150,5 +148,5 @@ def test_every_4x4_check_is_the_one_helper():
     bad = np.eye(3)
     for call in (lambda: as_transformation(bad), lambda: relative_pose_errors(bad, bad),
                  lambda: gf.assess_registration(np.zeros((10, 3)), np.zeros((10, 3)), bad, 0.1)):
-        with pytest.raises(gf.InvalidArgumentError, match="must be a \\(4, 4\\) matrix|must have shape \\(4, 4\\) or"):
+        with pytest.raises(InvalidArgumentError, match="must be a \\(4, 4\\) matrix|must have shape \\(4, 4\\) or"):
             call()

@@ -8,10 +8,12 @@ import pytest
 
 import graphite_features as gf
 from graphite_features import extractor as extractor_module
+from graphite_features.bundled import DEFAULT_MODEL, MODEL_NAMES, model_path
 from graphite_features.cli import main
 from graphite_features.demo import load_sample_pair
-from graphite_features.errors import WeightsError
-from graphite_features.models import MODEL_NAMES, ModelSettings, file_sha256, model_path, settings_from_metadata
+from graphite_features.errors import InvalidArgumentError, WeightsError
+from graphite_features.network import GraphiteNet
+from graphite_features.weights import LEGACY_SETTINGS, ModelSettings, load_weights, settings_from_metadata, state_dict_checksum
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +25,7 @@ def scan():
 
 def test_list_models_names_the_bundled_files_default_first():
     assert gf.list_models() == list(MODEL_NAMES) == ["graphite-scans", "graphite-objects"]
-    assert gf.DEFAULT_MODEL == "graphite-scans"
+    assert DEFAULT_MODEL == "graphite-scans"
     for name in gf.list_models():
         assert model_path(name).is_file()
 
@@ -36,14 +38,14 @@ def test_every_named_model_loads_and_describes(name, scan):
     assert descriptors.shape == (64, 32) and np.isfinite(descriptors).all()
     np.testing.assert_allclose(np.linalg.norm(descriptors, axis=1), 1.0, atol=1e-5)
     assert keypoints.shape == (64, 3) and ((scores >= 0) & (scores <= 1)).all()
-    _, metadata = gf.load_weights(name)
+    _, metadata = load_weights(name)
     card = metadata["model"]
     assert card["name"] == name and card["version"] and card["trained_on"] and card["headline"]
 
 
 def test_each_file_carries_its_settings_and_the_extractor_follows_them():
     scans, objects = (gf.GraphiteExtractor(weights=n) for n in MODEL_NAMES)
-    assert scans.settings == settings_from_metadata(gf.load_weights("graphite-scans")[1])
+    assert scans.settings == settings_from_metadata(load_weights("graphite-scans")[1])
     assert scans.settings.expects_viewpoint and not objects.settings.expects_viewpoint
     assert scans.settings.patch_radius_voxels == 16 and objects.settings.patch_radius_voxels == 10
     assert (scans.model.graph_config.frame, scans.model.graph_config.sampling) == ("toldi", "spread")
@@ -51,12 +53,12 @@ def test_each_file_carries_its_settings_and_the_extractor_follows_them():
     # with a voxel size the radius is the model's in voxels, exactly
     assert gf.GraphiteExtractor(weights="graphite-scans", voxel_size=0.025).patch_radius == pytest.approx(0.40)
     assert gf.GraphiteExtractor(weights="graphite-objects", voxel_size=0.025).patch_radius == pytest.approx(0.25)
-    assert scans.patch.num_points == scans.settings.patch_size
+    assert scans.patch_size == scans.settings.patch_size
 
 
 def test_without_a_voxel_size_the_radius_follows_the_point_spacing(scan):
     ext = gf.GraphiteExtractor(weights="graphite-scans")
-    assert ext.patch_radius == "model"
+    assert ext.patch_radius is None  # it follows each cloud
     spacing = gf.patches.point_spacing(scan)
     assert ext.radius_for(scan) == pytest.approx(ext.settings.patch_radius_spacings * spacing)
     # calibrated so that a 2.5 cm voxel grid gets about the 0.40 m the model was evaluated at
@@ -65,9 +67,9 @@ def test_without_a_voxel_size_the_radius_follows_the_point_spacing(scan):
 
 def test_explicit_arguments_override_the_file(scan):
     ext = gf.GraphiteExtractor(weights="graphite-scans", patch_radius=0.3, patch_size=100, voxel_size=0.025, viewpoint=(0, 0, 0))
-    assert (ext.patch_radius, ext.patch.num_points) == (0.3, 100)
-    knn = gf.GraphiteExtractor(weights="graphite-scans", patch_radius=None)
-    assert knn.patch_radius is None and knn.radius_for(scan) is None
+    assert (ext.patch_radius, ext.patch_size) == (0.3, 100)
+    knn = gf.GraphiteExtractor(weights="graphite-scans", patch_radius="knn")
+    assert knn.patch_radius == "knn" and knn.radius_for(scan) is None
     seen = []
     original = extractor_module.gather_patches_at_radii
     try:
@@ -77,7 +79,7 @@ def test_explicit_arguments_override_the_file(scan):
     finally:
         extractor_module.gather_patches_at_radii = original
     assert seen == [([0.3], 100)]
-    with pytest.raises(gf.InvalidArgumentError, match="patch_radius"):
+    with pytest.raises(InvalidArgumentError, match="patch_radius"):
         gf.GraphiteExtractor(weights="graphite-scans", patch_radius="auto")
 
 
@@ -100,7 +102,7 @@ def test_unknown_model_name_is_one_short_error_listing_the_names():
     message = str(info.value)
     assert "graphite-lidar" in message and all(n in message for n in MODEL_NAMES) and "\n" not in message
     with pytest.raises(WeightsError, match="graphite-scans, graphite-objects"):
-        gf.load_weights("nope")
+        load_weights("nope")
 
 
 def test_a_path_still_works(tmp_path):
@@ -111,17 +113,17 @@ def test_a_path_still_works(tmp_path):
 
 
 def test_a_caller_network_is_copied_not_moved():
-    net = gf.GraphiteNet()
+    net = GraphiteNet()
     net.train()
     ext = gf.GraphiteExtractor(weights=net)
     assert net.training and ext.model is not net and not ext.model.training
-    assert ext.settings == gf.models.LEGACY_SETTINGS
+    assert ext.settings == LEGACY_SETTINGS
 
 
 def test_settings_round_trip_and_refuse_bad_values():
     s = ModelSettings(patch_radius_voxels=16, patch_radius_spacings=19.2, patch_size=225, expects_viewpoint=True, voxel_size=0.025)
     assert ModelSettings.from_dict(s.to_dict()) == s
-    with pytest.raises(gf.InvalidArgumentError):
+    with pytest.raises(InvalidArgumentError):
         ModelSettings(patch_radius_voxels=0)
     with pytest.raises(WeightsError, match="inference settings"):
         settings_from_metadata({"inference": {"patch_radius_voxels": 16, "colour": "red"}})
@@ -132,13 +134,13 @@ def test_register_radius_scales_come_from_the_file_and_are_checked():
     assert two.register_radius_scales == (1.0, 0.75) and ModelSettings.from_dict(two.to_dict()) == two
     assert ModelSettings().register_radius_scales == (1.0,)  # a file that does not say: one radius
     for bad in ((), (1.0, 0.0), "wide"):
-        with pytest.raises(gf.InvalidArgumentError, match="register_radius_scales"):
+        with pytest.raises(InvalidArgumentError, match="register_radius_scales"):
             ModelSettings(register_radius_scales=bad)
     with pytest.raises(WeightsError, match="register_radius_scales"):
         settings_from_metadata({"inference": {"register_radius_scales": [1.0, -1.0]}})
     assert gf.GraphiteExtractor(weights="graphite-scans").settings.register_radius_scales == (1.0, 0.75, 0.5)
     assert gf.GraphiteExtractor(weights="graphite-objects").settings.register_radius_scales == (1.0,)
-    assert gf.GraphiteExtractor(weights="graphite-scans").radius_scales == (1.0,)  # the extractor itself: one radius
+    assert gf.GraphiteExtractor(weights="graphite-scans").options.radius_scales == (1.0,)  # the extractor itself: one radius
 
 
 def test_scan_model_warns_once_without_a_sensor_position(scan, monkeypatch):
@@ -181,7 +183,7 @@ def test_register_and_drop_in_take_a_model_by_name(scan, monkeypatch):
     assert (feat.dimension(), feat.num()) == (32, 50)
     direct = gf.GraphiteExtractor(weights="graphite-objects").compute_descriptors(scan[:3000], seeds=np.arange(50))
     np.testing.assert_allclose(np.asarray(feat.data).T, direct, atol=1e-6)
-    with pytest.raises(gf.InvalidArgumentError, match="integers"):
+    with pytest.raises(InvalidArgumentError, match="integers"):
         gf.compute_graphite_feature(scan[:3000], None, indices=[0.5, 1.5], weights="graphite-objects")
 
 
@@ -201,17 +203,25 @@ def test_register_takes_one_viewpoint_per_cloud(monkeypatch):
     gf.register(src, tgt, 0.025, config=few, icp=False, viewpoint=(7, 8, 9))
     assert seen == [(1, 2, 3), (4, 5, 6), (0, 0, 0), (4, 5, 6), (7, 8, 9), (7, 8, 9)]
     for bad, name in (((1, 2), "viewpoint"), (((1, 2, 3), (1, 2)), r"viewpoint\[1\]"), (np.zeros((3, 3)), "viewpoint")):
-        with pytest.raises(gf.InvalidArgumentError, match=name):
+        with pytest.raises(InvalidArgumentError, match=name):
             gf.register(src, tgt, 0.025, viewpoint=bad)
 
 
-def test_models_command_prints_one_line_per_model(capsys):
+def test_models_command_describes_each_model_from_its_file(capsys):
     assert main(["models"]) == 0
-    lines = capsys.readouterr().out.strip().splitlines()
-    assert [ln.split()[0] for ln in lines] == list(MODEL_NAMES)
-    for name, line in zip(MODEL_NAMES, lines):
-        assert file_sha256(model_path(name)) in line and "parameters" in line and "trained on" in line
-    assert "(default)" in lines[0] and "sensor position expected" in lines[0]
+    blocks = capsys.readouterr().out.strip().split("\n\n")
+    assert [b.split()[0] for b in blocks] == list(MODEL_NAMES)
+    for name, block in zip(MODEL_NAMES, blocks):
+        model, metadata = load_weights(name)
+        settings = settings_from_metadata(metadata)
+        assert state_dict_checksum(model.state_dict()) in block and "parameters" in block and "trained on:" in block
+        assert f"{settings.patch_radius_voxels:g} voxels" in block and f"{settings.patch_size} {model.graph_config.sampling} members" in block
+        assert metadata["model"]["headline"] in block
+    assert "(the default)" in blocks[0] and "sensor position expected" in blocks[0]
+    assert "(the default)" not in blocks[1] and "no sensor position needed" in blocks[1]
+    assert main(["models", "graphite-objects", "--card"]) == 0
+    assert capsys.readouterr().out == load_weights("graphite-objects")[1]["card"]
+    assert main(["models", "--card"]) == 1  # one model's card at a time
 
 
 def test_cli_weights_takes_a_name(tmp_path, capsys):

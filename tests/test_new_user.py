@@ -22,7 +22,11 @@ import graphite_features as gf
 from graphite_features import cli
 from graphite_features.assessment import is_unregistered
 from graphite_features.device import resolve_device
-from graphite_features.io import conversion
+from graphite_features.errors import InvalidArgumentError, InvalidPointCloudError, WeightsError
+from graphite_features.io import PointSet, conversion
+from graphite_features.network import GraphiteNet
+from graphite_features.registration import estimate_voxel_size
+from graphite_features.weights import load_weights, save_weights
 
 
 @pytest.fixture(scope="module")
@@ -47,17 +51,17 @@ def run(capsys, *argv):
 
 def test_voxel_in_metres_on_clouds_in_millimetres_is_refused(pair):
     src, ref = pair
-    with pytest.raises(gf.InvalidArgumentError, match=r"smaller than the source's point spacing.*mm vs m") as e:
+    with pytest.raises(InvalidArgumentError, match=r"smaller than the source's point spacing.*mm vs m") as e:
         gf.register(src * 1000, ref * 1000, 0.025, features="fpfh")
     assert "voxel_size=None" in str(e.value) and len(str(e.value).splitlines()) == 1
 
 
 def test_clouds_in_different_units_name_the_estimate(pair):
     src, ref = pair
-    with pytest.raises(gf.InvalidArgumentError, match=r"estimated from the source\) is .*smaller than the target's"):
+    with pytest.raises(InvalidArgumentError, match=r"estimated from the source\) is .*smaller than the target's"):
         gf.register(src, ref * 1000, features="fpfh")
     with pytest.warns(gf.GraphiteWarning, match="estimated voxel size"), \
-            pytest.raises(gf.InvalidArgumentError, match="estimated from the source: are both clouds in the same units") as e:
+            pytest.raises(InvalidArgumentError, match="estimated from the source: are both clouds in the same units") as e:
         gf.register(src * 1000, ref, features="fpfh")
     assert "use a smaller voxel_size" not in str(e.value)
 
@@ -84,7 +88,7 @@ def test_cli_prints_the_voxel_size_used(capsys, pair_files, pair):
     status, out, _ = run(capsys, "register", *pair_files, "--features", "fpfh", "--json")
     assert status == 0
     report = json.loads(out)
-    assert report["voxel_size"] == pytest.approx(gf.estimate_voxel_size(pair[0]))
+    assert report["voxel_size"] == pytest.approx(estimate_voxel_size(pair[0]))
     assert report["voxel_size_estimated"] is True and report["success"] is True
     status, out, _ = run(capsys, "register", *pair_files, "--features", "fpfh", "--voxel-size", 0.03, "--no-icp")
     assert status == 0 and "voxel_size 0.03 (given)" in out.splitlines()[-1]
@@ -123,7 +127,7 @@ def test_cli_exits_3_on_a_near_identity_result(capsys, monkeypatch, pair_files):
 
 def test_too_small_radius_warning_names_the_spacing_not_densify(pair):
     src, _ = pair
-    ext = gf.GraphiteExtractor(weights=gf.GraphiteNet(), patch_radius=0.01, num_seeds=10)
+    ext = gf.GraphiteExtractor(weights=GraphiteNet(), patch_radius=0.01, num_seeds=10)
     with pytest.warns(gf.GraphiteWarning, match=r"fewer than 4 points.*about 0.02\d* apart.*units") as rec:
         ext.compute(src)
     assert not any("densify" in str(w.message) for w in rec)
@@ -170,17 +174,17 @@ def test_point_cloud_ply_is_still_read_as_points():
 def test_xyz_rgb_array_is_not_taken_as_normals(tmp_path, duck_cloud):
     rgb = np.random.default_rng(0).integers(0, 256, (len(duck_cloud), 3)).astype(np.float64)
     xyzrgb = np.hstack([duck_cloud[:, :3], rgb])
-    with pytest.raises(gf.InvalidPointCloudError, match=r"not unit normals.*arr\[:, :3\].*PointSet"):
-        gf.estimate_voxel_size(xyzrgb)
+    with pytest.raises(InvalidPointCloudError, match=r"not unit normals.*arr\[:, :3\].*PointSet"):
+        estimate_voxel_size(xyzrgb)
     np.save(tmp_path / "xyzrgb.npy", xyzrgb)
-    with pytest.raises(gf.InvalidPointCloudError, match="not unit normals"):
+    with pytest.raises(InvalidPointCloudError, match="not unit normals"):
         gf.read_point_cloud(tmp_path / "xyzrgb.npy")
 
 
 def test_unit_normals_and_explicit_point_set_are_accepted(duck_cloud, object_extractor):
     float32 = duck_cloud.astype(np.float32)  # unit within float32 rounding
     a = object_extractor.compute(float32, seeds=8)
-    scaled = gf.PointSet(duck_cloud[:, :3], duck_cloud[:, 3:] * 3.0)  # explicit normals of any length
+    scaled = PointSet(duck_cloud[:, :3], duck_cloud[:, 3:] * 3.0)  # explicit normals of any length
     b = object_extractor.compute(scaled, seeds=8)
     c = object_extractor.compute(duck_cloud, seeds=8)
     np.testing.assert_allclose(b.descriptors, c.descriptors, atol=1e-6)
@@ -188,23 +192,23 @@ def test_unit_normals_and_explicit_point_set_are_accepted(duck_cloud, object_ext
 
 
 def test_point_set_is_exported_and_returned():
-    assert gf.PointSet is conversion.PointSet
-    assert isinstance(gf.read_point_cloud(data_path("scans", "3dmatch_pair", "src.npy")), gf.PointSet)
+    assert PointSet is conversion.PointSet
+    assert isinstance(gf.read_point_cloud(data_path("scans", "3dmatch_pair", "src.npy")), PointSet)
 
 
 # --- errors that escaped the hierarchy ----------------------------------------------------------
 
 @pytest.mark.parametrize("device", ["mps", "xpu", "meta"])
 def test_unsupported_devices_are_refused_in_one_place(device):
-    with pytest.raises(gf.InvalidArgumentError, match=rf"device '{device}' is not supported"):
+    with pytest.raises(InvalidArgumentError, match=rf"device '{device}' is not supported"):
         resolve_device(device)
-    with pytest.raises(gf.InvalidArgumentError, match="not supported"):
-        gf.GraphiteExtractor(weights=gf.GraphiteNet(), device=device)
+    with pytest.raises(InvalidArgumentError, match="not supported"):
+        gf.GraphiteExtractor(weights=GraphiteNet(), device=device)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message without CUDA")
 def test_cuda_without_cuda_is_refused():
-    with pytest.raises(gf.InvalidArgumentError, match="CUDA is not available"):
+    with pytest.raises(InvalidArgumentError, match="CUDA is not available"):
         resolve_device("cuda:1")
 
 
@@ -217,7 +221,7 @@ def test_cli_device_option(capsys, tmp_path, pair_files):
 
 @pytest.mark.parametrize("bad", [np.eye(3), np.zeros((4, 4, 1)), np.full((4, 4), np.nan), "identity"])
 def test_assess_registration_rejects_bad_transformations(bad, duck_cloud):
-    with pytest.raises(gf.InvalidArgumentError, match="transformation"):
+    with pytest.raises(InvalidArgumentError, match="transformation"):
         gf.assess_registration(duck_cloud, duck_cloud, bad, 0.025)
 
 
@@ -225,31 +229,31 @@ def test_estimate_voxel_size_takes_any_cloud(pair):
     src, _ = pair
     path = data_path("scans", "3dmatch_pair", "src.npy")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src.astype(np.float64)))
-    expected = gf.estimate_voxel_size(src)
-    assert gf.estimate_voxel_size(pcd) == pytest.approx(expected)
-    assert gf.estimate_voxel_size(path) == pytest.approx(expected)
-    with pytest.raises(gf.InvalidPointCloudError):
-        gf.estimate_voxel_size("nope.ply")
+    expected = estimate_voxel_size(src)
+    assert estimate_voxel_size(pcd) == pytest.approx(expected)
+    assert estimate_voxel_size(path) == pytest.approx(expected)
+    with pytest.raises(InvalidPointCloudError):
+        estimate_voxel_size("nope.ply")
 
 
 def test_corrupt_weights_message_is_short_and_safe(tmp_path, random_net):
-    path = gf.save_weights(random_net, tmp_path / "w.pt")
+    path = save_weights(random_net, tmp_path / "w.pt")
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 3])
-    with pytest.raises(gf.WeightsError) as e:
-        gf.load_weights(path)
+    with pytest.raises(WeightsError) as e:
+        load_weights(path)
     message = str(e.value)
     assert len(message) < 200 and "\n" not in message
     assert "weights_only" not in message and e.value.__suppress_context__
     torch.save({"a": torch.nn.Linear(2, 2)}, tmp_path / "pickled.pt")  # needs unsafe loading
-    with pytest.raises(gf.WeightsError) as e:
-        gf.load_weights(tmp_path / "pickled.pt")
+    with pytest.raises(WeightsError) as e:
+        load_weights(tmp_path / "pickled.pt")
     assert "weights_only" not in str(e.value) and len(str(e.value)) < 200
 
 
 def test_describe_reports_the_file_it_writes(capsys, tmp_path, pair_files):
     status, out, _ = run(capsys, "describe", pair_files[0], "-o", tmp_path / "b.txt", "--seeds", 10,
-                         "--weights", gf.save_weights(gf.GraphiteNet(), tmp_path / "w.pt"))
+                         "--weights", save_weights(GraphiteNet(), tmp_path / "w.pt"))
     assert status == 0
     assert out.strip().endswith(str(tmp_path / "b.txt.npz")) and (tmp_path / "b.txt.npz").is_file()
 
@@ -279,7 +283,7 @@ def test_no_dependency_warning_leaks_under_error_filter():
         import graphite_features as gf
         torch.manual_seed(0)
         warnings.simplefilter("error")
-        ext = gf.GraphiteExtractor(weights=gf.GraphiteNet().eval(), patch_radius=0.3, num_seeds=20)
+        ext = gf.GraphiteExtractor(weights=GraphiteNet().eval(), patch_radius=0.3, num_seeds=20)
         with warnings.catch_warnings(record=True) as seen:
             warnings.simplefilter("always")
             ext.compute(np.random.default_rng(0).random((400, 3)))

@@ -5,8 +5,8 @@ import pytest
 from conftest import rigid
 from scipy.spatial import cKDTree
 
-from graphite_features.config import FRAMES
 from graphite_features.errors import InvalidArgumentError
+from graphite_features.network import FRAMES
 from graphite_features.patches import (
     canonical_node_features,
     farthest_point_seeds,

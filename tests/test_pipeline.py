@@ -7,6 +7,8 @@ import pytest
 
 import graphite_features as gf
 from graphite_features import pipeline
+from graphite_features.errors import InvalidArgumentError
+from graphite_features.pipeline import describe_cloud, filter_consistent, match_correspondences, pick_seeds, prepare_cloud, refine_icp, solve_ransac
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -25,14 +27,14 @@ def object_pair(duck_cloud):
 def _compose(src, tgt, voxel, features, seed=0, viewpoint=None, icp=True):
     """register's composition, written out as a caller of the stages writes it."""
     cfg = gf.RegistrationConfig()
-    s, t = gf.prepare_cloud(src, voxel, name="source"), gf.prepare_cloud(tgt, voxel, name="target")
-    described = [gf.describe_cloud(c, gf.pick_seeds(c, features, seed=seed + k), features=features, voxel_size=voxel,
+    s, t = prepare_cloud(src, voxel, name="source"), prepare_cloud(tgt, voxel, name="target")
+    described = [describe_cloud(c, pick_seeds(c, features, seed=seed + k), features=features, voxel_size=voxel,
                                    viewpoint=viewpoint) for k, c in enumerate((s, t))]
-    corres = gf.match_correspondences(*described[0], *described[1])
+    corres = match_correspondences(*described[0], *described[1])
     if cfg.consistency_filter:
-        corres = gf.filter_consistent(s, t, corres, cfg.consistency_distance_factor * voxel, seed=seed)
-    result = gf.solve_ransac(s, t, corres, cfg.ransac_distance_factor * voxel, seed=seed)
-    return gf.refine_icp(s, t, result.transformation, cfg.icp_distance_factor * voxel, seed=seed) if icp else result
+        corres = filter_consistent(s, t, corres, cfg.consistency_distance_factor * voxel, seed=seed)
+    result = solve_ransac(s, t, corres, cfg.ransac_distance_factor * voxel, seed=seed)
+    return refine_icp(s, t, result.transformation, cfg.icp_distance_factor * voxel, seed=seed) if icp else result
 
 
 @pytest.mark.parametrize("kind", ["graphite", "fpfh"])
@@ -49,28 +51,28 @@ def test_the_stages_composed_give_register_s_result_bit_for_bit(kind, object_pai
 def test_prepare_cloud_keeps_the_input_and_refuses_an_oversized_voxel(object_pair):
     src = object_pair[0].copy()
     before = src.copy()
-    ps = gf.prepare_cloud(src, 0.05)
+    ps = prepare_cloud(src, 0.05)
     np.testing.assert_array_equal(src, before)
     assert ps.points.dtype == np.float64 and np.allclose(np.linalg.norm(ps.normals, axis=1), 1.0)
     with pytest.raises(pipeline.TooFewPointsError, match=r"leaves only \d+ of the scan's \d+ points \(16 needed\); use a smaller"):
-        gf.prepare_cloud(src, 5.0, name="scan")
-    with pytest.raises(gf.InvalidArgumentError, match="voxel_size"):
-        gf.prepare_cloud(src, -1.0)
+        prepare_cloud(src, 5.0, name="scan")
+    with pytest.raises(InvalidArgumentError, match="voxel_size"):
+        prepare_cloud(src, -1.0)
 
 
 def test_describe_cloud_refuses_what_fpfh_has_not(object_pair, object_extractor):
-    ps = gf.prepare_cloud(object_pair[0], 0.05)
+    ps = prepare_cloud(object_pair[0], 0.05)
     seeds = np.arange(10)
-    desc, where = gf.describe_cloud(ps, seeds, features="fpfh", voxel_size=0.05)
+    desc, where = describe_cloud(ps, seeds, features="fpfh", voxel_size=0.05)
     assert desc.shape == (10, 33) and np.array_equal(where, seeds)
     for bad in (dict(min_score=0.2), dict(anchor="keypoints")):
-        with pytest.raises(gf.InvalidArgumentError, match="Graphite only"):
-            gf.describe_cloud(ps, seeds, features="fpfh", voxel_size=0.05, **bad)
-    with pytest.raises(gf.InvalidArgumentError, match="GraphiteExtractor or 'fpfh'"):
-        gf.describe_cloud(ps, seeds, features="shot", voxel_size=0.05)
+        with pytest.raises(InvalidArgumentError, match="Graphite only"):
+            describe_cloud(ps, seeds, features="fpfh", voxel_size=0.05, **bad)
+    with pytest.raises(InvalidArgumentError, match="GraphiteExtractor or 'fpfh'"):
+        describe_cloud(ps, seeds, features="shot", voxel_size=0.05)
     for bad, message in ((dict(min_score=1.5), r"min_score must lie in \[0, 1\)"), (dict(anchor="centre"), "anchor must be")):
-        with pytest.raises(gf.InvalidArgumentError, match=message):
-            gf.describe_cloud(ps, seeds, features=object_extractor, voxel_size=0.05, **bad)
+        with pytest.raises(InvalidArgumentError, match=message):
+            describe_cloud(ps, seeds, features=object_extractor, voxel_size=0.05, **bad)
 
 
 def test_match_correspondences_falls_back_aloud_and_fails_below_three():
@@ -78,17 +80,17 @@ def test_match_correspondences_falls_back_aloud_and_fails_below_three():
     b = np.array([[1, 0, 0, 0], [0.9, 0.1, 0, 0], [0.8, 0.2, 0, 0]], dtype=np.float32)  # every b is nearest a[0]
     idx_a, idx_b = np.array([10, 11, 12, 13]), np.array([20, 21, 22])
     with pytest.warns(gf.GraphiteWarning, match="only 1 mutual matches; using one-way matches instead"):
-        corres = gf.match_correspondences(a, idx_a, b, idx_b)
+        corres = match_correspondences(a, idx_a, b, idx_b)
     assert corres.dtype == np.int32 and set(corres[:, 0]) <= set(idx_a) and set(corres[:, 1]) <= set(idx_b)
     with pytest.raises(pipeline.RegistrationFailed, match="3 needed"):
-        gf.match_correspondences(a[:2], idx_a[:2], b, idx_b)
+        match_correspondences(a[:2], idx_a[:2], b, idx_b)
 
 
 def test_solve_ransac_takes_arrays_and_repeats(object_pair):
     src, tgt, T = object_pair
     idx = np.arange(0, len(src), 7)
     corres = np.stack([idx, idx], axis=1)  # object_pair's target is the moved source, point for point
-    runs = [np.asarray(gf.solve_ransac(src, tgt, corres, 0.02, seed=5).transformation) for _ in range(2)]
+    runs = [np.asarray(solve_ransac(src, tgt, corres, 0.02, seed=5).transformation) for _ in range(2)]
     np.testing.assert_array_equal(runs[0], runs[1])
     np.testing.assert_allclose(runs[0], T, atol=1e-6)
 
@@ -108,7 +110,7 @@ def test_ransac_scored_on_a_sample_finds_the_pose_and_scores_it_on_the_whole_sou
     wrong = np.random.default_rng(0).permutation(idx)[: len(idx) // 2]  # half as many outliers as inliers
     corres = np.concatenate([np.stack([idx, idx], axis=1), np.stack([wrong, np.roll(wrong, 5)], axis=1)])
     cfg = gf.RegistrationConfig(ransac_evaluation_points=200)
-    sampled = gf.solve_ransac(src, tgt, corres, 0.02, config=cfg, seed=5)
+    sampled = solve_ransac(src, tgt, corres, 0.02, config=cfg, seed=5)
     np.testing.assert_allclose(np.asarray(sampled.transformation), T, atol=1e-6)
     legacy = [pipeline.to_legacy_point_cloud(p) for p in (src, tgt)]
     whole = pipeline.reg.evaluate_registration(*legacy, 0.02, sampled.transformation)
@@ -128,14 +130,14 @@ def test_ransac_evaluation_cloud_puts_the_correspondences_points_first():
     np.testing.assert_array_equal(remapped[:, 1], corres[:, 1])
     again, _ = pipeline.ransac_evaluation_cloud(cloud, corres, 100, seed=3)
     np.testing.assert_array_equal(np.asarray(again.points), scored_points)
-    for count in (None, 497, 10_000):  # None, or no fewer points than the cloud has: the inputs themselves
+    for count in ("all", 497, 10_000):  # every point, or no fewer points than the cloud has: the inputs themselves
         same, same_corres = pipeline.ransac_evaluation_cloud(cloud, corres, count)
         assert same is cloud and same_corres is corres
 
 
 @pytest.mark.parametrize("bad", [0, -5, 2.5, True, "2000"])
 def test_ransac_evaluation_points_must_be_a_positive_integer(bad):
-    with pytest.raises(gf.InvalidArgumentError, match="ransac_evaluation_points must be an integer >= 1"):
+    with pytest.raises(InvalidArgumentError, match="ransac_evaluation_points must be an integer >= 1 or 'all'"):
         gf.RegistrationConfig(ransac_evaluation_points=bad)
 
 
@@ -143,4 +145,4 @@ def test_the_harness_scores_ransac_on_every_keypoint():
     """The harness's registration recall must not move with register's RANSAC default."""
     from graphite_bench.pair_protocol import RansacSettings
 
-    assert RansacSettings().config().ransac_evaluation_points is None
+    assert RansacSettings().config().ransac_evaluation_points == "all"

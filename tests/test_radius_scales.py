@@ -6,6 +6,7 @@ import pytest
 import graphite_features as gf
 from graphite_features.config import RegistrationConfig
 from graphite_features.errors import InvalidArgumentError
+from graphite_features.registration import default_extractor
 
 
 @pytest.fixture(scope="module")
@@ -49,17 +50,17 @@ def test_bad_radius_scales_are_refused(bad):
 
 def test_radius_scales_need_a_radius():
     with pytest.raises(InvalidArgumentError, match="nearest-neighbour"):
-        gf.GraphiteExtractor(patch_radius=None, radius_scales=(1.0, 0.5))
-    assert gf.GraphiteExtractor(patch_radius=None).radius_scales == (1.0,)
+        gf.GraphiteExtractor(patch_radius="knn", radius_scales=(1.0, 0.5))
+    assert gf.GraphiteExtractor(patch_radius="knn").options.radius_scales == (1.0,)
 
 
 def test_registration_config_carries_the_scales_to_the_default_extractor():
-    ext = gf.default_extractor(0.025, config=RegistrationConfig(graphite_radius_scales=(1.0, 0.75)))
-    assert ext.radius_scales == (1.0, 0.75)
-    assert gf.default_extractor(0.025).radius_scales == (1.0, 0.75, 0.5)  # graphite-scans's own register radii
-    assert gf.default_extractor(0.025, "graphite-objects").radius_scales == (1.0,)
+    ext = default_extractor(0.025, config=RegistrationConfig(graphite_radius_scales=(1.0, 0.75)))
+    assert ext.options.radius_scales == (1.0, 0.75)
+    assert default_extractor(0.025).options.radius_scales == (1.0, 0.75, 0.5)  # graphite-scans's own register radii
+    assert default_extractor(0.025, "graphite-objects").options.radius_scales == (1.0,)
     one = RegistrationConfig(graphite_radius_scales=(1.0,))
-    assert gf.default_extractor(0.025, config=one).radius_scales == (1.0,)
+    assert default_extractor(0.025, config=one).options.radius_scales == (1.0,)
     for bad in ((), (1.0, 0.0), [1.0, 0.75], (True,)):
         with pytest.raises(InvalidArgumentError, match="graphite_radius_scales"):
             RegistrationConfig(graphite_radius_scales=bad)

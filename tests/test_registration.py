@@ -5,8 +5,11 @@ import pytest
 from conftest import data_path, rigid
 
 import graphite_features as gf
+from graphite_features.errors import InvalidArgumentError, InvalidPointCloudError
+from graphite_features.matching import match
 from graphite_features.metrics import relative_pose_errors, rotation_error_deg
-from graphite_features.registration import estimate_voxel_size
+from graphite_features.registration import default_extractor, estimate_voxel_size
+from graphite_features.weights import load_weights, save_weights
 
 
 @pytest.fixture(scope="module")
@@ -81,15 +84,15 @@ def test_voxel_size_estimate(object_pair):
 
 def test_register_option_errors(object_pair):
     src, tgt, _ = object_pair
-    with pytest.raises(gf.InvalidArgumentError, match="features"):
+    with pytest.raises(InvalidArgumentError, match="features"):
         gf.register(src, tgt, features="shot")
-    with pytest.raises(gf.InvalidArgumentError, match="voxel_size"):
+    with pytest.raises(InvalidArgumentError, match="voxel_size"):
         gf.register(src, tgt, voxel_size=-1)
     with pytest.warns(gf.GraphiteWarning, match="voxel_size=10 is .*x the source's estimated"), \
             pytest.warns(gf.GraphiteWarning, match="voxel_size=10 is .*x the target's estimated"), \
-            pytest.raises(gf.InvalidArgumentError, match="voxel_size=10"):
+            pytest.raises(InvalidArgumentError, match="voxel_size=10"):
         gf.register(src, tgt, voxel_size=10.0, features="fpfh")
-    with pytest.raises(gf.InvalidPointCloudError, match="source"):
+    with pytest.raises(InvalidPointCloudError, match="source"):
         gf.register(np.zeros((3, 3)), tgt)
 
 
@@ -97,14 +100,14 @@ def test_match_mutual_and_dimension_check():
     rng = np.random.default_rng(0)
     a = rng.normal(size=(50, 8)).astype(np.float32)
     b = a[::-1].copy()
-    pairs = gf.match(a, b)
+    pairs = match(a, b)
     assert pairs.dtype == np.int32 and pairs.shape == (50, 2)
     np.testing.assert_array_equal(pairs[:, 1], 49 - pairs[:, 0])
     extra = np.vstack([b, a[:5] + 1e-3])  # near-duplicates make some one-way matches non-mutual
-    assert len(gf.match(a, extra, mutual=False)) == 50
-    assert len(gf.match(extra, a, mutual=True)) == 50
-    with pytest.raises(gf.InvalidArgumentError, match="dimensions differ"):
-        gf.match(a, rng.normal(size=(5, 4)))
+    assert len(match(a, extra, mutual=False)) == 50
+    assert len(match(extra, a, mutual=True)) == 50
+    with pytest.raises(InvalidArgumentError, match="dimensions differ"):
+        match(a, rng.normal(size=(5, 4)))
 
 
 @pytest.mark.slow
@@ -119,11 +122,11 @@ def test_real_3dmatch_pair_with_the_default_model():
 
 
 def test_bundled_models_are_the_trained_ones():
-    _, meta = gf.load_weights("graphite-scans")  # trained on synthetic scans only, from its committed command
+    _, meta = load_weights("graphite-scans")  # trained on synthetic scans only, from its committed command
     assert meta["seed"] == 0 and meta["steps"] == 5000 and meta["width"] == 2 and meta["init"] is None
     assert (meta["frame"], meta["sampling"], meta["furniture"], meta["clutter"]) == ("toldi", "spread", [12, 20], [50, 100])
     assert "--furniture 12 20 --clutter 50 100" in meta["command"] and "3dmatch" not in meta["command"]
-    model, meta = gf.load_weights("graphite-objects")
+    model, meta = load_weights("graphite-objects")
     assert meta["train"]["stage"] == "both" and meta["train"]["seed"] == 0
     assert meta["train"]["stage1_steps"] == 4000 and meta["train"]["stage2_steps"] == 4000
     held_out = {"boolean.ply", "capsule.ply", "cylinder.ply", "duck.ply", "large_block_obb.ply", "pins.ply", "tube.ply"}
@@ -155,7 +158,7 @@ def test_register_default_extractor_follows_the_voxel(object_pair, tmp_path, ran
     original = gf.GraphiteExtractor.describe
     monkeypatch.setattr(gf.GraphiteExtractor, "describe",
                         lambda self, ps, idx, **kw: seen.append(self.patch_radius) or original(self, ps, idx, **kw))
-    weights = gf.save_weights(random_net, tmp_path / "w.pt")
+    weights = save_weights(random_net, tmp_path / "w.pt")
     gf.register(src, tgt, voxel_size=0.05, features=weights, config=gf.RegistrationConfig(graphite_num_seeds=30), icp=False)
     assert seen == [pytest.approx(0.5), pytest.approx(0.5)]  # a file without settings: 10 voxels
     seen.clear()
@@ -163,7 +166,7 @@ def test_register_default_extractor_follows_the_voxel(object_pair, tmp_path, ran
                 patch_radius_factor=4.0), icp=False)
     assert seen == [pytest.approx(0.2), pytest.approx(0.2)]  # a path as text, and the config's factor
     for bad in ("fphf", 3, None):
-        with pytest.raises(gf.InvalidArgumentError, match="features must be 'graphite', 'fpfh', a bundled model's name"):
+        with pytest.raises(InvalidArgumentError, match="features must be 'graphite', 'fpfh', a bundled model's name"):
             gf.register(src, tgt, voxel_size=0.05, features=bad)
 
 
@@ -195,9 +198,9 @@ def test_device_goes_through_the_extractor(object_pair, random_net):
     """register has no device option: a GPU extractor is passed as features (default_extractor
     builds register's own at a voxel); a bad device fails when the extractor is built."""
     src, tgt, _ = object_pair
-    assert gf.default_extractor(0.05, random_net, device="cpu").device.type == "cpu"
-    with pytest.raises(gf.InvalidArgumentError, match="'mps' is not supported"):
-        gf.default_extractor(0.05, random_net, device="mps")
+    assert default_extractor(0.05, random_net, device="cpu").device.type == "cpu"
+    with pytest.raises(InvalidArgumentError, match="'mps' is not supported"):
+        default_extractor(0.05, random_net, device="mps")
     with pytest.raises(TypeError, match="device"):
         gf.register(src, tgt, device="cpu")
 
@@ -223,7 +226,7 @@ def test_viewpoint_reaches_graphite_frames_and_fpfh_normals(monkeypatch, object_
     src, tgt, _ = object_pair
     viewpoint = (0.0, 0.0, 5.0)
     few = gf.RegistrationConfig(graphite_num_seeds=20, num_seeds=50)
-    gf.register(src, tgt, features=gf.default_extractor(0.05, random_net), config=few, icp=False, viewpoint=viewpoint)
+    gf.register(src, tgt, features=default_extractor(0.05, random_net), config=few, icp=False, viewpoint=viewpoint)
     gf.register(src, tgt, features=object_extractor.replace(num_seeds=20), icp=False, viewpoint=viewpoint)
     assert len(used) == 4 and all(v is not None and np.allclose(v, viewpoint) for v in used)
     used.clear()
@@ -233,5 +236,5 @@ def test_viewpoint_reaches_graphite_frames_and_fpfh_normals(monkeypatch, object_
     assert len(normals) == 2
     for pts, nrm in normals:
         assert (np.einsum("ij,ij->i", np.asarray(viewpoint) - pts, nrm) >= 0).all()
-    with pytest.raises(gf.InvalidArgumentError, match="viewpoint"):
+    with pytest.raises(InvalidArgumentError, match="viewpoint"):
         gf.register(src, tgt, viewpoint=(0, 0))

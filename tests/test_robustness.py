@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 import graphite_features as gf
+from graphite_features.errors import InvalidArgumentError, InvalidPointCloudError, WeightsError
 
 SEEDS = np.arange(0, 3000, 100)
 
@@ -25,7 +26,7 @@ def cloud(duck_cloud):
 
 @pytest.mark.parametrize("n", [0, 1, 2, 3, 15])
 def test_too_few_points(object_extractor, n):
-    with pytest.raises(gf.InvalidPointCloudError, match="at least 16 points"):
+    with pytest.raises(InvalidPointCloudError, match="at least 16 points"):
         object_extractor.compute(np.random.default_rng(0).random((n, 3)))
 
 
@@ -38,7 +39,7 @@ def test_fewer_points_than_a_patch_works(random_net):
 
 
 def test_all_points_identical(object_extractor):
-    with pytest.raises(gf.InvalidPointCloudError, match="identical"):
+    with pytest.raises(InvalidPointCloudError, match="identical"):
         object_extractor.compute(np.ones((50, 3)))
 
 
@@ -56,18 +57,18 @@ def test_degenerate_geometry_gives_finite_features(object_extractor, kind):
 def test_non_finite_coordinates_are_rejected_with_their_index(object_extractor, cloud, value):
     bad = cloud.copy()
     bad[17, 1] = value
-    with pytest.raises(gf.InvalidPointCloudError, match=r"1 rows with NaN or inf \(first at index 17\)"):
+    with pytest.raises(InvalidPointCloudError, match=r"1 rows with NaN or inf \(first at index 17\)"):
         object_extractor.compute(bad)
 
 
 def test_non_finite_and_zero_normals(object_extractor, cloud):
     bad = cloud.copy()
     bad[5, 4] = np.nan
-    with pytest.raises(gf.InvalidPointCloudError, match="normals contain 1 rows with NaN"):
+    with pytest.raises(InvalidPointCloudError, match="normals contain 1 rows with NaN"):
         object_extractor.compute(bad)
     bad = cloud.copy()
     bad[5, 3:] = 0
-    with pytest.raises(gf.InvalidPointCloudError, match="zero-length normals"):
+    with pytest.raises(InvalidPointCloudError, match="zero-length normals"):
         object_extractor.compute(bad)
 
 
@@ -78,13 +79,13 @@ def test_dtypes(object_extractor, cloud):
     ints = (cloud[:, :3] * 1000).astype(np.int32)  # e.g. millimetres as integers
     assert object_extractor.replace(patch_radius=300.0).compute(ints, seeds=SEEDS).descriptors.shape == ref.shape
     for dtype in (object, complex, bool):
-        with pytest.raises(gf.InvalidPointCloudError, match="numeric dtype"):
+        with pytest.raises(InvalidPointCloudError, match="numeric dtype"):
             object_extractor.compute(cloud[:, :3].astype(dtype))
 
 
 @pytest.mark.parametrize("shape", [(100, 2), (100, 4), (100,), (10, 10, 3), (100, 7)])
 def test_wrong_shapes(object_extractor, shape):
-    with pytest.raises(gf.InvalidPointCloudError, match="shape"):
+    with pytest.raises(InvalidPointCloudError, match="shape"):
         object_extractor.compute(np.zeros(shape))
 
 
@@ -110,9 +111,9 @@ def test_huge_coordinate_offsets_keep_precision(object_extractor, cloud):
 
 
 def test_seeds_out_of_range_and_duplicated(object_extractor, cloud):
-    with pytest.raises(gf.InvalidArgumentError, match=r"seed indices must lie in \[0, 2999\]"):
+    with pytest.raises(InvalidArgumentError, match=r"seed indices must lie in \[0, 2999\]"):
         object_extractor.compute(cloud, seeds=[0, 3000])
-    with pytest.raises(gf.InvalidArgumentError, match="seed indices"):
+    with pytest.raises(InvalidArgumentError, match="seed indices"):
         object_extractor.compute(cloud, seeds=[-1])
     dup = object_extractor.compute(cloud, seeds=[7, 7, 9])
     np.testing.assert_allclose(dup.descriptors[0], dup.descriptors[1], atol=1e-6)  # float rounding by batch slot
@@ -120,12 +121,12 @@ def test_seeds_out_of_range_and_duplicated(object_extractor, cloud):
 
 @pytest.mark.parametrize("radius", [0.0, -0.1, np.nan, np.inf, "0.1"])
 def test_bad_radius(random_net, radius):
-    with pytest.raises(gf.InvalidArgumentError, match="patch_radius"):
+    with pytest.raises(InvalidArgumentError, match="patch_radius"):
         gf.GraphiteExtractor(weights=random_net, patch_radius=radius)
 
 
 def test_radius_out_of_scale(random_net, cloud):
-    with pytest.raises(gf.InvalidArgumentError, match="units right"):
+    with pytest.raises(InvalidArgumentError, match="units right"):
         gf.GraphiteExtractor(weights=random_net, patch_radius=1e9).compute(cloud)
     with pytest.warns(gf.GraphiteWarning, match="exceeds the cloud's bounding-box diagonal"), \
             pytest.warns(gf.GraphiteWarning, match="too dense for patch_radius=5"):
@@ -135,22 +136,22 @@ def test_radius_out_of_scale(random_net, cloud):
 
 
 def test_point_cloud_files(tmp_path):
-    with pytest.raises(gf.InvalidPointCloudError, match="does not exist"):
+    with pytest.raises(InvalidPointCloudError, match="does not exist"):
         gf.read_point_cloud(tmp_path / "missing.ply")
     (tmp_path / "empty.ply").write_bytes(b"")
-    with pytest.raises(gf.InvalidPointCloudError, match="empty"):
+    with pytest.raises(InvalidPointCloudError, match="empty"):
         gf.read_point_cloud(tmp_path / "empty.ply")
     (tmp_path / "bad.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\nxx")
-    with pytest.raises(gf.InvalidPointCloudError, match="could not be read"):
+    with pytest.raises(InvalidPointCloudError, match="could not be read"):
         gf.read_point_cloud(tmp_path / "bad.ply")
     (tmp_path / "bad.npy").write_bytes(b"\x93NUMPY garbage")
-    with pytest.raises(gf.InvalidPointCloudError, match="not a readable .npy"):
+    with pytest.raises(InvalidPointCloudError, match="not a readable .npy"):
         gf.read_point_cloud(tmp_path / "bad.npy")
     (tmp_path / "c.vtk").write_text("v 0 0 0\n")
-    with pytest.raises(gf.InvalidPointCloudError, match="unsupported suffix"):
+    with pytest.raises(InvalidPointCloudError, match="unsupported suffix"):
         gf.read_point_cloud(tmp_path / "c.vtk")
     (tmp_path / "c.obj").write_text("v 0 0 0\n")  # a mesh file without faces
-    with pytest.raises(gf.InvalidPointCloudError, match="c.obj"):
+    with pytest.raises(InvalidPointCloudError, match="c.obj"):
         gf.read_point_cloud(tmp_path / "c.obj")
 
 
@@ -197,9 +198,9 @@ def test_register_same_transformation_across_runs_and_thread_counts(cloud, objec
 
 
 def test_error_hierarchy():
-    for cls in (gf.InvalidPointCloudError, gf.InvalidArgumentError, gf.WeightsError):
+    for cls in (InvalidPointCloudError, InvalidArgumentError, WeightsError):
         assert issubclass(cls, gf.GraphiteError) and issubclass(cls, ValueError)
-    assert issubclass(gf.WeightsError, RuntimeError)
+    assert issubclass(WeightsError, RuntimeError)
 
 
 def test_thread_safety(object_extractor, cloud):
@@ -274,7 +275,7 @@ def test_two_million_points_memory_bounded():
     setup = (
         "import numpy as np, torch, graphite_features as gf\n"
         "torch.manual_seed(1234)\n"
-        "ext = gf.GraphiteExtractor(weights=gf.GraphiteNet().eval(), patch_radius=0.15, patch_size=225, num_threads=2)\n"
+        "ext = gf.GraphiteExtractor(weights=GraphiteNet().eval(), patch_radius=0.15, patch_size=225, num_threads=2)\n"
         "pts = np.random.default_rng(0).random((2_000_000, 3)) * np.array([10.0, 10.0, 0.1])\n"
     )
     grown_gib, shape = _peak_growth(setup, "result = list(ext.compute(pts).descriptors.shape)")
@@ -311,6 +312,6 @@ def test_fuzz_file_readers(tmp_path_factory, data, suffix, header):
     path.write_bytes(header + data)
     try:
         ps = gf.read_point_cloud(path)
-    except gf.InvalidPointCloudError:
+    except InvalidPointCloudError:
         return
     assert ps.points.ndim == 2 and ps.points.shape[1] == 3

@@ -29,7 +29,7 @@ def test_settings_run_fpfh_first_and_filtered_only_drops_graphite_s_unfiltered_r
     on = gf.RegistrationConfig(consistency_filter=True, max_iteration=7)
     plain = dict(curve_settings(ext, [1000], [], config=on))["graphite 1000 patches"]["config"]
     assert not plain.consistency_filter and plain.max_iteration == 7  # unnamed rows run unfiltered, other settings kept
-    assert rows[-1][1]["features"].num_seeds == 1250 and rows[-1][1]["mutual_filter"] is True
+    assert rows[-1][1]["features"].options.num_seeds == 1250 and rows[-1][1]["mutual_filter"] is True
     assert all(options["mutual_filter"] is False for _, options in curve_settings(ext, [1000], [], mutual=False))
 
 

@@ -16,6 +16,7 @@ from conftest import data_path
 import graphite_features as gf
 from graphite_features import cli, threads
 from graphite_features import registration as registration_module
+from graphite_features.errors import InvalidArgumentError
 
 
 @pytest.fixture()
@@ -160,15 +161,15 @@ def test_own_running_threads_on_this_machine():
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, "2", True])
 def test_bad_num_threads(random_net, duck_cloud, bad):
-    with pytest.raises(gf.InvalidArgumentError, match="num_threads"):
+    with pytest.raises(InvalidArgumentError, match="num_threads"):
         gf.GraphiteExtractor(weights=random_net, num_threads=bad)
-    with pytest.raises(gf.InvalidArgumentError, match="num_threads"):
+    with pytest.raises(InvalidArgumentError, match="num_threads"):
         gf.register(duck_cloud[:, :3], duck_cloud[:, :3], voxel_size=0.05, features="fpfh", num_threads=bad)
 
 
 def test_replace_keeps_num_threads(random_net):
     ext = gf.GraphiteExtractor(weights=random_net, num_threads=1)
-    assert ext.replace(patch_radius=0.5).num_threads == 1
+    assert ext.replace(patch_radius=0.5).options.num_threads == 1
 
 
 def test_cli_threads_option(capsys, tmp_path, caller_threads, monkeypatch):

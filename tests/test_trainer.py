@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-import graphite_features as gf
 from graphite_features import cli
 from graphite_features.errors import InvalidArgumentError, WeightsError
+from graphite_features.weights import load_weights
 from graphite_train import trainer as trainer_module
 from graphite_train.config import TrainConfig
 from graphite_train.trainer import Stage, Trainer, checkpoint_path, load_checkpoint
@@ -51,8 +51,8 @@ def _run(out, *, config=CFG, stages=None, **kw):
 
 
 def _assert_same_weights(a_path, b_path):
-    a, meta_a = gf.load_weights(a_path)
-    b, meta_b = gf.load_weights(b_path)
+    a, meta_a = load_weights(a_path)
+    b, meta_b = load_weights(b_path)
     for k, v in a.state_dict().items():
         torch.testing.assert_close(b.state_dict()[k], v, rtol=0, atol=0)
     assert meta_a["final_losses"] == meta_b["final_losses"]
@@ -75,7 +75,7 @@ def test_uninterrupted_run_writes_weights_and_history(reference):
     assert out.is_file() and not checkpoint_path(out).exists()
     assert [c["step"] for c in history["curves"]["a"]] == [0] and set(history["curves"]) == {"a", "b"}
     assert set(history["seconds"]) == {"data", "a", "b"}
-    _, meta = gf.load_weights(out)
+    _, meta = load_weights(out)
     assert meta["a_prepared"] and meta["b_prepared"] and meta["train"]["seed"] == 3
     assert set(meta["final_losses"]) == {"L_S", "L_D"}
 

@@ -6,6 +6,8 @@ import torch
 from conftest import data_path
 
 import graphite_features as gf
+from graphite_features.network import GraphiteNet
+from graphite_features.weights import load_weights
 from graphite_train.config import TrainConfig
 from graphite_train.corners import generate_corner_views
 from graphite_train.flatness import patch_thickness
@@ -84,7 +86,7 @@ def test_losses():
 def test_loss_goes_down_on_a_fixed_batch(tmp_path):
     torch.manual_seed(0)
     data = load_or_build_stage1(24, seed=0, cache_dir=tmp_path)
-    model = gf.GraphiteNet()
+    model = GraphiteNet()
     opt = torch.optim.Adam(model.parameters(), lr=5e-3)
     idx = np.arange(24)
     first = corner_loss(model, data, idx, "cpu", 1.0)[0].item()
@@ -103,7 +105,7 @@ def test_quick_training_run_writes_loadable_weights(tmp_path):
     out = tmp_path / "quick.pt"
     assert main(["train", "--quick", "-q", "-o", str(out), "--mesh-dir", str(data_path("meshes")),
                  "--stage1-steps", "60", "--stage2-steps", "30"]) == 0
-    model, meta = gf.load_weights(out)
+    model, meta = load_weights(out)
     assert meta["train"]["stage1_steps"] == 60 and meta["train"]["graph"]["edge_factor"] == 2.0
     assert len(meta["training_meshes"]) == 21
     ext = gf.GraphiteExtractor(weights=out, patch_radius=0.3, patch_size=64)
@@ -122,8 +124,8 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path):
     assert (tmp_path / "b.pt.ckpt").exists() and not (tmp_path / "b.pt").exists()
     train(tmp_path / "b.pt", cfg, mesh_dir=mesh_dir, cache_dir=tmp_path / "cache", progress=False, device="cpu",
           resume=True)
-    a, _ = gf.load_weights(tmp_path / "a.pt")
-    b, _ = gf.load_weights(tmp_path / "b.pt")
+    a, _ = load_weights(tmp_path / "a.pt")
+    b, _ = load_weights(tmp_path / "b.pt")
     for k, v in a.state_dict().items():
         torch.testing.assert_close(b.state_dict()[k], v, rtol=0, atol=1e-6)
 
@@ -141,8 +143,8 @@ def test_both_stages_resumed_between_stages_equal_an_uninterrupted_run(tmp_path)
     assert (state["stage_index"], state["step"]) == (1, 0)
     history = train(tmp_path / "b.pt", cfg, resume=True, **kw)
     assert set(history["curves"]) == {"corners", "pose_pairs"} and "L_S" in history["curves"]["pose_pairs"][0]
-    a, meta_a = gf.load_weights(tmp_path / "a.pt")
-    b, meta_b = gf.load_weights(tmp_path / "b.pt")
+    a, meta_a = load_weights(tmp_path / "a.pt")
+    b, meta_b = load_weights(tmp_path / "b.pt")
     for k, v in a.state_dict().items():
         torch.testing.assert_close(b.state_dict()[k], v, rtol=0, atol=0)
     assert meta_a["final_losses"] == meta_b["final_losses"] and meta_b["training_meshes"] == meta_a["training_meshes"]
@@ -189,22 +191,3 @@ def test_patch_thickness_of_planes_corners_and_masked_slots():
     np.testing.assert_array_equal(patch_thickness(feats, few), 0.0)
 
 
-def test_flat_share_cuts_real_patches_as_the_network_does(tmp_path):
-    import importlib.util
-    from pathlib import Path
-
-    script = Path(__file__).resolve().parents[1] / "training" / "scripts" / "flat_share.py"
-    spec = importlib.util.spec_from_file_location("flat_share", script)
-    flat_share = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(flat_share)
-    grid = np.stack(np.meshgrid(np.arange(0, 2, 0.025), np.arange(0, 2, 0.025)), -1).reshape(-1, 2)
-    floor = np.c_[grid, np.zeros(len(grid))]
-    wall = np.c_[grid[:, :1], np.zeros(len(grid)), grid[:, 1:]]  # x-z plane at y = 0: an edge with the floor
-    np.save(tmp_path / "floor.npy", floor.astype(np.float32))
-    np.save(tmp_path / "room.npy", np.r_[floor, wall[wall[:, 2] > 0]].astype(np.float32))
-    flat = flat_share.real_thickness([tmp_path / "floor.npy"], radius=0.3, seeds=50, patch_size=64)
-    assert flat.shape == (50,) and (flat < 1e-3).all()
-    edge = flat_share.real_thickness([tmp_path / "room.npy"], radius=0.3, seeds=400, patch_size=64)
-    # patches reaching the floor-wall edge are thick (a tenth of them here), those away from it flat
-    assert 0.05 < (edge > 0.05).mean() < 0.3
-    assert (edge < 0.03).mean() > 0.7

@@ -8,6 +8,7 @@ import pytest
 import graphite_features as gf
 from graphite_features import viz
 from graphite_features.demo import load_sample_pair
+from graphite_features.errors import InvalidArgumentError, InvalidPointCloudError
 
 pytest.importorskip("matplotlib")
 
@@ -76,13 +77,13 @@ def test_descriptor_colors_are_rgb_and_follow_similarity():
     (lambda p, s: viz.plot_descriptor_colors(s[:5], np.full((5, 32), np.nan), p), "finite"),
 ])
 def test_bad_arguments_raise_invalid_argument(tmp_path, sample, call, match):
-    with pytest.raises(gf.InvalidArgumentError, match=match):
+    with pytest.raises(InvalidArgumentError, match=match):
         call(tmp_path / "x.png", sample[0])
     assert not (tmp_path / "x.png").exists()
 
 
 def test_empty_cloud_raises_invalid_point_cloud(tmp_path):
-    with pytest.raises(gf.InvalidPointCloudError):
+    with pytest.raises(InvalidPointCloudError):
         viz.plot_registration(np.zeros((0, 3)), np.ones((5, 3)), np.eye(4), tmp_path / "x.png")
 
 
@@ -93,7 +94,7 @@ def test_show_open3d_refuses_without_a_display(monkeypatch, sample):
     with pytest.raises(viz.DisplayError, match="needs a display"):
         viz.show_open3d(sample[0])
     assert issubclass(viz.DisplayError, gf.GraphiteError)
-    with pytest.raises(gf.InvalidArgumentError):
+    with pytest.raises(InvalidArgumentError):
         viz.show_open3d()
 
 

@@ -81,12 +81,12 @@ class GraphiteMethod:
         self.label = label
         self._key = {"method": "graphite", "weights_sha256": state_dict_checksum(extractor.model.state_dict()),
                      "model_config": extractor.model.config.to_dict(), "graph_config": extractor.model.graph_config.to_dict(),
-                     "patch_radius": extractor.patch_radius, "patch_size": extractor.patch.num_points,
-                     "normal_max_nn": extractor.normal_max_nn, "settings": _describing_settings(extractor)}
-        if extractor.viewpoint is not None:
-            self._key["viewpoint"] = extractor.viewpoint.tolist()
-        if extractor.radius_scales != (1.0,):  # one radius keeps the keys of the caches written before the option
-            self._key["radius_scales"] = list(extractor.radius_scales)
+                     "patch_radius": extractor.patch_radius, "patch_size": extractor.patch_size,
+                     "normal_max_nn": extractor.options.normal_max_nn, "settings": _describing_settings(extractor)}
+        if extractor.options.viewpoint is not None:
+            self._key["viewpoint"] = list(extractor.options.viewpoint)
+        if extractor.options.radius_scales != (1.0,):  # one radius keeps the keys of the caches written before the option
+            self._key["radius_scales"] = list(extractor.options.radius_scales)
 
     @property
     def name(self) -> str:
@@ -100,10 +100,10 @@ class GraphiteMethod:
         so the cache holds each radius once and composes the rest.
         """
         ext = self.extractor
-        if ext.radius_scales == (1.0,) or not isinstance(ext.patch_radius, float):
+        if ext.options.radius_scales == (1.0,) or not isinstance(ext.patch_radius, float):
             return []  # one radius, or one that follows each cloud's spacing
         return [GraphiteMethod(ext.replace(patch_radius=ext.patch_radius * s, radius_scales=(1.0,)), self.label)
-                for s in ext.radius_scales]
+                for s in ext.options.radius_scales]
 
     def key(self) -> dict:
         return dict(self._key)

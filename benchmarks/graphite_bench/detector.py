@@ -109,7 +109,7 @@ def run(data: Path, scenes: list[str], lists: list[str], pairs_per_list: int, ks
     """Per (list, selection, k): ``repeatability``, ``inlier_ratio``, ``fmr``, ``rr`` as means over scenes (and per scene).
 
     ``weights``: a bundled model's name or a weights file (None: the default model)."""
-    import graphite_features as gf
+    from graphite_features.registration import default_extractor
     from graphite_features.weights import state_dict_checksum
 
     from .pair_protocol import RansacSettings, Thresholds, match_pair, pose_errors, ransac_pose
@@ -118,7 +118,7 @@ def run(data: Path, scenes: list[str], lists: list[str], pairs_per_list: int, ks
     from .threedmatch import KEYPOINT_SEED, NUM_KEYPOINTS, SCANS, VOXEL, read_gt_log
 
     th, ransac = Thresholds(), RansacSettings()
-    ext = gf.default_extractor(VOXEL, weights).replace(viewpoint=(0.0, 0.0, 0.0))
+    ext = default_extractor(VOXEL, weights).replace(viewpoint=(0.0, 0.0, 0.0))
     model_key = state_dict_checksum(ext.model.state_dict())[:16]
     clouds: dict[tuple[str, int], np.ndarray] = {}
     features: dict[tuple[str, int], dict] = {}

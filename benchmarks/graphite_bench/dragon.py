@@ -110,7 +110,7 @@ def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike =
     keypoints = {c: draw_keypoints(len(pts), NUM_KEYPOINTS, KEYPOINT_SEED, zlib.crc32(c.encode())) for c, pts in clouds.items()}
     chosen = []
     if "graphite" in methods:
-        radius = "model" if patch_radius_voxels is None else patch_radius_voxels * VOXEL
+        radius = None if patch_radius_voxels is None else patch_radius_voxels * VOXEL
         extractor = GraphiteExtractor(weights=weights, patch_radius=radius, voxel_size=VOXEL, radius_scales=radius_scales)
         chosen.append(GraphiteMethod(extractor))
     if "fpfh" in methods:
@@ -123,7 +123,7 @@ def evaluate(weights: str | os.PathLike | None = None, data: str | os.PathLike =
     settings = {"data": str(folder), "quick": quick, "pairs": len(pairs), "voxel": VOXEL, "num_keypoints": NUM_KEYPOINTS,
                 "keypoint_seed": KEYPOINT_SEED, "rotation_seed": ROTATION_SEED, "weights": "bundled" if weights is None else str(weights),
                 "patch_radius": extractor.patch_radius if "graphite" in methods else None,
-                "radius_scales": list(extractor.radius_scales) if "graphite" in methods else None,
+                "radius_scales": list(extractor.options.radius_scales) if "graphite" in methods else None,
                 "fpfh_radii_voxels": list(FPFH_RADII_VOXELS), "fpfh_max_nn": FPFH_MAX_NN,
                 "thresholds": THRESHOLDS, "ransac": ransac}
     result.update(settings=settings, machine=machine_line(), wall_s=time.perf_counter() - t0)

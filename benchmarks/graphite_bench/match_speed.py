@@ -14,7 +14,7 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
-from graphite_features import match
+from graphite_features.matching import match
 
 
 def kdtree_match(a: np.ndarray, b: np.ndarray, mutual: bool) -> np.ndarray:

@@ -67,7 +67,7 @@ class RansacSettings:
         every hypothesis scored on every keypoint, whatever ``register``'s default, so the harness's
         registration recall stays comparable between releases."""
         return RegistrationConfig(max_iteration=self.max_iteration, confidence=self.confidence,
-                                  edge_length_similarity=self.edge_length, ransac_evaluation_points=None)
+                                  edge_length_similarity=self.edge_length, ransac_evaluation_points="all")
 
 
 def nearest_matches(src_desc: np.ndarray, tgt_desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -106,6 +106,7 @@ def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: i
     Graphite settings without their unfiltered rows); ``mutual``: ``register``'s ``mutual_filter`` for every setting (False: names end in ", one-way")."""
     import graphite_features as gf
     from graphite_features.metrics import registration_success
+    from graphite_features.registration import default_extractor
 
     from .threedmatch import SCANS, VOXEL, read_gt_log
 
@@ -118,7 +119,7 @@ def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: i
 
     pairs = {(scene, name): spread_pairs(read_gt_log(Path(data) / SCANS / scene / name / "gt.log"), pairs_per_list)
              for scene in scenes for name in lists}
-    settings = curve_settings(gf.default_extractor(VOXEL, num_threads=threads), seed_counts, score_seeds, fpfh=fpfh,
+    settings = curve_settings(default_extractor(VOXEL, num_threads=threads), seed_counts, score_seeds, fpfh=fpfh,
                               radius_scales=radius_scales, config=config, consistency_factors=consistency_factors,
                               mutual=mutual, filtered_only=filtered_only)
     rows = []

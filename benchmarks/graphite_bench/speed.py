@@ -73,7 +73,7 @@ def _run(method: str, cloud: str, voxel: float, seeds: int, repeats: int, weight
         import graphite_features as gf
         from graphite_features.io.conversion import PointSet
 
-        radius = "model" if radius_voxels is None else radius_voxels * voxel
+        radius = None if radius_voxels is None else radius_voxels * voxel
         ext = gf.GraphiteExtractor(weights=weights, patch_radius=radius, voxel_size=voxel)
         ps = PointSet(pts.copy(), np.asarray(down.normals).copy())
         fn = lambda: ext.describe(ps, seed_idx, keypoints=keypoints)  # noqa: E731
@@ -226,6 +226,7 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
 
     import graphite_features as gf
     from graphite_features.config import RegistrationConfig
+    from graphite_features.registration import default_extractor
     from graphite_features.threads import busy_cores_elsewhere, resolve_num_threads, usable_cores
 
     from .tasks import at_voxel
@@ -233,16 +234,16 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     reg = o3d.pipelines.registration
     # register's default extractor (the model's radius in voxels and register radii, graphite_num_seeds patches)
     # for the given weights
-    ext = gf.default_extractor(VOXEL) if extractor is None else at_voxel(extractor, VOXEL).replace(
+    ext = default_extractor(VOXEL) if extractor is None else at_voxel(extractor, VOXEL).replace(
         num_seeds=RegistrationConfig().graphite_num_seeds, radius_scales=extractor.settings.register_radius_scales)
     src, ref = _pair(data)
     out = {"load_before": os.getloadavg(), "cores": usable_cores(), "busy_elsewhere_at_start": busy_cores_elsewhere()}
     quiet_threads = resolve_num_threads(None)
-    default_seeds = ext.num_seeds  # what register's default extractor describes
+    default_seeds = ext.options.num_seeds  # what register's default extractor describes
     g = _best(lambda: gf.register(src, ref, VOXEL, features=ext, viewpoint=SENSOR), repeats, warm_up)
     # the baseline is Open3D's own pipeline, FPFH + RANSAC + ICP, without register's consistency filter and
     # with RANSAC scoring every hypothesis on every source point
-    plain = RegistrationConfig(consistency_filter=False, ransac_evaluation_points=None)
+    plain = RegistrationConfig(consistency_filter=False, ransac_evaluation_points="all")
     f = _best(lambda: gf.register(src, ref, VOXEL, features="fpfh", config=plain, viewpoint=SENSOR), repeats, warm_up)
     wide = dataclasses.replace(plain, fpfh_radius_factor=BEST_FPFH_RADIUS / VOXEL, fpfh_max_nn=BEST_FPFH_MAX_NN)
     fw = _best(lambda: gf.register(src, ref, VOXEL, features="fpfh", config=wide, viewpoint=SENSOR), repeats, warm_up)
@@ -250,7 +251,7 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     out["model"] = ext.model_name
     out["register"] = {"graphite_s": g[0], "graphite_median_s": g[1], "fpfh_s": f[0], "fpfh_median_s": f[1],
                        "ratio": f[0] / g[0], "threads": quiet_threads, "seeds": default_seeds,
-                       "radius_scales": list(ext.radius_scales),
+                       "radius_scales": list(ext.options.radius_scales),
                        "fpfh_best_radius_s": fw[0], "best_radius_ratio": fw[0] / g[0],
                        "fpfh_filtered_s": ff[0], "filtered_ratio": ff[0] / g[0]}
     log(f"register: graphite {g[0]:.2f} s, fpfh {f[0]:.2f} s (5 voxels), {fw[0]:.2f} s ({BEST_FPFH_RADIUS} m), ratios "
@@ -262,17 +263,17 @@ def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
         out["register_other_seeds"][n] = {"graphite_s": t[0], "ratio": f[0] / t[0]}
         log(f"register, {n} seeds: graphite {t[0]:.2f} s, ratio {f[0] / t[0]:.3f}")
     if RegistrationConfig().ransac_evaluation_points is not None:
-        every_point = RegistrationConfig(ransac_evaluation_points=None)
+        every_point = RegistrationConfig(ransac_evaluation_points="all")
         t = _best(lambda: gf.register(src, ref, VOXEL, features=ext, config=every_point, viewpoint=SENSOR), repeats, warm_up)
         out["register_every_point_scored"] = {"graphite_s": t[0], "ratio": f[0] / t[0]}
         log(f"register, RANSAC scoring every source point: graphite {t[0]:.2f} s, ratio {f[0] / t[0]:.3f}")
     out["register_other_radii"] = {}
     for scales in other_radius_scales:
-        if tuple(scales) == ext.radius_scales:
+        if tuple(scales) == ext.options.radius_scales:
             continue
         other = ext.replace(radius_scales=tuple(scales))
         t = _best(lambda other=other: gf.register(src, ref, VOXEL, features=other, viewpoint=SENSOR), repeats, warm_up)
-        name = ",".join(f"{x:g}" for x in other.radius_scales)
+        name = ",".join(f"{x:g}" for x in other.options.radius_scales)
         out["register_other_radii"][name] = {"graphite_s": t[0], "ratio": f[0] / t[0], "best_radius_ratio": fw[0] / t[0]}
         log(f"register, radii x {name}: graphite {t[0]:.2f} s, ratios {f[0] / t[0]:.3f} / {fw[0] / t[0]:.3f}")
     one_radius = ext.replace(radius_scales=(1.0,))
@@ -334,7 +335,7 @@ def ratios_markdown(r: dict) -> str:
              *([f"| `register`, against FPFH through the same consistency filter | {reg_['graphite_s']:.2f} s | "
                 f"FPFH + filter + RANSAC + ICP {reg_['fpfh_filtered_s']:.2f} s | {reg_['filtered_ratio']:.2f} | — |"]
                if "fpfh_filtered_s" in reg_ else []),
-             *([f"| `register`, RANSAC scoring every source point (`ransac_evaluation_points=None`) | "
+             *([f"| `register`, RANSAC scoring every source point (`ransac_evaluation_points='all'`) | "
                 f"{r['register_every_point_scored']['graphite_s']:.2f} s | FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s | "
                 f"{r['register_every_point_scored']['ratio']:.2f} | — |"] if "register_every_point_scored" in r else []),
              *(f"| `register`, `num_seeds={n}` | {v['graphite_s']:.2f} s | FPFH + RANSAC + ICP {reg_['fpfh_s']:.2f} s | "

@@ -44,7 +44,7 @@ def _scaled(features: str, extractor: GraphiteExtractor | None, source, config: 
 
 def at_voxel(extractor: GraphiteExtractor, voxel: float, factor: float | None = None) -> GraphiteExtractor:
     """``extractor`` describing at ``voxel``: the model's radius in voxels, or ``factor`` voxels when given."""
-    return extractor.replace(voxel_size=voxel, patch_radius="model" if factor is None else factor * voxel)
+    return extractor.replace(voxel_size=voxel, patch_radius=None if factor is None else factor * voxel)
 
 
 def object_registration(mesh_paths, *, features: str, pairs_per_mesh: int = 5, seed: int = 0, noise_sigma: float = 0.0,

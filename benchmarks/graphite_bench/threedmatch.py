@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
+from graphite_features.bundled import DEFAULT_MODEL
 from graphite_features.errors import InvalidArgumentError, check_radius_scales
 from graphite_features.extractor import GraphiteExtractor
-from graphite_features.models import DEFAULT_MODEL
 
 from .descriptors import DescriptorCache, FpfhMethod, GraphiteMethod
 from .pair_protocol import RansacSettings, Thresholds, summarize

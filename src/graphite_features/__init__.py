@@ -1,67 +1,44 @@
-"""graphite_features: learned Graphite keypoints and descriptors for point-cloud registration."""
+"""graphite_features: learned Graphite keypoints and descriptors for point clouds, and registration with them.
+
+The jobs, each one call::
+
+    extractor = GraphiteExtractor(voxel_size=0.025, viewpoint=(0, 0, 0))
+    keypoints, descriptors, scores = extractor.compute(cloud)
+    feature = compute_graphite_feature(cloud, None)          # in place of compute_fpfh_feature
+    result = register(source, target, voxel_size=0.025)      # an Open3D RegistrationResult
+    verdict = assess_registration(source, target, result, max_distance=0.025)
+
+The stages of ``register`` are in :mod:`graphite_features.pipeline`, the network and its
+configurations in :mod:`graphite_features.network`, weights files in :mod:`graphite_features.weights`,
+the errors in :mod:`graphite_features.errors`.
+"""
 
 from .assessment import RegistrationAssessment, assess_registration
-from .batch import BatchItem, describe_many, register_many
-from .config import GraphConfig, GraphiteConfig, ModelConfig, PatchConfig, RegistrationConfig
-from .errors import (
-    GraphiteError,
-    GraphiteWarning,
-    InputError,
-    InvalidArgumentError,
-    InvalidPointCloudError,
-    WeightsError,
-)
+from .batch import describe_many, register_many
+from .bundled import list_models
+from .config import ExtractorOptions, RegistrationConfig
+from .errors import GraphiteError, GraphiteWarning
 from .extractor import GraphiteExtractor, GraphiteFeatures
 from .features import compute_graphite_feature
-from .io import PointSet, read_point_cloud, to_open3d_feature
-from .matching import match
-from .model import GraphiteNet
-from .models import DEFAULT_MODEL, ModelSettings, list_models
-from .pipeline import describe_cloud, filter_consistent, match_correspondences, pick_seeds, prepare_cloud, refine_icp, solve_ransac
-from .registration import default_extractor, estimate_voxel_size, register
-from .weights import load_weights, save_weights
+from .io import read_point_cloud
+from .registration import register
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
-    "BatchItem",
-    "DEFAULT_MODEL",
-    "ModelSettings",
-    "list_models",
-    "GraphConfig",
-    "GraphiteConfig",
+    "ExtractorOptions",
     "GraphiteError",
     "GraphiteExtractor",
     "GraphiteFeatures",
-    "GraphiteNet",
     "GraphiteWarning",
-    "InputError",
-    "InvalidArgumentError",
-    "InvalidPointCloudError",
-    "ModelConfig",
-    "PatchConfig",
-    "PointSet",
+    "RegistrationAssessment",
     "RegistrationConfig",
-    "WeightsError",
     "__version__",
     "assess_registration",
-    "RegistrationAssessment",
     "compute_graphite_feature",
-    "default_extractor",
-    "describe_cloud",
     "describe_many",
-    "estimate_voxel_size",
-    "filter_consistent",
-    "match",
-    "match_correspondences",
-    "pick_seeds",
-    "prepare_cloud",
-    "refine_icp",
+    "list_models",
+    "read_point_cloud",
     "register",
     "register_many",
-    "load_weights",
-    "read_point_cloud",
-    "save_weights",
-    "solve_ransac",
-    "to_open3d_feature",
 ]

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .config import RegistrationConfig
+from .bundled import DEFAULT_MODEL, MODEL_NAMES
+from .config import CPU_BATCH_SIZE, GPU_BATCH_SIZE, ExtractorOptions, RegistrationConfig
 from .errors import GraphiteError, GraphiteWarning, InvalidArgumentError, WeightsError
 
 #: Exit status of a registration or demo run that did not succeed (fitness 0 / ground-truth check).
@@ -112,9 +113,9 @@ def _cmd_describe(args) -> int:
 
     if len(args.clouds) == 1 and (args.workers is not None or args.scheduler):
         raise InvalidArgumentError("--workers and --scheduler describe several clouds: give more than one input")
-    ext = GraphiteExtractor(weights=args.weights, patch_radius="model" if args.radius is None else args.radius,
-                            patch_size=args.patch_size, seed=args.seed, batch_size=args.batch_size, device=args.device,
-                            num_threads=args.threads, viewpoint=args.viewpoint, voxel_size=args.voxel_size)
+    ext = GraphiteExtractor(weights=args.weights, patch_radius=args.radius, patch_size=args.patch_size, seed=args.seed,
+                            batch_size=args.batch_size, device=args.device, num_threads=args.threads, viewpoint=args.viewpoint,
+                            voxel_size=args.voxel_size)
     if len(args.clouds) > 1:
         return _cmd_describe_many(args, ext)
     args.cloud = args.clouds[0]
@@ -299,37 +300,48 @@ def _cmd_delegated(args) -> int:
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
 
 
-def model_lines() -> list[str]:
-    """One line per bundled model, its name first: version, parameters, training data, inputs, headline, file checksum."""
-    from .models import file_sha256, list_models, model_path
-    from .weights import load_weights
+def model_lines(name: str) -> list[str]:
+    """What ``graphite models`` prints of one model (a bundled name or a weights file), every fact read from its file."""
+    from .bundled import DEFAULT_MODEL
+    from .weights import load_weights, settings_from_metadata, state_dict_checksum
 
-    lines = []
-    for name in list_models():
-        model, metadata = load_weights(name)
-        card, settings = metadata.get("model", {}), metadata.get("inference", {})
-        params = sum(p.numel() for p in model.parameters())
-        g = model.graph_config
-        default = " (default)" if name == list_models()[0] else ""
-        lines.append(f"{name}{default}  version {card.get('version', '?')}  {params:,} parameters  "
-                     f"patches: {settings.get('patch_radius_voxels', '?'):g} voxels, {settings.get('patch_size', '?')} {g.sampling} members, "
-                     f"{g.frame} frame{', sensor position expected' if settings.get('expects_viewpoint') else ''}, "
-                     f"register radii x {' '.join(f'{r:g}' for r in settings.get('register_radius_scales', [1.0]))}  "
-                     f"trained on: {card.get('trained_on', '?')}  inputs: {card.get('inputs', '?')}  "
-                     f"figures: {card.get('headline', '?')}  sha256 {file_sha256(model_path(name))}")
-    return lines
+    model, metadata = load_weights(name)
+    card, settings, g = metadata.get("model", {}), settings_from_metadata(metadata), model.graph_config
+    params = sum(p.numel() for p in model.parameters())
+    title = f"{card.get('name', name)} {card.get('version', '')}".strip() + (" (the default)" if name == DEFAULT_MODEL else "")
+    sensor = "the sensor position expected" if settings.expects_viewpoint else "no sensor position needed"
+    rows = [("for", card.get("use_for")), ("inputs", card.get("inputs")),
+            ("patches", f"{settings.patch_radius_voxels:g} voxels ({settings.patch_radius_spacings:g} point spacings without "
+                        f"a voxel size), {settings.patch_size} {g.sampling} members, {g.frame} frame, {sensor}"),
+            ("register", "radii x " + " ".join(f"{r:g}" for r in settings.register_radius_scales)),
+            ("network", f"{params:,} parameters, {model.config.descriptor_dim}-number descriptors"),
+            ("trained on", card.get("trained_on")), ("recipe", card.get("recipe")), ("figures", card.get("headline")),
+            ("checksum", f"{state_dict_checksum(model.state_dict())} (state dict sha256)")]
+    return [title] + [f"  {label + ':':12s}{value}" for label, value in rows if value]
 
 
 def _cmd_models(args) -> int:
-    for line in model_lines():
-        print(line)
+    from .bundled import list_models
+    from .weights import load_weights
+
+    if args.card:
+        if len(args.names) != 1:
+            raise InvalidArgumentError("--card prints one model's card: give one NAME")
+        _, metadata = load_weights(args.names[0])
+        if "card" not in metadata:
+            raise InvalidArgumentError(f"{args.names[0]!r} carries no model card")
+        print(metadata["card"], end="" if metadata["card"].endswith("\n") else "\n")
+        return 0
+    blocks = ["\n".join(model_lines(name)) for name in (args.names or list_models())]
+    print("\n\n".join(blocks))
     return 0
 
 
 def _cmd_dump_config(args) -> int:
-    from .config import GraphiteConfig
+    from .config import ExtractorOptions
 
-    print(json.dumps(dataclasses.asdict(GraphiteConfig()), indent=2))
+    print(json.dumps({"extractor": dataclasses.asdict(ExtractorOptions()),
+                      "registration": dataclasses.asdict(RegistrationConfig())}, indent=2))
     return 0
 
 
@@ -338,7 +350,8 @@ def _add_threads_option(p: argparse.ArgumentParser) -> None:
                    help="CPU threads (default: the cores other processes leave idle; results change with it only by float rounding (under 1e-6))")
 
 
-WEIGHTS_HELP = "a bundled model's name (see 'graphite models'; default graphite-scans) or a weights file"
+WEIGHTS_HELP = (f"a bundled model's name ({', '.join(MODEL_NAMES)}; default {DEFAULT_MODEL}; 'graphite models' describes "
+                "them) or a weights file")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -360,20 +373,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
                    help="several inputs: run on this Dask scheduler (tcp://host:8786; needs graphite-features[dask])")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--seeds", type=int, default=None, help="number of farthest-point seeds (default 5000)")
+    g.add_argument("--seeds", type=int, default=None,
+                   help=f"number of farthest-point seeds (default {ExtractorOptions.num_seeds})")
     g.add_argument("--seeds-file", help="text file of seed indices, one per line")
     p.add_argument("--voxel-size", type=float, default=None,
                    help="voxel-downsample the cloud first (cloud units; 3DMatch: 0.025); indices then refer to it")
     p.add_argument("--radius", type=float, default=None,
                    help="patch radius in the cloud's units (default: the model's, in voxels of --voxel-size, else scaled by the point spacing)")
-    p.add_argument("--patch-size", type=int, default=None, help="points per patch (default: the model's: 128 for graphite-scans, 225 for graphite-objects)")
+    p.add_argument("--patch-size", type=int, default=None, help="points per patch (default: the model's; see 'graphite models')")
     p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="sensor position in the clouds' coordinates (0 0 0 for scans in their sensor's frame): patch frames face it")
     p.add_argument("--batch-size", type=int, default=None,
-                   help="patches per forward pass (default: 128 on the CPU, 512 on a GPU)")
+                   help=f"patches per forward pass (default: {CPU_BATCH_SIZE} on the CPU, {GPU_BATCH_SIZE} on a GPU)")
     p.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     p.add_argument("--device", default="cpu", help="where the network runs: cpu (default), cuda, cuda:N or auto")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=ExtractorOptions.seed)
     _add_threads_option(p)
     p.add_argument("--plot", metavar="PNG", help="also draw the keypoints coloured by score into this picture")
     p.add_argument("--plot-descriptors", metavar="PNG", help="also draw the descriptors as PCA colours into this picture")
@@ -394,10 +408,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", choices=("graphite", "fpfh"), default="graphite")
     p.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     p.add_argument("--device", default="cpu", help="where the Graphite network runs: cpu (default), cuda, cuda:N or auto")
-    p.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default: 1500 Graphite, 5000 FPFH)")
+    p.add_argument("--num-seeds", type=int, default=None,
+                   help=f"patches per cloud (default: {RegistrationConfig.graphite_num_seeds} Graphite, {RegistrationConfig.num_seeds} FPFH)")
     p.add_argument("--radius-scales", type=float, nargs="+", default=None, metavar="S",
                    help="Graphite: describe at these multiples of the model's patch radius, side by side (default: "
-                        "the model's own, 1 0.75 0.5 for graphite-scans; 1: one radius, faster)")
+                        "the model's own, see 'graphite models'; 1: one radius, faster)")
     p.add_argument("--consistency-filter", action=argparse.BooleanOptionalAction, default=None,
                    help="keep only the spatially consistent matches before RANSAC (default: "
                         f"{'on' if RegistrationConfig().consistency_filter else 'off'})")
@@ -430,7 +445,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no report")
     p.set_defaults(func=_cmd_demo)
 
-    p = sub.add_parser("models", help="list the bundled models, one a line: name, version, settings, training data, figures, checksum")
+    p = sub.add_parser("models", help="describe the bundled models (or weights files): use, inputs, settings, training, figures, checksum")
+    p.add_argument("names", nargs="*", metavar="NAME", help="bundled model names or weights files (default: every bundled model)")
+    p.add_argument("--card", action="store_true", help="print the model card (Markdown) of one NAME instead")
     p.set_defaults(func=_cmd_models)
 
     for name, help_text in (("train", "train GraphiteNet and write a weights file (needs ./training installed)"),

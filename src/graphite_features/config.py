@@ -1,178 +1,179 @@
-"""Typed, frozen configuration sections. Change values with :func:`dataclasses.replace`."""
+"""The options of the two public jobs, as frozen dataclasses: change them with :func:`dataclasses.replace`.
+
+:class:`ExtractorOptions` says how a :class:`~graphite_features.GraphiteExtractor` cuts and
+describes patches; :class:`RegistrationConfig` holds :func:`~graphite_features.register`'s factors
+and counts. In both, None means "the default": the model's own setting (read from its weights
+file) or one chosen for the cloud or the machine.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+import numbers
+from dataclasses import dataclass
 
-from .errors import InvalidArgumentError, check_positive, check_positive_int, check_radius_scales
+import numpy as np
 
-#: Local-reference-frame rules (see :func:`graphite_features.patches.local_reference_frames`).
-FRAMES = ("shot", "toldi", "axial")
-#: Patch-member rules (see :func:`graphite_features.patches.gather_patches`).
-SAMPLINGS = ("nearest", "spread")
+from .errors import InvalidArgumentError, check_positive, check_positive_int, check_radius_scales, check_viewpoint
 
-
-@dataclass(frozen=True)
-class PatchConfig:
-    """How patches are cut around seeds.
-
-    Attributes:
-        radius: patch radius in the cloud's units (metres for scans), or ``"model"`` (the
-            default): the model's own radius at the cloud's scale (see
-            :class:`~graphite_features.models.ModelSettings`). None makes every patch the
-            ``num_points`` nearest neighbours, scaled by the farthest.
-        num_points: points per patch, n (the bundled models': 225). Patches with fewer points
-            are masked (never padded with outside points).
-    """
-
-    radius: float | str | None = "model"
-    num_points: int = 225
-
-    def __post_init__(self) -> None:
-        if isinstance(self.radius, str):
-            if self.radius != "model":
-                raise InvalidArgumentError(f"PatchConfig.radius must be a number, None or 'model', got {self.radius!r}")
-        elif self.radius is not None:
-            check_positive("PatchConfig.radius", self.radius)
-        check_positive_int("PatchConfig.num_points", self.num_points, minimum=2)
+#: ``ExtractorOptions.patch_radius`` for nearest-neighbour patches: the ``patch_size`` nearest points, no radius.
+NEAREST_NEIGHBOURS = "knn"
+#: Seed-selection rules: farthest-point sampling or uniform random points.
+SEED_METHODS = ("fps", "random")
+#: Patches per forward pass on the CPU when ``ExtractorOptions.batch_size`` is None: a batch's layer
+#: activations then stay in the processor's cache, where the network runs faster per patch than at 512.
+CPU_BATCH_SIZE = 128
+#: Patches per forward pass on a GPU when ``ExtractorOptions.batch_size`` is None.
+GPU_BATCH_SIZE = 512
 
 
 @dataclass(frozen=True)
-class GraphConfig:
-    """The input rules the network was trained with (patch members, frame, graph); saved inside weights files.
+class ExtractorOptions:
+    """How a :class:`~graphite_features.GraphiteExtractor` cuts and describes patches.
+
+    Give them as keywords (``GraphiteExtractor(voxel_size=0.025)``) or as an instance
+    (``GraphiteExtractor(options=ExtractorOptions(...))``); ``extractor.replace(**changes)`` makes
+    a copy with some changed. Every value is checked here, with an error naming the option.
 
     Attributes:
-        edge_factor: graph edges join points closer than ``edge_factor`` times the patch's
-            median nearest-neighbour spacing ("r follows the point resolution").
-        frame: the patches' local reference frame, one of :data:`FRAMES`: ``"shot"`` (both
-            axes from the weighted covariance, signs by majority vote; files without the field)
-            or ``"toldi"`` (z from the covariance, x from the height-weighted projections), or
-            ``"axial"`` (z as ``"toldi"``, no x: the network sees only features that no rotation
-            about z changes, see :func:`~graphite_features.model.azimuth_invariant_features`).
-        sampling: how a patch's ``num_points`` members are chosen, one of :data:`SAMPLINGS`:
-            ``"nearest"`` (the nearest inside the radius; files without the field) or ``"spread"``
-            (spread over the whole ball, so dense clouds keep the radius's support).
+        patch_radius: patch radius R in the cloud's units. None (default): the model's own radius
+            at the cloud's scale: its radius in voxels times ``voxel_size`` when that is given,
+            else its radius in point spacings times the cloud's point spacing, so a cloud in
+            millimetres is described as the same cloud in metres. A number fixes it.
+            ``"knn"`` (:data:`NEAREST_NEIGHBOURS`): every patch is the ``patch_size`` nearest
+            points, scaled by the farthest of them.
+        patch_size: members per patch n; None: the model's. Patches with fewer points inside the
+            radius are masked, never padded with points from outside it.
+        voxel_size: the voxel the cloud was downsampled with, in its units; with the default
+            ``patch_radius`` the radius is then exactly the model's radius in voxels. None: the
+            scale is read from the cloud's point spacing.
+        radius_scales: patch radii as multiples of the patch radius, described side by side:
+            ``(1.0, 0.75)`` describes every seed at R and at 0.75 R and returns the two unit
+            descriptors concatenated and divided by sqrt(2) (64 numbers, unit length). Keypoints
+            and scores come from the first radius. Default ``(1.0,)``: one radius, 32 numbers.
+            Describing takes about as many times longer as there are radii.
+        num_seeds: patches ``compute`` describes when it is given no seeds (every point of a
+            smaller cloud).
+        seed_method: ``"fps"`` (farthest-point sampling, default) or ``"random"``.
+        seed: seeds the seed selection, so results repeat.
+        viewpoint: the sensor position (x, y, z) in the cloud's coordinates, e.g. ``(0, 0, 0)`` for
+            a depth or lidar scan in its sensor's frame. Each patch's frame then faces the sensor,
+            which makes it repeatable on the near-planar patches that fill indoor scans. None: the
+            cloud's own sensor position when it carries one (a PCD file's ``VIEWPOINT``, a
+            :class:`~graphite_features.io.PointSet`'s ``viewpoint``) and the model expects one;
+            otherwise each frame is signed from the patch's shape alone, as clouds with no single
+            sensor (objects, merged maps) need. Move it with the cloud if you transform the cloud.
+        normal_max_nn: neighbours used to estimate normals when the cloud has none.
+        device: ``"cpu"`` (default), ``"cuda"``, ``"cuda:N"`` or ``"auto"``.
+        batch_size: patches per forward pass; None: one that suits the device
+            (:data:`CPU_BATCH_SIZE` on the CPU, where a batch then stays in the processor's cache,
+            :data:`GPU_BATCH_SIZE` on a GPU). It bounds memory; descriptors depend on it only by float rounding (under 1e-7).
+        num_threads: CPU threads for a call (torch, Open3D and the KD-tree); None: the cores not
+            kept busy by other processes when the call starts, at most ``torch.get_num_threads()``.
+            The caller's torch and Open3D settings are restored afterwards. On the CPU with two
+            threads or more, that many batches of patches are described at once, each on one torch
+            thread, so the descriptors are those of ``num_threads=1`` whatever the count. A call
+            made inside another thread limit (:func:`graphite_features.threads.limit_threads`, as
+            ``register`` uses) keeps that limit and describes one batch at a time.
     """
 
-    edge_factor: float = 2.0
-    frame: str = "shot"
-    sampling: str = "nearest"
+    patch_radius: float | str | None = None
+    patch_size: int | None = None
+    voxel_size: float | None = None
+    radius_scales: tuple[float, ...] = (1.0,)
+    num_seeds: int = 5000
+    seed_method: str = "fps"
+    seed: int = 0
+    viewpoint: tuple[float, float, float] | None = None
+    normal_max_nn: int = 30
+    device: str = "cpu"
+    batch_size: int | None = None
+    num_threads: int | None = None
 
     def __post_init__(self) -> None:
-        check_positive("GraphConfig.edge_factor", self.edge_factor)
-        if self.frame not in FRAMES:
-            raise InvalidArgumentError(f"GraphConfig.frame must be one of {FRAMES}, got {self.frame!r}")
-        if self.sampling not in SAMPLINGS:
-            raise InvalidArgumentError(f"GraphConfig.sampling must be one of {SAMPLINGS}, got {self.sampling!r}")
+        radius = self.patch_radius
+        if isinstance(radius, str):
+            if radius != NEAREST_NEIGHBOURS:
+                raise InvalidArgumentError(f"patch_radius must be a number, None (the model's) or {NEAREST_NEIGHBOURS!r} "
+                                           f"(nearest-neighbour patches), got {radius!r}")
+        elif radius is not None:
+            self._set("patch_radius", check_positive("patch_radius", radius))
+        if self.patch_size is not None:
+            self._set("patch_size", check_positive_int("patch_size", self.patch_size, minimum=2))
+        if self.voxel_size is not None:
+            self._set("voxel_size", check_positive("voxel_size", self.voxel_size))
+        self._set("radius_scales", check_radius_scales("radius_scales", self.radius_scales))
+        if radius == NEAREST_NEIGHBOURS and self.radius_scales != (1.0,):
+            raise InvalidArgumentError(f"radius_scales needs a patch radius: nearest-neighbour patches "
+                                       f"(patch_radius={NEAREST_NEIGHBOURS!r}) have none")
+        self._set("num_seeds", check_positive_int("num_seeds", self.num_seeds))
+        if self.seed_method not in SEED_METHODS:
+            raise InvalidArgumentError(f"seed_method must be one of {SEED_METHODS}, got {self.seed_method!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral):
+            raise InvalidArgumentError(f"seed must be an integer, got {self.seed!r}")
+        self._set("seed", int(self.seed))
+        if self.viewpoint is not None:
+            self._set("viewpoint", tuple(float(v) for v in check_viewpoint(self.viewpoint)))
+        self._set("normal_max_nn", check_positive_int("normal_max_nn", self.normal_max_nn, minimum=3))
+        if not isinstance(self.device, str):
+            self._set("device", str(self.device))
+        if self.batch_size is not None:
+            self._set("batch_size", check_positive_int("batch_size", self.batch_size))
+        if self.num_threads is not None:
+            self._set("num_threads", check_positive_int("num_threads", self.num_threads))
 
-    def to_dict(self) -> dict:
-        """Plain-Python form for saving in a weights file."""
-        return dataclasses.asdict(self)
+    def _set(self, name: str, value) -> None:
+        object.__setattr__(self, name, value)
 
-    @classmethod
-    def from_dict(cls, d: dict) -> GraphConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise InvalidArgumentError."""
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+    @property
+    def sensor(self) -> np.ndarray | None:
+        """``viewpoint`` as a (3,) float64 array, or None."""
+        return None if self.viewpoint is None else np.array(self.viewpoint, dtype=np.float64)
+
+    def with_changes(self, **changes) -> ExtractorOptions:
+        """A copy with ``changes`` applied (:func:`dataclasses.replace`), refusing unknown names."""
+        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
         if unknown:
-            raise InvalidArgumentError(f"unknown GraphConfig fields {sorted(unknown)}")
-        return cls(**d)
+            raise InvalidArgumentError(f"unknown extractor options {sorted(unknown)}; known: "
+                                       f"{[f.name for f in dataclasses.fields(self)]}")
+        return dataclasses.replace(self, **changes) if changes else self
 
 
-@dataclass(frozen=True)
-class ModelConfig:
-    """Architecture of :class:`~graphite_features.model.GraphiteNet`; saved inside weights files.
-
-    Attributes:
-        in_features: node features (x, y, z, a, b, c) = 6.
-        trunk: (out_features, K) of TAG layers 1-3; the last width feeds the descriptor head.
-        keypoint: (out_features, K) of TAG layers 4-6; the last must have width 1.
-        score_layer: index in ``keypoint`` whose output feeds the score head (layer 5 -> 1).
-        descriptor_hidden: hidden width of the descriptor MLP.
-        descriptor_dim: descriptor length l (32).
-        negative_slope: slope of the LeakyReLU used after every hidden layer.
-    """
-
-    in_features: int = 6
-    trunk: tuple[tuple[int, int], ...] = ((8, 1), (16, 2), (32, 3))
-    keypoint: tuple[tuple[int, int], ...] = ((16, 3), (8, 2), (1, 1))
-    score_layer: int = 1
-    descriptor_hidden: int = 64
-    descriptor_dim: int = 32
-    negative_slope: float = 0.2
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "trunk", tuple(tuple(int(v) for v in t) for t in self.trunk))
-        object.__setattr__(self, "keypoint", tuple(tuple(int(v) for v in t) for t in self.keypoint))
-        for name, layers in (("trunk", self.trunk), ("keypoint", self.keypoint)):
-            if not layers or any(len(t) != 2 or t[0] < 1 or t[1] < 1 for t in layers):
-                raise InvalidArgumentError(f"ModelConfig.{name} must be non-empty (out_features>=1, K>=1) pairs, got {layers}")
-        if self.keypoint[-1][0] != 1:
-            raise InvalidArgumentError(f"ModelConfig.keypoint must end with width 1, got {self.keypoint}")
-        if not 0 <= self.score_layer < len(self.keypoint) - 1:
-            raise InvalidArgumentError(f"ModelConfig.score_layer must index a hidden keypoint layer, got {self.score_layer}")
-        check_positive_int("ModelConfig.in_features", self.in_features)
-        check_positive_int("ModelConfig.descriptor_hidden", self.descriptor_hidden)
-        check_positive_int("ModelConfig.descriptor_dim", self.descriptor_dim)
-
-    def to_dict(self) -> dict:
-        """Plain-Python form (lists and numbers) for saving in a weights file."""
-        d = dataclasses.asdict(self)
-        d["trunk"] = [list(t) for t in self.trunk]
-        d["keypoint"] = [list(t) for t in self.keypoint]
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> ModelConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise InvalidArgumentError."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise InvalidArgumentError(f"unknown ModelConfig fields {sorted(unknown)}")
-        return cls(**d)
+#: ``RegistrationConfig.ransac_evaluation_points`` for scoring RANSAC hypotheses on every source point, as Open3D does.
+EVERY_POINT = "all"
 
 
 @dataclass(frozen=True)
 class RegistrationConfig:
-    """Defaults of :func:`~graphite_features.registration.register`, as multiples of the voxel size.
+    """The factors and counts of :func:`~graphite_features.register`; distances are multiples of the voxel size.
 
     Attributes:
-        normal_radius_factor / normal_max_nn: normal estimation (Open3D tutorial: 2 v, 30).
-        patch_radius_factor: Graphite patch radius = factor * voxel; None (default): the model's
-            own radius in voxels (``ModelSettings.patch_radius_voxels``: 16 for graphite-scans,
-            10 for graphite-objects).
-        fpfh_radius_factor / fpfh_max_nn: FPFH search (Open3D tutorial: 5 v, 100).
-        num_seeds: patches described per cloud with FPFH (3DMatch convention: 5000).
-        graphite_num_seeds: patches per cloud of ``register``'s default Graphite extractor: 1500.
-            With the consistency filter, on 90 validation pairs a list, 1500 registered 96.7 / 58.9 %
-            (3DMatch / 3DLoMatch) against 96.7 / 54.4 % with 1250 and 96.7 / 45.6 % with 1000
-            unfiltered, in 0.9x the latter's time (docs/benchmarks.md).
-        graphite_radius_scales: patch radii of the default Graphite extractor, as multiples of
-            its patch radius, described side by side (``GraphiteExtractor(radius_scales=)``).
-            None (default): the model's own (``ModelSettings.register_radius_scales``): for
-            graphite-scans ``(1.0, 0.75, 0.5)``, 16, 12 and 8 voxels, which raise the validation
-            scenes' feature-match recall from 77.1 to 86.6 % (3DMatch) and from 24.7 to 35.3 %
-            (3DLoMatch) over one radius (version 2.0), for 1.2-1.5x the registration time; ``(1.0,)``
-            for graphite-objects. ``(1.0,)``: one radius, faster.
-        consistency_filter: before RANSAC, keep only the correspondences the best-supported pose of
-            the spatial-consistency filter explains (:func:`~graphite_features.pipeline.filter_consistent`,
-            second-order spatial compatibility after SC2-PCR); True (default). On 90 validation pairs a
-            list it raised FPFH from 75.6 / 18.9 % to 90.0 / 55.6 % registration recall (3DMatch /
-            3DLoMatch) and, with 1500 patches, Graphite to 96.7 / 58.9 % (1000 unfiltered: 96.7 /
-            45.6 %), in less time a pair (docs/benchmarks.md). False: RANSAC sees every match.
-        consistency_distance_factor: that filter's compatibility and inlier distance = factor * voxel
-            (4: 0.1 m at 3DMatch's 2.5 cm, the 3DMatch inlier distance).
-        ransac_distance_factor: RANSAC inlier distance = factor * voxel (tutorial: 1.5).
-        icp_distance_factor: ICP correspondence distance = factor * voxel.
-        max_iteration / confidence: RANSAC stopping criteria (Open3D defaults 100000, 0.999).
-        ransac_evaluation_points: Open3D's RANSAC scores every hypothesis on every source point
-            (about 10 ms per hypothesis on a 10k-point fragment, most of RANSAC's time); with a
-            count (default 2000), it scores them on the correspondences' source points plus that
-            many others drawn at random (seeded), and the pose it returns is scored again on the
-            whole cloud (:func:`~graphite_features.pipeline.solve_ransac`). On 90 validation pairs
-            a list every pair registered as with every point scored, for FPFH and Graphite alike.
-            None: every point, as Open3D does.
-        edge_length_similarity: CorrespondenceCheckerBasedOnEdgeLength threshold.
+        normal_radius_factor, normal_max_nn: normal estimation within this many voxels, at most
+            this many neighbours (Open3D's tutorial: 2, 30).
+        patch_radius_factor: Graphite patch radius in voxels; None: the model's own
+            (``ModelSettings.patch_radius_voxels`` of its weights file).
+        fpfh_radius_factor, fpfh_max_nn: FPFH's search radius in voxels and neighbour cap
+            (Open3D's tutorial: 5, 100).
+        num_seeds: points described per cloud with FPFH (the 3DMatch convention: 5000).
+        graphite_num_seeds: farthest-point patches described per cloud with Graphite.
+        graphite_radius_scales: patch radii of the Graphite extractor, as multiples of its patch
+            radius, described side by side (:attr:`ExtractorOptions.radius_scales`); None: the
+            model's own (``ModelSettings.register_radius_scales``). ``(1.0,)``: one radius, faster.
+        consistency_filter: before RANSAC, keep only the correspondences that the best-supported
+            pose of the spatial-consistency filter explains
+            (:func:`~graphite_features.pipeline.filter_consistent`, second-order spatial
+            compatibility after SC2-PCR). False: RANSAC sees every match.
+        consistency_distance_factor: that filter's compatibility and inlier distance in voxels
+            (4: 0.1 m at 3DMatch's 2.5 cm, the benchmark's inlier distance).
+        ransac_distance_factor: RANSAC's inlier distance in voxels (Open3D's tutorial: 1.5).
+        icp_distance_factor: ICP's correspondence distance in voxels.
+        max_iteration, confidence: RANSAC's stopping criteria (Open3D's defaults: 100000, 0.999).
+        ransac_evaluation_points: Open3D's RANSAC scores every hypothesis on every source point,
+            most of its time on a scan. A count scores hypotheses on the correspondences' source
+            points plus that many others drawn at random (seeded); the pose returned is scored on
+            the whole cloud (:func:`~graphite_features.pipeline.solve_ransac`). ``"all"``
+            (:data:`EVERY_POINT`): every point, as Open3D does.
+        edge_length_similarity: ``CorrespondenceCheckerBasedOnEdgeLength``'s threshold.
     """
 
     normal_radius_factor: float = 2.0
@@ -189,20 +190,22 @@ class RegistrationConfig:
     icp_distance_factor: float = 1.0
     max_iteration: int = 100_000
     confidence: float = 0.999
-    ransac_evaluation_points: int | None = 2000
+    ransac_evaluation_points: int | str = 2000
     edge_length_similarity: float = 0.9
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if v is None and f.name in ("patch_radius_factor", "graphite_radius_scales", "ransac_evaluation_points"):
+            if v is None and f.name in ("patch_radius_factor", "graphite_radius_scales"):
                 continue
             if f.name == "consistency_filter":
                 if not isinstance(v, bool):
                     raise InvalidArgumentError(f"RegistrationConfig.consistency_filter must be True or False, got {v!r}")
                 continue
             if f.name == "ransac_evaluation_points":
-                check_positive_int(f"RegistrationConfig.{f.name}", v)  # refuses floats and bools too
+                if v != EVERY_POINT and (isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1):
+                    raise InvalidArgumentError(f"RegistrationConfig.ransac_evaluation_points must be an integer >= 1 or "
+                                               f"{EVERY_POINT!r}, got {v!r}")
                 continue
             if f.name == "graphite_radius_scales":
                 if not isinstance(v, tuple):  # the config is frozen and hashable
@@ -215,13 +218,3 @@ class RegistrationConfig:
                 check_positive(f"RegistrationConfig.{f.name}", v)
         if not 0 < self.confidence < 1 or not 0 < self.edge_length_similarity < 1:
             raise InvalidArgumentError("RegistrationConfig.confidence and edge_length_similarity must lie in (0, 1)")
-
-
-@dataclass(frozen=True)
-class GraphiteConfig:
-    """All sections together; ``graphite dump-config`` prints the defaults."""
-
-    patch: PatchConfig = field(default_factory=PatchConfig)
-    graph: GraphConfig = field(default_factory=GraphConfig)
-    model: ModelConfig = field(default_factory=ModelConfig)
-    registration: RegistrationConfig = field(default_factory=RegistrationConfig)

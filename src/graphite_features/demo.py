@@ -11,15 +11,15 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .errors import InvalidArgumentError
-from .metrics import SUCCESS_RRE_DEG, SUCCESS_RTE, registration_success, relative_pose_errors
+from .metrics import registration_success, relative_pose_errors
 from .registration import default_extractor, register
 
-#: 3DMatch's registration success rule (rotation < 15 degrees and translation < 0.3 m), defined in
-#: :mod:`graphite_features.metrics`; these names stay for callers that took them from here.
-SUCCESS_RTE_M = SUCCESS_RTE
-__all__ = ["SUCCESS_RRE_DEG", "SUCCESS_RTE_M", "load_sample_pair", "run_demo"]
+__all__ = ["load_sample_pair", "run_demo"]
 #: The sample pair's voxel (metres).
 SAMPLE_VOXEL = 0.025
+#: Patches described once, untimed, before the timed runs: the first call of a process pays for
+#: torch's and Open3D's start-up, which a program registering many scans pays once.
+WARM_UP_PATCHES = 64
 
 
 def load_sample_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -32,7 +32,11 @@ def load_sample_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, features: str = "both", *,
              weights=None, plot: bool = True) -> int:
-    """Register the sample pair with each feature kind, print errors, return 0 if every run succeeded.
+    """Register the sample pair with each feature kind, print errors and times, return 0 if every run succeeded.
+
+    Loading the model and a first small call (the process's start-up cost) are timed and printed
+    apart; each registration is then timed alone, so the times printed are what ``register``
+    costs a program that registers many scans.
 
     Writes ``transformation_<kind>.txt`` (4x4, maps source into target) for every kind run, and
     ``before_after.png`` (see :func:`graphite_features.viz.plot_registration`) of the first kind
@@ -50,7 +54,11 @@ def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, feature
     src, tgt, gt = load_sample_pair()
     kinds = ("graphite", "fpfh") if features == "both" else (features,)
     # a bad name or file fails here, before any work
+    t0 = time.perf_counter()
     extractor = default_extractor(SAMPLE_VOXEL, weights) if "graphite" in kinds else None
+    if extractor is not None:
+        extractor.replace(viewpoint=(0.0, 0.0, 0.0)).compute_descriptors(src, seeds=WARM_UP_PATCHES)
+    load_seconds = time.perf_counter() - t0
     if plot:
         from . import viz
 
@@ -66,11 +74,12 @@ def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, feature
         print(f"sample pair: source {len(src)} points, target {len(tgt)} points (3DMatch, metres, each in its own "
               f"camera's frame, so the sensor is at the origin of both)")
         if extractor is not None:
-            scales = extractor.radius_scales
+            scales = extractor.options.radius_scales
             voxels = _spoken_list([f"{extractor.settings.patch_radius_voxels * s:g}" for s in scales])
             metres = _spoken_list([f"{extractor.patch_radius * s:g}" for s in scales])
-            print(f"Graphite model: {extractor.model_name} (patches of {voxels} voxels = {metres} m, "
-                  f"{extractor.patch.num_points} members)")
+            print(f"Graphite model: {extractor!r}\n  patches of {voxels} voxels = {metres} m; loaded and warmed up in "
+                  f"{load_seconds:.2f} s (once per process, not in the times below)")
+        print("both methods run register's stages: downsample, describe, match, consistency filter, RANSAC, ICP")
     bar = tqdm(kinds, desc="registering", unit="run", disable=True if quiet else None, file=sys.stderr, leave=False)
     for i, kind in enumerate(bar):
         bar.set_postfix_str(kind)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import os
 import warnings
 from concurrent.futures import Executor
@@ -14,24 +15,15 @@ import torch
 from scipy.spatial import cKDTree
 from torch.profiler import record_function
 
-from .config import PatchConfig
+from .config import CPU_BATCH_SIZE, GPU_BATCH_SIZE, NEAREST_NEIGHBOURS, ExtractorOptions
 from .device import resolve_device
-from .errors import (
-    GraphiteWarning,
-    InvalidArgumentError,
-    InvalidPointCloudError,
-    check_positive,
-    check_positive_int,
-    check_radius_scales,
-    check_viewpoint,
-)
+from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudError, check_viewpoint
 from .io.conversion import PointSet, as_point_set, estimate_normals
-from .model import GraphiteNet
-from .models import LEGACY_SETTINGS, ModelSettings, settings_from_metadata
 from .neighbours import PointIndex
-from .patches import Patches, canonical_node_features, check_seed_method, gather_patches_at_radii, point_spacing, select_seeds
+from .network import GraphiteNet
+from .patches import Patches, canonical_node_features, gather_patches_at_radii, point_spacing, select_seeds
 from .threads import limit_threads, one_thread_workers, resolve_num_threads
-from .weights import load_weights
+from .weights import LEGACY_SETTINGS, ModelSettings, load_weights, settings_from_metadata
 
 #: Fewest points a cloud may have: fewer cannot form a patch graph worth describing.
 MIN_CLOUD_POINTS = 16
@@ -41,14 +33,6 @@ MAX_RADIUS_TO_EXTENT = 10.0
 _GATHER_CHUNK = 8192
 #: Warn when most patches are cut at ``patch_size`` points inside this share of the patch radius.
 _CROWDED_REACH = 0.5
-#: Patches per forward pass on the CPU when ``batch_size`` is None: a batch's layer activations
-#: (about 30 MB at n = 225) then stay in the processor's cache, and the network runs 1.8x faster per
-#: patch than at 512 (measured, one thread); smaller batches gain nothing more.
-CPU_BATCH_SIZE = 128
-#: Patches per forward pass on a GPU when ``batch_size`` is None.
-GPU_BATCH_SIZE = 512
-#: ``patch_radius`` value meaning "the model's radius, scaled by the cloud" (the default).
-MODEL_RADIUS = "model"
 #: Models whose missing-sensor warning was given in this process (it is given once per model).
 _warned_no_viewpoint: set[str] = set()
 
@@ -60,7 +44,10 @@ class GraphiteFeatures:
     Attributes:
         keypoints: (S, 3) float64 keypoint of every patch, in the caller's frame and units.
         descriptors: (S, 32) float32 unit-norm descriptors ((S, 32 k) with k ``radius_scales``).
-        scores: (S,) float32 saliency in [0, 1] (near 0: flat, non-salient patch).
+        scores: (S,) float32 in [0, 1], the score head's saliency, trained to be near 0 on flat
+            patches and high on corners. It says how curved a patch is, not whether it will
+            match: on real scans the top patches by score register no more pairs than as many
+            random ones (see the model card), so pick patches by farthest-point sampling.
         seeds: (S,) int64 seed index of every patch into the input cloud.
         keypoint_indices: (S,) int64 index of every keypoint into the input cloud.
 
@@ -109,51 +96,20 @@ class GraphiteExtractor:
     """Describe point-cloud patches with the Graphite network.
 
     Args:
-        weights: a bundled model's name (:func:`~graphite_features.list_models`; None: the default,
-            ``"graphite-scans"``), a path to a weights file, or a
-            :class:`~graphite_features.model.GraphiteNet` (copied, so the caller's network is left
-            as it was; a bare network has no settings and describes with 10-voxel patches).
-        patch_radius: patch radius R in the cloud's units. ``"model"`` (default): the model's own
-            radius at the cloud's scale: ``ModelSettings.patch_radius_voxels * voxel_size`` when
-            ``voxel_size`` is given, else ``patch_radius_spacings`` times the cloud's point spacing
-            (so a cloud in millimetres gets the same descriptors as in metres). A number fixes it;
-            ``None`` makes every patch the ``patch_size`` nearest neighbours, scaled by their
-            farthest distance.
-        patch_size: points per patch n (None: the model's: 128 for graphite-scans, 225 for graphite-objects). Smaller patches are masked.
-        device: "cpu" (default), "cuda", "cuda:N" or "auto".
-        batch_size: patches per forward pass; None (default): :data:`CPU_BATCH_SIZE` (128) on the
-            CPU, where that keeps a batch in cache, and :data:`GPU_BATCH_SIZE` (512) on a GPU. It
-            bounds memory (about 0.5 MB per patch at n = 225); descriptors depend on it only by float
-            rounding (under 1e-7).
-        num_seeds: seeds when ``compute`` gets ``seeds=None`` (every point if the cloud is smaller).
-        seed_method: "fps" (farthest point) or "random".
-        seed: seeds the seed selection, so results are repeatable.
-        normal_max_nn: neighbours used to estimate normals when the cloud has none.
-        num_threads: CPU threads for a call (torch, Open3D and the KD-tree); None (default) takes
-            the cores not kept busy by other processes when the call starts, at most
-            ``torch.get_num_threads()``. The caller's torch and Open3D settings are restored
-            afterwards. On the CPU with two threads or more, that many batches of patches are
-            described at once, each on one torch thread, so the descriptors are those of
-            ``num_threads=1`` whatever the count (and one batch per thread is in memory at a time).
-            A call made inside another thread limit (``graphite_features.threads.limit_threads``,
-            as ``register`` uses) keeps that limit and describes one batch at a time.
-        viewpoint: the sensor position (3,) in the cloud's coordinates, e.g. ``(0, 0, 0)`` for a
-            depth or lidar scan in its sensor's frame (3DMatch fragments are in their first
-            camera's frame). Each patch's frame then faces the sensor, which makes it repeatable
-            on the near-planar patches that fill indoor scans. None (default): the cloud's own
-            sensor position when it carries one (a PCD file's ``VIEWPOINT``, a
-            :class:`~graphite_features.PointSet`'s ``viewpoint``) and the model expects one;
-            otherwise each frame is signed from the patch's shape alone, as clouds with no single
-            sensor (objects, merged maps) need. A model that expects a sensor warns once when it
-            describes without one. Move it with the cloud if you transform the cloud.
-        voxel_size: the voxel the cloud was downsampled with, in its units; with the default
-            ``patch_radius`` the radius is then exactly the model's radius in voxels. None: the
-            scale is read from the cloud's point spacing.
-        radius_scales: patch radii, as multiples of the patch radius, whose descriptors are set
-            side by side: ``(1.0, 0.75)`` describes every seed at R and at 0.75 R and returns the
-            two unit descriptors concatenated and divided by sqrt(2) (64 numbers, unit length).
-            Keypoints and scores come from the first radius. Default ``(1.0,)``: one radius, 32
-            numbers. Describing takes about as many times longer as there are radii.
+        weights: a bundled model's name (:func:`~graphite_features.list_models`; None: the
+            default model), a path to a weights file, or a
+            :class:`~graphite_features.network.GraphiteNet` (copied, so the caller's network is
+            left as it was; a bare network carries no settings and describes with
+            :data:`~graphite_features.weights.LEGACY_SETTINGS`).
+        options: an :class:`~graphite_features.config.ExtractorOptions` (default: its defaults).
+        **changes: options to change, by name (``voxel_size=0.025``, ``viewpoint=(0, 0, 0)``, ...):
+            every field of :class:`~graphite_features.config.ExtractorOptions`.
+
+    Attributes:
+        options: the :class:`~graphite_features.config.ExtractorOptions` it describes with.
+        settings: the weights file's :class:`~graphite_features.weights.ModelSettings`.
+        metadata: the weights file's metadata (its card, settings and training record).
+        model_name: the model's name from its card ("unnamed weights" when it has none).
 
     Example:
         >>> import numpy as np, graphite_features as gf
@@ -164,83 +120,64 @@ class GraphiteExtractor:
         ((50, 3), (50, 32), (50,))
     """
 
-    def __init__(
-        self,
-        weights: str | os.PathLike | GraphiteNet | None = None,
-        patch_radius: float | str | None = MODEL_RADIUS,
-        patch_size: int | None = None,
-        device: str = "cpu",
-        batch_size: int | None = None,
-        *,
-        num_seeds: int = 5000,
-        seed_method: str = "fps",
-        seed: int = 0,
-        normal_max_nn: int = 30,
-        num_threads: int | None = None,
-        viewpoint=None,
-        voxel_size: float | None = None,
-        radius_scales: tuple[float, ...] = (1.0,),
-    ) -> None:
+    def __init__(self, weights: str | os.PathLike | GraphiteNet | None = None, options: ExtractorOptions | None = None,
+                 **changes) -> None:
+        if options is not None and not isinstance(options, ExtractorOptions):
+            raise InvalidArgumentError(f"options must be an ExtractorOptions, got {type(options).__name__}")
         if isinstance(weights, GraphiteNet):
             self.model, self.metadata = copy.deepcopy(weights), {}
         else:
             self.model, self.metadata = load_weights(weights)
         self.settings: ModelSettings = settings_from_metadata(self.metadata) if self.metadata else LEGACY_SETTINGS
         self.model_name: str = str(self.metadata.get("model", {}).get("name", "unnamed weights"))
-        self._configure(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
-                        num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn,
-                        num_threads=num_threads, viewpoint=viewpoint, voxel_size=voxel_size, radius_scales=radius_scales)
+        self._configure((options or ExtractorOptions()).with_changes(**changes))
 
-    def _configure(self, *, patch_radius, patch_size, device, batch_size, num_seeds, seed_method, seed,
-                   normal_max_nn, num_threads, viewpoint, voxel_size, radius_scales) -> None:
-        """Validate and set every option but the network (shared by the constructor and :meth:`replace`)."""
-        self.voxel_size = None if voxel_size is None else check_positive("voxel_size", voxel_size)
-        if isinstance(patch_radius, str):
-            if patch_radius != MODEL_RADIUS:
-                raise InvalidArgumentError(f"patch_radius must be a number, None or {MODEL_RADIUS!r}, got {patch_radius!r}")
-            radius = MODEL_RADIUS if self.voxel_size is None else self.settings.patch_radius_voxels * self.voxel_size
-        else:
-            radius = None if patch_radius is None else check_positive("patch_radius", patch_radius)
-        size = self.settings.patch_size if patch_size is None else check_positive_int("patch_size", patch_size, minimum=2)
-        self._radius = radius
-        self.patch = PatchConfig(radius=radius, num_points=size)
-        self.device = resolve_device(device)
-        self.model = self.model.to(self.device).eval()
-        if batch_size is None:
-            self.batch_size = CPU_BATCH_SIZE if self.device.type == "cpu" else GPU_BATCH_SIZE
-        else:
-            self.batch_size = check_positive_int("batch_size", batch_size)
-        self.num_seeds = check_positive_int("num_seeds", num_seeds)
-        self.seed_method = check_seed_method(seed_method)
-        self.seed = int(seed)
-        self.normal_max_nn = check_positive_int("normal_max_nn", normal_max_nn, minimum=3)
-        self.num_threads = None if num_threads is None else check_positive_int("num_threads", num_threads)
-        self.viewpoint = None if viewpoint is None else check_viewpoint(viewpoint)
-        self.radius_scales = check_radius_scales("radius_scales", radius_scales)
-        if radius is None and self.radius_scales != (1.0,):
-            raise InvalidArgumentError("radius_scales needs a patch radius: nearest-neighbour patches (patch_radius=None) have none")
-        self._options = dict(patch_radius=patch_radius, patch_size=patch_size, device=device, batch_size=batch_size,
-                             num_seeds=num_seeds, seed_method=seed_method, seed=seed, normal_max_nn=normal_max_nn,
-                             num_threads=num_threads, viewpoint=viewpoint, voxel_size=voxel_size, radius_scales=radius_scales)
+    def _configure(self, options: ExtractorOptions) -> None:
+        """Take ``options`` and resolve what depends on the model and the device."""
+        self.options = options
+        self._device = resolve_device(options.device)
+        self.model = self.model.to(self._device).eval()
+
+    @property
+    def device(self) -> torch.device:
+        """Where the network runs (``options.device`` resolved: ``"auto"`` becomes the GPU or the CPU)."""
+        return self._device
+
+    @property
+    def batch_size(self) -> int:
+        """Patches per forward pass: ``options.batch_size``, or the device's default."""
+        if self.options.batch_size is not None:
+            return self.options.batch_size
+        return CPU_BATCH_SIZE if self._device.type == "cpu" else GPU_BATCH_SIZE
+
+    @property
+    def patch_size(self) -> int:
+        """Members per patch: ``options.patch_size``, or the model's."""
+        return self.settings.patch_size if self.options.patch_size is None else self.options.patch_size
 
     @property
     def patch_radius(self) -> float | str | None:
-        """Patch radius in the cloud's units; ``"model"`` when it follows each cloud's point spacing
-        (see :meth:`radius_for`); None for nearest-neighbour patches."""
-        return self._radius
+        """The patch radius in the cloud's units when it is fixed (a number given, or the model's radius
+        in voxels of ``options.voxel_size``); None when it follows each cloud's point spacing (see
+        :meth:`radius_for`); ``"knn"`` for nearest-neighbour patches."""
+        radius = self.options.patch_radius
+        if radius is None and self.options.voxel_size is not None:
+            return self.settings.patch_radius_voxels * self.options.voxel_size
+        return radius
 
     def radius_for(self, points: np.ndarray, tree: cKDTree | None = None) -> float | None:
         """The patch radius used on ``points`` (N, 3), in their units (None: nearest-neighbour patches);
         ``tree``, a KD-tree on ``points``, saves building one."""
-        if self._radius == MODEL_RADIUS:
+        radius = self.patch_radius
+        if radius is None:
             return self.settings.patch_radius_spacings * point_spacing(points, tree)
-        return self._radius
+        return None if radius == NEAREST_NEIGHBOURS else radius
 
     def viewpoint_for(self, ps: PointSet) -> np.ndarray | None:
         """The sensor position a cloud is described with: the extractor's, else the cloud's own when
         the model expects one; warns once per model when a model that expects one gets none."""
-        if self.viewpoint is not None:
-            return self.viewpoint
+        if self.options.viewpoint is not None:
+            return self.options.sensor
         if self.settings.expects_viewpoint:
             if ps.viewpoint is not None:
                 return ps.viewpoint
@@ -254,23 +191,35 @@ class GraphiteExtractor:
         return None
 
     def replace(self, **changes) -> GraphiteExtractor:
-        """A new extractor with the same network and weights metadata, some constructor options changed.
+        """A new extractor with the same network and weights metadata, some options changed (by name).
 
         The network is shared, not copied, unless ``device`` changes (then the copy moves).
         """
-        unknown = set(changes) - set(self._options)
-        if unknown:
-            raise InvalidArgumentError(f"replace() got unknown options {sorted(unknown)}; known: {sorted(self._options)}")
+        options = self.options.with_changes(**changes)
         new = copy.copy(self)
-        if "device" in changes and resolve_device(changes["device"]) != self.device:
+        if resolve_device(options.device) != self._device:
             new.model = copy.deepcopy(self.model)
-        new._configure(**{**self._options, **changes})
+        new._configure(options)
         return new
 
     def __repr__(self) -> str:
-        scales = "" if self.radius_scales == (1.0,) else f", radius_scales={self.radius_scales}"
-        return (f"GraphiteExtractor(weights={self.model_name!r}, patch_radius={self.patch_radius!r}, patch_size={self.patch.num_points}, "
-                f"device='{self.device}', batch_size={self.batch_size}, num_seeds={self.num_seeds}{scales})")
+        version = self.metadata.get("model", {}).get("version")
+        radius = self.patch_radius
+        if radius is None:
+            where = f"{self.settings.patch_radius_spacings:g} point spacings"
+        elif radius == NEAREST_NEIGHBOURS:
+            where = "nearest neighbours"
+        elif self.options.patch_radius is None:
+            where = f"{self.settings.patch_radius_voxels:g} voxels = {radius:g}"
+        else:
+            where = f"{radius:g}"
+        graph = self.model.graph_config
+        changed = [f"{f.name}={getattr(self.options, f.name)!r}" for f in dataclasses.fields(ExtractorOptions)
+                   if f.name not in ("patch_radius", "patch_size", "device")
+                   and getattr(self.options, f.name) != f.default]
+        return (f"GraphiteExtractor({self.model_name!r}{f' {version}' if version else ''}: patch radius {where}, "
+                f"{self.patch_size} {graph.sampling} members, {graph.frame} frame, device '{self._device}'"
+                + "".join(", " + c for c in changed) + ")")
 
     def prepare(self, pcd) -> PointSet:
         """Validate and copy ``pcd``, estimating normals if it has none (the input is untouched)."""
@@ -278,17 +227,18 @@ class GraphiteExtractor:
         diagonal = float(np.linalg.norm(np.ptp(ps.points, axis=0)))
         if diagonal == 0.0:
             raise InvalidPointCloudError("pcd has all points identical; there is no geometry to describe")
-        radius = None if self._radius == MODEL_RADIUS else self._radius  # a radius scaled by the cloud fits it
+        radius = self.patch_radius
+        radius = None if radius == NEAREST_NEIGHBOURS else radius  # None: a radius scaled by the cloud fits it
         if radius is not None and radius > MAX_RADIUS_TO_EXTENT * diagonal:
             raise InvalidArgumentError(
                 f"patch_radius={radius:g} is over {MAX_RADIUS_TO_EXTENT:g}x the cloud's size "
                 f"(bounding-box diagonal {diagonal:g}); are the units right (mm vs m)? Use a radius near "
-                f"{diagonal / 10:g}, or patch_radius=None for nearest-neighbour patches")
+                f"{diagonal / 10:g}, or patch_radius={NEAREST_NEIGHBOURS!r} for nearest-neighbour patches")
         if radius is not None and radius > diagonal:
             warnings.warn(f"patch_radius={radius:g} exceeds the cloud's bounding-box diagonal {diagonal:g}: "
                           "every patch spans the whole cloud", GraphiteWarning, stacklevel=3)
         if ps.normals is None:
-            ps = PointSet(ps.points, estimate_normals(ps.points, max_nn=self.normal_max_nn), ps.viewpoint)
+            ps = PointSet(ps.points, estimate_normals(ps.points, max_nn=self.options.normal_max_nn), ps.viewpoint)
         return ps
 
     def compute(self, pcd, seeds=None, *, progress=None) -> GraphiteFeatures:
@@ -310,7 +260,7 @@ class GraphiteExtractor:
         return self._compute(pcd, seeds, progress, keypoints=True)
 
     def compute_descriptors(self, pcd, seeds=None, *, progress=None) -> np.ndarray:
-        """Descriptors only, (S, 32) float32; 10-25 % faster than :meth:`compute` (measured).
+        """Descriptors only, (S, 32) float32: faster than :meth:`compute`, which also runs the keypoint layers.
 
         Skips the keypoint layers and the score head; the descriptors equal those of
         :meth:`compute` for the same ``pcd`` and ``seeds`` (arguments as there). Row i
@@ -322,7 +272,8 @@ class GraphiteExtractor:
         """:meth:`prepare`, seed selection and :meth:`_describe` under one :meth:`_threads` block."""
         with self._threads() as (workers, pool):
             ps = self.prepare(pcd)
-            seed_idx = select_seeds(ps.points, seeds, default_count=self.num_seeds, method=self.seed_method, rng_seed=self.seed)
+            o = self.options
+            seed_idx = select_seeds(ps.points, seeds, default_count=o.num_seeds, method=o.seed_method, rng_seed=o.seed)
             return self._describe(ps, seed_idx, progress, keypoints, workers, pool=pool)
 
     @contextlib.contextmanager
@@ -332,7 +283,7 @@ class GraphiteExtractor:
         a :func:`~graphite_features.threads.one_thread_workers` pool that runs that many batches
         at once (Open3D and the KD-tree on all of them); otherwise no pool, torch and Open3D on
         the count (or the enclosing limit's)."""
-        threads = resolve_num_threads(self.num_threads)
+        threads = resolve_num_threads(self.options.num_threads)
         if self.device.type == "cpu":
             with one_thread_workers(threads, open3d_threads=threads, name="graphite-batch") as pool:
                 if pool is not None:
@@ -369,7 +320,7 @@ class GraphiteExtractor:
         search = PointIndex(points)
         tree = search.tree
         radius = self.radius_for(points, tree)
-        radii = [radius] if radius is None else [radius * scale for scale in self.radius_scales]
+        radii = [radius] if radius is None else [radius * scale for scale in self.options.radius_scales]
         s, dim = len(seed_idx), self.model.config.descriptor_dim
         desc = np.empty((s, dim * len(radii)), dtype=np.float32)
         scores = np.empty(s, dtype=np.float32)
@@ -379,7 +330,7 @@ class GraphiteExtractor:
             for start in range(0, s, _GATHER_CHUNK):
                 chunk = seed_idx[start:start + _GATHER_CHUNK]
                 with record_function("graphite.gather"):
-                    chunk_patches = gather_patches_at_radii(search, points, chunk, radii, self.patch.num_points, workers=workers,
+                    chunk_patches = gather_patches_at_radii(search, points, chunk, radii, self.patch_size, workers=workers,
                                                             sampling=self.model.graph_config.sampling)
                 for r_i, (r, patches) in enumerate(zip(radii, chunk_patches)):
                     if start == 0 and r_i == 0:
@@ -424,10 +375,10 @@ class GraphiteExtractor:
             reach = np.linalg.norm(points[patches.index[full, -1]] - points[patches.seeds[full]], axis=1)
             if np.median(reach) < _CROWDED_REACH * radius:
                 # The voxel at which patch_size points fill the radius: R / 10 for the default 225 points.
-                voxel = radius * 1.5 / np.sqrt(self.patch.num_points)
+                voxel = radius * 1.5 / np.sqrt(self.patch_size)
                 warnings.warn(
                     f"the cloud is too dense for patch_radius={radius:g}: most patches reach their "
-                    f"{self.patch.num_points} points within {np.median(reach):.3g} of the seed, so they describe a much "
+                    f"{self.patch_size} points within {np.median(reach):.3g} of the seed, so they describe a much "
                     f"smaller area than the radius; voxel-downsample the cloud to the patches' resolution first, e.g. "
                     f"pcd.voxel_down_sample({voxel:.3g})", GraphiteWarning, stacklevel=4)
 

@@ -8,22 +8,24 @@ import os
 import numpy as np
 import open3d as o3d
 
+from .config import NEAREST_NEIGHBOURS
 from .errors import InvalidArgumentError
-from .extractor import MODEL_RADIUS, GraphiteExtractor
+from .extractor import GraphiteExtractor
 from .io.conversion import to_open3d_feature
 
 
 @functools.lru_cache(maxsize=8)
-def _default_extractor(weights: str | None, radius: float | str | None, max_nn: int | None) -> GraphiteExtractor:
+def _cached_extractor(weights: str | None, radius: float | str | None, max_nn: int | None) -> GraphiteExtractor:
     """A cached extractor per (model, radius, max_nn); the last 8 are kept."""
     return GraphiteExtractor(weights, patch_radius=radius, patch_size=max_nn)
 
 
-def search_param_to_patch(search_param) -> tuple[float | None, int | None]:
-    """Map an Open3D KD-tree search parameter to (patch_radius, patch_size).
+def search_param_to_patch(search_param) -> tuple[float | str, int | None]:
+    """Map an Open3D KD-tree search parameter to the extractor's (patch_radius, patch_size).
 
     ``KDTreeSearchParamHybrid(radius, max_nn)`` -> (radius, max_nn); ``KDTreeSearchParamRadius``
-    -> (radius, None), the model's own patch size; ``KDTreeSearchParamKNN(knn)`` -> (None, knn), i.e. kNN patches.
+    -> (radius, None), the model's own patch size; ``KDTreeSearchParamKNN(knn)`` -> ("knn", knn),
+    nearest-neighbour patches.
     """
     g = o3d.geometry
     if isinstance(search_param, g.KDTreeSearchParamHybrid):
@@ -31,7 +33,7 @@ def search_param_to_patch(search_param) -> tuple[float | None, int | None]:
     if isinstance(search_param, g.KDTreeSearchParamRadius):
         return float(search_param.radius), None
     if isinstance(search_param, g.KDTreeSearchParamKNN):
-        return None, int(search_param.knn)
+        return NEAREST_NEIGHBOURS, int(search_param.knn)
     raise InvalidArgumentError(
         "search_param must be None (the model's own patch radius and size), an open3d.geometry.KDTreeSearchParamHybrid, "
         f"...Radius or ...KNN, got {type(search_param).__name__}"
@@ -68,15 +70,15 @@ def compute_graphite_feature(input, search_param=None, indices=None, *, extracto
     if extractor is not None and weights is not None:
         raise InvalidArgumentError("give extractor or weights, not both (the extractor carries its own weights)")
     if search_param is None:
-        radius, max_nn = MODEL_RADIUS, None
+        radius, max_nn = None, None
     else:
         radius, max_nn = search_param_to_patch(search_param)
         if max_nn is not None and max_nn < 2:
             raise InvalidArgumentError(f"search_param max_nn/knn must be >= 2, got {max_nn}")
-        if radius is not None and not radius > 0:
+        if radius != NEAREST_NEIGHBOURS and not radius > 0:
             raise InvalidArgumentError(f"search_param radius must be > 0, got {radius}")
     if extractor is None:
-        ext = _default_extractor(None if weights is None else str(weights), radius, max_nn)
+        ext = _cached_extractor(None if weights is None else str(weights), radius, max_nn)
     elif search_param is None:
         ext = extractor
     else:

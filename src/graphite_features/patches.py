@@ -277,7 +277,7 @@ def local_reference_frames(rel: np.ndarray, mask: np.ndarray, radius: np.ndarray
     the plane; TOLDI, Yang et al. 2017), which stays put on the near-planar patches where the two
     largest variances are close; its x falls back to the largest-variance axis on exactly flat
     patches. ``"axial"`` has the z of ``"toldi"`` and the x of ``"shot"`` (its networks never see
-    x: :func:`graphite_features.model.azimuth_invariant_features`). With ``towards`` z points to
+    x: :func:`graphite_features.network.azimuth_invariant_features`). With ``towards`` z points to
     that side; without it, ``"shot"`` votes and the others point z away from the patch's bulk (the
     outside of a convex patch, as a sensor sees it).
 

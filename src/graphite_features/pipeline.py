@@ -22,7 +22,7 @@ from collections.abc import Callable
 import numpy as np
 import open3d as o3d
 
-from .config import RegistrationConfig
+from .config import EVERY_POINT, RegistrationConfig
 from .consistency import consistent_correspondences
 from .errors import GraphiteWarning, InvalidArgumentError, check_positive
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
@@ -131,7 +131,7 @@ def pick_seeds(ps: PointSet, features: GraphiteExtractor | str, *, config: Regis
     if isinstance(features, str):
         count, method = (config or RegistrationConfig()).num_seeds, "fps"
     else:
-        count, method = features.num_seeds, features.seed_method
+        count, method = features.options.num_seeds, features.options.seed_method
     return select_seeds(ps.points, None, default_count=count, method=method, rng_seed=seed)
 
 
@@ -268,7 +268,7 @@ def solve_ransac(source, target, correspondences: np.ndarray, distance: float, *
     (``config.edge_length_similarity``) and distance (``distance``) checkers, at most
     ``config.max_iteration`` iterations at ``config.confidence``; seeded and single-threaded so
     the same inputs give the same pose (:func:`reproducible_open3d`). With
-    ``config.ransac_evaluation_points`` set, hypotheses are scored on a subsample of the source
+    ``config.ransac_evaluation_points`` a count, hypotheses are scored on a subsample of the source
     (:func:`ransac_evaluation_cloud`) and the returned result is scored on the whole source.
 
     Args:
@@ -298,7 +298,7 @@ def solve_ransac(source, target, correspondences: np.ndarray, distance: float, *
         return reg.evaluate_registration(full_source, legacy_target, distance, result.transformation)
 
 
-def ransac_evaluation_cloud(source: o3d.geometry.PointCloud, correspondences: np.ndarray, count: int | None, *,
+def ransac_evaluation_cloud(source: o3d.geometry.PointCloud, correspondences: np.ndarray, count: int | str, *,
                             seed: int = 0) -> tuple[o3d.geometry.PointCloud, np.ndarray]:
     """The source points RANSAC scores its hypotheses on, and the correspondences re-indexed into them.
 
@@ -311,14 +311,14 @@ def ransac_evaluation_cloud(source: o3d.geometry.PointCloud, correspondences: np
     Args:
         source: the legacy source cloud of N points.
         correspondences: (K, 2) int32 (source index, target index).
-        count: points drawn besides the correspondences' own; None (or at least what is left):
-            ``source`` and ``correspondences`` unchanged.
+        count: points drawn besides the correspondences' own; ``"all"`` (or at least what is
+            left): ``source`` and ``correspondences`` unchanged.
         seed: seeds the draw.
 
     Returns:
         (cloud, (K, 2) int32 correspondences whose source column indexes that cloud).
     """
-    if count is None:
+    if count == EVERY_POINT:
         return source, correspondences
     points = np.asarray(source.points)
     used, column = np.unique(correspondences[:, 0], return_inverse=True)

@@ -15,11 +15,11 @@ import numpy as np
 import open3d as o3d
 
 from .assessment import failure_message, is_unregistered
+from .bundled import MODEL_NAMES, is_model_name
 from .config import RegistrationConfig
 from .errors import GraphiteWarning, InvalidArgumentError, check_positive, check_viewpoint
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
 from .io.conversion import as_point_set
-from .models import MODEL_NAMES, is_model_name
 from .patches import point_spacing
 from .pipeline import (
     RegistrationFailed,
@@ -112,9 +112,9 @@ def default_extractor(voxel_size: float, weights=None, *, config: RegistrationCo
     """The extractor ``register(features="graphite")`` describes with at ``voxel_size``.
 
     The model's own patch radius in voxels (``config.patch_radius_factor`` voxels when set),
-    ``config.graphite_num_seeds`` farthest-point patches a cloud (1500), and the radii
+    ``config.graphite_num_seeds`` farthest-point patches a cloud, and the radii
     ``config.graphite_radius_scales`` side by side (default: the model's own,
-    ``ModelSettings.register_radius_scales``; 16, 12 and 8 voxels for graphite-scans).
+    ``ModelSettings.register_radius_scales``).
 
     Args:
         voxel_size: the registration's voxel in the clouds' units.
@@ -124,11 +124,11 @@ def default_extractor(voxel_size: float, weights=None, *, config: RegistrationCo
     """
     cfg = config or RegistrationConfig()
     voxel = check_positive("voxel_size", voxel_size)
-    radius = "model" if cfg.patch_radius_factor is None else cfg.patch_radius_factor * voxel
+    radius = None if cfg.patch_radius_factor is None else cfg.patch_radius_factor * voxel
     ext = GraphiteExtractor(weights, patch_radius=radius, voxel_size=voxel, num_seeds=cfg.graphite_num_seeds,
                             num_threads=num_threads, device=device)
     scales = ext.settings.register_radius_scales if cfg.graphite_radius_scales is None else cfg.graphite_radius_scales
-    return ext if scales == ext.radius_scales else ext.replace(radius_scales=scales)
+    return ext if scales == ext.options.radius_scales else ext.replace(radius_scales=scales)
 
 
 def features_on_device(features, voxel_size: float, device: str = "cpu", config: RegistrationConfig | None = None):
@@ -143,7 +143,7 @@ def features_on_device(features, voxel_size: float, device: str = "cpu", config:
 def _describer(features, voxel: float, threads: int, cfg: RegistrationConfig) -> GraphiteExtractor | str:
     """``features`` as ``describe_cloud`` takes it: "fpfh", or the extractor to describe with."""
     if isinstance(features, GraphiteExtractor):
-        return features if features.num_threads == threads else features.replace(num_threads=threads)
+        return features if features.options.num_threads == threads else features.replace(num_threads=threads)
     if features == "fpfh":
         return "fpfh"
     return default_extractor(voxel, None if features == "graphite" else features, config=cfg, num_threads=threads)
@@ -237,15 +237,15 @@ def register(
 
             * ``"graphite"`` (default): the default model (:data:`~graphite_features.DEFAULT_MODEL`)
               with its own patch radius in voxels of ``voxel_size``
-              (:class:`~graphite_features.models.ModelSettings`; ``config.patch_radius_factor``
-              overrides it), ``config.graphite_num_seeds`` (1500) patches a cloud, on the CPU;
+              (:class:`~graphite_features.weights.ModelSettings`; ``config.patch_radius_factor``
+              overrides it), ``config.graphite_num_seeds`` patches a cloud, on the CPU;
             * a bundled model's name (``"graphite-objects"``, see :func:`~graphite_features.list_models`)
               or a weights file: the same with that model (:func:`default_extractor`);
             * a :class:`~graphite_features.GraphiteExtractor`, used as configured (its weights,
               patch radius, patch size, ``num_seeds``, ``seed_method``, device): the way to
               describe with a weights file, on a GPU or with another number of patches;
             * ``"fpfh"``: Open3D FPFH at ``config.fpfh_radius_factor`` voxels on
-              ``config.num_seeds`` (5000) points a cloud.
+              ``config.num_seeds`` points a cloud.
         icp: refine with point-to-plane ICP.
         seed: seeds the seed selection and RANSAC. Results repeat for a given seed: RANSAC runs
             single-threaded with Open3D's RNG seeded (see :func:`~graphite_features.pipeline.reproducible_open3d`).
@@ -299,7 +299,7 @@ def register(
     _check_voxel_units(voxel, voxel_size is not None, {"source": src.points, "target": tgt.points} if voxel_size is not None
                        else {"target": tgt.points})
     if num_threads is None and isinstance(features, GraphiteExtractor):
-        num_threads = features.num_threads
+        num_threads = features.options.num_threads
     threads = resolve_num_threads(num_threads)
     with limit_threads(threads, open3d=True):
         try:

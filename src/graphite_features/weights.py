@@ -1,4 +1,4 @@
-"""Versioned weights files: the model config, the state dict and a checksum, in one torch file.
+"""Versioned weights files: the network, its settings and its card, in one torch file.
 
 Layout (a dict saved with ``torch.save``, read with ``weights_only=True``)::
 
@@ -8,31 +8,133 @@ Layout (a dict saved with ``torch.save``, read with ``weights_only=True``)::
     graph_config    GraphConfig.to_dict(): the patch-graph rule the weights were trained with
     state_dict      GraphiteNet.state_dict()
     sha256          checksum of the state dict (names, dtypes, shapes and bytes)
-    metadata        free-form dict: training command, seed, steps, losses, ...; a bundled model's also
-                    holds ``model`` (its card) and ``inference`` (:class:`~graphite_features.models.ModelSettings`)
+    metadata        a dict of plain values: how it was trained (command, seed, steps, losses), and in
+                    a packaged model (:func:`package_weights`) also
+                    ``inference``  :class:`ModelSettings`: how it describes (radius, members, sensor);
+                    ``model``      the card's fields (name, version, summary, inputs, ...);
+                    ``card``       the model card's Markdown text.
+
+The extractor, ``register``, the drop-in and the command line take the patch radius, patch size
+and sensor rule from ``inference`` unless the caller overrides them, so a file describes as it was
+evaluated; ``graphite models`` prints the settings and the card's fields.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from .config import GraphConfig, ModelConfig
-from .errors import GraphiteError, WeightsError
-from .model import GraphiteNet
-from .models import DEFAULT_MODEL, is_model_name, model_path
+from .bundled import DEFAULT_MODEL, is_model_name, model_path
+from .errors import GraphiteError, InvalidArgumentError, WeightsError, check_positive, check_positive_int, check_radius_scales
+from .network import GraphConfig, GraphiteNet, ModelConfig
 
 FORMAT_NAME = "graphite-features-weights"
 FORMAT_VERSION = 2
 #: Versions this release reads: 1 kept its graph rule in ``metadata["edge_factor"]``.
 READABLE_VERSIONS = (1, 2)
+#: The fields a model card's front matter must give (``metadata["model"]``).
+CARD_FIELDS = ("name", "version", "summary", "use_for", "inputs", "trained_on", "recipe", "headline")
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    """How a weights file describes: saved as ``metadata["inference"]``.
+
+    Attributes:
+        patch_radius_voxels: patch radius in voxels, used when the voxel size is known
+            (``register``'s ``voxel_size``, the extractor's ``voxel_size``).
+        patch_radius_spacings: patch radius in point spacings
+            (:func:`~graphite_features.patches.point_spacing`), used when no voxel size is given:
+            the radius then follows the cloud's own scale.
+        patch_size: patch members n.
+        expects_viewpoint: the frames were trained facing the sensor; without a sensor position the
+            extractor warns once and signs each frame from the patch's shape.
+        voxel_size: the voxel the model was evaluated at, in metres (informational; None: unitless).
+        register_radius_scales: the patch radii :func:`~graphite_features.register` describes with
+            this model, as multiples of its patch radius, side by side
+            (``RegistrationConfig.graphite_radius_scales`` overrides it); ``(1.0,)``, one radius,
+            for a file that does not say.
+    """
+
+    patch_radius_voxels: float = 10.0
+    patch_radius_spacings: float = 12.0
+    patch_size: int = 225
+    expects_viewpoint: bool = False
+    voxel_size: float | None = None
+    register_radius_scales: tuple[float, ...] = (1.0,)
+
+    def __post_init__(self) -> None:
+        check_positive("ModelSettings.patch_radius_voxels", self.patch_radius_voxels)
+        check_positive("ModelSettings.patch_radius_spacings", self.patch_radius_spacings)
+        check_positive_int("ModelSettings.patch_size", self.patch_size, minimum=2)
+        if self.voxel_size is not None:
+            check_positive("ModelSettings.voxel_size", self.voxel_size)
+        # a weights file stores the scales as a list; the settings are frozen and hashable
+        object.__setattr__(self, "register_radius_scales",
+                           check_radius_scales("ModelSettings.register_radius_scales", self.register_radius_scales))
+
+    def to_dict(self) -> dict:
+        """Plain-Python form for a weights file's metadata."""
+        return {**dataclasses.asdict(self), "register_radius_scales": list(self.register_radius_scales)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelSettings:
+        """Inverse of :meth:`to_dict`; unknown keys raise InvalidArgumentError."""
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise InvalidArgumentError(f"unknown ModelSettings fields {sorted(unknown)}")
+        return cls(**d)
+
+
+#: Settings of a file without ``metadata["inference"]``: 10-voxel patches of 225 nearest members.
+LEGACY_SETTINGS = ModelSettings()
+
+
+def settings_from_metadata(metadata: dict) -> ModelSettings:
+    """The :class:`ModelSettings` a file's metadata holds (:data:`LEGACY_SETTINGS` when it holds none).
+
+    Raises:
+        WeightsError: the settings are malformed.
+    """
+    d = metadata.get("inference")
+    if d is None:
+        return LEGACY_SETTINGS
+    try:
+        return ModelSettings.from_dict(dict(d))
+    except (InvalidArgumentError, TypeError, ValueError) as exc:
+        raise WeightsError(f"the weights file's inference settings are malformed: {exc}") from exc
+
+
+def parse_card(text: str) -> dict[str, str]:
+    """The front matter of a model card's Markdown: the ``key: value`` lines between two ``---`` lines.
+
+    Raises:
+        InvalidArgumentError: no front matter, a malformed line, or a field of :data:`CARD_FIELDS` missing.
+    """
+    lines = text.splitlines()
+    if not lines or lines[0].strip() != "---" or "---" not in (line.strip() for line in lines[1:]):
+        raise InvalidArgumentError("a model card starts with front matter: '---', 'key: value' lines, '---'")
+    fields: dict[str, str] = {}
+    for line in lines[1:]:
+        if line.strip() == "---":
+            break
+        key, sep, value = line.partition(":")
+        if not sep or not key.strip() or " " in key.strip():
+            raise InvalidArgumentError(f"model card front matter: expected 'key: value', got {line!r}")
+        fields[key.strip()] = value.strip()
+    missing = [k for k in CARD_FIELDS if not fields.get(k)]
+    if missing:
+        raise InvalidArgumentError(f"model card front matter lacks {missing}")
+    return fields
 
 
 def bundled_weights_path() -> Path:
-    """Path of the default bundled model's file (:data:`~graphite_features.models.DEFAULT_MODEL`)."""
+    """Path of the default bundled model's file (:data:`~graphite_features.bundled.DEFAULT_MODEL`)."""
     return model_path(DEFAULT_MODEL)
 
 
@@ -66,6 +168,36 @@ def save_weights(model: GraphiteNet, path: str | os.PathLike, metadata: dict | N
     torch.save(payload, tmp)
     os.replace(tmp, path)
     return path
+
+
+def package_weights(model: GraphiteNet, path: str | os.PathLike, *, settings: ModelSettings, card: str | None = None,
+                    fields: dict | None = None, metadata: dict | None = None) -> Path:
+    """Write a model ready to load by name or path: the network with its settings and its card.
+
+    Args:
+        model: the trained network.
+        path: the weights file to write.
+        settings: how it describes (saved as ``metadata["inference"]``).
+        card: the model card's Markdown, front matter first (:func:`parse_card`); its fields are
+            saved as ``metadata["model"]`` and the whole text as ``metadata["card"]``.
+        fields: without a card, the card's fields to save (at least ``name``).
+        metadata: more plain values to keep (how it was trained); ``inference``, ``model`` and
+            ``card`` there are replaced.
+
+    Returns:
+        The path written.
+
+    Raises:
+        InvalidArgumentError: neither a card nor fields with a name, or a malformed card.
+    """
+    kept = {k: v for k, v in (metadata or {}).items() if k not in ("inference", "model", "card")}
+    if card is not None:
+        kept.update(model=parse_card(card), card=card)
+    elif fields and fields.get("name"):
+        kept.update(model=dict(fields))
+    else:
+        raise InvalidArgumentError("package_weights needs a card, or fields with at least a name")
+    return save_weights(model, path, metadata={**kept, "inference": settings.to_dict()})
 
 
 def load_weights(path: str | os.PathLike | None = None) -> tuple[GraphiteNet, dict]:

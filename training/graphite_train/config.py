@@ -5,8 +5,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from graphite_features.config import GraphConfig, ModelConfig
 from graphite_features.errors import InvalidArgumentError
+from graphite_features.network import GraphConfig, ModelConfig
 
 #: ``TrainConfig.stage`` values and the stages they run, in order.
 STAGE_CHOICES: dict[str, tuple[str, ...]] = {"1": ("1",), "2": ("2",), "both": ("1", "2")}

@@ -11,8 +11,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from graphite_features.config import GraphConfig
-from graphite_features.model import GraphiteNet
+from graphite_features.network import GraphConfig, GraphiteNet
 
 from .batches import to_device, trim
 from .cache import save_npz_atomic

@@ -18,7 +18,7 @@ from tqdm.auto import tqdm
 
 from graphite_features.config import RegistrationConfig
 from graphite_features.errors import InvalidArgumentError
-from graphite_features.model import GraphiteNet
+from graphite_features.network import GraphiteNet
 from graphite_features.patches import farthest_point_seeds
 from graphite_features.pipeline import prepare_cloud
 from graphite_features.registration import estimate_voxel_size

@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 
 from graphite_features.device import resolve_device
 from graphite_features.errors import InvalidArgumentError, WeightsError
-from graphite_features.model import GraphiteNet
+from graphite_features.network import GraphiteNet
 from graphite_features.weights import save_weights
 
 from .config import TrainConfig

@@ -3,12 +3,11 @@
 One job a module: ``layout`` (rooms), ``camera`` (intrinsics, trajectories), ``render``
 (RaycastingScene depth), ``noise`` (sensor model), ``fusion`` (TSDF, 2.5 cm voxels),
 ``fragments`` (trajectory stretches with exact poses), ``pairs`` (overlap, matched patches),
-``dataset`` (the cached set), ``stage`` (the training stage), ``distill`` (a student taught
-by a teacher network on the same patches).
+``dataset`` (the cached set), ``stage`` (the training stage), ``score_stage`` (the detector
+alone, descriptors frozen).
 """
 
 from .dataset import ScanDataConfig, ScanPatchSet, build_scan_set, load_or_build_scan_set
-from .distill import DistillStage
 from .stage import ScanStage
 
-__all__ = ["DistillStage", "ScanDataConfig", "ScanPatchSet", "ScanStage", "build_scan_set", "load_or_build_scan_set"]
+__all__ = ["ScanDataConfig", "ScanPatchSet", "ScanStage", "build_scan_set", "load_or_build_scan_set"]

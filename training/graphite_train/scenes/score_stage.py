@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from graphite_features.model import GraphiteNet
+from graphite_features.network import GraphiteNet
 from graphite_train.batches import to_device
 from graphite_train.losses import score_loss
 from graphite_train.trainer import Trainer

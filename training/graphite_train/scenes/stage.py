@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from graphite_features.errors import InvalidArgumentError
-from graphite_features.model import GraphiteNet
+from graphite_features.network import GraphiteNet
 from graphite_train.batches import pad, to_device, trim
 from graphite_train.flatness import patch_thickness
 from graphite_train.losses import descriptor_triplet, value_triplet

@@ -1,12 +1,16 @@
-"""GraphiteNet: one graph network with three outputs (descriptor, per-node keypoint values, score).
+"""GraphiteNet, the network: one graph network with three outputs (descriptor, per-node keypoint values, score).
 
-The core takes tensors only and knows nothing of Open3D.
+Also its two configurations, which travel inside weights files: :class:`ModelConfig` (the layer
+sizes) and :class:`GraphConfig` (the patch-graph rule: members, frame, edges). The core takes
+tensors only and knows nothing of Open3D.
 Activations (the paper does not name them): LeakyReLU(0.2) after every hidden layer; a sigmoid
 on the per-node keypoint values and on the score, so both lie in [0, 1] like their targets.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
@@ -14,9 +18,108 @@ from torch import nn
 from torch.nn import functional as F
 from torch.profiler import record_function
 
-from .config import GraphConfig, ModelConfig
+from .errors import InvalidArgumentError, check_positive, check_positive_int
 from .graph import PatchGraph, build_patch_graph
 from .nn import TAGConv
+
+#: Local-reference-frame rules (see :func:`graphite_features.patches.local_reference_frames`).
+FRAMES = ("shot", "toldi", "axial")
+#: Patch-member rules (see :func:`graphite_features.patches.gather_patches`).
+SAMPLINGS = ("nearest", "spread")
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """The input rules the network was trained with (patch members, frame, graph); saved inside weights files.
+
+    Attributes:
+        edge_factor: graph edges join points closer than ``edge_factor`` times the patch's
+            median nearest-neighbour spacing ("r follows the point resolution").
+        frame: the patches' local reference frame, one of :data:`FRAMES`: ``"shot"`` (both
+            axes from the weighted covariance, signs by majority vote; files without the field)
+            or ``"toldi"`` (z from the covariance, x from the height-weighted projections), or
+            ``"axial"`` (z as ``"toldi"``, no x: the network sees only features that no rotation
+            about z changes, see :func:`~graphite_features.network.azimuth_invariant_features`).
+        sampling: how a patch's ``num_points`` members are chosen, one of :data:`SAMPLINGS`:
+            ``"nearest"`` (the nearest inside the radius; files without the field) or ``"spread"``
+            (spread over the whole ball, so dense clouds keep the radius's support).
+    """
+
+    edge_factor: float = 2.0
+    frame: str = "shot"
+    sampling: str = "nearest"
+
+    def __post_init__(self) -> None:
+        check_positive("GraphConfig.edge_factor", self.edge_factor)
+        if self.frame not in FRAMES:
+            raise InvalidArgumentError(f"GraphConfig.frame must be one of {FRAMES}, got {self.frame!r}")
+        if self.sampling not in SAMPLINGS:
+            raise InvalidArgumentError(f"GraphConfig.sampling must be one of {SAMPLINGS}, got {self.sampling!r}")
+
+    def to_dict(self) -> dict:
+        """Plain-Python form for saving in a weights file."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GraphConfig:
+        """Inverse of :meth:`to_dict`; unknown keys raise InvalidArgumentError."""
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise InvalidArgumentError(f"unknown GraphConfig fields {sorted(unknown)}")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of :class:`GraphiteNet`; saved inside weights files.
+
+    Attributes:
+        in_features: node features (x, y, z, a, b, c) = 6.
+        trunk: (out_features, K) of TAG layers 1-3; the last width feeds the descriptor head.
+        keypoint: (out_features, K) of TAG layers 4-6; the last must have width 1.
+        score_layer: index in ``keypoint`` whose output feeds the score head (layer 5 -> 1).
+        descriptor_hidden: hidden width of the descriptor MLP.
+        descriptor_dim: descriptor length l (32).
+        negative_slope: slope of the LeakyReLU used after every hidden layer.
+    """
+
+    in_features: int = 6
+    trunk: tuple[tuple[int, int], ...] = ((8, 1), (16, 2), (32, 3))
+    keypoint: tuple[tuple[int, int], ...] = ((16, 3), (8, 2), (1, 1))
+    score_layer: int = 1
+    descriptor_hidden: int = 64
+    descriptor_dim: int = 32
+    negative_slope: float = 0.2
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "trunk", tuple(tuple(int(v) for v in t) for t in self.trunk))
+        object.__setattr__(self, "keypoint", tuple(tuple(int(v) for v in t) for t in self.keypoint))
+        for name, layers in (("trunk", self.trunk), ("keypoint", self.keypoint)):
+            if not layers or any(len(t) != 2 or t[0] < 1 or t[1] < 1 for t in layers):
+                raise InvalidArgumentError(f"ModelConfig.{name} must be non-empty (out_features>=1, K>=1) pairs, got {layers}")
+        if self.keypoint[-1][0] != 1:
+            raise InvalidArgumentError(f"ModelConfig.keypoint must end with width 1, got {self.keypoint}")
+        if not 0 <= self.score_layer < len(self.keypoint) - 1:
+            raise InvalidArgumentError(f"ModelConfig.score_layer must index a hidden keypoint layer, got {self.score_layer}")
+        check_positive_int("ModelConfig.in_features", self.in_features)
+        check_positive_int("ModelConfig.descriptor_hidden", self.descriptor_hidden)
+        check_positive_int("ModelConfig.descriptor_dim", self.descriptor_dim)
+
+    def to_dict(self) -> dict:
+        """Plain-Python form (lists and numbers) for saving in a weights file."""
+        d = dataclasses.asdict(self)
+        d["trunk"] = [list(t) for t in self.trunk]
+        d["keypoint"] = [list(t) for t in self.keypoint]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        """Inverse of :meth:`to_dict`; unknown keys raise InvalidArgumentError."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise InvalidArgumentError(f"unknown ModelConfig fields {sorted(unknown)}")
+        return cls(**d)
 
 
 class NetOutput(NamedTuple):
