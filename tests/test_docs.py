@@ -15,7 +15,7 @@ from graphite_train import cli as train_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
-PAGES = sorted(DOCS.glob("*.md")) + [ROOT / "README.md"]
+PAGES = sorted(DOCS.glob("*.md")) + sorted((DOCS / "models").glob("*.md")) + [ROOT / "README.md"]
 REQUIRED = ("index.md", "quickstart.md", "how_it_works.md", "api.md", "choosing_parameters.md", "cli.md")
 MAX_IMAGE_BYTES = 300 * 1024
 
@@ -124,7 +124,7 @@ def test_checker_finds_broken_links_and_anchors(tmp_path):
 # --- the real pages ---------------------------------------------------------------------------
 
 def test_required_pages_exist():
-    missing = [name for name in REQUIRED + ("model_card.md", "benchmarks.md") if not (DOCS / name).is_file()]
+    missing = [name for name in REQUIRED + ("models.md", "benchmarks.md") if not (DOCS / name).is_file()]
     assert not missing, f"missing docs pages: {missing}"
 
 
@@ -136,7 +136,8 @@ def test_every_relative_link_and_anchor_resolves(page):
 
 def test_index_links_every_page():
     targets = {t.partition("#")[0] for _, t in links(DOCS / "index.md")}
-    assert {p.name for p in DOCS.glob("*.md")} - {"index.md"} <= targets
+    pages = {p.relative_to(DOCS).as_posix() for p in DOCS.rglob("*.md")} - {"index.md"}
+    assert pages <= targets, sorted(pages - targets)
 
 
 def test_pictures_exist_are_small_and_are_used():

@@ -11,13 +11,18 @@ from graphite_features.errors import InvalidArgumentError
 from .threedmatch import FPFH_RADII
 
 PARTS = ("objects", "scans", "speed", "3dmatch", "dragon")
+#: Harness tools with options of their own: ``graphite bench TOOL ...`` runs ``python -m graphite_bench.MODULE ...``.
+TOOLS = {"recall": "seed_curve", "speed": "speed", "detector": "detector", "heldout": "heldout",
+         "fingerprint": "fingerprint", "many": "many", "match-speed": "match_speed"}
 #: Parts run when --parts is not given.
 DEFAULT_PARTS = ("objects", "scans", "speed")
 
 
 def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
     """Options of ``graphite bench`` (exposed for tests and docs)."""
-    p = argparse.ArgumentParser(prog=prog, description="benchmark Graphite against Open3D FPFH")
+    p = argparse.ArgumentParser(
+        prog=prog, description="benchmark Graphite against Open3D FPFH: the suite (the parts below), or one tool with its own options: "
+                               + ", ".join(f"'{prog} {tool} --help'" for tool in TOOLS))
     p.add_argument("--data", required=True, help="the data folder (in this repository: ../shared/data)")
     p.add_argument("--quick", action="store_true", help="a small run (a few minutes) for CI")
     p.add_argument("--out", default="bench_results", help="output folder for benchmarks.md, results.json, speed.png")
@@ -54,7 +59,12 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
-    """Parse ``argv`` and run the chosen parts; returns the exit status."""
+    """Parse ``argv`` and run the chosen parts (or the tool named first); returns the exit status."""
+    import importlib
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] and argv[0] in TOOLS:
+        return importlib.import_module(f"{__package__}.{TOOLS[argv[0]]}").main(argv[1:], prog=f"{prog} {argv[0]}") or 0
     from .suite import run_suite
 
     args = build_parser(prog).parse_args(argv)

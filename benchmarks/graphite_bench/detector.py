@@ -177,11 +177,11 @@ def markdown(result: dict, ks: list[int], lists: list[str], selections=DEFAULT_S
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     from .seed_curve import add_pair_options, scenes_of
     from .threedmatch import PAIR_LISTS
 
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog=prog or "python -m graphite_bench.detector", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_pair_options(ap, list(PAIR_LISTS))
     ap.add_argument("--k", type=int, nargs="+", default=[250, 500, 1000, 2500])
     ap.add_argument("--cache", default=None, help="folder for the described fragments (default: none)")

@@ -64,8 +64,8 @@ def compare(a: Path, b: Path) -> list[str]:
                 for k in sorted(x.files) if not np.array_equal(x[k], y[k])]
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m graphite_bench.fingerprint", description=__doc__.split("\n")[0])
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    ap = argparse.ArgumentParser(prog=prog or "python -m graphite_bench.fingerprint", description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("record")
     r.add_argument("out")

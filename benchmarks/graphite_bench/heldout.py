@@ -25,8 +25,8 @@ from graphite_train.meshes import read_mesh_split
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"  # beside a checkout of the repository
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    ap = argparse.ArgumentParser(prog=prog or "python -m graphite_bench.heldout", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights", default=None)
     ap.add_argument("--pairs-per-mesh", type=int, default=10)
     ap.add_argument("--data", default=str(DATA))

@@ -26,8 +26,8 @@ from graphite_features.batch import describe_arrays
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m graphite_bench.many", description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    p = argparse.ArgumentParser(prog=prog or "python -m graphite_bench.many", description=__doc__.splitlines()[0])
     p.add_argument("--data", default=str(DATA))
     p.add_argument("--count", type=int, default=6)
     p.add_argument("--seeds", type=int, default=2000)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 import numpy as np
@@ -37,12 +38,12 @@ def best_time(fn, repeats: int) -> tuple[float, np.ndarray]:
     return min(times), out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    ap = argparse.ArgumentParser(prog=prog or "python -m graphite_bench.match_speed", description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=5000, help="descriptors per side")
     ap.add_argument("--dim", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=3)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     a, b = (rng.standard_normal((args.n, args.dim)).astype(np.float32) for _ in range(2))
     a /= np.linalg.norm(a, axis=1, keepdims=True)
@@ -55,7 +56,8 @@ def main() -> None:
         same = np.array_equal(m_new, m_old)
         print(f"mutual={mutual!s:5}  KD-tree {t_old:7.3f} s   match {t_new:7.3f} s   "
               f"speed-up x{t_old / t_new:5.1f}   {len(m_new)} matches, identical: {same}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

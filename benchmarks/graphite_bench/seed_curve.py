@@ -178,8 +178,8 @@ def consistency_factors(ap: argparse.ArgumentParser, given: list[float] | None) 
     return factors
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    ap = argparse.ArgumentParser(prog=prog or "python -m graphite_bench.seed_curve", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_pair_options(ap, ["3DMatch"])
     ap.add_argument("--no-fpfh", action="store_true", help="skip the FPFH reference row")
     ap.add_argument("--seeds", type=int, nargs="+", default=[500, 1000, 2000])

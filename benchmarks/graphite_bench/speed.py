@@ -356,8 +356,8 @@ def ratios_markdown(r: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    ap = argparse.ArgumentParser(prog=prog or "python -m graphite_bench.speed", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cloud", default=str(DEFAULT_CLOUD))
     ap.add_argument("--voxel", type=float, default=0.025)
     ap.add_argument("--seeds", type=int, default=5000)
