@@ -233,3 +233,32 @@ def test_cli_weights_takes_a_name(tmp_path, capsys):
         assert z["descriptors"].shape == (30, 32)
     assert main(["describe", str(cloud), "-o", str(tmp_path / "bad"), "--weights", "graphite-nope", "-q"]) == 1
     assert "bundled models: graphite-scans, graphite-objects" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_each_bundled_model_carries_its_card_and_the_card_its_facts(name):
+    from pathlib import Path
+
+    from graphite_features.weights import parse_card
+
+    model, metadata = load_weights(name)
+    card = (Path(__file__).resolve().parents[1] / "docs" / "models" / f"{name}.md").read_text(encoding="utf-8")
+    assert metadata["card"] == card, f"docs/models/{name}.md differs from the card inside the file: graphite train package it"
+    fields = parse_card(card)
+    assert metadata["model"] == fields and fields["name"] == name
+    settings = settings_from_metadata(metadata)
+    params = sum(p.numel() for p in model.parameters())
+    for fact in (f"{settings.patch_radius_voxels:g} voxels", f"{settings.patch_size} ", f"{params:,} parameters",
+                 state_dict_checksum(model.state_dict()), f"# {name} {fields['version']}", fields["recipe"]):
+        assert fact in card, fact
+
+
+def test_a_card_needs_its_front_matter():
+    from graphite_features.weights import parse_card
+
+    good = "---\nname: x\nversion: 1\nsummary: s\nuse_for: u\ninputs: i\ntrained_on: t\nrecipe: r\nheadline: h\n---\n# x 1\n"
+    assert parse_card(good)["use_for"] == "u"
+    for bad, message in ((good.replace("---\n", "", 1), "starts with front matter"), (good.replace("recipe: r\n", ""), "lacks"),
+                         (good.replace("inputs: i", "inputs i"), "expected 'key: value'")):
+        with pytest.raises(InvalidArgumentError, match=message):
+            parse_card(bad)

@@ -179,23 +179,6 @@ def test_cache_entries_written_side_by_side_both_land(tmp_path):
     assert sorted(p.name for p in path.parent.iterdir()) == ["entry.npz"]
 
 
-@pytest.mark.parametrize("args, message", [  # a process each, importing torch: slow
-    pytest.param(["--init", "w.pt"], "--init is read by the mixed variants only", marks=pytest.mark.slow),
-    pytest.param(["--drift", "-0.001", "0"], "drift must be two finite non-negative numbers", marks=pytest.mark.slow),
-    pytest.param(["--lr", "0"], "--lr must be positive", marks=pytest.mark.slow),
-])
-def test_train_scan_refuses_bad_options_before_it_trains(tmp_path, args, message):
-    import subprocess
-    from pathlib import Path
-
-    script = Path(__file__).resolve().parents[1] / "training" / "scripts" / "train_scan.py"
-    run = subprocess.run([sys.executable, str(script), "--variant", "scan-score", *args, "-o", str(tmp_path / "out.pt")],
-                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert run.returncode == 2
-    assert message in run.stderr
-    assert not (tmp_path / "out.pt").exists()
-
-
 def test_generator_options_build_the_config_or_exit_with_its_message(capsys):
     import argparse
 

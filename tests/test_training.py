@@ -99,18 +99,62 @@ def test_loss_goes_down_on_a_fixed_batch(tmp_path):
 
 
 @pytest.mark.slow
-def test_quick_training_run_writes_loadable_weights(tmp_path):
+def test_quick_objects_recipe_writes_a_packaged_model(tmp_path):
     from graphite_features.cli import main
+    from graphite_features.weights import settings_from_metadata
 
     out = tmp_path / "quick.pt"
-    assert main(["train", "--quick", "-q", "-o", str(out), "--mesh-dir", str(data_path("meshes")),
+    assert main(["train", "--recipe", "graphite-objects", "--quick", "-q", "-o", str(out), "--mesh-dir", str(data_path("meshes")),
                  "--stage1-steps", "60", "--stage2-steps", "30"]) == 0
     model, meta = load_weights(out)
     assert meta["train"]["stage1_steps"] == 60 and meta["train"]["graph"]["edge_factor"] == 2.0
-    assert len(meta["training_meshes"]) == 21
+    assert len(meta["training_meshes"]) == 21 and meta["recipe"] == "graphite-objects"
+    assert meta["model"]["name"] == "graphite-objects" and "graphite train --recipe graphite-objects" in meta["command"]
+    settings = settings_from_metadata(meta)
+    assert (settings.patch_radius_voxels, settings.patch_size, settings.expects_viewpoint) == (10.0, 225, False)
     ext = gf.GraphiteExtractor(weights=out, patch_radius=0.3, patch_size=64)
     assert ext.compute(np.random.default_rng(0).random((200, 3)), seeds=5).descriptors.shape == (5, 32)
     assert not (tmp_path / "quick.pt.ckpt").exists()
+
+
+@pytest.mark.slow
+def test_quick_scans_recipe_packages_its_settings_and_card(tmp_path):
+    from graphite_features.cli import main
+    from graphite_features.weights import settings_from_metadata
+    from graphite_train.recipes import RECIPES
+
+    card = tmp_path / "card.md"
+    card.write_text("---\nname: tiny\nversion: 0\nsummary: s\nuse_for: u\ninputs: i\ntrained_on: t\nrecipe: r\nheadline: h\n---\n# tiny\n")
+    out = tmp_path / "scans.pt"
+    assert main(["train", "--recipe", "graphite-scans", "--quick", "-q", "-o", str(out), "--mesh-dir", str(data_path("meshes")),
+                 "--card", str(card), "--cache-dir", str(tmp_path / "cache")]) == 0
+    model, meta = load_weights(out)
+    recipe = RECIPES["graphite-scans"]
+    assert model.config == recipe.config.model and model.graph_config == recipe.config.graph
+    settings = settings_from_metadata(meta)
+    assert (settings.patch_radius_voxels, settings.patch_size, settings.expects_viewpoint) == (16.0, 128, True)
+    assert settings.register_radius_scales == (1.0, 0.75, 0.5)
+    assert meta["card"] == card.read_text() and meta["model"]["name"] == "tiny"
+    # packaging again with another card changes the card and keeps the network
+    card.write_text(card.read_text().replace("version: 0", "version: 1"))
+    assert main(["train", "package", str(out), "--recipe", "graphite-scans", "--card", str(card), "--mesh-dir",
+                 str(data_path("meshes")), "-o", str(tmp_path / "again.pt")]) == 0
+    again, meta2 = load_weights(tmp_path / "again.pt")
+    assert meta2["model"]["version"] == "1" and meta2["scan_data"] == meta["scan_data"]
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), again.state_dict().values()))
+
+
+def test_train_refuses_options_that_its_recipe_does_not_read(capsys, tmp_path):
+    from graphite_features.cli import main
+
+    assert main(["train", "--recipe", "graphite-scans", "--stage1-steps", "5", "-o", str(tmp_path / "w.pt"),
+                 "--mesh-dir", str(data_path("meshes"))]) == 1
+    assert "graphite-objects recipe only" in capsys.readouterr().err
+    assert main(["train", "-o", str(tmp_path / "w.pt"), "--mesh-dir", str(tmp_path / "none")]) == 1
+    assert "is not a folder of meshes" in capsys.readouterr().err
+    assert main(["train", "-o", str(tmp_path / "w.pt"), "--mesh-dir", str(data_path("meshes")), "--card", "nope.md"]) == 1
+    assert "--card 'nope.md' does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "w.pt").exists()
 
 
 def test_resumed_run_equals_uninterrupted_run(tmp_path):

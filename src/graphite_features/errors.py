@@ -6,6 +6,7 @@ them are also :class:`ValueError` so ``except ValueError`` keeps working.
 
 from __future__ import annotations
 
+import dataclasses
 import numbers
 
 import numpy as np
@@ -36,6 +37,14 @@ class GraphiteWarning(UserWarning):
 
 #: Backwards-friendly alias: the brief calls input errors ``InputError``.
 InputError = InvalidPointCloudError
+
+
+def from_fields(cls, d: dict):
+    """``cls(**d)`` for a frozen config dataclass read from a file; unknown keys raise InvalidArgumentError."""
+    unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise InvalidArgumentError(f"unknown {cls.__name__} fields {sorted(unknown)}")
+    return cls(**d)
 
 
 def check_positive(name: str, value: object, *, allow_inf: bool = False) -> float:

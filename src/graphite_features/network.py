@@ -18,7 +18,7 @@ from torch import nn
 from torch.nn import functional as F
 from torch.profiler import record_function
 
-from .errors import InvalidArgumentError, check_positive, check_positive_int
+from .errors import InvalidArgumentError, check_positive, check_positive_int, from_fields
 from .graph import PatchGraph, build_patch_graph
 from .nn import TAGConv
 
@@ -63,10 +63,7 @@ class GraphConfig:
     @classmethod
     def from_dict(cls, d: dict) -> GraphConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise InvalidArgumentError."""
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise InvalidArgumentError(f"unknown GraphConfig fields {sorted(unknown)}")
-        return cls(**d)
+        return from_fields(cls, d)
 
 
 @dataclass(frozen=True)
@@ -115,11 +112,7 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise InvalidArgumentError."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise InvalidArgumentError(f"unknown ModelConfig fields {sorted(unknown)}")
-        return cls(**d)
+        return from_fields(cls, d)
 
 
 class NetOutput(NamedTuple):

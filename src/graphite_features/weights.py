@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 
 from .bundled import DEFAULT_MODEL, is_model_name, model_path
-from .errors import GraphiteError, InvalidArgumentError, WeightsError, check_positive, check_positive_int, check_radius_scales
+from .errors import GraphiteError, InvalidArgumentError, WeightsError, check_positive, check_positive_int, check_radius_scales, from_fields
 from .network import GraphConfig, GraphiteNet, ModelConfig
 
 FORMAT_NAME = "graphite-features-weights"
@@ -85,10 +85,7 @@ class ModelSettings:
     @classmethod
     def from_dict(cls, d: dict) -> ModelSettings:
         """Inverse of :meth:`to_dict`; unknown keys raise InvalidArgumentError."""
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise InvalidArgumentError(f"unknown ModelSettings fields {sorted(unknown)}")
-        return cls(**d)
+        return from_fields(cls, d)
 
 
 #: Settings of a file without ``metadata["inference"]``: 10-voxel patches of 225 nearest members.
