@@ -2,7 +2,8 @@
 
     python examples/describe_folder.py DIR -o OUTDIR [--voxel-size 0.025] [--seeds 5000]
 
-Every file in DIR with a cloud suffix (.ply, .pcd, .xyz, .xyzn, .xyzrgb, .pts, .npy) becomes
+Every file in DIR with a suffix ``graphite_features.read_point_cloud`` reads (.ply, .pcd, .xyz, .npy,
+meshes, ...) becomes
 ``OUTDIR/<name>.npz`` (``<name>`` is the file name without its suffix; the full file name when two
 files share one) holding
 
@@ -31,6 +32,7 @@ import open3d as o3d
 from tqdm import tqdm
 
 import graphite_features as gf
+from graphite_features.config import CPU_BATCH_SIZE, GPU_BATCH_SIZE
 from graphite_features.io.conversion import SUPPORTED_SUFFIXES
 
 
@@ -61,8 +63,9 @@ def main(argv=None) -> int:
     parser.add_argument("--voxel-size", type=float, default=None, help="voxel-downsample each cloud first (cloud units)")
     parser.add_argument("--seeds", type=int, default=5000, help="farthest-point patches per cloud (default 5000)")
     parser.add_argument("--radius", type=float, default=None, help="patch radius in the clouds' units (default: the model's)")
-    parser.add_argument("--patch-size", type=int, default=None, help="points per patch (default: the model's, 225)")
-    parser.add_argument("--batch-size", type=int, default=512, help="patches per forward pass (default 512)")
+    parser.add_argument("--patch-size", type=int, default=None, help="points per patch (default: the model's)")
+    parser.add_argument("--batch-size", type=int, default=None,
+                        help=f"patches per forward pass (default: {CPU_BATCH_SIZE} on the CPU, {GPU_BATCH_SIZE} on a GPU)")
     parser.add_argument("--weights", help="a bundled model's name or a Graphite weights file (default: graphite-scans)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
     args = parser.parse_args(argv)

@@ -11,15 +11,15 @@ then point-to-plane ICP. Moving from FPFH to Graphite changes one line (plus the
      ...
      pcd_down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 2, max_nn=30))
     -pcd_fpfh = o3d.pipelines.registration.compute_fpfh_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 5, max_nn=100))
-    +pcd_fpfh = gf.compute_graphite_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 16, max_nn=225))
+    +pcd_fpfh = gf.compute_graphite_feature(pcd_down, None)
 
 Everything else (RANSAC, checkers, ICP) stays as it was: ``compute_graphite_feature`` returns an
-Open3D ``Feature`` (32 numbers per point instead of FPFH's 33). The patch radius of 16 voxels and 225
-points (0.40 m at 2.5 cm) is the default model's (``graphite-scans``, trained on patches of 0.30-0.50 m);
-``compute_graphite_feature(pcd_down, None)`` takes them from the model itself. Scans in their sensor's
-frame (as these 3DMatch fragments are) are described with the sensor at the origin (``--viewpoint``).
-The script below keeps both lines so ``--features`` can pick either; ``--weights`` picks another model
-by name or file.
+Open3D ``Feature`` (32 numbers per point instead of FPFH's 33). ``search_param=None`` takes the patch
+radius and size from the model itself (``graphite models`` prints them); an Open3D search parameter
+would override them, and FPFH's radius is not the model's. The script passes an extractor built with
+the voxel size, so the radius is exactly the model's radius in voxels, and describes scans in their
+sensor's frame (as these 3DMatch fragments are) with the sensor at the origin (``--viewpoint``).
+It keeps both lines so ``--features`` can pick either; ``--weights`` picks another model by name or file.
 
 By default it registers the bundled real 3DMatch pair and compares with its ground truth:
 
@@ -28,8 +28,8 @@ By default it registers the bundled real 3DMatch pair and compares with its grou
     python examples/fpfh_to_graphite.py --source a.ply --target b.ply --voxel-size 0.05
 
 Graphite describes every point of the downsampled cloud here (as FPFH does), about 10 k points
-per cloud at 2.5 cm: expect tens of seconds on a laptop CPU. ``graphite_features.register`` is
-the faster, repeatable route (5 000 farthest-point patches, seeded RANSAC).
+per cloud at 2.5 cm: expect several seconds or more on a laptop CPU. ``graphite_features.register``
+is the faster, repeatable route (farthest-point patches at the model's radii, seeded RANSAC).
 """
 
 from __future__ import annotations
@@ -53,9 +53,8 @@ def preprocess_point_cloud(pcd, voxel_size, features="graphite", extractor=None,
     pcd_down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 2, max_nn=30))
     if features == "fpfh":
         pcd_fpfh = o3d.pipelines.registration.compute_fpfh_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 5, max_nn=100))
-    else:  # the one line that replaces it (extractor=None: the default model)
-        pcd_fpfh = gf.compute_graphite_feature(pcd_down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel_size * 16, max_nn=225),
-                                               extractor=extractor, viewpoint=viewpoint)
+    else:  # the one line that replaces it (extractor=None: the default model, radius scaled by the point spacing)
+        pcd_fpfh = gf.compute_graphite_feature(pcd_down, None, extractor=extractor, viewpoint=viewpoint)
     return pcd_down, pcd_fpfh
 
 
@@ -105,7 +104,8 @@ def main(argv=None) -> int:
     # Open3D's RANSAC repeats for a seed only on one thread (Open3D issues #6169, #7475).
     o3d.utility.random.seed(args.seed)
     o3d.utility.set_max_threads(1)
-    extractor = gf.GraphiteExtractor(weights=args.weights) if args.weights else None
+    # the model's own patch radius in voxels of --voxel-size, and its own patch size
+    extractor = gf.GraphiteExtractor(weights=args.weights, voxel_size=args.voxel_size) if args.features == "graphite" else None
     source, target, gt = load_clouds(args)
     viewpoint = args.viewpoint if args.viewpoint is not None or args.source else (0.0, 0.0, 0.0)
 

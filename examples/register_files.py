@@ -41,7 +41,9 @@ def main(argv=None) -> int:
                         help="voxel in the clouds' units (default: estimated from the point spacing)")
     parser.add_argument("--features", choices=("graphite", "fpfh"), default="graphite")
     parser.add_argument("--weights", help="a bundled model's name or a Graphite weights file (default: graphite-scans)")
-    parser.add_argument("--num-seeds", type=int, default=None, help="patches per cloud (default 1000 Graphite, 5000 FPFH)")
+    parser.add_argument("--num-seeds", type=int, default=None,
+                        help=f"patches per cloud (default {gf.RegistrationConfig.graphite_num_seeds} Graphite, "
+                             f"{gf.RegistrationConfig.num_seeds} FPFH)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--gt", help="ground-truth 4x4 (maps SRC into TGT) to report the errors against")
     parser.add_argument("-o", "--output", help="write the 4x4 transformation to this text file")

@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     parser.add_argument("--voxel-size", type=float, default=None, help="voxel-downsample the cloud first (cloud units)")
     parser.add_argument("--seeds", type=int, default=500, help="farthest-point patches to draw (default 500)")
     parser.add_argument("--radius", type=float, default=None, help="patch radius in the cloud's units (default: the model's)")
-    parser.add_argument("--patch-size", type=int, default=None, help="points per patch (default: the model's, 225)")
+    parser.add_argument("--patch-size", type=int, default=None, help="points per patch (default: the model's)")
     parser.add_argument("--weights", help="a bundled model's name or a Graphite weights file (default: graphite-scans)")
     parser.add_argument("--view", choices=viz.VIEWS, default="auto", help="projection (default auto: top-down)")
     parser.add_argument("--descriptors", metavar="PNG", help="also draw the descriptors as PCA colours")

@@ -30,7 +30,7 @@ def test_quick_bench_writes_tables(tmp_path):
     assert ratios["register"]["radius_scales"] == [1.0, 0.75, 0.5] and set(ratios["register_other_radii"]) == {"1"}
     assert "| `register`, radii x 1 (the default: x 1 0.75 0.5) |" in text  # register's default beside one radius
     assert set(ratios["stages"]["graphite"]) >= {"describe", "RANSAC", "ICP", "total"}
-    assert "The ratios of issue 12" in text
+    assert "Speed ratios against Open3D" in text
     fpfh_scan = next(r for r in scans if r["method"] == "fpfh")
     assert fpfh_scan["registration"]["success_rate"] == 1.0  # the real pair registers with FPFH
     assert (tmp_path / "speed.png").is_file()

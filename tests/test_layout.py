@@ -65,7 +65,7 @@ def test_train_and_bench_delegate_to_their_packages(capsys):
     assert "--data" in capsys.readouterr().err
 
 
-# --- each package owns its code (issue 23) ---------------------------------------------------
+# --- each package owns its code ---------------------------------------------------
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The benchmark metrics that moved to graphite_bench.metrics.

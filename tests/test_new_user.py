@@ -1,4 +1,4 @@
-"""A new user's first hour (issue #13): silent wrong answers, errors outside the hierarchy, feedback.
+"""A new user's first hour: silent wrong answers, errors outside the hierarchy, feedback.
 
 Every test runs the case a user hit, on real data where the case came from real data.
 """
@@ -281,6 +281,7 @@ def test_no_dependency_warning_leaks_under_error_filter():
     code = textwrap.dedent("""
         import warnings, numpy as np, torch
         import graphite_features as gf
+        from graphite_features.network import GraphiteNet
         torch.manual_seed(0)
         warnings.simplefilter("error")
         ext = gf.GraphiteExtractor(weights=GraphiteNet().eval(), patch_radius=0.3, num_seeds=20)
@@ -332,18 +333,18 @@ def test_bench_reports_the_machine_load(tmp_path):
     assert set(machine_load()) == {"cores", "torch_threads", "load_average"}
 
 
-def test_docs_give_register_s_patch_radius():
-    """The quickstart's FPFH -> Graphite diff and the example use the radius register uses (the default model's)."""
+def test_docs_swap_fpfh_for_the_models_own_radius():
+    """The quickstart's FPFH -> Graphite swap and the example describe with the model's own radius (search_param None),
+    not a radius typed from the model card, so they stay right whichever model is the default."""
     import re
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    factor = gf.GraphiteExtractor().settings.patch_radius_voxels
     assert gf.RegistrationConfig().patch_radius_factor is None  # register takes it from the model
-    for page in (root / "docs" / "quickstart.md", root / "examples" / "fpfh_to_graphite.py"):
-        found = re.findall(r"compute_graphite_feature\(.*?radius=voxel_size \* (\d+)", page.read_text())
-        assert found and all(float(f) == factor for f in found), (page.name, found)
-    assert "(16 for `graphite-scans`, 10 for `graphite-objects`" in (root / "docs" / "api.md").read_text() and factor == 16
+    for page in (root / "docs" / "quickstart.md", root / "examples" / "fpfh_to_graphite.py", root / "README.md"):
+        text = page.read_text()
+        assert re.search(r"compute_graphite_feature\(\w+, None", text), page.name
+        assert not re.search(r"compute_graphite_feature\(.*radius=voxel_size \* \d+", text), page.name
 
 
 def test_two_threads_describe_both_clouds_at_once_with_the_one_thread_result(pair, random_net):

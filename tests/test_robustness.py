@@ -274,6 +274,7 @@ def test_two_million_points_memory_bounded():
     """
     setup = (
         "import numpy as np, torch, graphite_features as gf\n"
+        "from graphite_features.network import GraphiteNet\n"
         "torch.manual_seed(1234)\n"
         "ext = gf.GraphiteExtractor(weights=GraphiteNet().eval(), patch_radius=0.15, patch_size=225, num_threads=2)\n"
         "pts = np.random.default_rng(0).random((2_000_000, 3)) * np.array([10.0, 10.0, 0.1])\n"

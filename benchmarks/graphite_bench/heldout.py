@@ -1,4 +1,4 @@
-"""Held-out evaluation of the shipped weights against Open3D FPFH (issue 3's acceptance table).
+"""Held-out objects: a model against Open3D FPFH with its radius swept, on the meshes training never saw.
 
 Objects: the meshes that training held out (graphite_train.meshes.read_mesh_split), unit-normalised, 1024
 points, DCP poses (<= 45 deg per axis, translation in [-0.5, 0.5]), target resampled

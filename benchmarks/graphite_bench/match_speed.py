@@ -1,4 +1,4 @@
-"""Descriptor matching speed: ``graphite_features.match`` against a SciPy KD-tree, side by side.
+"""Descriptor matching speed: ``graphite_features.matching.match`` against a SciPy KD-tree, side by side.
 
 Usage: ``python -m graphite_bench.match_speed [--n 5000] [--dim 32] [--repeats 3]``. Both search the
 same random unit descriptors; the script checks that they find the same matches and prints the

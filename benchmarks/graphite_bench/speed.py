@@ -1,13 +1,13 @@
-"""Speed against Open3D FPFH, in one run: the ratios of issue 12, descriptor throughput and memory.
+"""Speed against Open3D FPFH, in one run: register and the drop-in against Open3D, descriptor throughput and memory.
 
 ``--ratios`` (also part of ``graphite bench --parts speed``): ``register`` on the 3DMatch pair
 against FPFH + RANSAC + ICP, ``compute_graphite_feature`` on every point of the 2.5 cm fragment
 against ``compute_fpfh_feature``, and ``register`` with one core kept busy by a process this
-benchmark starts, against its quiet time; plus each stage's seconds (:func:`issue_ratios`).
+benchmark starts, against its quiet time; plus each stage's seconds (:func:`speed_ratios`).
 
 Descriptor throughput and peak memory, Graphite vs Open3D FPFH, on one cloud:
 
-Default case (issue 2): ../shared/data/scans/3dmatch_fragments/cloud_bin_0.ply voxelised at
+Default case: ../shared/data/scans/3dmatch_fragments/cloud_bin_0.ply voxelised at
 2.5 cm, 5000 farthest-point seeds, Graphite patches of the model's own radius and size (the
 default model: 16 voxels, 128 spread members), FPFH with radius 0.125 m (5 voxels) and max_nn 100
 at the same 5000 points. Normals are estimated once, before timing, for both. Each method runs in
@@ -198,15 +198,15 @@ def _competitor() -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
 
 
-#: Patches per cloud ``issue_ratios`` also times ``register`` at, beside the default (1500): the benchmark's
+#: Patches per cloud ``speed_ratios`` also times ``register`` at, beside the default (1500): the benchmark's
 #: 5000 and the default before it, 2000.
 OTHER_SEEDS = (5000, 2000)
 
 
-def issue_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print, warm_up: bool = True,
+def speed_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print, warm_up: bool = True,
                  other_seeds: tuple[int, ...] = OTHER_SEEDS,
                  other_radius_scales: tuple[tuple[float, ...], ...] = ((1.0,),)) -> dict:
-    """The three ratios of issue 12, measured in one run with Open3D side by side.
+    """The three speed ratios against Open3D, measured in one run side by side.
 
     1. ``register`` on the 3DMatch pair (defaults, 2.5 cm): FPFH + RANSAC + ICP time / Graphite time.
     2. ``compute_graphite_feature`` on every point of ``cloud_bin_0.ply`` at 2.5 cm (the model's
@@ -321,7 +321,7 @@ def _other_radii_rows(r: dict) -> list[str]:
 
 
 def ratios_markdown(r: dict) -> str:
-    """The ratios and the stage times of :func:`issue_ratios` as Markdown tables."""
+    """The ratios and the stage times of :func:`speed_ratios` as Markdown tables."""
     reg_, drop, busy = r["register"], r["drop_in"], r["busy"]
     lines = [f"Load average before / after: {r['load_before'][0]:.1f} / {r['load_after'][0]:.1f} on {r['cores']} cores "
              f"({r['busy_elsewhere_at_start']} kept busy by other processes at the start).", "",
@@ -371,7 +371,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                     help="--ratios: also time register at these patch radii, comma-separated multiples of the "
                          "model's (default: 1, one radius)")
     ap.add_argument("--ratios", action="store_true",
-                    help="only the ratios of issue 12 and the register stages, for --weights (default: the default model)")
+                    help="only the speed ratios against Open3D and the register stages, for --weights (default: the default model)")
     args = ap.parse_args(argv)
     if args.ratios:
         import graphite_features as gf
@@ -383,7 +383,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             other = tuple(parse_scales(text, "--register-radii") for text in args.register_radii)
         except InvalidArgumentError as error:
             ap.error(str(error))
-        r = issue_ratios(DATA, args.repeats, extractor=gf.GraphiteExtractor(weights=args.weights), other_radius_scales=other)
+        r = speed_ratios(DATA, args.repeats, extractor=gf.GraphiteExtractor(weights=args.weights), other_radius_scales=other)
         print(ratios_markdown(r))
         if args.json:
             Path(args.json).write_text(json.dumps(r, indent=2))

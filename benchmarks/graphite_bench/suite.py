@@ -25,7 +25,7 @@ from graphite_features.patches import select_seeds
 from graphite_train.meshes import read_mesh_split
 
 from .protocols import load_3dmatch_pair
-from .speed import OTHER_SEEDS, issue_ratios, ratios_markdown
+from .speed import OTHER_SEEDS, ratios_markdown, speed_ratios
 from .tasks import object_registration, scan_descriptor_matching, scan_registration
 from .threedmatch import model_label
 
@@ -225,9 +225,9 @@ def run_suite(out_dir: str | Path, *, quick: bool = False, data: str | Path = ".
             extractor = GraphiteExtractor(weights=w)
             if part == "speed":
                 text, rec = run_speed(data, extractor, quick, log, out_dir)
-                ratios = issue_ratios(data, repeats=1 if quick else 3, extractor=extractor, log=log, warm_up=not quick,
+                ratios = speed_ratios(data, repeats=1 if quick else 3, extractor=extractor, log=log, warm_up=not quick,
                                       other_seeds=() if quick else OTHER_SEEDS)
-                text += "\n\n### The ratios of issue 12 (one run, Open3D side by side)\n\n" + ratios_markdown(ratios)
+                text += "\n\n### Speed ratios against Open3D (one run, side by side)\n\n" + ratios_markdown(ratios)
                 results.setdefault("speed_ratios", {})[label] = ratios
             elif part in real_scan:
                 text, rec = real_scan[part](data, w, quick, log, out_dir, dict(scan_options or {}))

@@ -1,4 +1,4 @@
-"""The ``graphite`` command line: describe, register, demo, dump-config; train and bench when installed.
+"""The ``graphite`` command line: describe, register, demo, models, dump-config; train and bench when installed.
 
 Exit status: 0 success; 1 an error (bad input, missing file, unreadable weights, ...), reported
 as one line on stderr; 2 a usage error (unknown option, bad value), also one line; 3 the

@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
+import os
+import sys
+import warnings
 
 import numpy as np
 
@@ -35,7 +38,20 @@ class GraphiteWarning(UserWarning):
     """Soft problems: a registration that probably failed, a suspicious scale, a fallback taken."""
 
 
-#: Backwards-friendly alias: the brief calls input errors ``InputError``.
+#: The package's folder: frames below it are the library's own, not the caller's.
+_PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__)) + os.sep
+
+
+def warn(message: str, category: type[Warning] = GraphiteWarning) -> None:
+    """``warnings.warn`` attributed to the caller's code: the first frame outside this package
+    (the frame that called this function when there is none, as in a worker thread)."""
+    frame, level = sys._getframe(1), 1
+    while frame is not None and frame.f_code.co_filename.startswith(_PACKAGE_DIR):
+        frame, level = frame.f_back, level + 1
+    warnings.warn(message, category, stacklevel=level + 1 if frame is not None else 2)
+
+
+#: Another name for :class:`InvalidPointCloudError`: a bad input cloud.
 InputError = InvalidPointCloudError
 
 

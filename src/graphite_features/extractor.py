@@ -17,7 +17,7 @@ from torch.profiler import record_function
 
 from .config import CPU_BATCH_SIZE, GPU_BATCH_SIZE, NEAREST_NEIGHBOURS, ExtractorOptions
 from .device import resolve_device
-from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudError, check_viewpoint
+from .errors import GraphiteWarning, InvalidArgumentError, InvalidPointCloudError, check_viewpoint, warn
 from .io.conversion import PointSet, as_point_set, estimate_normals
 from .neighbours import PointIndex
 from .network import GraphiteNet
@@ -183,11 +183,10 @@ class GraphiteExtractor:
                 return ps.viewpoint
             if self.model_name not in _warned_no_viewpoint:
                 _warned_no_viewpoint.add(self.model_name)
-                warnings.warn(
-                    f"model {self.model_name!r} was trained with frames facing the sensor, and this cloud carries no sensor "
-                    "position: each patch frame is signed from its shape instead, which registers fewer scan pairs (see the "
-                    "model card). Pass viewpoint=(x, y, z), e.g. (0, 0, 0) for a scan in its sensor's frame; this warning is "
-                    "shown once per model", GraphiteWarning, stacklevel=4)
+                warn(f"model {self.model_name!r} was trained with frames facing the sensor, and this cloud carries no sensor "
+                     "position: each patch frame is signed from its shape instead, which registers fewer scan pairs (see the "
+                     "model card). Pass viewpoint=(x, y, z), e.g. (0, 0, 0) for a scan in its sensor's frame; this warning is "
+                     "shown once per model")
         return None
 
     def replace(self, **changes) -> GraphiteExtractor:

@@ -154,7 +154,7 @@ class GraphiteNet(nn.Module):
     """TAG layers 1-3 (trunk) -> descriptor head; layers 4-6 -> keypoint values; layer 5 -> score.
 
     Args:
-        config: architecture sizes (defaults: METHOD.md's 6->8->16->32 and 32->16->8->1).
+        config: architecture sizes (defaults: the paper's 6->8->16->32 and 32->16->8->1).
         graph: the patch-graph rule (edge radius) the network runs on; travels with its weights.
     """
 

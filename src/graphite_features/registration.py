@@ -235,7 +235,7 @@ def register(
             a cloud's estimated voxel size draws a GraphiteWarning.
         features: what describes the seeds:
 
-            * ``"graphite"`` (default): the default model (:data:`~graphite_features.DEFAULT_MODEL`)
+            * ``"graphite"`` (default): the default model (:data:`~graphite_features.bundled.DEFAULT_MODEL`)
               with its own patch radius in voxels of ``voxel_size``
               (:class:`~graphite_features.weights.ModelSettings`; ``config.patch_radius_factor``
               overrides it), ``config.graphite_num_seeds`` patches a cloud, on the CPU;
@@ -252,7 +252,8 @@ def register(
         mutual_filter: keep only mutual nearest-neighbour matches (default). With fewer than 3 of
             them, ``register`` falls back to the one-way matches and says so with a GraphiteWarning.
             False: every source patch's nearest match.
-        min_score: keep only Graphite patches whose score exceeds it (the paper uses 0.2); refused
+        min_score: keep only Graphite patches whose score exceeds it (the paper uses 0.2; the bundled
+            models' scores do not predict which patches match, see their cards); refused
             with ``features="fpfh"`` (FPFH has no score).
         anchor: where a Graphite correspondence is placed: "seeds" (the patch centre the
             descriptor describes; default, the more accurate on our benchmarks) or "keypoints"

@@ -1,4 +1,4 @@
-"""Training losses of METHOD.md: ratio triplet losses on descriptors and values, MSE on targets."""
+"""Training losses of the Graphite paper: ratio triplet losses on descriptors and values, MSE on targets."""
 
 from __future__ import annotations
 

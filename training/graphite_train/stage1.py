@@ -77,7 +77,7 @@ def corner_batch(data: CornerPatchSet, idx: np.ndarray, device: torch.device | s
 
 def corner_loss(model: GraphiteNet, data: CornerPatchSet, idx: np.ndarray, device: torch.device | str,
                 margin: float) -> tuple[torch.Tensor, dict[str, float]]:
-    """L_D + L_V + L_S of METHOD.md on corner pairs ``idx``; returns (total, parts)."""
+    """L_D + L_V + L_S of the Graphite paper on corner pairs ``idx``; returns (total, parts)."""
     batch = corner_batch(data, idx, device)
     out = model.forward_patches(batch.feats, batch.mask)
     b = len(idx)

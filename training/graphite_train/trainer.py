@@ -1,7 +1,7 @@
 """A stage-by-stage training loop with checkpoints and exact resume.
 
 A :class:`Stage` carries its own data and loss; :class:`Trainer` runs a list of them in order on
-one :class:`~graphite_features.model.GraphiteNet`, each with a fresh AdamW optimiser and a cosine
+one :class:`~graphite_features.network.GraphiteNet`, each with a fresh AdamW optimiser and a cosine
 learning-rate decay over its steps. The batch of step ``s`` of stage ``i`` is drawn from
 ``numpy.random.default_rng([seed, i, s])``, so a run stopped and resumed from any checkpoint ends
 with the same weights as an uninterrupted one.

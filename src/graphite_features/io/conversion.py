@@ -150,7 +150,7 @@ def split_columns(arr: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray | 
             raise InvalidPointCloudError(
                 f"{what} is an (N, 6) array but columns 3-5 are not unit normals ({int(off.sum())} rows, e.g. "
                 f"row {first} has length {lengths[first]:.4g}): for xyz + colours pass arr[:, :3] (normals are "
-                "then estimated); for normals of other lengths pass graphite_features.PointSet(xyz, normals)")
+                "then estimated); for normals of other lengths pass graphite_features.io.PointSet(xyz, normals)")
     return arr[:, :3], normals
 
 
