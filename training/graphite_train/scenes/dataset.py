@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,10 +18,11 @@ from graphite_features.errors import InvalidArgumentError
 from ..cache import save_npz_atomic
 from ..meshes import load_unit_mesh, read_mesh_split
 from .camera import Intrinsics
-from .fragments import room_fragments
+from .fragments import Fragment, room_fragments
+from .fusion import FRAGMENT_VOXEL
 from .layout import CLUTTER_COUNT, FURNITURE_COUNT, ROOM_KINDS, make_room
 from .noise import DepthNoise
-from .pairs import pair_patches, select_pairs, transform
+from .pairs import OVERLAP_RADIUS, PairPatches, pair_patches, select_pairs, transform
 
 #: Bumped whenever the generator's output changes for the same configuration (invalidates caches).
 GENERATOR_VERSION = 2
@@ -96,6 +98,10 @@ class ScanDataConfig:
                     max_pairs_per_scene=4, patches_per_pair=8, patch_size=64)
         return cls(**{**base, **changes})
 
+    def load_or_build(self, seed: int, cache_dir: Path, mesh_dir: Path | None = None, progress: bool = False) -> ScanPatchSet:
+        """:func:`load_or_build_scan_set` of this configuration (what :class:`~graphite_train.scenes.ScanStage` calls)."""
+        return load_or_build_scan_set(self, seed, cache_dir, mesh_dir, progress)
+
 
 @dataclass
 class ScanPatchSet:
@@ -128,11 +134,60 @@ class ScanPatchSet:
     def arrays(self) -> dict[str, np.ndarray]:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
+    @classmethod
+    def concatenate(cls, rows: list[dict[str, np.ndarray]]) -> ScanPatchSet:
+        """The set of the rows of :func:`patch_rows` (one dict a fragment pair)."""
+        if not rows:
+            raise RuntimeError("the scan generator produced no patch pairs; enlarge the configuration")
+        return cls(**{f.name: np.concatenate([r[f.name] for r in rows]) for f in dataclasses.fields(cls)})
+
+    @classmethod
+    def load(cls, path: Path) -> ScanPatchSet:
+        with np.load(path) as z:
+            return cls(**{f.name: z[f.name] for f in dataclasses.fields(cls)})
+
 
 def _pad(arr: np.ndarray, width: int) -> np.ndarray:
     out = np.zeros((arr.shape[0], width) + arr.shape[2:], dtype=arr.dtype)
     out[:, : min(width, arr.shape[1])] = arr[:, :width]
     return out
+
+
+def patch_rows(pp: PairPatches, ref: Fragment, scene: int, width: int) -> dict[str, np.ndarray]:
+    """The :class:`ScanPatchSet` fields of one pair's matched patches (``ref``: the positives' fragment), padded to ``width``."""
+    n = len(pp.seeds_ref)
+    return dict(anchor_feats=_pad(pp.anchor.feats, width).astype(np.float16), anchor_mask=_pad(pp.anchor.mask, width),
+                anchor_xyz=_pad(pp.anchor_xyz, width).astype(np.float16), pos_feats=_pad(pp.positive.feats, width).astype(np.float16),
+                pos_mask=_pad(pp.positive.mask, width), pos_xyz=_pad(pp.positive_xyz, width).astype(np.float16),
+                pos_axis=pp.positive.frames[:, :, 2].astype(np.float32), seeds_world=transform(ref.pose, pp.seeds_ref).astype(np.float32),
+                scene=np.full(n, scene, dtype=np.int32), radius=np.full(n, pp.radius, dtype=np.float32))
+
+
+def scene_patch_rows(frags: list[Fragment], rng: np.random.Generator, scene: int, *, overlap: tuple[float, float], max_pairs: int,
+                     count: int, radius: tuple[float, float], patch_size: int, frame: str, sampling: str,
+                     voxel: float = FRAGMENT_VOXEL, overlap_radius: float = OVERLAP_RADIUS) -> list[dict[str, np.ndarray]]:
+    """Matched patches of one scene's fragments, as :func:`patch_rows`: the pairs whose overlap (at
+    ``overlap_radius``) lies in ``overlap``, at most ``max_pairs`` of them drawn, ``count`` patches a pair of a
+    radius drawn uniformly in ``radius`` (m), seeds matched within ``voxel``."""
+    pairs = select_pairs(frags, overlap, radius=overlap_radius)
+    if len(pairs) > max_pairs:
+        pairs = [pairs[i] for i in np.sort(rng.choice(len(pairs), max_pairs, replace=False))]
+    rows = []
+    for i, j, _ in pairs:
+        pp = pair_patches(frags[i], frags[j], rng, count=count, radius=float(rng.uniform(*radius)), patch_size=patch_size,
+                          voxel=voxel, frame=frame, sampling=sampling)
+        if pp is not None:
+            rows.append(patch_rows(pp, frags[i], scene, patch_size))
+    return rows
+
+
+def load_or_build_set(path: Path, build: Callable[[], ScanPatchSet]) -> ScanPatchSet:
+    """The set cached at ``path``, else ``build()``'s, cached there."""
+    if path.is_file():
+        return ScanPatchSet.load(path)
+    data = build()
+    save_npz_atomic(path, **data.arrays())
+    return data
 
 
 def clutter_meshes(mesh_dir: Path | None, held_out_fraction: float) -> list[trimesh.Trimesh]:
@@ -147,8 +202,7 @@ def build_scan_set(cfg: ScanDataConfig, seed: int, mesh_dir: Path | None = None,
     """Generate the set (deterministic from ``seed``): one generator per room, seeded by (seed, room)."""
     meshes = clutter_meshes(mesh_dir, cfg.held_out_fraction)
     intr = Intrinsics(width=cfg.width, height=cfg.height)
-    w = cfg.patch_size
-    parts: dict[str, list[np.ndarray]] = {f.name: [] for f in dataclasses.fields(ScanPatchSet)}
+    rows = []
     for s in tqdm(range(cfg.num_scenes), desc="scan scenes", disable=not progress, leave=False):
         rng = np.random.default_rng([seed, s])
         room = make_room(rng, meshes, furniture=cfg.furniture, clutter=cfg.clutter, kind=cfg.room_kinds[s % len(cfg.room_kinds)])
@@ -157,29 +211,9 @@ def build_scan_set(cfg: ScanDataConfig, seed: int, mesh_dir: Path | None = None,
         noise = DepthNoise(sigma_a=DepthNoise.sigma_a * k, sigma_b=DepthNoise.sigma_b * k, bias_sd=bias)
         frags = room_fragments(room, rng, num_fragments=cfg.fragments_per_scene, frames=cfg.frames_per_fragment,
                                intrinsics=intr, noise=noise, drift=cfg.drift)
-        pairs = select_pairs(frags, cfg.overlap)
-        if len(pairs) > cfg.max_pairs_per_scene:
-            pairs = [pairs[i] for i in np.sort(rng.choice(len(pairs), cfg.max_pairs_per_scene, replace=False))]
-        for i, j, _ in pairs:
-            radius = float(rng.uniform(*cfg.radius))
-            pp = pair_patches(frags[i], frags[j], rng, count=cfg.patches_per_pair, radius=radius, patch_size=w,
-                              frame=cfg.frame, sampling=cfg.sampling)
-            if pp is None:
-                continue
-            n = len(pp.seeds_ref)
-            parts["anchor_feats"].append(_pad(pp.anchor.feats, w).astype(np.float16))
-            parts["anchor_mask"].append(_pad(pp.anchor.mask, w))
-            parts["anchor_xyz"].append(_pad(pp.anchor_xyz, w).astype(np.float16))
-            parts["pos_feats"].append(_pad(pp.positive.feats, w).astype(np.float16))
-            parts["pos_mask"].append(_pad(pp.positive.mask, w))
-            parts["pos_xyz"].append(_pad(pp.positive_xyz, w).astype(np.float16))
-            parts["pos_axis"].append(pp.positive.frames[:, :, 2].astype(np.float32))
-            parts["seeds_world"].append(transform(frags[i].pose, pp.seeds_ref).astype(np.float32))
-            parts["scene"].append(np.full(n, s, dtype=np.int32))
-            parts["radius"].append(np.full(n, radius, dtype=np.float32))
-    if not parts["scene"]:
-        raise RuntimeError("the scan generator produced no patch pairs; enlarge the configuration")
-    return ScanPatchSet(**{k: np.concatenate(v) for k, v in parts.items()})
+        rows += scene_patch_rows(frags, rng, s, overlap=cfg.overlap, max_pairs=cfg.max_pairs_per_scene, count=cfg.patches_per_pair,
+                                 radius=cfg.radius, patch_size=cfg.patch_size, frame=cfg.frame, sampling=cfg.sampling)
+    return ScanPatchSet.concatenate(rows)
 
 
 #: Fields added after sets were cached, and their defaults: a set built at a field's default keeps
@@ -201,10 +235,4 @@ def load_or_build_scan_set(cfg: ScanDataConfig, seed: int, cache_dir: Path, mesh
                            progress: bool = False) -> ScanPatchSet:
     """The set from ``cache_dir`` if built before with the same settings, else build and cache it."""
     names = [] if mesh_dir is None else [p.name for p in read_mesh_split(mesh_dir, held_out_fraction=cfg.held_out_fraction).train]
-    path = cache_path(cfg, seed, cache_dir, names)
-    if path.is_file():
-        with np.load(path) as z:
-            return ScanPatchSet(**{f.name: z[f.name] for f in dataclasses.fields(ScanPatchSet)})
-    data = build_scan_set(cfg, seed, mesh_dir, progress)
-    save_npz_atomic(path, **data.arrays())
-    return data
+    return load_or_build_set(cache_path(cfg, seed, cache_dir, names), lambda: build_scan_set(cfg, seed, mesh_dir, progress))

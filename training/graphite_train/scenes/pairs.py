@@ -36,13 +36,14 @@ def overlap_ratio(ref: Fragment, src: Fragment, T: np.ndarray | None = None, rad
     return float(overlap_mask(ref, src, T, radius).mean())
 
 
-def select_pairs(fragments: list[Fragment], overlap: tuple[float, float] = (0.1, 0.9)) -> list[tuple[int, int, float]]:
-    """All (ref, src, overlap) with ref < src whose overlap lies in the closed range ``overlap``."""
+def select_pairs(fragments: list[Fragment], overlap: tuple[float, float] = (0.1, 0.9),
+                 radius: float = OVERLAP_RADIUS) -> list[tuple[int, int, float]]:
+    """All (ref, src, overlap) with ref < src whose overlap (at ``radius``) lies in the closed range ``overlap``."""
     trees = [cKDTree(f.points) for f in fragments]
     out = []
     for i in range(len(fragments)):
         for j in range(i + 1, len(fragments)):
-            r = float(overlap_mask(fragments[i], fragments[j], ref_tree=trees[i]).mean())
+            r = float(overlap_mask(fragments[i], fragments[j], radius=radius, ref_tree=trees[i]).mean())
             if overlap[0] <= r <= overlap[1]:
                 out.append((i, j, r))
     return out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -15,7 +16,19 @@ from graphite_train.flatness import patch_thickness
 from graphite_train.losses import descriptor_triplet, value_triplet
 from graphite_train.stage1 import CornerStage
 
-from .dataset import ScanDataConfig, ScanPatchSet, load_or_build_scan_set
+from .dataset import ScanDataConfig, ScanPatchSet
+
+
+class PatchPairData(Protocol):
+    """A generator configuration the stage trains on (a frozen dataclass: :class:`ScanDataConfig`, or
+    :class:`graphite_train.outdoor.OutdoorDataConfig`): its patch rules and its cached set."""
+
+    frame: str
+    sampling: str
+
+    def load_or_build(self, seed: int, cache_dir: Path, mesh_dir: Path | None = None, progress: bool = False) -> ScanPatchSet:
+        """The matched patch pairs for ``seed``, from ``cache_dir`` or built and cached there."""
+        ...
 
 
 def not_negative_mask(scene: np.ndarray, seeds_world: np.ndarray, radius: np.ndarray, exclude: float) -> np.ndarray:
@@ -47,7 +60,7 @@ def turn_about_z(feats: np.ndarray, angles: np.ndarray) -> np.ndarray:
     return out
 
 
-def check_patch_rules(model: GraphiteNet, data: ScanDataConfig) -> None:
+def check_patch_rules(model: GraphiteNet, data: PatchPairData) -> None:
     """RuntimeError unless the network's frame and patch-member rules are those the scan data was cut with."""
     g = model.graph_config
     if (g.frame, g.sampling) != (data.frame, data.sampling):
@@ -104,7 +117,8 @@ class ScanStage:
 
     Attributes:
         steps: optimiser steps. mesh_dir: shared meshes for the clutter (training share only).
-        data: generator configuration. batch_size: patch pairs per step. margin: triplet m.
+        data: generator configuration (the indoor scans', or any :class:`PatchPairData`). batch_size:
+            patch pairs per step. margin: triplet m.
         exclude_radius: near-positive exclusion, in patch radii (0 keeps only the diagonal out).
         value_weight: weight of the value triplet (0 trains descriptors only).
         replay / replay_weight: corner stage whose score loss is replayed, and its weight.
@@ -120,7 +134,7 @@ class ScanStage:
 
     steps: int
     mesh_dir: Path | None = None
-    data: ScanDataConfig = field(default_factory=ScanDataConfig)
+    data: PatchPairData = field(default_factory=ScanDataConfig)
     batch_size: int = 64
     margin: float = 1.0
     exclude_radius: float = 1.5
@@ -155,7 +169,7 @@ class ScanStage:
         if self.replay is not None and self.replay_weight > 0:
             self.replay.prepare(seed, cache_dir, progress)
         if self.dataset is None:
-            self.dataset = load_or_build_scan_set(self.data, seed, Path(cache_dir), self.mesh_dir, progress)
+            self.dataset = self.data.load_or_build(seed, Path(cache_dir), self.mesh_dir, progress)
             self.metadata = {"scan_data": {**asdict(self.data), "seed": seed, "patch_pairs": len(self.dataset)}}
         if self.flat_thickness > 0:
             self.metadata["flat_thickness"] = self.flat_thickness
