@@ -11,6 +11,9 @@ same software repeats the weights.
   over the ball, widths twice the paper's.
 - ``graphite-objects``: the paper's two stages, synthetic corners then pose pairs of the shared
   meshes and procedural shapes; shot frames, 225 nearest members, the paper's widths.
+- ``graphite-outdoor``: the scan stage on synthetic outdoor laser scans (parks, forests, yards;
+  ``graphite_train.outdoor``) at 5 cm, the corner score replayed; graphite-scans' network, frames,
+  members and radius in voxels (16: 0.8 m at 5 cm).
 """
 
 from __future__ import annotations
@@ -45,7 +48,8 @@ class Recipe:
         radius_voxels: the patch radius in voxels the model describes with.
         patch_size: its members per patch.
         calibrate: how its radius in point spacings is found: ``"scans"`` (synthetic scan
-            fragments at 2.5 cm) or ``"objects"`` (the meshes sampled with 1024 points).
+            fragments at 2.5 cm), ``"outdoor"`` (synthetic outdoor scans at 5 cm) or ``"objects"``
+            (the meshes sampled with 1024 points).
         expects_viewpoint: its frames face the sensor.
         voxel_size: the voxel it is evaluated at, in metres (None: unitless objects).
         register_radius_scales: the radii ``register`` describes with, as multiples of its radius.
@@ -63,7 +67,9 @@ class Recipe:
 
     def settings(self, mesh_dir: Path) -> ModelSettings:
         """The inference settings of the model, its radius in point spacings calibrated afresh."""
-        ratio = scan_voxel_per_spacing() if self.calibrate == "scans" else object_voxel_per_spacing(mesh_dir)
+        calibrations = {"scans": scan_voxel_per_spacing, "outdoor": outdoor_voxel_per_spacing,
+                        "objects": lambda: object_voxel_per_spacing(mesh_dir)}
+        ratio = calibrations[self.calibrate]()
         return ModelSettings(patch_radius_voxels=self.radius_voxels, patch_radius_spacings=round(self.radius_voxels * ratio, 2),
                              patch_size=self.patch_size, expects_viewpoint=self.expects_viewpoint, voxel_size=self.voxel_size,
                              register_radius_scales=self.register_radius_scales)
@@ -93,6 +99,25 @@ def _scan_stages(cfg: TrainConfig, mesh_dir: Path, quick: bool) -> list[Stage]:
                       replay_weight=cfg.stage2_score_replay, batch_size=cfg.batch_size)]
 
 
+#: The outdoor generator's settings of ``graphite-outdoor`` (``graphite_train.outdoor.OutdoorDataConfig`` fields;
+#: the rest its defaults: park, forest and yard scenes in turn, 3 in 4 scanned by a tilting line scanner).
+OUTDOOR_DATA_FIELDS = dict(num_scenes=36, scans_per_scene=16, max_pairs_per_scene=24, patches_per_pair=32, patch_size=128,
+                           radius_voxels=(12.0, 20.0), frame="toldi", sampling="spread")
+#: Steps of its scan stage.
+OUTDOOR_STEPS = 4000
+
+
+def _outdoor_stages(cfg: TrainConfig, mesh_dir: Path, quick: bool) -> list[Stage]:
+    from .outdoor import OutdoorDataConfig
+    from .scenes import ScanStage
+
+    fields = dict(OUTDOOR_DATA_FIELDS, **(dict(num_scenes=2, scans_per_scene=4, scene_kinds=("park", "yard"), patches_per_pair=8)
+                                          if quick else {}))
+    corners = CornerStage(steps=0, num_corners=48 if quick else SCAN_REPLAY_CORNERS, batch_size=cfg.batch_size, graph=cfg.graph)
+    return [ScanStage(steps=40 if quick else OUTDOOR_STEPS, data=OutdoorDataConfig(**fields), replay=corners,
+                      replay_weight=cfg.stage2_score_replay, batch_size=cfg.batch_size)]
+
+
 def _object_stages(cfg: TrainConfig, mesh_dir: Path, quick: bool) -> list[Stage]:
     return build_stages(cfg, mesh_dir)
 
@@ -106,6 +131,11 @@ RECIPES: dict[str, Recipe] = {
     "graphite-objects": Recipe(
         name="graphite-objects", config=TrainConfig(), stages=_object_stages, radius_voxels=10.0,
         patch_size=TrainConfig.patch_size, calibrate="objects"),
+    "graphite-outdoor": Recipe(
+        name="graphite-outdoor",
+        config=TrainConfig(seed=0, graph=GraphConfig(frame="toldi", sampling="spread"), model=_doubled(ModelConfig())),
+        stages=_outdoor_stages, radius_voxels=16.0, patch_size=OUTDOOR_DATA_FIELDS["patch_size"], calibrate="outdoor",
+        expects_viewpoint=True, voxel_size=0.05, register_radius_scales=(1.0, 0.75, 0.5)),
 }
 
 
@@ -183,6 +213,17 @@ def scan_voxel_per_spacing(rooms: int = 2, seed: int = 0) -> float:
 
     rng = np.random.default_rng(seed)
     ratios = [FRAGMENT_VOXEL / point_spacing(f.points) for _ in range(rooms) for f in room_fragments(make_room(rng), rng)]
+    return float(np.median(ratios))
+
+
+def outdoor_voxel_per_spacing(scenes: int = 2, seed: int = 0) -> float:
+    """Median voxel / point spacing of synthetic outdoor scans (the outdoor generator's park and forest, 5 cm)."""
+    from graphite_features.patches import point_spacing
+
+    from .outdoor.dataset import OutdoorDataConfig, scene_scans
+
+    cfg = OutdoorDataConfig(scans_per_scene=4, scene_kinds=("park", "forest"))
+    ratios = [cfg.voxel / point_spacing(f.points) for s in range(scenes) for f in scene_scans(cfg, np.random.default_rng([seed, s]), s).scans]
     return float(np.median(ratios))
 
 
