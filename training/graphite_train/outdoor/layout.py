@@ -59,19 +59,20 @@ class _Placer:
         self.taken = np.zeros((0, 3))
 
     def free(self, foot: np.ndarray) -> bool:
+        """True when none of the discs ``foot`` (K, 3) overlaps a disc already taken."""
         if not len(self.taken) or not len(foot):
             return True
         gap = np.linalg.norm(foot[:, None, :2] - self.taken[None, :, :2], axis=2) - foot[:, None, 2] - self.taken[None, :, 2]
         return bool(gap.min() > 0)
 
-    def put(self, make: Callable[[np.random.Generator], Prop], ring: tuple[float, float], tries: int = 12,
-            yaw: float | None = None, keep_clear: bool = True) -> bool:
-        """Place one prop from ``make`` at a random spot between ``ring`` radii of the origin; False when no spot was free."""
+    def put(self, make: Callable[[np.random.Generator], Prop], ring: tuple[float, float], tries: int = 12, keep_clear: bool = True) -> bool:
+        """Place one prop from ``make``, turned at random, at a random spot between ``ring`` radii of the origin where its
+        footprint is free (any spot with ``keep_clear=False``); False when ``tries`` spots were all taken."""
         prop = make(self.rng)
         for _ in range(tries):
             a, r = self.rng.uniform(0, 2 * np.pi), np.sqrt(self.rng.uniform(ring[0] ** 2, ring[1] ** 2))
             xy = np.array([r * np.cos(a), r * np.sin(a)])
-            turn = self.rng.uniform(0, 2 * np.pi) if yaw is None else yaw
+            turn = self.rng.uniform(0, 2 * np.pi)
             foot = prop.footprint_at(xy, turn)
             if keep_clear and not self.free(foot):
                 continue

@@ -94,13 +94,18 @@ def tree(rng: np.random.Generator, *, height: tuple[float, float] = (4.0, 12.0),
     prop = Prop(footprint=np.array([[0.0, 0.0, r0 + 0.4]]))
     prop.add(frustum((0, 0, -0.4), top, r0 * 1.1, r0 * 0.25, sections=12), sh("bark"))
     base = rng.uniform(*crown_base) * H
-    along = lambda z: top * (z / H)  # noqa: E731 - the trunk's axis at height z
+
+    def along(z: float) -> np.ndarray:
+        """The trunk's axis at height z."""
+        return top * (z / H)
+
     if rng.random() < conifer:
         R = rng.uniform(0.12, 0.25) * H
         tips = []
         for z in np.linspace(base, 0.95 * H, int(rng.integers(5, 12))):
             reach = R * (H - z) / (H - base)
-            for a in rng.uniform(0, 2 * np.pi) + 2 * np.pi * np.arange(int(rng.integers(3, 6))) / 5:
+            whorl = int(rng.integers(3, 6))
+            for a in rng.uniform(0, 2 * np.pi) + 2 * np.pi * np.arange(whorl) / whorl:
                 tip = along(z) + reach * np.array([np.cos(a), np.sin(a), -0.25])
                 prop.add(frustum(along(z), tip, 0.25 * r0, 0.05 * r0, sections=6), sh("bark"))
                 tips.append(tip)
@@ -108,7 +113,7 @@ def tree(rng: np.random.Generator, *, height: tuple[float, float] = (4.0, 12.0),
         z = H - (H - base) * u ** (1 / 3)  # uniform in the cone's volume
         rad = R * (H - z) / (H - base) * np.sqrt(rng.random(len(z)))
         a = rng.uniform(0, 2 * np.pi, len(z))
-        centres = np.stack([rad * np.cos(a), rad * np.sin(a), z], 1) + top[None] * np.c_[z / H, z / H, 0 * z]
+        centres = np.stack([rad * np.cos(a), rad * np.sin(a), z], 1) + np.outer(z / H, [top[0], top[1], 0.0])
     else:
         R = rng.uniform(0.15, 0.35) * H
         centre = along((base + H) / 2)
@@ -232,7 +237,8 @@ def garden_wall(rng: np.random.Generator, length: float) -> Prop:
     for part in perforated_wall(length, h, t, gate):
         prop.add(part.apply_translation((0, t / 2, 0)), shade)
     for x in np.arange(-length / 2, length / 2 + 1e-6, rng.uniform(2.0, 4.0)):
-        prop.add(box((t + 0.1, t + 0.1, h + 0.15), (x, 0, (h + 0.15) / 2)), shade)
+        if not any(x0 - t < x < x1 + t for x0, x1, _, _ in gate):
+            prop.add(box((t + 0.1, t + 0.1, h + 0.15), (x, 0, (h + 0.15) / 2)), shade)
     return prop
 
 
