@@ -6,7 +6,8 @@ Per scan: points, range quantiles and histogram, elevation quantiles (degrees ab
 horizon: the scan pattern and the mount's height), point spacing, the share of near-planar
 neighbourhoods (smallest covariance eigenvalue over their sum, at 0.8 m), the nearest-neighbour
 distance; per scene: the overlap of its pairs (ETH: the benchmark's ``gt.log`` pairs; synthetic:
-every pair of scans within the benchmark's pose distances), at 1.5 voxels as the 3DMatch lists.
+every pair of scans within the benchmark's pose distances), at 1.5 voxels as the 3DMatch lists,
+also apart for the pairs nearer and farther than 1.5 m.
 The real scans are only read, never trained on.
 """
 
@@ -91,10 +92,14 @@ def summarise(scans: list[np.ndarray], pairs: list[tuple[int, int, np.ndarray]],
     out = {k: float(np.median([s[k] for s in per_scan])) for k in per_scan[0]}
     out["points_min"], out["points_max"] = (float(f([s["points"] for s in per_scan])) for f in (np.min, np.max))
     frags = [_fragment(p) for p in scans]
-    overlaps = [overlap_ratio(frags[i], frags[j], T, OVERLAP_VOXELS * voxel) for i, j, T in pairs]
-    if overlaps:
+    overlaps = np.array([overlap_ratio(frags[i], frags[j], T, OVERLAP_VOXELS * voxel) for i, j, T in pairs])
+    apart = np.array([np.linalg.norm(T[:3, 3]) for _, _, T in pairs])
+    if len(overlaps):
         out.update({f"overlap_q{q}": float(np.quantile(overlaps, q / 100)) for q in (10, 25, 50, 75, 90)})
         out["pairs"] = float(len(overlaps))
+        for name, near in (("within_1.5m", apart < 1.5), ("beyond_1.5m", apart >= 1.5)):
+            if near.any():
+                out[f"overlap_q50_{name}"] = float(np.median(overlaps[near]))
     return out
 
 

@@ -82,12 +82,13 @@ SCANNER_KINDS = ("tilting", "spinning")
 def draw_scanner(rng: np.random.Generator, kind: str) -> Scanner:
     """A scanner of ``kind`` with settings drawn around real sensors.
 
-    ``"tilting"``: a Hokuyo (270 degrees, 0.25 degree steps) nodding from 15-35 degrees down to
-    50-85 degrees up in steps of 0.35-0.6 degrees (the ETH scans' density and elevations). ``"spinning"``: 16, 32 or 64 beams over the field
+    ``"tilting"``: a Hokuyo (270 degrees, 0.25 degree steps) nodding from 8-15 degrees down to
+    50-85 degrees up in steps of 0.35-0.6 degrees (the ETH scans' density and elevations: their
+    lowest 1 % of points lie 6-11 degrees below the horizon, their highest 1 % 50-80 degrees above). ``"spinning"``: 16, 32 or 64 beams over the field
     of a VLP-16, an HDL-32 or an OS1-64, 0.1-0.4 degree azimuth steps (16 beams: the finer steps).
     """
     if kind == "tilting":
-        return TiltingScanner(tilt_deg=(-rng.uniform(15, 35), rng.uniform(50, 85)), tilt_step_deg=rng.uniform(0.35, 0.6))
+        return TiltingScanner(tilt_deg=(-rng.uniform(8, 15), rng.uniform(50, 85)), tilt_step_deg=rng.uniform(0.35, 0.6))
     if kind == "spinning":
         beams = int(rng.choice([16, 32, 64]))
         field = {16: (-15.0, 15.0), 32: (-30.0, 10.0), 64: (-22.5, 22.5)}[beams]
