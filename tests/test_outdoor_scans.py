@@ -137,8 +137,11 @@ def test_walk_keeps_clear_of_obstacles_and_inside_the_area():
     scene = make_scene(np.random.default_rng(6), "forest")
     rng = np.random.default_rng(7)
     xy = walk(scene, rng, 30, step=(0.5, 2.0))
-    steps = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    assert np.all((steps == 0) | ((steps >= 0.5 - 1e-9) & (steps <= 2.0 + 1e-9))) and (steps > 0).mean() > 0.8
+    # every position is a step from an earlier one (the last, or where a boxed-in walk branches), none twice
+    apart = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    assert all(np.any((apart[k, :k] >= 0.5 - 1e-9) & (apart[k, :k] <= 2.0 + 1e-9)) for k in range(1, 30))
+    assert apart[np.triu_indices(30, 1)].min() > 0
+    assert np.mean(np.diag(apart, 1) <= 2.0 + 1e-9) > 0.8  # mostly a walk, not jumps
     assert np.linalg.norm(xy, axis=1).max() <= scene.walk_radius
     gap = np.linalg.norm(xy[:, None] - scene.obstacles[None, :, :2], axis=2) - scene.obstacles[None, :, 2]
     assert gap.min() > 0.3

@@ -51,12 +51,16 @@ class OutdoorScene:
 
 
 class _Placer:
-    """Puts props on the terrain at free spots: their footprints may not overlap those placed before."""
+    """Puts props on the terrain at free spots: their footprints may not overlap those placed before.
+
+    ``taken``: the footprints props may not overlap; ``blocked``: those and the footprints of props placed
+    anywhere (undergrowth), where no scanner stands.
+    """
 
     def __init__(self, rng: np.random.Generator, terrain: Terrain) -> None:
         self.rng, self.terrain = rng, terrain
         self.props: list[Prop] = []
-        self.taken = np.zeros((0, 3))
+        self.taken = self.blocked = np.zeros((0, 3))
 
     def free(self, foot: np.ndarray) -> bool:
         """True when none of the discs ``foot`` (K, 3) overlaps a disc already taken."""
@@ -79,7 +83,9 @@ class _Placer:
             # stand on the lowest ground under the footprint so nothing floats on a slope
             ground = self.terrain.height_at(np.vstack([foot[:, :2], xy])).min()
             self.props.append(prop.placed(xy, float(ground), turn))
-            self.taken = np.vstack([self.taken, foot])
+            self.blocked = np.vstack([self.blocked, foot])
+            if keep_clear:
+                self.taken = np.vstack([self.taken, foot])
             return True
         return False
 
@@ -165,4 +171,4 @@ def make_scene(rng: np.random.Generator, kind: str = "park", *, terrain_step: fl
     offsets = np.cumsum([0] + [len(v) for v, _, _ in parts[:-1]])
     mesh = trimesh.Trimesh(np.vstack([v for v, _, _ in parts]), np.vstack([f + o for (_, f, _), o in zip(parts, offsets)]), process=False)
     reflectivity = np.concatenate([np.broadcast_to(np.float32(r), (len(f),)) for _, f, r in parts])
-    return OutdoorScene(mesh=mesh, reflectivity=reflectivity, terrain=terrain, obstacles=placer.taken, walk_radius=walk, kind=kind)
+    return OutdoorScene(mesh=mesh, reflectivity=reflectivity, terrain=terrain, obstacles=placer.blocked, walk_radius=walk, kind=kind)

@@ -22,8 +22,9 @@ def walk(scene: OutdoorScene, rng: np.random.Generator, count: int, *, step: tup
     """(count, 2) positions (m) of a random walk: steps of ``step`` metres, the heading turning by a
     gaussian of ``turn_deg`` a step, every position clear of obstacles and inside the walking area.
 
-    A blocked step is tried again with wider turns; after ``tries`` blocked tries the walk turns
-    back. The walk starts at a random clear spot.
+    A blocked step is tried again with wider turns; after ``tries`` blocked tries (boxed in) the walk
+    goes on from a random earlier position, in a random direction, so it branches but never stands
+    still. The walk starts at a random clear spot.
     """
     for _ in range(200):
         start = rng.uniform(-1, 1, 2) * scene.walk_radius
@@ -31,19 +32,20 @@ def walk(scene: OutdoorScene, rng: np.random.Generator, count: int, *, step: tup
             break
     else:
         raise RuntimeError(f"no clear spot to start a walk in this {scene.kind} scene")
-    out, heading = [start], rng.uniform(0, 2 * np.pi)
-    while len(out) < count:
+    out, base, heading = [start], start, rng.uniform(0, 2 * np.pi)
+    for _ in range(50 * count):
+        if len(out) == count:
+            return np.array(out)
         for k in range(tries):
             h = heading + rng.normal(0.0, np.radians(turn_deg) * (1 + k / 4))
-            xy = out[-1] + rng.uniform(*step) * np.array([np.cos(h), np.sin(h)])
+            xy = base + rng.uniform(*step) * np.array([np.cos(h), np.sin(h)])
             if _clear(scene, xy, clearance):
                 out.append(xy)
-                heading = h
+                base, heading = xy, h
                 break
         else:
-            heading += np.pi
-            out.append(out[-1])  # stands where it was, facing back
-    return np.array(out)
+            base, heading = out[int(rng.integers(len(out)))], rng.uniform(0, 2 * np.pi)
+    raise RuntimeError(f"the walk is boxed in in this {scene.kind} scene")
 
 
 def scan_poses(scene: OutdoorScene, rng: np.random.Generator, count: int, *, height: tuple[float, float] = (0.3, 1.8),

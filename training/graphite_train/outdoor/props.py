@@ -153,13 +153,13 @@ def bush(rng: np.random.Generator, *, length: float | None = None) -> Prop:
 def ground_cover(rng: np.random.Generator) -> Prop:
     """A patch of undergrowth (ferns, brambles, leaf litter): facets in a low layer over a disc 1-3.5 m across.
 
-    Scanners walk through it: it has no footprint.
+    Its footprint, where no scanner stands, is the inner part of the disc: scanners stand at its thin edge.
     """
     radius, h = rng.uniform(0.5, 1.75), rng.uniform(0.1, 0.6)
     count = int(rng.uniform(40, 160) * np.pi * radius ** 2)
     a, r = rng.uniform(0, 2 * np.pi, count), radius * np.sqrt(rng.random(count))
     centres = np.stack([r * np.cos(a), r * np.sin(a), h * rng.random(count) ** 1.5], axis=1)
-    prop = Prop()
+    prop = Prop(footprint=np.array([[0.0, 0.0, 0.6 * radius]]))
     prop.add(scatter_facets(rng, centres, (0.05, 0.18)), Shades(rng)("leaves"))
     return prop
 
