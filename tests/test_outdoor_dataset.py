@@ -33,6 +33,9 @@ def test_config_refuses_bad_settings():
             OutdoorDataConfig(**bad)
     cfg = OutdoorDataConfig(voxel=0.04, radius_voxels=(10.0, 20.0))
     assert cfg.radius == pytest.approx((0.4, 0.8))  # the radius range follows the voxel
+    assert cfg.scanned_by("spinning").scanners == (("spinning", 1.0, 1.0, 2.0),)
+    with pytest.raises(InvalidArgumentError):
+        dataclasses.replace(cfg, scanners=(("tilting", 1.0, 0.2, 0.7),)).scanned_by("spinning")
 
 
 def test_set_has_the_scan_set_fields_and_shapes(tiny_set):

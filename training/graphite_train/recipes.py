@@ -219,12 +219,13 @@ def scan_voxel_per_spacing(rooms: int = 2, seed: int = 0) -> float:
 
 
 def outdoor_voxel_per_spacing(scenes: int = 2, seed: int = 0) -> float:
-    """Median voxel / point spacing of synthetic outdoor scans (the outdoor generator's park and forest, 5 cm)."""
+    """Median voxel / point spacing of synthetic outdoor scans (the outdoor generator's parks and forests at 5 cm,
+    scanned by the tilting scanner, as the ETH scans are)."""
     from graphite_features.patches import point_spacing
 
     from .outdoor.dataset import OutdoorDataConfig, scene_scans
 
-    cfg = OutdoorDataConfig(scans_per_scene=4, scene_kinds=("park", "forest"))
+    cfg = OutdoorDataConfig(scans_per_scene=4, scene_kinds=("park", "forest")).scanned_by("tilting")
     ratios = [cfg.voxel / point_spacing(f.points) for s in range(scenes) for f in scene_scans(cfg, np.random.default_rng([seed, s]), s).scans]
     return float(np.median(ratios))
 

@@ -136,8 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the summaries to this file")
     args = p.parse_args(argv)
-    mount = next(s for s in OutdoorDataConfig.scanners if s[0] == args.scanner)
-    cfg = OutdoorDataConfig(scans_per_scene=args.scans, scene_kinds=tuple(args.kinds), scanners=((args.scanner, 1.0, *mount[2:]),))
+    cfg = OutdoorDataConfig(scans_per_scene=args.scans, scene_kinds=tuple(args.kinds)).scanned_by(args.scanner)
     summaries = compare(Path(args.data), cfg, seed=args.seed, scenes=args.scenes)
     print(format_table(summaries))
     if args.json:

@@ -103,6 +103,13 @@ class OutdoorDataConfig:
                     patch_size=64)
         return cls(**{**base, **changes})
 
+    def scanned_by(self, kind: str) -> OutdoorDataConfig:
+        """This configuration with every scene scanned by ``kind``, on that kind's mount in ``scanners``."""
+        mount = next((s for s in self.scanners if s[0] == kind), None)
+        if mount is None:
+            raise InvalidArgumentError(f"no {kind!r} scanner in {self.scanners}")
+        return dataclasses.replace(self, scanners=((kind, 1.0, *mount[2:]),))
+
     @property
     def radius(self) -> tuple[float, float]:
         """The patch radius range in metres."""
