@@ -100,9 +100,9 @@ def _scan_stages(cfg: TrainConfig, mesh_dir: Path, quick: bool) -> list[Stage]:
 
 
 #: The outdoor generator's settings of ``graphite-outdoor`` (``graphite_train.outdoor.OutdoorDataConfig`` fields;
-#: the rest its defaults: park, forest and yard scenes in turn, 3 in 4 scanned by a tilting line scanner). About
-#: 49k patch pairs; on one CPU thread the set takes 10-13 min to build and a step of 64 pairs 0.3 s, so the run
-#: (with the 2000 replayed corners) takes about 65 min.
+#: the rest its defaults: park, forest and yard scenes in turn, 3 in 4 scanned by a tilting line scanner): 49k patch
+#: pairs (a 240 MB cache) built in about 10 min of CPU; a step of 64 pairs takes 0.3 s on one thread, so the run,
+#: with the 2000 replayed corners, takes about an hour.
 OUTDOOR_DATA_FIELDS = dict(num_scenes=64, scans_per_scene=16, max_pairs_per_scene=24, patches_per_pair=32, patch_size=128,
                            radius_voxels=(12.0, 20.0), frame="toldi", sampling="spread")
 #: Steps of its scan stage.
