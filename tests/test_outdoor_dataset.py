@@ -160,4 +160,5 @@ def test_eth_scenes_are_read_with_their_pairs():
     assert len(scans) == 32 and len(pairs) == 184
     assert all(40000 * 0.8 < len(s) < 70000 and s.dtype == np.float64 for s in scans[:3])
     i, j, T = pairs[0]
-    assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4)
+    assert (i, j) == (0, 1) and T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1])
+    assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4) and T[0, 3] == pytest.approx(0.756539)  # the file's first record

@@ -70,11 +70,15 @@ def _fragment(points: np.ndarray, pose: np.ndarray | None = None) -> Fragment:
     return Fragment(points=points, normals=np.zeros_like(points), pose=np.eye(4) if pose is None else pose)
 
 
+def read_pairs(path: Path) -> list[tuple[int, int, np.ndarray]]:
+    """The records of a 3DMatch-format ``gt.log``: (i, j, T), T (4, 4) mapping scan j into scan i's frame."""
+    rows = [line.split() for line in Path(path).read_text().splitlines() if line.strip()]
+    return [(int(rows[k][0]), int(rows[k][1]), np.array(rows[k + 1:k + 5], dtype=np.float64)) for k in range(0, len(rows), 5)]
+
+
 def eth_scene(folder: Path) -> tuple[list[np.ndarray], list[tuple[int, int, np.ndarray]]]:
     """The scans (float64) of one ETH scene of the shared data and its ``ETH/gt.log`` pairs (T maps j into i)."""
-    from graphite_bench.threedmatch import read_gt_log  # the benchmark harness's reader of the pair lists
-
-    pairs = read_gt_log(folder / "ETH" / "gt.log")
+    pairs = read_pairs(folder / "ETH" / "gt.log")
     count = max(max(i, j) for i, j, _ in pairs) + 1
     return [np.load(folder / f"cloud_bin_{k}.npy").astype(np.float64) for k in range(count)], pairs
 
