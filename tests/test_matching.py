@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from graphite_features.errors import InvalidArgumentError
-from graphite_features.matching import BLOCK_BYTES, match
+from graphite_features.matching import BLOCK_BYTES, match, match_candidates
 
 
 def reference(a, b, mutual):
@@ -102,3 +102,29 @@ def test_memory_is_bounded_by_blocks():
 def test_bad_input_is_one_clear_error(a, b, message):
     with pytest.raises(InvalidArgumentError, match=message):
         match(a, b)
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_match_candidates_are_the_k_nearest_both_ways_mutual_first(k, monkeypatch):
+    rng = np.random.default_rng(4)
+    a, b = realish(rng, 120), realish(rng, 90)
+    monkeypatch.setattr("graphite_features.matching.BLOCK_BYTES", 8 * 90 * 7)  # blocks of 7 rows
+    got = match_candidates(a, b, k)
+    d = ((a.astype(np.float64)[:, None] - b.astype(np.float64)[None]) ** 2).sum(-1)
+    kth_b, kth_a = np.sort(d, axis=1)[:, k - 1], np.sort(d, axis=0)[k - 1]
+    rows, cols = got[:, 0], got[:, 1]
+    assert got.dtype == np.int32 and len(set(map(tuple, got.tolist()))) == len(got)
+    # every row is within the k nearest of its A row or of its B row, and every A row and B row has its k
+    assert ((d[rows, cols] <= kth_b[rows]) | (d[rows, cols] <= kth_a[cols])).all()
+    assert np.bincount(rows, minlength=120).min() >= k and np.bincount(cols, minlength=90).min() >= k
+    mutual = match(a, b, mutual=True)
+    head = got[:len(mutual)]
+    np.testing.assert_array_equal(head[np.argsort(head[:, 0])], mutual)
+    rest = d[got[len(mutual):, 0], got[len(mutual):, 1]]
+    assert (np.diff(rest) >= 0).all()
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, True])
+def test_match_candidates_refuses_a_bad_k(bad):
+    with pytest.raises(InvalidArgumentError, match="k must be an integer >= 1"):
+        match_candidates(np.ones((3, 4)), np.ones((3, 4)), bad)

@@ -139,6 +139,8 @@ class ExtractorOptions:
         return dataclasses.replace(self, **changes) if changes else self
 
 
+#: ``RegistrationConfig.estimator`` values: Open3D's RANSAC alone, or RANSAC then candidate matches and consensus where its support is weak.
+ESTIMATORS = ("ransac", "consensus")
 #: ``RegistrationConfig.ransac_evaluation_points`` for scoring RANSAC hypotheses on every source point, as Open3D does.
 EVERY_POINT = "all"
 
@@ -174,6 +176,20 @@ class RegistrationConfig:
             the whole cloud (:func:`~graphite_features.pipeline.solve_ransac`). ``"all"``
             (:data:`EVERY_POINT`): every point, as Open3D does.
         edge_length_similarity: ``CorrespondenceCheckerBasedOnEdgeLength``'s threshold.
+        estimator: how the pose comes from the matches. ``"ransac"``: the consistency filter (when
+            on) and Open3D's RANSAC on the mutual matches, then ICP. ``"consensus"``: the same first;
+            where that pose brings fewer than ``weak_support`` of the matches within
+            ``consistency_distance_factor`` voxels (:func:`~graphite_features.pipeline.match_support`),
+            ``match_candidates`` candidates per patch in both directions
+            (:func:`~graphite_features.pipeline.candidate_correspondences`) and the pose with most
+            inliers among them (:func:`~graphite_features.pipeline.solve_consensus`, the RANSAC pose
+            competing), then ICP. Pairs with strong support cost what ``"ransac"`` costs.
+        match_candidates: candidates per patch and direction of the ``"consensus"`` estimator's second stage.
+        weak_support: matches within the consistency distance below which the ``"consensus"``
+            estimator's second stage runs.
+        dense_pass: with ``"consensus"``: the second stage describes each cloud again at the patches
+            a pick of twice as many adds (``graphite_num_seeds`` or ``num_seeds``), and matches all of
+            them; about doubles the time of the pairs it runs on.
     """
 
     normal_radius_factor: float = 2.0
@@ -192,15 +208,23 @@ class RegistrationConfig:
     confidence: float = 0.999
     ransac_evaluation_points: int | str = 2000
     edge_length_similarity: float = 0.9
+    estimator: str = "ransac"
+    match_candidates: int = 1
+    weak_support: int = 30
+    dense_pass: bool = False
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if v is None and f.name in ("patch_radius_factor", "graphite_radius_scales"):
                 continue
-            if f.name == "consistency_filter":
+            if f.name in ("consistency_filter", "dense_pass"):
                 if not isinstance(v, bool):
-                    raise InvalidArgumentError(f"RegistrationConfig.consistency_filter must be True or False, got {v!r}")
+                    raise InvalidArgumentError(f"RegistrationConfig.{f.name} must be True or False, got {v!r}")
+                continue
+            if f.name == "estimator":
+                if v not in ESTIMATORS:
+                    raise InvalidArgumentError(f"RegistrationConfig.estimator must be one of {ESTIMATORS}, got {v!r}")
                 continue
             if f.name == "ransac_evaluation_points":
                 if v != EVERY_POINT and (isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1):
@@ -212,7 +236,7 @@ class RegistrationConfig:
                     raise InvalidArgumentError(f"RegistrationConfig.graphite_radius_scales must be a tuple, got {v!r}")
                 check_radius_scales(f"RegistrationConfig.{f.name}", v)
                 continue
-            if isinstance(v, int) and not isinstance(v, bool):
+            if (isinstance(v, int) and not isinstance(v, bool)) or f.name in ("match_candidates", "weak_support"):
                 check_positive_int(f"RegistrationConfig.{f.name}", v)
             else:
                 check_positive(f"RegistrationConfig.{f.name}", v)

@@ -63,22 +63,42 @@ def consistent_correspondences(source_points: np.ndarray, target_points: np.ndar
     pool = np.arange(count)
     if count > MAX_CORRESPONDENCES:
         pool = np.sort(np.random.default_rng(seed).choice(count, MAX_CORRESPONDENCES, replace=False))
-    ps, qs = src[pool].astype(np.float32), tgt[pool].astype(np.float32)
+    poses = seed_hypotheses(src[pool], tgt[pool], distance, seed_ratio=seed_ratio, first_set=first_set, second_set=second_set)
+    best = poses[int(np.argmax((pose_residuals(poses, src, tgt) < distance).sum(axis=1)))]
+    best = refine_pose(best, src, tgt, distance)
+    inliers = np.linalg.norm(src @ best[:3, :3].T + best[:3, 3] - tgt, axis=1) < distance
+    return ConsistencyResult(best, inliers)
+
+
+def seed_hypotheses(source_points: np.ndarray, target_points: np.ndarray, distance: float, *, seed_ratio: float = 0.2,
+                    first_set: int = 30, second_set: int = 20) -> np.ndarray:
+    """One pose per seed correspondence, fitted to the consensus set grown around it (SC2-PCR's hypotheses).
+
+    Args:
+        source_points, target_points: (K, 3) float, the two ends of K correspondences (K >= 1), every
+            pair of them compared (K x K matrices: keep K to a few thousand).
+        distance, seed_ratio, first_set, second_set: as :func:`consistent_correspondences`.
+
+    Returns:
+        (S, 4, 4) float64 poses mapping source points onto target points, S <= max(1, K * seed_ratio),
+        the best-supported seed's first.
+    """
+    ps, qs = np.asarray(source_points).astype(np.float32), np.asarray(target_points).astype(np.float32)
+    count = len(ps)
     src_dist = _pairwise(ps)
     cross = np.abs(src_dist - _pairwise(qs))
     d2 = np.float32(distance) ** 2
     soft = np.clip(1.0 - cross * cross / d2, 0.0, None)
     hard = (cross < distance).astype(np.float32)
     tight = (cross < distance / 2).astype(np.float32)
-    seeds = _seed_correspondences(soft, src_dist, distance, max(1, int(len(pool) * seed_ratio)))
-    second_order = (tight[seeds] @ tight) * hard[seeds]  # (S, K'): correspondences compatible with seed and each
-    poses = _seed_poses(seeds, second_order, cross, ps, qs, distance, min(first_set, len(pool)),
-                        min(second_set, len(pool)))
-    residual = np.linalg.norm(src @ poses[:, :3, :3].transpose(0, 2, 1) + poses[:, None, :3, 3] - tgt, axis=2)
-    best = poses[int(np.argmax((residual < distance).sum(axis=1)))]
-    best = _refine(best, src, tgt, distance)
-    inliers = np.linalg.norm(src @ best[:3, :3].T + best[:3, 3] - tgt, axis=1) < distance
-    return ConsistencyResult(best, inliers)
+    seeds = _seed_correspondences(soft, src_dist, distance, max(1, int(count * seed_ratio)))
+    second_order = (tight[seeds] @ tight) * hard[seeds]  # (S, K): correspondences compatible with seed and each
+    return _seed_poses(seeds, second_order, cross, ps, qs, distance, min(first_set, count), min(second_set, count))
+
+
+def pose_residuals(poses: np.ndarray, source_points: np.ndarray, target_points: np.ndarray) -> np.ndarray:
+    """(P, K) distances between each pose's image of the K source points (K, 3) and their targets (K, 3)."""
+    return np.linalg.norm(source_points @ poses[:, :3, :3].transpose(0, 2, 1) + poses[:, None, :3, 3] - target_points, axis=2)
 
 
 def _pairwise(points: np.ndarray) -> np.ndarray:
@@ -152,8 +172,9 @@ def weighted_rigid_transforms(source: np.ndarray, target: np.ndarray, weights: n
     return poses
 
 
-def _refine(pose: np.ndarray, src: np.ndarray, tgt: np.ndarray, distance: float) -> np.ndarray:
-    """Refit ``pose`` to its inliers (weights 1 / (1 + (r / d)^2)) until their count stops changing."""
+def refine_pose(pose: np.ndarray, src: np.ndarray, tgt: np.ndarray, distance: float) -> np.ndarray:
+    """Refit ``pose`` (4, 4) to its inliers among the correspondences ``src`` -> ``tgt`` (K, 3) (weights
+    1 / (1 + (r / d)^2), r < d = ``distance``) until their count stops changing; fewer than 3 inliers: unchanged."""
     previous = -1
     for _ in range(REFINE_ITERATIONS):
         residual = np.linalg.norm(src @ pose[:3, :3].T + pose[:3, 3] - tgt, axis=1)

@@ -98,3 +98,60 @@ def _nearest(a: np.ndarray, b: np.ndarray, both: bool) -> tuple[np.ndarray, np.n
             better = v < col_best  # strict: an earlier block keeps a tie
             col_best[better], col_arg[better] = v[better], i[better] + s
     return ab, col_arg
+
+
+def match_candidates(features_a, features_b, k: int = 1) -> np.ndarray:
+    """Several candidate matches per descriptor: the ``k`` nearest B rows of every A row and the ``k``
+    nearest A rows of every B row, each pair once, best first.
+
+    A robust estimator that checks matches against each other (:mod:`graphite_features.consensus`)
+    finds more correct matches here than among the mutual nearest neighbours alone, which keep one
+    match per descriptor at most and drop a correct one whenever another descriptor is nearer.
+
+    Args:
+        features_a: (N, D) array, Open3D ``Feature`` or ``GraphiteFeatures``.
+        features_b: (M, D), same kinds.
+        k: candidates per descriptor in each direction (>= 1); k = 1 gives the union of the two
+            one-way nearest-neighbour matchings.
+
+    Returns:
+        (K, 2) int32 rows (index into A, index into B): the mutual nearest neighbours first (as
+        :func:`match` finds them), then the rest by increasing descriptor distance.
+
+    Raises:
+        InvalidArgumentError: as :func:`match`, or k < 1.
+    """
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise InvalidArgumentError(f"k must be an integer >= 1, got {k!r}")
+    a = _as_descriptor_array(features_a, "features_a")
+    b = _as_descriptor_array(features_b, "features_b")
+    if a.shape[1] != b.shape[1]:
+        raise InvalidArgumentError(f"descriptor dimensions differ: features_a has {a.shape[1]}, features_b has {b.shape[1]}")
+    a64, b64 = a.astype(np.float32).astype(np.float64), b.astype(np.float32).astype(np.float64)
+    ab, ba = _nearest(a64, b64, both=True)
+    if k == 1:
+        near_b, near_a = ab[:, None], ba[:, None]
+    else:
+        near_b, near_a = _k_nearest(a64, b64, min(int(k), len(b64))), _k_nearest(b64, a64, min(int(k), len(a64)))
+    rows = np.concatenate([np.stack([np.repeat(np.arange(len(a64)), near_b.shape[1]), near_b.ravel()], axis=1),
+                           np.stack([near_a.ravel(), np.repeat(np.arange(len(b64)), near_a.shape[1])], axis=1)])
+    keys = np.unique(rows[:, 0] * len(b64) + rows[:, 1])
+    i, j = keys // len(b64), keys % len(b64)
+    distance = np.einsum("ij,ij->i", a64[i] - b64[j], a64[i] - b64[j])
+    mutual = (ab[i] == j) & (ba[j] == i)
+    order = np.lexsort((distance, ~mutual))  # mutual first, then by distance; ties keep (A, B) order
+    return np.ascontiguousarray(np.stack([i[order], j[order]], axis=1), dtype=np.int32)
+
+
+def _k_nearest(a: np.ndarray, b: np.ndarray, k: int) -> np.ndarray:
+    """(N, k) indices into B of the k nearest B rows of every A row (float64 inputs), over blocks of A rows."""
+    b_sq = np.einsum("ij,ij->i", b, b)
+    step = max(1, BLOCK_BYTES // (8 * len(b)))
+    out = np.empty((len(a), k), dtype=np.int64)
+    bt = np.ascontiguousarray(b.T)
+    for s in range(0, len(a), step):
+        d = a[s:s + step] @ bt
+        d *= -2.0
+        d += b_sq
+        out[s:s + len(d)] = np.argpartition(d, k - 1, axis=1)[:, :k]
+    return out

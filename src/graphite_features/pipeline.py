@@ -11,6 +11,11 @@ results::
     corres = filter_consistent(src_d, tgt_d, corres, 4 * voxel)        # the consistent ones (config switch)
     result = solve_ransac(src_d, tgt_d, corres, 1.5 * voxel)          # Open3D correspondence RANSAC
     result = refine_icp(src_d, tgt_d, result.transformation, voxel)   # point-to-plane ICP
+
+``RegistrationConfig(estimator="consensus")`` goes on where the RANSAC pose has few inliers among
+the matches (``match_support``): several candidates per patch (``candidate_correspondences``),
+optionally from a second pass with twice the patches, and the pose with most inliers among them
+(``solve_consensus``), then ICP (see :func:`~graphite_features.registration.register_described`).
 """
 
 from __future__ import annotations
@@ -23,11 +28,12 @@ import numpy as np
 import open3d as o3d
 
 from .config import EVERY_POINT, RegistrationConfig
+from .consensus import ConsensusResult, FreeSpace, consensus_pose
 from .consistency import consistent_correspondences
 from .errors import GraphiteWarning, InvalidArgumentError, check_positive
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
 from .io.conversion import PointSet, as_point_set, estimate_normals, orient_normals, to_legacy_point_cloud
-from .matching import match
+from .matching import match, match_candidates
 from .patches import select_seeds
 
 reg = o3d.pipelines.registration
@@ -124,15 +130,15 @@ def check_describe_options(features, min_score: float | None, anchor: str) -> No
 
 
 def pick_seeds(ps: PointSet, features: GraphiteExtractor | str, *, config: RegistrationConfig | None = None,
-               seed: int = 0) -> np.ndarray:
+               seed: int = 0, scale: int = 1) -> np.ndarray:
     """The points of a prepared cloud ``register`` describes: the extractor's ``num_seeds`` by its
     ``seed_method``, or ``config.num_seeds`` farthest points for ``"fpfh"`` (every point of a
-    smaller cloud); ``seed`` seeds the choice. Returns (S,) int64 indices into ``ps.points``."""
+    smaller cloud), times ``scale``; ``seed`` seeds the choice. Returns (S,) int64 indices into ``ps.points``."""
     if isinstance(features, str):
         count, method = (config or RegistrationConfig()).num_seeds, "fps"
     else:
         count, method = features.options.num_seeds, features.options.seed_method
-    return select_seeds(ps.points, None, default_count=count, method=method, rng_seed=seed)
+    return select_seeds(ps.points, None, default_count=count * int(scale), method=method, rng_seed=seed)
 
 
 def describe_cloud(ps: PointSet, seeds: np.ndarray, *, features: GraphiteExtractor | str, voxel_size: float,
@@ -214,6 +220,82 @@ def match_correspondences(source_descriptors: np.ndarray, source_indices: np.nda
     if len(pairs) < MIN_CORRESPONDENCES:
         raise RegistrationFailed(f"{len(pairs)} correspondences ({MIN_CORRESPONDENCES} needed)")
     return np.ascontiguousarray(np.stack([source_indices[pairs[:, 0]], target_indices[pairs[:, 1]]], axis=1), dtype=np.int32)
+
+
+def candidate_correspondences(source_descriptors: np.ndarray, source_indices: np.ndarray, target_descriptors: np.ndarray,
+                              target_indices: np.ndarray, *, k: int = 1) -> np.ndarray:
+    """Several candidate matches per descriptor as point correspondences, best first, for :func:`solve_consensus`.
+
+    Args:
+        source_descriptors, target_descriptors, source_indices, target_indices: as
+            :func:`match_correspondences`.
+        k: the k nearest target descriptors of every source descriptor and the k nearest source
+            descriptors of every target descriptor (:func:`~graphite_features.matching.match_candidates`).
+
+    Returns:
+        (K, 2) int32 rows (source point index, target point index): the mutual nearest neighbours
+        first, then the rest by increasing descriptor distance.
+
+    Raises:
+        RegistrationFailed: fewer than 3 descriptors on a side.
+    """
+    if len(source_descriptors) < MIN_CORRESPONDENCES or len(target_descriptors) < MIN_CORRESPONDENCES:
+        raise RegistrationFailed(f"{len(source_descriptors)} source and {len(target_descriptors)} target descriptors "
+                                 f"({MIN_CORRESPONDENCES} needed in each)")
+    pairs = match_candidates(source_descriptors, target_descriptors, k)
+    return np.ascontiguousarray(np.stack([source_indices[pairs[:, 0]], target_indices[pairs[:, 1]]], axis=1), dtype=np.int32)
+
+
+def match_support(source, target, correspondences: np.ndarray, transformation, distance: float) -> int:
+    """How many correspondences (K, 2) the pose (4, 4) brings within ``distance``: its inlier support.
+
+    Args:
+        source, target: prepared PointSets, legacy Open3D clouds or (N, 3) arrays.
+        correspondences: (K, 2) int (source point index, target point index).
+        transformation: (4, 4) pose mapping source into target.
+        distance: inlier distance in the clouds' units.
+    """
+    corres = np.asarray(correspondences)
+    pose = np.asarray(transformation, dtype=np.float64)
+    moved = _points(source)[corres[:, 0]] @ pose[:3, :3].T + pose[:3, 3]
+    return int((np.linalg.norm(moved - _points(target)[corres[:, 1]], axis=1) < distance).sum())
+
+
+def solve_consensus(source, target, correspondences: np.ndarray, distance: float, *, viewpoints=(None, None),
+                    priors=None) -> ConsensusResult:
+    """The pose with the most inliers among candidate correspondences, checked against the sensors' free space.
+
+    :func:`~graphite_features.consensus.consensus_pose` on the correspondences' points: a
+    hypothesis per seed correspondence of the first :data:`~graphite_features.consensus.MAX_POOL`
+    rows, plus ``priors``; the best few refitted; the one with most inliers within ``distance``
+    wins, passing over those that put more than a tenth of either cloud in front of the other
+    sensor's surfaces when both sensors are given (:class:`~graphite_features.consensus.FreeSpace`).
+
+    Args:
+        source, target: prepared PointSets, legacy Open3D clouds or (N, 3) arrays.
+        correspondences: (K, 2) int (source point index, target point index), K >= 3, best first
+            (as :func:`candidate_correspondences` orders them).
+        distance: compatibility and inlier distance in the clouds' units.
+        viewpoints: (source's, target's) sensor position (3,) in each cloud's frame, or None; the
+            free-space check needs both.
+        priors: optional (P, 4, 4) poses that compete with the hypotheses.
+
+    Returns:
+        :class:`~graphite_features.consensus.ConsensusResult` (transformation, inliers over the
+        K rows, support).
+
+    Raises:
+        RegistrationFailed: fewer than 3 correspondences.
+    """
+    corres = np.asarray(correspondences)
+    if len(corres) < MIN_CORRESPONDENCES:
+        raise RegistrationFailed(f"{len(corres)} correspondences ({MIN_CORRESPONDENCES} needed)")
+    src, tgt = _points(source), _points(target)
+    distance = check_positive("distance", distance)
+    free = None
+    if viewpoints[0] is not None and viewpoints[1] is not None:
+        free = FreeSpace(src, viewpoints[0], tgt, viewpoints[1], cell=distance / 2, margin=distance)
+    return consensus_pose(src[corres[:, 0]], tgt[corres[:, 1]], distance, priors=priors, free_space=free)
 
 
 def filter_consistent(source, target, correspondences: np.ndarray, distance: float, *, seed: int = 0) -> np.ndarray:

@@ -19,18 +19,21 @@ from .bundled import MODEL_NAMES, is_model_name
 from .config import RegistrationConfig
 from .errors import GraphiteWarning, InvalidArgumentError, check_positive, check_viewpoint
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
-from .io.conversion import as_point_set
+from .io.conversion import PointSet, as_point_set, to_legacy_point_cloud
 from .patches import point_spacing
 from .pipeline import (
     RegistrationFailed,
     TooFewPointsError,
+    candidate_correspondences,
     check_describe_options,
     describe_cloud,
     filter_consistent,
     match_correspondences,
+    match_support,
     pick_seeds,
     prepare_cloud,
     refine_icp,
+    solve_consensus,
     solve_ransac,
 )
 from .threads import limit_threads, one_thread_workers, resolve_num_threads
@@ -102,8 +105,8 @@ def _check_voxel_units(voxel: float, given: bool, clouds: dict[str, np.ndarray])
                 f"the units of voxel_size{'' if given else ' and in the same units'}?", GraphiteWarning, stacklevel=3)
 
 
-def _failed_result(message: str) -> reg.RegistrationResult:
-    warnings.warn(message, GraphiteWarning, stacklevel=3)
+def _failed_result(message: str, stacklevel: int = 3) -> reg.RegistrationResult:
+    warnings.warn(message, GraphiteWarning, stacklevel=stacklevel)
     return reg.RegistrationResult()  # identity, fitness 0: the documented failure signal
 
 
@@ -317,23 +320,109 @@ def register(
     common = dict(features=describer, voxel_size=voxel, config=cfg, min_score=min_score, anchor=anchor)
     report = progress or (lambda stage, done, total: None)
     (desc_s, kp_s), (desc_t, kp_t) = _describe_both((src_d, tgt_d), (seeds_s, seeds_t), sensors, common, report, threads)
+    if min_score is not None and (len(desc_s) < 3 or len(desc_t) < 3):
+        return _failed_result(f"registration failed: {len(desc_s)} source and {len(desc_t)} target patches have a score "
+                              f"above min_score={min_score} (3 needed in each); lower min_score")
+
+    def more():
+        with limit_threads(threads, open3d=True):
+            extra = [np.setdiff1d(pick_seeds(cloud, describer, config=cfg, seed=seed + k, scale=2), first)
+                     for k, (cloud, first) in enumerate(((src_d, seeds_s), (tgt_d, seeds_t)))]
+        return _describe_both((src_d, tgt_d), extra, sensors, common, report, threads)
+
     with limit_threads(threads, open3d=True):
-        if min_score is not None and (len(desc_s) < 3 or len(desc_t) < 3):
-            return _failed_result(f"registration failed: {len(desc_s)} source and {len(desc_t)} target patches have a score "
-                                  f"above min_score={min_score} (3 needed in each); lower min_score")
+        return _solve((src_d, tgt_d), ((desc_s, kp_s), (desc_t, kp_t)), voxel, cfg, seed=seed, icp=icp, mutual=mutual_filter,
+                      sensors=_sensors((src_d, tgt_d), sensors), more=more, report=report)
+
+
+def register_described(source, target, source_features, target_features, voxel_size: float, *, more=None, icp: bool = True,
+                       seed: int = 0, mutual_filter: bool = True, viewpoint=None, config: RegistrationConfig | None = None,
+                       num_threads: int | None = None, progress: Progress | None = None) -> reg.RegistrationResult:
+    """:func:`register`'s stages after describing: matches, the estimator, ICP.
+
+    For clouds already prepared and described with the stages of :mod:`graphite_features.pipeline`
+    (``prepare_cloud``, ``pick_seeds``, ``describe_cloud``) as ``register`` prepares and describes
+    them, this returns ``register``'s result exactly: a benchmark or a custom describer calls it to
+    run the estimator on descriptors it keeps.
+
+    Args:
+        source, target: PointSets from :func:`~graphite_features.pipeline.prepare_cloud`.
+        source_features, target_features: ``(descriptors (S, D), point indices (S,))`` of each cloud,
+            as :func:`~graphite_features.pipeline.describe_cloud` returns them.
+        voxel_size: the voxel they were prepared with, in their units.
+        more: with ``config.dense_pass``: a callable returning the second pass's
+            ``((descriptors, indices), (descriptors, indices))`` of the source and the target (the
+            patches a pick of twice as many adds, as ``register`` describes them); None: no second pass.
+        icp, seed, mutual_filter, viewpoint, config, num_threads, progress: as :func:`register`
+            (``viewpoint`` places the sensors for the consensus estimator's free-space check only;
+            None: each cloud's own ``viewpoint``, if it carries one).
+
+    Returns:
+        As :func:`register`.
+
+    Raises:
+        InvalidArgumentError: clouds that are not prepared PointSets, or features whose shapes do not fit.
+    """
+    cfg = config or RegistrationConfig()
+    voxel = check_positive("voxel_size", voxel_size)
+    for name, cloud in (("source", source), ("target", target)):
+        if not isinstance(cloud, PointSet) or cloud.normals is None:
+            raise InvalidArgumentError(f"{name} must be a PointSet from prepare_cloud (points and normals), got {type(cloud).__name__}")
+    described = []
+    for name, cloud, features in (("source", source, source_features), ("target", target, target_features)):
         try:
-            corres = match_correspondences(desc_s, kp_s, desc_t, kp_t, mutual=mutual_filter)
-        except RegistrationFailed as exc:
-            return _failed_result(f"registration failed: {exc}")
-        if cfg.consistency_filter:
-            corres = filter_consistent(src_d, tgt_d, corres, cfg.consistency_distance_factor * voxel, seed=seed)
-        report("RANSAC", 0, 1)
-        result = solve_ransac(src_d, tgt_d, corres, cfg.ransac_distance_factor * voxel, config=cfg, seed=seed)
-        report("RANSAC", 1, 1)
-        if icp:
-            report("ICP", 0, 1)
-            result = refine_icp(src_d, tgt_d, result.transformation, cfg.icp_distance_factor * voxel, seed=seed)
-            report("ICP", 1, 1)
-        if is_unregistered(result.transformation, result.fitness, voxel):
-            warnings.warn(failure_message(result.fitness, voxel), GraphiteWarning, stacklevel=2)
-        return result
+            desc, idx = (np.asarray(a) for a in features)
+        except (TypeError, ValueError):
+            raise InvalidArgumentError(f"{name}_features must be (descriptors, indices), got {type(features).__name__}") from None
+        if desc.ndim != 2 or idx.shape != (len(desc),) or not np.issubdtype(idx.dtype, np.integer) or (
+                len(idx) and (idx.min() < 0 or idx.max() >= len(cloud.points))):
+            raise InvalidArgumentError(f"{name}_features must be descriptors (S, D) and S point indices into the {name}, got "
+                                       f"shapes {desc.shape} and {idx.shape}")
+        described.append((desc, idx))
+    report = progress or (lambda stage, done, total: None)
+    with limit_threads(resolve_num_threads(num_threads), open3d=True):
+        return _solve((source, target), described, voxel, cfg, seed=int(seed), icp=icp, mutual=bool(mutual_filter),
+                      sensors=_sensors((source, target), _viewpoints(viewpoint)), more=more, report=report)
+
+
+def _sensors(clouds, given) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Each cloud's sensor position: the one given, else the one it carries, else None."""
+    return tuple(g if g is not None else (None if c.viewpoint is None else np.asarray(c.viewpoint, dtype=np.float64))
+                 for c, g in zip(clouds, given))
+
+
+def _solve(clouds, described, voxel: float, cfg: RegistrationConfig, *, seed: int, icp: bool, mutual: bool, sensors,
+           more, report) -> reg.RegistrationResult:
+    """Match, estimate (RANSAC; with the consensus estimator, candidates and consensus where RANSAC's support is weak), ICP."""
+    src_d, tgt_d = clouds
+    (desc_s, kp_s), (desc_t, kp_t) = described
+    try:
+        matches = match_correspondences(desc_s, kp_s, desc_t, kp_t, mutual=mutual)
+    except RegistrationFailed as exc:
+        return _failed_result(f"registration failed: {exc}", stacklevel=4)
+    corres = matches
+    if cfg.consistency_filter:
+        corres = filter_consistent(src_d, tgt_d, matches, cfg.consistency_distance_factor * voxel, seed=seed)
+    report("RANSAC", 0, 1)
+    result = solve_ransac(src_d, tgt_d, corres, cfg.ransac_distance_factor * voxel, config=cfg, seed=seed)
+    report("RANSAC", 1, 1)
+    distance = cfg.consistency_distance_factor * voxel
+    if cfg.estimator == "consensus" and match_support(src_d, tgt_d, matches, result.transformation, distance) < cfg.weak_support:
+        report("consensus", 0, 1)
+        if cfg.dense_pass and more is not None:
+            (more_s, more_kp_s), (more_t, more_kp_t) = more()
+            desc_s, kp_s = np.concatenate([desc_s, more_s]), np.concatenate([kp_s, more_kp_s])
+            desc_t, kp_t = np.concatenate([desc_t, more_t]), np.concatenate([kp_t, more_kp_t])
+        candidates = candidate_correspondences(desc_s, kp_s, desc_t, kp_t, k=cfg.match_candidates)
+        found = solve_consensus(src_d, tgt_d, candidates, distance, viewpoints=sensors,
+                                priors=np.asarray(result.transformation)[None])
+        result = reg.evaluate_registration(to_legacy_point_cloud(src_d.points), to_legacy_point_cloud(tgt_d.points),
+                                           cfg.ransac_distance_factor * voxel, found.transformation)
+        report("consensus", 1, 1)
+    if icp:
+        report("ICP", 0, 1)
+        result = refine_icp(src_d, tgt_d, result.transformation, cfg.icp_distance_factor * voxel, seed=seed)
+        report("ICP", 1, 1)
+    if is_unregistered(result.transformation, result.fitness, voxel):
+        warnings.warn(failure_message(result.fitness, voxel), GraphiteWarning, stacklevel=3)
+    return result
