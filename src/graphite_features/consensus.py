@@ -137,12 +137,10 @@ def consensus_pose(source_points: np.ndarray, target_points: np.ndarray, distanc
     refined = [refine_pose(poses[k], src, tgt, distance) for k in chosen]
     refined_inliers = [np.linalg.norm(src @ p[:3, :3].T + p[:3, 3] - tgt, axis=1) < distance for p in refined]
     counts = np.array([m.sum() for m in refined_inliers])
-    allowed = np.ones(len(refined), dtype=bool)
-    if free_space is not None:
-        allowed = np.array([free_space.violation(p) <= MAX_FREE_SPACE_VIOLATION for p in refined])
-        if not allowed.any():
-            allowed[:] = True
-    best = int(np.argmax(np.where(allowed, counts, -1)))
+    order = np.argsort(-counts, kind="stable")
+    best = int(order[0])
+    if free_space is not None:  # the best-supported hypothesis that keeps to the free space (checked best first)
+        best = next((int(k) for k in order if free_space.violation(refined[k]) <= MAX_FREE_SPACE_VIOLATION), best)
     return ConsensusResult(refined[best], refined_inliers[best], int(counts[best]))
 
 

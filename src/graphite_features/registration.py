@@ -416,12 +416,16 @@ def _solve(clouds, described, voxel: float, cfg: RegistrationConfig, *, seed: in
         candidates = candidate_correspondences(desc_s, kp_s, desc_t, kp_t, k=cfg.match_candidates)
         found = solve_consensus(src_d, tgt_d, candidates, distance, viewpoints=sensors,
                                 priors=np.asarray(result.transformation)[None])
-        result = reg.evaluate_registration(to_legacy_point_cloud(src_d.points), to_legacy_point_cloud(tgt_d.points),
-                                           cfg.ransac_distance_factor * voxel, found.transformation)
         report("consensus", 1, 1)
+        if not icp:  # ICP starts from the pose alone; without it the pose is scored here
+            result = reg.evaluate_registration(to_legacy_point_cloud(src_d.points), to_legacy_point_cloud(tgt_d.points),
+                                               cfg.ransac_distance_factor * voxel, found.transformation)
+        pose = found.transformation
+    else:
+        pose = result.transformation
     if icp:
         report("ICP", 0, 1)
-        result = refine_icp(src_d, tgt_d, result.transformation, cfg.icp_distance_factor * voxel, seed=seed)
+        result = refine_icp(src_d, tgt_d, pose, cfg.icp_distance_factor * voxel, seed=seed)
         report("ICP", 1, 1)
     if is_unregistered(result.transformation, result.fitness, voxel):
         warnings.warn(failure_message(result.fitness, voxel), GraphiteWarning, stacklevel=3)
