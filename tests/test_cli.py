@@ -349,3 +349,7 @@ def test_register_consistency_filter_flag_turns_the_filter_on_and_off(capsys, mo
     run(capsys, "register", src, ref, "--no-mutual-filter", "-q")
     assert [c["config"].consistency_filter for c in calls[:2]] == [True, False] and calls[2]["config"] is None
     assert [c.get("mutual_filter") for c in calls] == [None, True, False]  # not given: register's default
+    run(capsys, "register", src, ref, "--estimator", "ransac", "-q")
+    assert calls[3]["config"].estimator == "ransac"
+    status, _, err = run(capsys, "register", src, ref, "--estimator", "magic")
+    assert status != 0 and "invalid choice" in err

@@ -1,13 +1,21 @@
-"""The consensus estimator: the few consistent candidates win, rows past the pool and prior poses count,
-and the sensors' free space turns down a pose that moves walls into the room."""
+"""The consensus estimator: the few consistent candidates win (where RANSAC with the same budget does
+not), rows past the pool and prior poses count, the sensors' free space turns down a pose that moves
+walls into the room, and bad input is refused."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from graphite_features import consensus
+from graphite_features import RegistrationConfig, consensus
 from graphite_features.consensus import FreeSpace, consensus_pose
-from graphite_features.pipeline import RegistrationFailed, candidate_correspondences, match_support, solve_consensus
+from graphite_features.errors import InvalidArgumentError
+from graphite_features.pipeline import (
+    RegistrationFailed,
+    candidate_correspondences,
+    match_support,
+    solve_consensus,
+    solve_ransac,
+)
 
 
 def _pose(rotation_deg=(20.0, -10.0, 35.0), translation=(0.4, -0.3, 0.2)) -> np.ndarray:
@@ -112,3 +120,56 @@ def test_the_pipeline_stages_map_indices_count_support_and_refuse_too_few():
         solve_consensus(src, tgt, pairs[:2], 0.1)
     with pytest.raises(RegistrationFailed, match="descriptors"):
         candidate_correspondences(desc_s[:2], idx_s[:2], desc_t, idx_t)
+
+
+def _heavy_outlier_case(seed=5, count=1500, inliers=45):
+    """A 3 m cloud, its moved copy, and ``count`` correspondences of which ``inliers`` (3 %) are right."""
+    rng = np.random.default_rng(seed)
+    pose = _pose((40.0, 15.0, -25.0), (0.8, -0.4, 0.3))
+    source = rng.uniform(0.0, 3.0, (4000, 3))
+    target = _move(pose, source) + rng.normal(0.0, 0.005, source.shape)
+    rows = np.stack([rng.choice(len(source), count, replace=False), rng.integers(0, len(target), count)], axis=1)
+    right = rng.choice(count, inliers, replace=False)
+    rows[right, 1] = rows[right, 0]
+    return source, target, rows, pose
+
+
+def test_the_stage_recovers_the_pose_from_three_percent_right_matches_where_ransac_with_its_budget_does_not():
+    """Same matches, same distance; RANSAC may draw as many hypotheses as the stage grows (a fifth of the pool)."""
+    source, target, rows, pose = _heavy_outlier_case()
+    found = solve_consensus(source, target, rows, 0.1)
+    angle, shift = _errors(found.transformation, pose)
+    assert angle < 1.0 and shift < 0.02 and found.support >= 45
+    budget = int(min(len(rows), consensus.MAX_POOL) * consensus.SEED_RATIO)
+    ransac = solve_ransac(source, target, rows, 0.1, config=RegistrationConfig(max_iteration=budget))
+    ransac_angle, ransac_shift = _errors(np.asarray(ransac.transformation), pose)
+    assert ransac_angle >= angle and ransac_shift >= shift
+    assert not (ransac_angle < 15.0 and ransac_shift < 0.3)  # a failure by the benchmark's rule
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda s, t, r: solve_consensus(s, t, r[:, 0], 0.1), r"correspondences must be \(K, 2\) integer"),
+    (lambda s, t, r: solve_consensus(s, t, r.astype(float), 0.1), r"correspondences must be \(K, 2\) integer"),
+    (lambda s, t, r: solve_consensus(s, t, r + len(s), 0.1), "index past the clouds"),
+    (lambda s, t, r: solve_consensus(s, t, -r, 0.1), "index past the clouds"),
+    (lambda s, t, r: solve_consensus(s, t, r, 0.0), "distance"),
+    (lambda s, t, r: solve_consensus(s, t, r, 0.1, viewpoints=(0.0, 0.0, 0.0)), "viewpoints must be a pair"),
+    (lambda s, t, r: solve_consensus(s, t, r, 0.1, viewpoints=((0, 0), None)), r"viewpoints\[0\]"),
+    (lambda s, t, r: solve_consensus(s, t, r, 0.1, priors=np.eye(3)[None]), "priors"),
+    (lambda s, t, r: consensus_pose(s[:10], t[:9], 0.1), r"\(K, 3\) with K >= 3"),
+    (lambda s, t, r: consensus_pose(s[:2], t[:2], 0.1), r"\(K, 3\) with K >= 3"),
+    (lambda s, t, r: consensus_pose(np.full((5, 3), np.nan), t[:5], 0.1), "NaN or inf"),
+    (lambda s, t, r: consensus_pose(s[:10], t[:10], -1.0), "distance"),
+    (lambda s, t, r: FreeSpace(s[:, :2], np.zeros(3), t, np.zeros(3), cell=0.1, margin=0.1), "source must be"),
+    (lambda s, t, r: FreeSpace(s, np.zeros(2), t, np.zeros(3), cell=0.1, margin=0.1), "source_sensor"),
+    (lambda s, t, r: FreeSpace(s, np.zeros(3), t, np.zeros(3), cell=0.0, margin=0.1), "cell"),
+    (lambda s, t, r: match_support(s, t, r, np.eye(3), 0.1), "transformation"),
+    (lambda s, t, r: match_support(s, t, r[:, :1], np.eye(4), 0.1), "correspondences must be"),
+    (lambda s, t, r: candidate_correspondences(np.ones((5, 4)), np.arange(4), np.ones((5, 4)), np.arange(5)),
+     "source_indices must be one integer index per descriptor"),
+    (lambda s, t, r: candidate_correspondences(np.ones((5, 4)), np.arange(5), np.ones((5, 4)), np.arange(5), k=0), "k must be"),
+])
+def test_the_stage_refuses_bad_input(call, message):
+    source, target, rows, _ = _heavy_outlier_case(count=50, inliers=10)
+    with pytest.raises(InvalidArgumentError, match=message):
+        call(source, target, rows)

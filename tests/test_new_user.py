@@ -96,9 +96,10 @@ def test_cli_prints_the_voxel_size_used(capsys, pair_files, pair):
 
 def test_near_identity_with_no_fitness_is_a_failure(pair):
     src, ref = pair
-    far = ref + np.array([5.0, 0.0, 0.0])  # no overlap at the identity, and RANSAC can accept nothing
+    far = ref + np.array([5.0, 0.0, 0.0])  # no overlap at the identity, and RANSAC (alone) can accept nothing
+    config = gf.RegistrationConfig(ransac_distance_factor=1e-6, consistency_filter=False, estimator="ransac")
     with pytest.warns(gf.GraphiteWarning, match="registration failed: fitness 0.0000 with a near-identity motion"):
-        result = gf.register(src, far, 0.025, features="fpfh", config=gf.RegistrationConfig(ransac_distance_factor=1e-6, consistency_filter=False))
+        result = gf.register(src, far, 0.025, features="fpfh", config=config)
     assert is_unregistered(result, result.fitness, 0.025)
     verdict = gf.assess_registration(src, far, result, 0.025)
     assert not verdict.success and "near-identity" in verdict.reason
@@ -304,7 +305,7 @@ def test_register_reports_progress_within_stages(pair):
     gf.register(src, ref, 0.025, features="fpfh", config=gf.RegistrationConfig(max_iteration=2000, num_seeds=500),
                 progress=lambda *a: calls.append(a))
     stages = list(dict.fromkeys(stage for stage, _, _ in calls))
-    assert stages == ["describing source", "describing target", "RANSAC", "ICP"]
+    assert stages == ["describing source", "describing target", "RANSAC", "consensus", "ICP"]  # 500 FPFH points: weak support
     for stage in stages:
         done = [(d, t) for s, d, t in calls if s == stage]
         assert done[0][0] == 0 and done[-1][0] == done[-1][1]  # starts at 0, ends full

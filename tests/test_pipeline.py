@@ -8,7 +8,18 @@ import pytest
 import graphite_features as gf
 from graphite_features import pipeline
 from graphite_features.errors import InvalidArgumentError
-from graphite_features.pipeline import describe_cloud, filter_consistent, match_correspondences, pick_seeds, prepare_cloud, refine_icp, solve_ransac
+from graphite_features.pipeline import (
+    candidate_correspondences,
+    describe_cloud,
+    filter_consistent,
+    match_correspondences,
+    match_support,
+    pick_seeds,
+    prepare_cloud,
+    refine_icp,
+    solve_consensus,
+    solve_ransac,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -24,26 +35,34 @@ def object_pair(duck_cloud):
     return src, src @ T[:3, :3].T + T[:3, 3], T
 
 
-def _compose(src, tgt, voxel, features, seed=0, viewpoint=None, icp=True):
-    """register's composition, written out as a caller of the stages writes it."""
-    cfg = gf.RegistrationConfig()
+def _compose(src, tgt, voxel, features, seed=0, viewpoint=None, cfg=None):
+    """register's composition, written out as a caller of the stages writes it (and the pipeline's docstring shows)."""
+    cfg = cfg or gf.RegistrationConfig()
     s, t = prepare_cloud(src, voxel, name="source"), prepare_cloud(tgt, voxel, name="target")
-    described = [describe_cloud(c, pick_seeds(c, features, seed=seed + k), features=features, voxel_size=voxel,
-                                   viewpoint=viewpoint) for k, c in enumerate((s, t))]
-    corres = match_correspondences(*described[0], *described[1])
+    described = [describe_cloud(c, pick_seeds(c, features, config=cfg, seed=seed + k), features=features, voxel_size=voxel,
+                                config=cfg, viewpoint=viewpoint) for k, c in enumerate((s, t))]
+    matches = match_correspondences(*described[0], *described[1])
+    corres = matches
     if cfg.consistency_filter:
-        corres = filter_consistent(s, t, corres, cfg.consistency_distance_factor * voxel, seed=seed)
-    result = solve_ransac(s, t, corres, cfg.ransac_distance_factor * voxel, seed=seed)
-    return refine_icp(s, t, result.transformation, cfg.icp_distance_factor * voxel, seed=seed) if icp else result
+        corres = filter_consistent(s, t, matches, cfg.consistency_distance_factor * voxel, seed=seed)
+    pose = solve_ransac(s, t, corres, cfg.ransac_distance_factor * voxel, config=cfg, seed=seed).transformation
+    distance = cfg.consistency_distance_factor * voxel
+    if cfg.estimator == "consensus" and match_support(s, t, matches, pose, distance) < cfg.weak_support:
+        candidates = candidate_correspondences(*described[0], *described[1], k=cfg.match_candidates)
+        pose = solve_consensus(s, t, candidates, distance, viewpoints=(viewpoint, viewpoint),
+                               priors=np.asarray(pose)[None]).transformation
+    return refine_icp(s, t, pose, cfg.icp_distance_factor * voxel, seed=seed)
 
 
+@pytest.mark.parametrize("estimator", ["consensus", "ransac"])
 @pytest.mark.parametrize("kind", ["graphite", "fpfh"])
-def test_the_stages_composed_give_register_s_result_bit_for_bit(kind, object_pair, object_extractor):
+def test_the_stages_composed_give_register_s_result_bit_for_bit(kind, estimator, object_pair, object_extractor):
     src, tgt, _ = object_pair
     features = object_extractor.replace(num_seeds=120, num_threads=1) if kind == "graphite" else "fpfh"
     viewpoint = (0.0, 0.0, 3.0)
-    composed = _compose(src, tgt, 0.05, features, seed=2, viewpoint=viewpoint)
-    registered = gf.register(src, tgt, 0.05, features=features, seed=2, viewpoint=viewpoint, num_threads=1)
+    cfg = gf.RegistrationConfig(estimator=estimator)
+    composed = _compose(src, tgt, 0.05, features, seed=2, viewpoint=viewpoint, cfg=cfg)
+    registered = gf.register(src, tgt, 0.05, features=features, seed=2, viewpoint=viewpoint, config=cfg, num_threads=1)
     np.testing.assert_array_equal(np.asarray(composed.transformation), np.asarray(registered.transformation))
     assert composed.fitness == registered.fitness
 

@@ -1,5 +1,6 @@
 """register_described gives register's result from descriptors kept outside it (with either estimator and
-the dense pass), refuses what is not prepared, and the benchmark's cached path is register exactly."""
+the dense pass), refuses what is not prepared, the default estimator's consensus stage runs for Graphite and
+FPFH, and the benchmark's cached path is register exactly."""
 
 import dataclasses
 
@@ -88,6 +89,7 @@ def test_the_estimator_options_are_checked(bad, message):
         gf.RegistrationConfig(**bad)
 
 
+@pytest.mark.slow
 def test_the_benchmark_s_cached_path_is_register_on_a_real_pair(tmp_path):
     """Graphite at register's defaults (1500 patches, three radii, sensor at the origin) on one validation pair."""
     from graphite_bench.described import Described
@@ -119,3 +121,20 @@ def test_the_cached_path_is_register_for_fpfh_and_the_dense_consensus(tmp_path, 
     direct = gf.register(np.load(src).astype(np.float64), np.load(tgt).astype(np.float64), 0.025, features=features,
                          viewpoint=(0.0, 0.0, 0.0), config=config, num_threads=1)
     np.testing.assert_array_equal(np.asarray(cached.transformation), np.asarray(direct.transformation))
+
+
+@pytest.mark.parametrize("kind", ["graphite", "fpfh"])
+def test_the_default_estimator_runs_the_consensus_stage_for_both_describers(kind, object_pair, object_extractor):
+    """The default is "consensus"; with every pair's support called weak, its stage runs for Graphite and FPFH
+    alike and registers the pair; "ransac" never runs it."""
+    src, tgt, T = object_pair
+    features = object_extractor.replace(num_seeds=300) if kind == "graphite" else "fpfh"
+    assert gf.RegistrationConfig().estimator == "consensus"
+    for estimator, expected in (("consensus", True), ("ransac", False)):
+        stages = []
+        config = gf.RegistrationConfig(num_seeds=1000, weak_support=ALWAYS, estimator=estimator)
+        result = gf.register(src, tgt, 0.05, features=features, config=config, num_threads=1,
+                             progress=lambda stage, done, total, seen=stages: seen.append(stage))
+        assert ("consensus" in stages) == expected
+        rre, rte = relative_pose_errors(result.transformation, T)
+        assert rre < 5.0 and rte < 0.05

@@ -56,6 +56,7 @@ def test_ransac_options_change_only_the_stopping_criteria_and_refuse_bad_values(
     cfg = ransac_config(ap, 1_000_000, 0.9999)
     assert (cfg.max_iteration, cfg.confidence) == (1_000_000, 0.9999)
     assert ransac_config(ap, None, None) == gf.RegistrationConfig()
+    assert ransac_config(ap, None, None, None, "ransac").estimator == "ransac"
     for bad in (["--ransac-confidence", "1.5"], ["--ransac-iterations", "0"]):
         with pytest.raises(SystemExit) as exit_info:
             main(bad)

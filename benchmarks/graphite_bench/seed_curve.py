@@ -12,11 +12,12 @@ trains.
 
     python -m graphite_bench.seed_curve [--pairs 12] [--lists 3DMatch 3DLoMatch] [--seeds 500 1000 2000]
         [--score-seeds 2000] [--radius-scales 1 0.75] [--ransac-iterations N] [--ransac-confidence C] [--ransac-evaluation-points N]
-        [--consistency-filter [F ...] [--filtered-only]] [--one-way] [--threads 1] [--scenes NAME ...] [--json F]
+        [--estimator consensus|ransac] [--consistency-filter [F ...] [--filtered-only]] [--one-way] [--threads 1] [--scenes NAME ...] [--json F]
 
 ``--ransac-iterations`` / ``--ransac-confidence`` change RANSAC's stopping criteria for every setting,
 FPFH's included (``RegistrationConfig.max_iteration`` / ``confidence``), ``--ransac-evaluation-points`` the
-source points it scores hypotheses on (``RegistrationConfig.ransac_evaluation_points``). ``--consistency-filter F ...`` runs
+source points it scores hypotheses on (``RegistrationConfig.ransac_evaluation_points``), ``--estimator``
+the estimator after matching (``RegistrationConfig.estimator``). ``--consistency-filter F ...`` runs
 every setting also with ``RegistrationConfig.consistency_filter`` on at each distance factor F (voxels;
 none given: the config's, 4), a row each; ``--filtered-only`` drops the unfiltered rows of the Graphite
 settings. ``--one-way`` runs every setting on one-way matches instead of
@@ -146,16 +147,16 @@ def run_curve(data: Path, scenes: list[str], lists: list[str], pairs_per_list: i
 
 
 def ransac_config(ap: argparse.ArgumentParser, iterations: int | None, confidence: float | None,
-                  evaluation_points: int | None = None):
-    """The default RegistrationConfig with RANSAC's stopping criteria and evaluation sample changed where given;
-    a bad value is a usage error."""
+                  evaluation_points: int | None = None, estimator: str | None = None):
+    """The default RegistrationConfig with RANSAC's stopping criteria, evaluation sample and the estimator changed
+    where given; a bad value is a usage error."""
     import dataclasses
 
     from graphite_features import RegistrationConfig
     from graphite_features.errors import InvalidArgumentError
 
     changes = {k: v for k, v in (("max_iteration", iterations), ("confidence", confidence),
-                                 ("ransac_evaluation_points", evaluation_points)) if v is not None}
+                                 ("ransac_evaluation_points", evaluation_points), ("estimator", estimator)) if v is not None}
     try:
         return dataclasses.replace(RegistrationConfig(), **changes)
     except InvalidArgumentError as error:
@@ -194,6 +195,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.add_argument("--ransac-evaluation-points", type=int, default=None, metavar="N",
                     help="RANSAC scores hypotheses on N source points besides the correspondences' own, for every "
                          "setting (RegistrationConfig.ransac_evaluation_points; default: the config's)")
+    ap.add_argument("--estimator", default=None, choices=("consensus", "ransac"),
+                    help="RegistrationConfig.estimator for every setting (default: the config's, consensus)")
     ap.add_argument("--consistency-filter", type=float, nargs="*", default=None, metavar="F",
                     help="run every setting also with RegistrationConfig.consistency_filter on, at each distance "
                          "factor F in voxels (none given: the config's)")
@@ -203,7 +206,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="threads for every setting (default 1)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    config = ransac_config(ap, args.ransac_iterations, args.ransac_confidence, args.ransac_evaluation_points)
+    config = ransac_config(ap, args.ransac_iterations, args.ransac_confidence, args.ransac_evaluation_points,
+                           args.estimator)
     scenes = scenes_of(args)
     print(f"scenes {', '.join(scenes)}; lists {', '.join(args.lists)}; {args.pairs} pairs each; threads {args.threads}; "
           f"load {os.getloadavg()[0]:.1f}")

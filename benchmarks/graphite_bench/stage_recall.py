@@ -15,9 +15,12 @@ Each variant is a :class:`~graphite_features.RegistrationConfig` (``--variants``
 RRE < 15 deg and RTE < 0.3 m. Recall is the mean over the scenes; each variant's difference from the
 first variant is given with its standard error, paired over pairs (the scene-mean of per-pair
 differences; its variance the scene-weighted sum of each scene's variance over its pair count).
-Times a pair: ``stage`` is the measured time of the stages after describing; ``register`` adds the
-describing seconds recorded when the descriptors were computed (the dense pass's when it ran) and
-is an estimate; ``--end-to-end`` runs ``register`` itself instead (no cache) for wall-clock times.
+The variants run one pair at a time, each pair's order the previous one's reversed, so that
+their times share the machine's load. Times a pair: ``stage`` is the measured time of the stages
+after describing; ``register`` adds the describing seconds recorded when the descriptors were
+computed (the dense pass's when it ran) and is an estimate; ``--end-to-end`` runs ``register``
+itself instead (no cache) for wall-clock times. Each variant after the first also gives the median
+over pairs of its ``register`` time over the first's.
 Validation data only.
 
     python -m graphite_bench.stage_recall [--pairs 50] [--lists 3DMatch 3DLoMatch] [--variants ransac consensus ...]
@@ -40,8 +43,9 @@ from .seed_curve import add_pair_options, scenes_of, spread_pairs
 
 #: Named estimator variants: ``RegistrationConfig`` changes, and whether the sensors are given to
 #: the estimator (its free-space check); descriptors are ``register``'s defaults for every one.
+#: ``consensus`` is ``register``'s default estimator.
 VARIANTS: dict[str, tuple[dict, bool]] = {
-    "ransac": ({}, True),
+    "ransac": ({"estimator": "ransac"}, True),
     "consensus": ({"estimator": "consensus"}, True),
     "consensus-no-free-space": ({"estimator": "consensus"}, False),
     "consensus-k2": ({"estimator": "consensus", "match_candidates": 2}, True),
@@ -125,11 +129,11 @@ def run(data: Path, scenes: list[str], lists: list[str], count: int, variants: l
         configs = {name: variant_config(name) for name in variants}
         for list_name in lists:
             found = {name: ({}, [], []) for name in variants}  # successes per scene, stage seconds, register seconds
-            for scene, lst, i, j, T in pairs:
-                if lst != list_name:
-                    continue
+            listed = [p for p in pairs if p[1] == list_name]
+            for n, (scene, _, i, j, T) in enumerate(listed):
                 src, tgt = fragment(data, scene, j), fragment(data, scene, i)
-                for name in variants:  # one pair at a time, every variant: the variants' times share the machine's load
+                # one pair at a time, every variant, in turn first: the variants' times share the machine's load
+                for name in (variants if n % 2 == 0 else variants[::-1]):
                     config, sensors = configs[name]
                     if end_to_end:
                         t0 = time.perf_counter()
@@ -154,6 +158,7 @@ def run(data: Path, scenes: list[str], lists: list[str], count: int, variants: l
                        "stage_s": stage_s, "register_s": register_s, "end_to_end": end_to_end, "load": os.getloadavg()[0]}
                 if name != variants[0]:
                     row["difference"], row["difference_se"] = paired_difference(successes, found[variants[0]][0])
+                    row["register_ratio_median"] = float(np.median(np.asarray(register_s) / np.asarray(found[variants[0]][2])))
                 rows.append(row)
                 log(format_row(row))
     return rows
@@ -162,9 +167,10 @@ def run(data: Path, scenes: list[str], lists: list[str], count: int, variants: l
 def format_row(row: dict) -> str:
     scenes = " / ".join(f"{100 * r:.1f}" for r in row["per_scene"].values())
     diff = f"  {100 * row['difference']:+.1f} +- {100 * row['difference_se']:.1f}" if "difference" in row else ""
+    ratio = f" (x{row['register_ratio_median']:.2f} a pair)" if "register_ratio_median" in row else ""
     return (f"{row['features']:8s} {row['variant']:25s} {row['list']:9s} {100 * row['recall']:5.1f} % ({scenes}){diff}  "
             f"stage {row['stage_median_s']:.2f}/{row['stage_mean_s']:.2f} s  register {row['register_median_s']:.2f}/"
-            f"{row['register_mean_s']:.2f} s  load {row['load']:.1f}")
+            f"{row['register_mean_s']:.2f} s{ratio}  load {row['load']:.1f}")
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:

@@ -20,7 +20,7 @@ import numpy as np
 
 from . import __version__
 from .bundled import DEFAULT_MODEL, MODEL_NAMES
-from .config import CPU_BATCH_SIZE, GPU_BATCH_SIZE, ExtractorOptions, RegistrationConfig
+from .config import CPU_BATCH_SIZE, ESTIMATORS, GPU_BATCH_SIZE, ExtractorOptions, RegistrationConfig
 from .errors import GraphiteError, GraphiteWarning, InvalidArgumentError, WeightsError
 
 #: Exit status of a registration or demo run that did not succeed (fitness 0 / ground-truth check).
@@ -172,6 +172,8 @@ def _register_options(args) -> dict:
         changes["graphite_radius_scales"] = tuple(args.radius_scales)
     if args.consistency_filter is not None:
         changes["consistency_filter"] = args.consistency_filter
+    if args.estimator is not None:
+        changes["estimator"] = args.estimator
     config = RegistrationConfig(**changes) if changes else None
     both = args.viewpoint
     viewpoint = both if args.source_viewpoint is None and args.target_viewpoint is None else (
@@ -416,6 +418,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--consistency-filter", action=argparse.BooleanOptionalAction, default=None,
                    help="keep only the spatially consistent matches before RANSAC (default: "
                         f"{'on' if RegistrationConfig().consistency_filter else 'off'})")
+    p.add_argument("--estimator", choices=ESTIMATORS, default=None,
+                   help=f"how the pose comes from the matches: consensus (RANSAC, then candidate matches and consensus "
+                        f"where its pose has few inliers) or ransac alone (default: {RegistrationConfig().estimator})")
     p.add_argument("--mutual-filter", action=argparse.BooleanOptionalAction, default=None,
                    help="match mutual nearest neighbours only (default), or every patch's nearest")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")

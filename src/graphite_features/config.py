@@ -139,8 +139,9 @@ class ExtractorOptions:
         return dataclasses.replace(self, **changes) if changes else self
 
 
-#: ``RegistrationConfig.estimator`` values: Open3D's RANSAC alone, or RANSAC then candidate matches and consensus where its support is weak.
-ESTIMATORS = ("ransac", "consensus")
+#: ``RegistrationConfig.estimator`` values: RANSAC then candidate matches and consensus where its support is weak
+#: (the default), or Open3D's RANSAC alone.
+ESTIMATORS = ("consensus", "ransac")
 #: ``RegistrationConfig.ransac_evaluation_points`` for scoring RANSAC hypotheses on every source point, as Open3D does.
 EVERY_POINT = "all"
 
@@ -176,17 +177,19 @@ class RegistrationConfig:
             the whole cloud (:func:`~graphite_features.pipeline.solve_ransac`). ``"all"``
             (:data:`EVERY_POINT`): every point, as Open3D does.
         edge_length_similarity: ``CorrespondenceCheckerBasedOnEdgeLength``'s threshold.
-        estimator: how the pose comes from the matches. ``"ransac"``: the consistency filter (when
-            on) and Open3D's RANSAC on the mutual matches, then ICP. ``"consensus"``: the same first;
-            where that pose brings fewer than ``weak_support`` of the matches within
-            ``consistency_distance_factor`` voxels (:func:`~graphite_features.pipeline.match_support`),
-            ``match_candidates`` candidates per patch in both directions
+        estimator: how the pose comes from the matches. ``"consensus"`` (default): the consistency
+            filter (when on) and Open3D's RANSAC on the mutual matches; where that pose brings fewer
+            than ``weak_support`` of the mutual matches within ``consistency_distance_factor``
+            voxels (:func:`~graphite_features.pipeline.match_support`), ``match_candidates``
+            candidates per patch in both directions
             (:func:`~graphite_features.pipeline.candidate_correspondences`) and the pose with most
             inliers among them (:func:`~graphite_features.pipeline.solve_consensus`, the RANSAC pose
-            competing), then ICP. Pairs with strong support cost what ``"ransac"`` costs.
+            competing; with both sensor positions known, poses that put the scans in each other's
+            seen free space are passed over); then ICP. Pairs with strong support cost what
+            ``"ransac"`` costs. ``"ransac"``: the filter and RANSAC alone, then ICP.
         match_candidates: candidates per patch and direction of the ``"consensus"`` estimator's second stage.
-        weak_support: matches within the consistency distance below which the ``"consensus"``
-            estimator's second stage runs.
+        weak_support: mutual matches within the consistency distance below which the
+            ``"consensus"`` estimator's second stage runs.
         dense_pass: with ``"consensus"``: the second stage describes each cloud again at the patches
             a pick of twice as many adds (``graphite_num_seeds`` or ``num_seeds``), and matches all of
             them; about doubles the time of the pairs it runs on.
@@ -208,7 +211,7 @@ class RegistrationConfig:
     confidence: float = 0.999
     ransac_evaluation_points: int | str = 2000
     edge_length_similarity: float = 0.9
-    estimator: str = "ransac"
+    estimator: str = "consensus"
     match_candidates: int = 1
     weak_support: int = 30
     dense_pass: bool = False

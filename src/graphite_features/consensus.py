@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .consistency import pose_residuals, refine_pose, seed_hypotheses
+from .errors import InvalidArgumentError, check_positive, check_transformation, check_viewpoint
 
 #: Candidate rows the K x K compatibility is computed on at most (the first, i.e. best, ones);
 #: every candidate is still counted when hypotheses are scored.
@@ -63,14 +64,19 @@ class FreeSpace:
         source_sensor, target_sensor: (3,) sensor positions in those frames.
         cell: angular cell size expressed as an arc length at each cloud's median range.
         margin: how far in front of the seen surface a point must lie to count.
+
+    Raises:
+        InvalidArgumentError: clouds that are not finite non-empty (N, 3) arrays, sensors that are
+            not three finite numbers, a cell or margin that is not positive.
     """
 
     def __init__(self, source: np.ndarray, source_sensor, target: np.ndarray, target_sensor, *, cell: float,
                  margin: float) -> None:
-        self.source, self.target = np.asarray(source, dtype=np.float64), np.asarray(target, dtype=np.float64)
-        self.margin = float(margin)
-        self._views = [_RangeImage(self.source, np.asarray(source_sensor, dtype=np.float64), cell),
-                       _RangeImage(self.target, np.asarray(target_sensor, dtype=np.float64), cell)]
+        self.source, self.target = _cloud(source, "source"), _cloud(target, "target")
+        self.margin = check_positive("margin", margin)
+        cell = check_positive("cell", cell)
+        self._views = [_RangeImage(self.source, check_viewpoint(source_sensor, "source_sensor"), cell),
+                       _RangeImage(self.target, check_viewpoint(target_sensor, "target_sensor"), cell)]
 
     def violation(self, pose: np.ndarray) -> float:
         """The larger of the two shares: source points moved by ``pose`` (4, 4) in front of the target's
@@ -79,6 +85,13 @@ class FreeSpace:
         into_target = self.source @ pose[:3, :3].T + pose[:3, 3]
         into_source = self.target @ inverse[:3, :3].T + inverse[:3, 3]
         return max(self._views[1].in_front(into_target, self.margin), self._views[0].in_front(into_source, self.margin))
+
+
+def _cloud(points, name: str) -> np.ndarray:
+    cloud = np.asarray(points, dtype=np.float64)
+    if cloud.ndim != 2 or cloud.shape[1:] != (3,) or len(cloud) == 0 or not np.isfinite(cloud).all():
+        raise InvalidArgumentError(f"{name} must be a finite non-empty (N, 3) array, got shape {cloud.shape}")
+    return cloud
 
 
 class _RangeImage:
@@ -125,13 +138,25 @@ def consensus_pose(source_points: np.ndarray, target_points: np.ndarray, distanc
 
     Returns:
         :class:`ConsensusResult`.
+
+    Raises:
+        InvalidArgumentError: ends that are not two finite (K, 3) arrays with K >= 3, a distance
+            that is not positive, priors that are not (P, 4, 4).
     """
     src = np.asarray(source_points, dtype=np.float64)
     tgt = np.asarray(target_points, dtype=np.float64)
+    if src.ndim != 2 or src.shape[1:] != (3,) or tgt.shape != src.shape or len(src) < 3:
+        raise InvalidArgumentError(f"source_points and target_points must both be (K, 3) with K >= 3, got shapes "
+                                   f"{src.shape} and {tgt.shape}")
+    if not (np.isfinite(src).all() and np.isfinite(tgt).all()):
+        raise InvalidArgumentError("source_points and target_points hold NaN or inf")
+    distance = check_positive("distance", distance)
+    if priors is not None:
+        priors = check_transformation(priors, "priors", batched=True)
     pool = min(len(src), MAX_POOL)
     poses = seed_hypotheses(src[:pool], tgt[:pool], distance, seed_ratio=SEED_RATIO)
-    if priors is not None and len(priors):
-        poses = np.concatenate([np.asarray(priors, dtype=np.float64).reshape(-1, 4, 4), poses])
+    if priors is not None:
+        poses = np.concatenate([priors, poses])
     inliers = pose_residuals(poses, src, tgt) < distance
     chosen = _distinct_best(inliers, TOP_HYPOTHESES)
     refined = [refine_pose(poses[k], src, tgt, distance) for k in chosen]

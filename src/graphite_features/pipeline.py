@@ -7,15 +7,19 @@ results::
     src_d = prepare_cloud(src, voxel)                      # voxel-downsample, unit normals
     seeds = pick_seeds(src_d, extractor)                   # the extractor's num_seeds, farthest points
     desc, where = describe_cloud(src_d, seeds, features=extractor, voxel_size=voxel)
-    corres = match_correspondences(desc_s, where_s, desc_t, where_t)   # (K, 2) int32 point indices
-    corres = filter_consistent(src_d, tgt_d, corres, 4 * voxel)        # the consistent ones (config switch)
+    matches = match_correspondences(desc_s, where_s, desc_t, where_t)  # (K, 2) int32 point indices
+    corres = filter_consistent(src_d, tgt_d, matches, 4 * voxel)       # the consistent ones (config switch)
     result = solve_ransac(src_d, tgt_d, corres, 1.5 * voxel)          # Open3D correspondence RANSAC
-    result = refine_icp(src_d, tgt_d, result.transformation, voxel)   # point-to-plane ICP
+    pose = result.transformation
+    if match_support(src_d, tgt_d, matches, pose, 4 * voxel) < 30:     # few inliers: the consensus stage
+        candidates = candidate_correspondences(desc_s, where_s, desc_t, where_t)
+        pose = solve_consensus(src_d, tgt_d, candidates, 4 * voxel, viewpoints=(sensor_s, sensor_t),
+                               priors=pose[None]).transformation
+    result = refine_icp(src_d, tgt_d, pose, voxel)                    # point-to-plane ICP
 
-``RegistrationConfig(estimator="consensus")`` goes on where the RANSAC pose has few inliers among
-the matches (``match_support``): several candidates per patch (``candidate_correspondences``),
-optionally from a second pass with twice the patches, and the pose with most inliers among them
-(``solve_consensus``), then ICP (see :func:`~graphite_features.registration.register_described`).
+``RegistrationConfig(estimator="ransac")`` skips the consensus stage; ``dense_pass`` gives it the
+descriptors of a second pick with twice the patches too (see
+:func:`~graphite_features.registration.register_described`).
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ import open3d as o3d
 from .config import EVERY_POINT, RegistrationConfig
 from .consensus import ConsensusResult, FreeSpace, consensus_pose
 from .consistency import consistent_correspondences
-from .errors import GraphiteWarning, InvalidArgumentError, check_positive
+from .errors import GraphiteWarning, InvalidArgumentError, check_positive, check_transformation, check_viewpoint
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
 from .io.conversion import PointSet, as_point_set, estimate_normals, orient_normals, to_legacy_point_cloud
 from .matching import match, match_candidates
@@ -238,10 +242,18 @@ def candidate_correspondences(source_descriptors: np.ndarray, source_indices: np
 
     Raises:
         RegistrationFailed: fewer than 3 descriptors on a side.
+        InvalidArgumentError: indices that are not one integer per descriptor, or as
+            :func:`~graphite_features.matching.match_candidates`.
     """
+    for name, desc, idx in (("source", source_descriptors, source_indices), ("target", target_descriptors, target_indices)):
+        idx = np.asarray(idx)
+        if idx.shape != (len(desc),) or not (np.issubdtype(idx.dtype, np.integer) or idx.size == 0):
+            raise InvalidArgumentError(f"{name}_indices must be one integer index per descriptor ({len(desc)}), got shape "
+                                       f"{idx.shape} of {idx.dtype}")
     if len(source_descriptors) < MIN_CORRESPONDENCES or len(target_descriptors) < MIN_CORRESPONDENCES:
         raise RegistrationFailed(f"{len(source_descriptors)} source and {len(target_descriptors)} target descriptors "
                                  f"({MIN_CORRESPONDENCES} needed in each)")
+    source_indices, target_indices = np.asarray(source_indices), np.asarray(target_indices)
     pairs = match_candidates(source_descriptors, target_descriptors, k)
     return np.ascontiguousarray(np.stack([source_indices[pairs[:, 0]], target_indices[pairs[:, 1]]], axis=1), dtype=np.int32)
 
@@ -254,11 +266,17 @@ def match_support(source, target, correspondences: np.ndarray, transformation, d
         correspondences: (K, 2) int (source point index, target point index).
         transformation: (4, 4) pose mapping source into target.
         distance: inlier distance in the clouds' units.
+
+    Raises:
+        InvalidArgumentError: correspondences that are not (K, 2) integer indices into the clouds,
+            a transformation that is not a finite (4, 4) matrix, a distance that is not positive.
     """
-    corres = np.asarray(correspondences)
-    pose = np.asarray(transformation, dtype=np.float64)
-    moved = _points(source)[corres[:, 0]] @ pose[:3, :3].T + pose[:3, 3]
-    return int((np.linalg.norm(moved - _points(target)[corres[:, 1]], axis=1) < distance).sum())
+    src, tgt = _points(source), _points(target)
+    corres = _check_correspondences(correspondences, len(src), len(tgt))
+    pose = check_transformation(transformation)
+    distance = check_positive("distance", distance)
+    moved = src[corres[:, 0]] @ pose[:3, :3].T + pose[:3, 3]
+    return int((np.linalg.norm(moved - tgt[corres[:, 1]], axis=1) < distance).sum())
 
 
 def solve_consensus(source, target, correspondences: np.ndarray, distance: float, *, viewpoints=(None, None),
@@ -286,16 +304,37 @@ def solve_consensus(source, target, correspondences: np.ndarray, distance: float
 
     Raises:
         RegistrationFailed: fewer than 3 correspondences.
+        InvalidArgumentError: correspondences that are not (K, 2) integer indices into the clouds,
+            a distance that is not positive, viewpoints that are not a pair of (3,) positions or
+            None, priors that are not (P, 4, 4).
     """
-    corres = np.asarray(correspondences)
+    src, tgt = _points(source), _points(target)
+    corres = _check_correspondences(correspondences, len(src), len(tgt))
     if len(corres) < MIN_CORRESPONDENCES:
         raise RegistrationFailed(f"{len(corres)} correspondences ({MIN_CORRESPONDENCES} needed)")
-    src, tgt = _points(source), _points(target)
     distance = check_positive("distance", distance)
+    if not isinstance(viewpoints, (tuple, list)) or len(viewpoints) != 2:
+        raise InvalidArgumentError(f"viewpoints must be a pair (source's, target's), got {viewpoints!r}")
+    sensors = [None if v is None else check_viewpoint(v, f"viewpoints[{k}]") for k, v in enumerate(viewpoints)]
+    if priors is not None:
+        priors = check_transformation(priors, "priors", batched=True)
     free = None
-    if viewpoints[0] is not None and viewpoints[1] is not None:
-        free = FreeSpace(src, viewpoints[0], tgt, viewpoints[1], cell=distance / 2, margin=distance)
+    if sensors[0] is not None and sensors[1] is not None:
+        free = FreeSpace(src, sensors[0], tgt, sensors[1], cell=distance / 2, margin=distance)
     return consensus_pose(src[corres[:, 0]], tgt[corres[:, 1]], distance, priors=priors, free_space=free)
+
+
+def _check_correspondences(correspondences, source_count: int, target_count: int) -> np.ndarray:
+    """``correspondences`` as a (K, 2) integer array of indices into the source and the target, else InvalidArgumentError."""
+    corres = np.asarray(correspondences)
+    if corres.ndim != 2 or corres.shape[1] != 2 or not (np.issubdtype(corres.dtype, np.integer) or corres.size == 0):
+        raise InvalidArgumentError(f"correspondences must be (K, 2) integer point indices, got shape {corres.shape} "
+                                   f"of {corres.dtype}")
+    corres = corres.astype(np.int64)
+    if len(corres) and (corres.min() < 0 or corres[:, 0].max() >= source_count or corres[:, 1].max() >= target_count):
+        raise InvalidArgumentError(f"correspondences index past the clouds ({source_count} source and {target_count} "
+                                   "target points)")
+    return corres
 
 
 def filter_consistent(source, target, correspondences: np.ndarray, distance: float, *, seed: int = 0) -> np.ndarray:

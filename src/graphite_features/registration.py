@@ -226,7 +226,11 @@ def register(
     descriptors (mutual nearest neighbours, ``match_correspondences``), keep the spatially consistent
     matches (``filter_consistent``, unless ``config.consistency_filter`` is off), Open3D
     ``registration_ransac_based_on_correspondence`` with edge-length and distance checkers
-    (``solve_ransac``), then point-to-plane ICP on the downsampled clouds (``refine_icp``).
+    (``solve_ransac``); where that pose has few inliers among the matches (``match_support``),
+    several candidate matches per patch (``candidate_correspondences``) and the pose with most
+    inliers among them (``solve_consensus``; ``config.estimator="ransac"`` skips this); then
+    point-to-plane ICP on the downsampled clouds (``refine_icp``). Graphite and FPFH go through
+    the same stages.
 
     Args:
         source, target: any supported clouds (not modified).
@@ -255,9 +259,11 @@ def register(
         mutual_filter: keep only mutual nearest-neighbour matches (default). With fewer than 3 of
             them, ``register`` falls back to the one-way matches and says so with a GraphiteWarning.
             False: every source patch's nearest match.
-        min_score: keep only Graphite patches whose score exceeds it (the paper uses 0.2; the bundled
-            models' scores do not predict which patches match, see their cards); refused
-            with ``features="fpfh"`` (FPFH has no score).
+        min_score: keep only Graphite patches whose score exceeds it (the paper uses 0.2). The
+            scores do not predict which patches match (patches picked by score register fewer
+            pairs than farthest-point ones, see :class:`~graphite_features.GraphiteFeatures`):
+            leave it None unless measured on your data. Refused with ``features="fpfh"`` (FPFH
+            has no score).
         anchor: where a Graphite correspondence is placed: "seeds" (the patch centre the
             descriptor describes; default, the more accurate on our benchmarks) or "keypoints"
             (the node with the largest keypoint value in the patch; refused with ``features="fpfh"``).
@@ -267,7 +273,8 @@ def register(
             extractor's ``viewpoint``, which this overrides) and FPFH's normals then face it.
             None (default): a cloud that carries its sensor position (a PCD file's
             ``VIEWPOINT``) is described with it when the model expects one; FPFH's normals are
-            oriented only by a position given here.
+            oriented only by a position given here. The consensus stage's free-space check uses
+            the two positions too (given or carried; without both it is skipped).
         config: the pipeline's factors and counts (:class:`~graphite_features.config.RegistrationConfig`).
         num_threads: CPU threads for torch and Open3D during the call; None (default) takes the
             extractor's ``num_threads`` if ``features`` is one that has it, else the cores not
@@ -277,7 +284,8 @@ def register(
             describes the source and the target at once, one thread each (the result is then
             the one-thread result).
         progress: optional ``progress(stage, done, total)``, called as each stage advances:
-            "describing source" and "describing target" (patches), "RANSAC" and "ICP" (0/1, 1/1).
+            "describing source" and "describing target" (patches), "RANSAC", "consensus" (on the
+            pairs it runs on) and "ICP" (0/1, 1/1).
             The two describing stages may report from two threads at once.
 
     Returns:
