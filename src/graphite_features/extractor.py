@@ -1,4 +1,4 @@
-"""GraphiteExtractor: from a point cloud to keypoints, 32-number descriptors and saliency scores."""
+"""GraphiteExtractor: from a point cloud to keypoints, 32-number descriptors and the score head's scores."""
 
 from __future__ import annotations
 
@@ -44,10 +44,12 @@ class GraphiteFeatures:
     Attributes:
         keypoints: (S, 3) float64 keypoint of every patch, in the caller's frame and units.
         descriptors: (S, 32) float32 unit-norm descriptors ((S, 32 k) with k ``radius_scales``).
-        scores: (S,) float32 in [0, 1], the score head's saliency, trained to be near 0 on flat
+        scores: (S,) float32 in [0, 1], the score head's output, trained to be near 0 on flat
             patches and high on corners. It says how curved a patch is, not whether it will
-            match: on real scans the top patches by score register no more pairs than as many
-            random ones (see the model card), so pick patches by farthest-point sampling.
+            match: on the validation scans the top patches by score register fewer pairs than as
+            many random or farthest-point patches at every count below 2500. Do not use the
+            scores to pick patches (nor ``register``'s ``min_score``); farthest-point sampling,
+            the default, picks better.
         seeds: (S,) int64 seed index of every patch into the input cloud.
         keypoint_indices: (S,) int64 index of every keypoint into the input cloud.
 
@@ -251,7 +253,10 @@ class GraphiteExtractor:
                 patches (e.g. a tqdm bar's update), for long runs.
 
         Returns:
-            GraphiteFeatures (unpacks as ``keypoints, descriptors, scores``).
+            GraphiteFeatures (unpacks as ``keypoints, descriptors, scores``). The scores say how
+            curved each patch is, not whether it will match: they are not a detector, and
+            choosing patches by them registers fewer pairs than farthest-point seeds (see
+            :class:`GraphiteFeatures`).
 
         Raises:
             InvalidPointCloudError: bad cloud. InvalidArgumentError: bad seeds.

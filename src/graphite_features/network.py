@@ -119,7 +119,7 @@ class NetOutput(NamedTuple):
     """Outputs for a batch of B patches over V nodes.
 
     descriptors: (B, D) float32 unit norm. values: (V,) float32 in [0, 1] keypoint values.
-    scores: (B,) float32 in [0, 1] saliency. values and scores are None when only the
+    scores: (B,) float32 in [0, 1], the score head's output (curvature-like; it does not predict matching). values and scores are None when only the
     descriptor was asked for.
     """
 
