@@ -19,18 +19,21 @@ from .bundled import MODEL_NAMES, is_model_name
 from .config import RegistrationConfig
 from .errors import GraphiteWarning, InvalidArgumentError, check_positive, check_viewpoint
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
-from .io.conversion import as_point_set
+from .io.conversion import PointSet, as_point_set, to_legacy_point_cloud
 from .patches import point_spacing
 from .pipeline import (
     RegistrationFailed,
     TooFewPointsError,
+    candidate_correspondences,
     check_describe_options,
     describe_cloud,
     filter_consistent,
     match_correspondences,
+    match_support,
     pick_seeds,
     prepare_cloud,
     refine_icp,
+    solve_consensus,
     solve_ransac,
 )
 from .threads import limit_threads, one_thread_workers, resolve_num_threads
@@ -102,8 +105,8 @@ def _check_voxel_units(voxel: float, given: bool, clouds: dict[str, np.ndarray])
                 f"the units of voxel_size{'' if given else ' and in the same units'}?", GraphiteWarning, stacklevel=3)
 
 
-def _failed_result(message: str) -> reg.RegistrationResult:
-    warnings.warn(message, GraphiteWarning, stacklevel=3)
+def _failed_result(message: str, stacklevel: int = 3) -> reg.RegistrationResult:
+    warnings.warn(message, GraphiteWarning, stacklevel=stacklevel)
     return reg.RegistrationResult()  # identity, fitness 0: the documented failure signal
 
 
@@ -223,7 +226,11 @@ def register(
     descriptors (mutual nearest neighbours, ``match_correspondences``), keep the spatially consistent
     matches (``filter_consistent``, unless ``config.consistency_filter`` is off), Open3D
     ``registration_ransac_based_on_correspondence`` with edge-length and distance checkers
-    (``solve_ransac``), then point-to-plane ICP on the downsampled clouds (``refine_icp``).
+    (``solve_ransac``); where that pose has few inliers among the matches (``match_support``),
+    several candidate matches per patch (``candidate_correspondences``) and the pose with most
+    inliers among them (``solve_consensus``; ``config.estimator="ransac"`` skips this); then
+    point-to-plane ICP on the downsampled clouds (``refine_icp``). Graphite and FPFH go through
+    the same stages.
 
     Args:
         source, target: any supported clouds (not modified).
@@ -252,9 +259,11 @@ def register(
         mutual_filter: keep only mutual nearest-neighbour matches (default). With fewer than 3 of
             them, ``register`` falls back to the one-way matches and says so with a GraphiteWarning.
             False: every source patch's nearest match.
-        min_score: keep only Graphite patches whose score exceeds it (the paper uses 0.2; the bundled
-            models' scores do not predict which patches match, see their cards); refused
-            with ``features="fpfh"`` (FPFH has no score).
+        min_score: keep only Graphite patches whose score exceeds it (the paper uses 0.2). The
+            scores do not predict which patches match (patches picked by score register fewer
+            pairs than farthest-point ones, see :class:`~graphite_features.GraphiteFeatures`):
+            leave it None unless measured on your data. Refused with ``features="fpfh"`` (FPFH
+            has no score).
         anchor: where a Graphite correspondence is placed: "seeds" (the patch centre the
             descriptor describes; default, the more accurate on our benchmarks) or "keypoints"
             (the node with the largest keypoint value in the patch; refused with ``features="fpfh"``).
@@ -264,7 +273,8 @@ def register(
             extractor's ``viewpoint``, which this overrides) and FPFH's normals then face it.
             None (default): a cloud that carries its sensor position (a PCD file's
             ``VIEWPOINT``) is described with it when the model expects one; FPFH's normals are
-            oriented only by a position given here.
+            oriented only by a position given here. The consensus stage's free-space check uses
+            the two positions too (given or carried; without both it is skipped).
         config: the pipeline's factors and counts (:class:`~graphite_features.config.RegistrationConfig`).
         num_threads: CPU threads for torch and Open3D during the call; None (default) takes the
             extractor's ``num_threads`` if ``features`` is one that has it, else the cores not
@@ -274,7 +284,8 @@ def register(
             describes the source and the target at once, one thread each (the result is then
             the one-thread result).
         progress: optional ``progress(stage, done, total)``, called as each stage advances:
-            "describing source" and "describing target" (patches), "RANSAC" and "ICP" (0/1, 1/1).
+            "describing source" and "describing target" (patches), "RANSAC", "consensus" (on the
+            pairs it runs on) and "ICP" (0/1, 1/1).
             The two describing stages may report from two threads at once.
 
     Returns:
@@ -317,23 +328,113 @@ def register(
     common = dict(features=describer, voxel_size=voxel, config=cfg, min_score=min_score, anchor=anchor)
     report = progress or (lambda stage, done, total: None)
     (desc_s, kp_s), (desc_t, kp_t) = _describe_both((src_d, tgt_d), (seeds_s, seeds_t), sensors, common, report, threads)
+    if min_score is not None and (len(desc_s) < 3 or len(desc_t) < 3):
+        return _failed_result(f"registration failed: {len(desc_s)} source and {len(desc_t)} target patches have a score "
+                              f"above min_score={min_score} (3 needed in each); lower min_score")
+
+    def more():
+        with limit_threads(threads, open3d=True):
+            extra = [np.setdiff1d(pick_seeds(cloud, describer, config=cfg, seed=seed + k, scale=2), first)
+                     for k, (cloud, first) in enumerate(((src_d, seeds_s), (tgt_d, seeds_t)))]
+        return _describe_both((src_d, tgt_d), extra, sensors, common, report, threads)
+
     with limit_threads(threads, open3d=True):
-        if min_score is not None and (len(desc_s) < 3 or len(desc_t) < 3):
-            return _failed_result(f"registration failed: {len(desc_s)} source and {len(desc_t)} target patches have a score "
-                                  f"above min_score={min_score} (3 needed in each); lower min_score")
+        return _solve((src_d, tgt_d), ((desc_s, kp_s), (desc_t, kp_t)), voxel, cfg, seed=seed, icp=icp, mutual=mutual_filter,
+                      sensors=_sensors((src_d, tgt_d), sensors), more=more, report=report)
+
+
+def register_described(source, target, source_features, target_features, voxel_size: float, *, more=None, icp: bool = True,
+                       seed: int = 0, mutual_filter: bool = True, viewpoint=None, config: RegistrationConfig | None = None,
+                       num_threads: int | None = None, progress: Progress | None = None) -> reg.RegistrationResult:
+    """:func:`register`'s stages after describing: matches, the estimator, ICP.
+
+    For clouds already prepared and described with the stages of :mod:`graphite_features.pipeline`
+    (``prepare_cloud``, ``pick_seeds``, ``describe_cloud``) as ``register`` prepares and describes
+    them, this returns ``register``'s result exactly: a benchmark or a custom describer calls it to
+    run the estimator on descriptors it keeps.
+
+    Args:
+        source, target: PointSets from :func:`~graphite_features.pipeline.prepare_cloud`.
+        source_features, target_features: ``(descriptors (S, D), point indices (S,))`` of each cloud,
+            as :func:`~graphite_features.pipeline.describe_cloud` returns them.
+        voxel_size: the voxel they were prepared with, in their units.
+        more: with ``config.dense_pass``: a callable returning the second pass's
+            ``((descriptors, indices), (descriptors, indices))`` of the source and the target (the
+            patches a pick of twice as many adds, as ``register`` describes them); None: no second pass.
+        icp, seed, mutual_filter, viewpoint, config, num_threads, progress: as :func:`register`
+            (``viewpoint`` places the sensors for the consensus estimator's free-space check only;
+            None: each cloud's own ``viewpoint``, if it carries one).
+
+    Returns:
+        As :func:`register`.
+
+    Raises:
+        InvalidArgumentError: clouds that are not prepared PointSets, or features whose shapes do not fit.
+    """
+    cfg = config or RegistrationConfig()
+    voxel = check_positive("voxel_size", voxel_size)
+    for name, cloud in (("source", source), ("target", target)):
+        if not isinstance(cloud, PointSet) or cloud.normals is None:
+            raise InvalidArgumentError(f"{name} must be a PointSet from prepare_cloud (points and normals), got {type(cloud).__name__}")
+    described = []
+    for name, cloud, features in (("source", source, source_features), ("target", target, target_features)):
         try:
-            corres = match_correspondences(desc_s, kp_s, desc_t, kp_t, mutual=mutual_filter)
-        except RegistrationFailed as exc:
-            return _failed_result(f"registration failed: {exc}")
-        if cfg.consistency_filter:
-            corres = filter_consistent(src_d, tgt_d, corres, cfg.consistency_distance_factor * voxel, seed=seed)
-        report("RANSAC", 0, 1)
-        result = solve_ransac(src_d, tgt_d, corres, cfg.ransac_distance_factor * voxel, config=cfg, seed=seed)
-        report("RANSAC", 1, 1)
-        if icp:
-            report("ICP", 0, 1)
-            result = refine_icp(src_d, tgt_d, result.transformation, cfg.icp_distance_factor * voxel, seed=seed)
-            report("ICP", 1, 1)
-        if is_unregistered(result.transformation, result.fitness, voxel):
-            warnings.warn(failure_message(result.fitness, voxel), GraphiteWarning, stacklevel=2)
-        return result
+            desc, idx = (np.asarray(a) for a in features)
+        except (TypeError, ValueError):
+            raise InvalidArgumentError(f"{name}_features must be (descriptors, indices), got {type(features).__name__}") from None
+        if desc.ndim != 2 or idx.shape != (len(desc),) or not np.issubdtype(idx.dtype, np.integer) or (
+                len(idx) and (idx.min() < 0 or idx.max() >= len(cloud.points))):
+            raise InvalidArgumentError(f"{name}_features must be descriptors (S, D) and S point indices into the {name}, got "
+                                       f"shapes {desc.shape} and {idx.shape}")
+        described.append((desc, idx))
+    report = progress or (lambda stage, done, total: None)
+    with limit_threads(resolve_num_threads(num_threads), open3d=True):
+        return _solve((source, target), described, voxel, cfg, seed=int(seed), icp=icp, mutual=bool(mutual_filter),
+                      sensors=_sensors((source, target), _viewpoints(viewpoint)), more=more, report=report)
+
+
+def _sensors(clouds, given) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Each cloud's sensor position: the one given, else the one it carries, else None."""
+    return tuple(g if g is not None else (None if c.viewpoint is None else np.asarray(c.viewpoint, dtype=np.float64))
+                 for c, g in zip(clouds, given))
+
+
+def _solve(clouds, described, voxel: float, cfg: RegistrationConfig, *, seed: int, icp: bool, mutual: bool, sensors,
+           more, report) -> reg.RegistrationResult:
+    """Match, estimate (RANSAC; with the consensus estimator, candidates and consensus where RANSAC's support is weak), ICP."""
+    src_d, tgt_d = clouds
+    (desc_s, kp_s), (desc_t, kp_t) = described
+    try:
+        matches = match_correspondences(desc_s, kp_s, desc_t, kp_t, mutual=mutual)
+    except RegistrationFailed as exc:
+        return _failed_result(f"registration failed: {exc}", stacklevel=4)
+    corres = matches
+    if cfg.consistency_filter:
+        corres = filter_consistent(src_d, tgt_d, matches, cfg.consistency_distance_factor * voxel, seed=seed)
+    report("RANSAC", 0, 1)
+    result = solve_ransac(src_d, tgt_d, corres, cfg.ransac_distance_factor * voxel, config=cfg, seed=seed)
+    report("RANSAC", 1, 1)
+    distance = cfg.consistency_distance_factor * voxel
+    if cfg.estimator == "consensus" and match_support(src_d, tgt_d, matches, result.transformation, distance) < cfg.weak_support:
+        report("consensus", 0, 1)
+        if cfg.dense_pass and more is not None:
+            (more_s, more_kp_s), (more_t, more_kp_t) = more()
+            desc_s, kp_s = np.concatenate([desc_s, more_s]), np.concatenate([kp_s, more_kp_s])
+            desc_t, kp_t = np.concatenate([desc_t, more_t]), np.concatenate([kp_t, more_kp_t])
+        candidates = candidate_correspondences(desc_s, kp_s, desc_t, kp_t, k=cfg.match_candidates)
+        found = solve_consensus(src_d, tgt_d, candidates, distance, viewpoints=sensors,
+                                priors=np.asarray(result.transformation)[None])
+        report("consensus", 1, 1)
+        if not icp:  # ICP starts from the pose alone; without it the pose is scored here
+            result = reg.evaluate_registration(to_legacy_point_cloud(src_d.points), to_legacy_point_cloud(tgt_d.points),
+                                               cfg.ransac_distance_factor * voxel, found.transformation)
+        pose = found.transformation
+    else:
+        pose = result.transformation
+    if icp:
+        report("ICP", 0, 1)
+        result = refine_icp(src_d, tgt_d, pose, cfg.icp_distance_factor * voxel, seed=seed)
+        report("ICP", 1, 1)
+    if is_unregistered(result.transformation, result.fitness, voxel):
+        warnings.warn(failure_message(result.fitness, voxel), GraphiteWarning, stacklevel=3)
+    return result
