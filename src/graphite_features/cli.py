@@ -1,8 +1,9 @@
-"""The ``graphite`` command line: describe, register, demo, models, dump-config; train and bench when installed.
+"""The ``graphite`` command line: describe, register, adapt, demo, models, dump-config; train and bench when installed.
 
 Exit status: 0 success; 1 an error (bad input, missing file, unreadable weights, ...), reported
 as one line on stderr; 2 a usage error (unknown option, bad value), also one line; 3 the
-registration (``register``) or a demo run did not succeed; 130 interrupted.
+registration (``register``) or a demo run did not succeed, or ``adapt`` wrote the starting model
+because adaptation did not improve its check; 130 interrupted.
 """
 
 from __future__ import annotations
@@ -279,6 +280,49 @@ def _cmd_demo(args) -> int:
     return 0 if status == 0 else EXIT_NOT_SUCCESSFUL
 
 
+def _cmd_adapt(args) -> int:
+    import shlex
+
+    from .adapt import adapt, checkpoint_path
+
+    output = _prepare_output(args.output)
+    changes = {k: v for k, v in (("minutes", args.minutes), ("steps", args.steps), ("holdout", args.holdout),
+                                 ("signals", None if args.signals is None else tuple(args.signals))) if v is not None}
+    command = None
+    if getattr(args, "argv", None):
+        # the scans' paths folded into one entry: a card names 60 files as "first ... last (60 scans)"
+        scans, words = set(args.scans), []
+        for word in args.argv:
+            if word in scans and len(args.scans) > 3:
+                if not words or not words[-1].endswith(" scans)"):
+                    words.append(f"{shlex.quote(args.scans[0])} ... {shlex.quote(args.scans[-1])} ({len(args.scans)} scans)")
+                continue
+            words.append(shlex.quote(word))
+        command = " ".join(["graphite", *words])
+    try:
+        result = adapt(args.scans, output, weights=args.weights, voxel_size=args.voxel_size, viewpoint=args.viewpoint,
+                       seed=args.seed, keep_adapted=args.keep_adapted, resume=args.resume, progress=not args.quiet,
+                       num_threads=args.threads, command=command, **changes)
+    except KeyboardInterrupt:
+        if checkpoint_path(output).is_file():
+            print(f"graphite adapt: stopped; the checkpoint {checkpoint_path(output)} continues with --resume", file=sys.stderr)
+        raise
+    b, a = result.before, result.after
+    line = (f"label-free check on {result.heldout} held-out scans ({a.pairs} reference pairs): inlier ratio "
+            f"{100 * b.inlier_ratio:.1f} -> {100 * a.inlier_ratio:.1f} %, match recall {100 * b.match_recall:.1f} -> "
+            f"{100 * a.match_recall:.1f} %, confirmed registrations {b.confirmed} -> {a.confirmed}")
+    if not args.quiet:
+        print(line)
+        print(f"wrote {result.output} ({'the adapted model' if result.adapted else 'the starting model'}; {result.steps} steps, "
+              f"{result.seconds['total'] / 60:.1f} min)")
+    if not result.improved:
+        what = "kept the adapted model anyway (--keep-adapted)" if result.adapted else \
+            "wrote the starting model's weights instead (--keep-adapted writes the adapted ones)"
+        print(f"graphite adapt: adaptation did not improve the label-free check; {what}", file=sys.stderr)
+        return 0 if result.adapted else EXIT_NOT_SUCCESSFUL
+    return 0
+
+
 #: Commands that live in the repository's development packages, not in the installed SDK:
 #: name -> (module with ``main(argv, prog)``, its folder in a checkout of the repository).
 _DEV_COMMANDS = {"train": ("graphite_train.cli", "training"), "bench": ("graphite_bench.cli", "benchmarks")}
@@ -357,7 +401,7 @@ WEIGHTS_HELP = (f"a bundled model's name ({', '.join(MODEL_NAMES)}; default {DEF
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``graphite`` (exposed for tests and docs)."""
     parser = _Parser(prog="graphite", description="Graphite keypoints, descriptors and registration.",
-                     epilog="Exit status: 0 ok, 1 error, 2 usage error, 3 registration / demo not successful.")
+                     epilog="Exit status: 0 ok, 1 error, 2 usage error, 3 registration / demo / adaptation not successful.")
     parser.add_argument("--version", action="version", version=f"graphite_features {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -445,6 +489,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no report")
     p.set_defaults(func=_cmd_demo)
 
+    from .adapt.run import SIGNALS, AdaptConfig
+
+    p = sub.add_parser("adapt", help="adapt a model to your own scans without labels; writes a weights file")
+    p.add_argument("scans", nargs="+", metavar="SCAN",
+                   help="at least 5 scans of one kind (.ply, .pcd, .npy, .xyz, .las, .e57, ...); only they and the weights are read")
+    p.add_argument("-o", "--output", required=True, help="the adapted weights file (.pt); its checkpoint goes beside it (.pt.ckpt)")
+    p.add_argument("--weights", default=None, help="the starting model: " + WEIGHTS_HELP)
+    p.add_argument("--voxel-size", type=float, default=None, help="voxel in the scans' units (default: estimated; 3DMatch: 0.025)")
+    p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="sensor position in every scan's coordinates (0 0 0 for scans in their sensor's frame; default: "
+                        "each file's own, a PCD's VIEWPOINT)")
+    p.add_argument("--steps", type=int, default=None,
+                   help=f"optimiser steps (default {AdaptConfig.steps}); fewer when --minutes runs out first")
+    p.add_argument("--minutes", type=float, default=None,
+                   help=f"wall-clock budget of the whole run (default {AdaptConfig.minutes:g}): fewer steps when they would not fit")
+    p.add_argument("--signals", nargs="+", choices=SIGNALS, default=None,
+                   help=f"what to learn from (default: {' '.join(AdaptConfig.signals)})")
+    p.add_argument("--holdout", type=float, default=None,
+                   help=f"share of the scans held out for the label-free check (default {AdaptConfig.holdout:g})")
+    p.add_argument("--keep-adapted", action="store_true",
+                   help="write the adapted model even when the label-free check finds it no better")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoint beside the output (after Ctrl-C)")
+    p.add_argument("--seed", type=int, default=0)
+    _add_threads_option(p)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
+    p.set_defaults(func=_cmd_adapt)
+
     p = sub.add_parser("models", help="describe the bundled models (or weights files): use, inputs, settings, training, figures, checksum")
     p.add_argument("names", nargs="*", metavar="NAME", help="bundled model names or weights files (default: every bundled model)")
     p.add_argument("--card", action="store_true", help="print the model card (Markdown) of one NAME instead")
@@ -478,6 +549,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"graphite: error: give a command: {', '.join(parser.commands)} (see 'graphite --help')", file=sys.stderr)
         return 2
     prog = f"graphite {args.command}"
+    args.argv = list(sys.argv[1:] if argv is None else argv)
 
     def show_warning(message, category, filename, lineno, file=None, line=None):
         print(f"{prog}: warning: {_one_line(message)}", file=sys.stderr)

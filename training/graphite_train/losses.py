@@ -1,36 +1,15 @@
-"""Training losses of the Graphite paper: ratio triplet losses on descriptors and values, MSE on targets."""
+"""Training losses of the Graphite paper: ratio triplet losses on descriptors and values, MSE on targets.
+
+The descriptor losses are the SDK's (:mod:`graphite_features.adapt.losses`), which adaptation shares.
+"""
 
 from __future__ import annotations
 
 import torch
 
-_EPS = 1e-8
+from graphite_features.adapt.losses import descriptor_triplet, ratio_triplet
 
-
-def ratio_triplet(d_pos: torch.Tensor, d_neg: torch.Tensor, margin: float = 1.0) -> torch.Tensor:
-    """Graphite's triplet loss |r - p| / (|r - p| + m |r - n|), averaged. d_pos, d_neg: (B,)."""
-    return (d_pos / (d_pos + margin * d_neg + _EPS)).mean()
-
-
-def descriptor_triplet(anchor: torch.Tensor, positive: torch.Tensor, not_negative: torch.Tensor,
-                       margin: float = 1.0, use_anchor: torch.Tensor | None = None) -> torch.Tensor:
-    """Descriptor loss L_D with the hardest in-batch negative.
-
-    Args:
-        anchor, positive: (B, D) unit descriptors of matching patches.
-        not_negative: (B, B) bool, True where positive j must not serve as anchor i's negative
-            (the diagonal, and patches that overlap i's).
-        use_anchor: optional (B,) bool; pairs marked False add no term of their own but their
-            positives still serve as negatives of the others.
-    """
-    d_pos = (anchor - positive).norm(dim=1)
-    dist = torch.cdist(anchor, positive)  # (B, B)
-    d_neg = dist.masked_fill(not_negative, float("inf")).min(dim=1).values
-    ok = torch.isfinite(d_neg)
-    if use_anchor is not None:
-        ok = ok & use_anchor
-    return ratio_triplet(d_pos[ok], d_neg[ok], margin) if ok.any() else anchor.sum() * 0.0
-
+__all__ = ["carried_values", "descriptor_triplet", "masked_mse", "ratio_triplet", "rotate_about", "score_loss", "value_triplet"]
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean squared error over valid entries. pred, target, mask: same shape."""

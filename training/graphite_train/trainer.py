@@ -19,8 +19,11 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from graphite_features.adapt.loop import CLIP_NORM, cosine_schedule
+from graphite_features.adapt.loop import load_checkpoint as sdk_load_checkpoint
+from graphite_features.adapt.loop import save_checkpoint as sdk_save_checkpoint
 from graphite_features.device import resolve_device
-from graphite_features.errors import InvalidArgumentError, WeightsError
+from graphite_features.errors import InvalidArgumentError
 from graphite_features.network import GraphiteNet
 from graphite_features.weights import save_weights
 
@@ -28,8 +31,6 @@ from .config import TrainConfig
 
 CHECKPOINT_FORMAT = "graphite-train-checkpoint"
 CHECKPOINT_VERSION = 1
-#: Gradient-norm clip applied before every optimiser step.
-CLIP_NORM = 5.0
 #: Loss curves keep one point every this many steps.
 CURVE_EVERY = 10
 
@@ -64,31 +65,15 @@ def checkpoint_path(output: str | Path) -> Path:
     return output.with_name(output.name + ".ckpt")
 
 
-def cosine_schedule(optimizer: torch.optim.Optimizer, steps: int) -> torch.optim.lr_scheduler.LambdaLR:
-    """Learning rate from 1x down to 0.05x of the base over ``steps`` (half a cosine)."""
-    return torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s / max(steps, 1), 1.0))))
-
-
 def save_checkpoint(path: Path, state: dict) -> None:
-    """Write ``state`` (tensors and plain Python values only) atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **state}, tmp)
-    tmp.replace(path)
+    """Write ``state`` (tensors and plain Python values only) atomically, as a training checkpoint."""
+    sdk_save_checkpoint(path, state, format_name=CHECKPOINT_FORMAT, version=CHECKPOINT_VERSION)
 
 
 def load_checkpoint(path: Path, device: torch.device) -> dict:
     """Read a checkpoint written by :func:`save_checkpoint` (``weights_only=True``: no code is unpickled)."""
-    try:
-        state = torch.load(path, map_location=device, weights_only=True)
-    except Exception as exc:  # torch raises several types for corrupt or foreign files
-        raise WeightsError(f"cannot read checkpoint {path}: {exc}") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise WeightsError(f"{path} is not a graphite training checkpoint")
-    if state.get("version") != CHECKPOINT_VERSION:
-        raise WeightsError(f"checkpoint {path} has version {state.get('version')}, this trainer reads {CHECKPOINT_VERSION}")
-    return state
+    return sdk_load_checkpoint(path, device, format_name=CHECKPOINT_FORMAT, version=CHECKPOINT_VERSION,
+                               what="graphite training checkpoint")
 
 
 class Trainer:

@@ -9,6 +9,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from graphite_features.adapt.losses import not_negative_mask
 from graphite_features.errors import InvalidArgumentError
 from graphite_features.network import GraphiteNet
 from graphite_train.batches import pad, to_device, trim
@@ -29,16 +30,6 @@ class PatchPairData(Protocol):
     def load_or_build(self, seed: int, cache_dir: Path, mesh_dir: Path | None = None, progress: bool = False) -> ScanPatchSet:
         """The matched patch pairs for ``seed``, from ``cache_dir`` or built and cached there."""
         ...
-
-
-def not_negative_mask(scene: np.ndarray, seeds_world: np.ndarray, radius: np.ndarray, exclude: float) -> np.ndarray:
-    """(B, B) bool: True where positive j may not serve as anchor i's negative.
-
-    The diagonal, and positives of the same room whose seed lies within ``exclude`` patch radii
-    of anchor i's true position (they overlap its patch, so they are near-positives, not negatives).
-    """
-    close = np.linalg.norm(seeds_world[:, None] - seeds_world[None], axis=2) < exclude * radius[:, None]
-    return ((scene[:, None] == scene[None]) & close) | np.eye(len(scene), dtype=bool)
 
 
 def turn_about_z(feats: np.ndarray, angles: np.ndarray) -> np.ndarray:
