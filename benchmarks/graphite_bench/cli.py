@@ -13,7 +13,8 @@ from .threedmatch import FPFH_RADII
 PARTS = ("objects", "scans", "speed", "3dmatch", "dragon")
 #: Harness tools with options of their own: ``graphite bench TOOL ...`` runs ``python -m graphite_bench.MODULE ...``.
 TOOLS = {"recall": "seed_curve", "speed": "speed", "detector": "detector", "heldout": "heldout",
-         "fingerprint": "fingerprint", "many": "many", "match-speed": "match_speed"}
+         "fingerprint": "fingerprint", "many": "many", "match-speed": "match_speed",
+         "adapt": "adaptation"}
 #: Parts run when --parts is not given.
 DEFAULT_PARTS = ("objects", "scans", "speed")
 
