@@ -385,3 +385,23 @@ def test_adapting_benchmark_fragments_reads_only_the_given_clouds_and_the_weight
     finally:
         recording[0] = False
     assert str((scene / "3DMatch" / "gt.log").resolve()) in opened
+
+
+def test_a_kept_starting_pass_is_shared_by_runs_on_the_same_scans(tmp_path, monkeypatch):
+    scans = toy_scans(5, seed=3)
+    options = dict(weights="graphite-objects", voxel_size=0.05, steps=1, signals=("views",), keep_adapted=True, progress=False,
+                   num_threads=1, pass_cache=tmp_path / "passes", **TINY)
+    real, calls = run_module.registration_pass, []
+
+    def counted(*args, **kw):
+        calls.append(1)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(run_module, "registration_pass", counted)
+    first = adapt(scans, tmp_path / "a.pt", **options)
+    assert len(calls) == 2 and len(list((tmp_path / "passes").glob("pass-*.pt"))) == 1  # the starting pass and the final one
+    second = adapt(scans, tmp_path / "b.pt", **{**options, "signals": ("views", "distill")})
+    assert len(calls) == 3  # only the final pass ran again
+    assert second.registrations["base"].confirmed == first.registrations["base"].confirmed
+    a, b = first.registrations["base"].poses, second.registrations["base"].poses
+    assert a.keys() == b.keys() and all(np.array_equal(a[k].transformation, b[k].transformation) for k in a)

@@ -117,7 +117,7 @@ def run_adaptation(files: Sequence[Path], output: Path, signals: tuple[str, ...]
     changes = {k: v for k, v in (("minutes", minutes), ("steps", steps)) if v is not None}
     result = adapt([str(f) for f in files], output, voxel_size=voxel, viewpoint=viewpoint, signals=signals, seed=seed,
                    keep_adapted=True, progress=False, num_threads=1, command=f"graphite bench adapt ({len(files)} scans, {'+'.join(signals)})",
-                   **changes)
+                   pass_cache=output.parents[1] / "passes", **changes)
     record = {"signals": list(signals), "scans": len(files), "minutes": (time.perf_counter() - t0) / 60,
               "cpu_minutes": (time.process_time() - cpu0) / 60, "load": os.getloadavg()[0], "steps": result.steps,
               "improved": result.improved, "before": result.before.to_dict(), "after": result.after.to_dict(),

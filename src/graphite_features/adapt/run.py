@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
+import json
 import math
 import os
 import sys
@@ -49,6 +51,8 @@ SIGNALS = ("views", "poses", "distill")
 #: What ``graphite adapt`` trains on unless told otherwise.
 DEFAULT_SIGNALS = ("views", "poses", "distill")
 CHECKPOINT_FORMAT = "graphite-adapt-checkpoint"
+#: The format of a registration pass kept by ``pass_cache``.
+PASS_FORMAT = "graphite-adapt-pass"
 CHECKPOINT_VERSION = 1
 #: Steps between two checkpoints while training.
 CHECKPOINT_EVERY = 50
@@ -222,7 +226,8 @@ class _Bars:
 
 def adapt(scans: Sequence, output: str | os.PathLike, *, weights=None, voxel_size: float | None = None, viewpoint=None,
           config: AdaptConfig | None = None, seed: int = 0, keep_adapted: bool = False, resume: bool = False,
-          progress: bool = True, num_threads: int | None = None, command: str | None = None, **changes) -> AdaptResult:
+          progress: bool = True, num_threads: int | None = None, command: str | None = None,
+          pass_cache: str | os.PathLike | None = None, **changes) -> AdaptResult:
     """Adapt a model to the user's own scans, without labels, and write it as a weights file.
 
     Args:
@@ -243,6 +248,9 @@ def adapt(scans: Sequence, output: str | os.PathLike, *, weights=None, voxel_siz
         progress: progress bars on stderr (they turn themselves off when stderr is not a terminal).
         num_threads: CPU threads (None: the idle cores when the run starts).
         command: the command line, kept in the card.
+        pass_cache: a folder that keeps the starting model's registration pass, named by what it
+            depends on (the prepared scans, the weights, the pass settings, the seed), so several
+            runs on the same scans with other signals or steps share it (None: not kept).
 
     Returns:
         :class:`AdaptResult`.
@@ -262,6 +270,7 @@ def adapt(scans: Sequence, output: str | os.PathLike, *, weights=None, voxel_siz
     train = [s for s in range(len(scanset)) if s not in set(heldout.tolist())]
     threads = resolve_num_threads(num_threads)
     run = _Run(cfg, scanset, start_model, start_meta, heldout, train, seed, threads, progress)
+    run.pass_cache = None if pass_cache is None else Path(pass_cache)
     with limit_threads(threads, open3d=True):
         run.begin(checkpoint_path(output), resume, elapsed=time.perf_counter() - t_start)
         try:
@@ -294,6 +303,7 @@ class _Run:
         self.fingerprint = {"scans": scanset.fingerprint(), "weights": state_dict_checksum(start_model.state_dict()),
                             "config": cfg.to_dict(), "seed": seed}
         self.state: dict = {}
+        self.pass_cache: Path | None = None
 
     # -- checkpoint -------------------------------------------------------------------------------------------
     def begin(self, ckpt: Path, resume: bool, elapsed: float) -> None:
@@ -336,14 +346,30 @@ class _Run:
         if name in self.state["graphs"]:
             return
         t0 = time.perf_counter()
-        graph, described = registration_pass(self.extractor(model), self.scans.clouds, scans, self.scans.voxel, self.cfg.poses,
-                                             seed=self.seed, progress=self.bars.reporter(f"registering ({name})"))
-        self.bars.close()
-        self.state["graphs"][name] = graph.to_state()
-        self.state["described"][name] = {"descriptors": [torch.from_numpy(d) for d in described.descriptors],
-                                         "indices": [torch.from_numpy(i) for i in described.indices]}
+        kept = self._kept_pass() if name == "base" else None
+        if kept is not None and kept.is_file():
+            stored = load_checkpoint(kept, "cpu", format_name=PASS_FORMAT, version=CHECKPOINT_VERSION, what="kept registration pass")
+            self.state["graphs"][name], self.state["described"][name] = stored["graph"], stored["described"]
+        else:
+            graph, described = registration_pass(self.extractor(model), self.scans.clouds, scans, self.scans.voxel, self.cfg.poses,
+                                                 seed=self.seed, progress=self.bars.reporter(f"registering ({name})"))
+            self.bars.close()
+            self.state["graphs"][name] = graph.to_state()
+            self.state["described"][name] = {"descriptors": [torch.from_numpy(d) for d in described.descriptors],
+                                             "indices": [torch.from_numpy(i) for i in described.indices]}
+            if kept is not None:
+                save_checkpoint(kept, {"graph": self.state["graphs"][name], "described": self.state["described"][name]},
+                                format_name=PASS_FORMAT, version=CHECKPOINT_VERSION)
         self._timed(f"pass {name}", t0)
         self.save()
+
+    def _kept_pass(self) -> Path | None:
+        """Where ``pass_cache`` keeps the starting model's pass over these scans (None without a cache)."""
+        if self.pass_cache is None:
+            return None
+        key = json.dumps([self.fingerprint["scans"], self.fingerprint["weights"], dataclasses.asdict(self.cfg.poses), self.seed,
+                          self.radius, self.settings.patch_size])
+        return self.pass_cache / f"pass-{hashlib.sha256(key.encode()).hexdigest()[:24]}.pt"
 
     def graph(self, name: str) -> PoseGraph:
         return PoseGraph.from_state(self.state["graphs"][name])
