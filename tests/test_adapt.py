@@ -405,3 +405,11 @@ def test_a_kept_starting_pass_is_shared_by_runs_on_the_same_scans(tmp_path, monk
     assert second.registrations["base"].confirmed == first.registrations["base"].confirmed
     a, b = first.registrations["base"].poses, second.registrations["base"].poses
     assert a.keys() == b.keys() and all(np.array_equal(a[k].transformation, b[k].transformation) for k in a)
+
+
+def test_with_nothing_confirmed_poses_alone_train_nothing_and_write_the_start(tmp_path):
+    strict = dict(TINY, poses=PoseConfig(seeds_per_scan=96, candidates_per_scan=3, min_inliers=10_000))
+    result = adapt(toy_scans(5, seed=4), tmp_path / "a.pt", weights="graphite-objects", voxel_size=0.05, steps=3, signals=("poses",),
+                   progress=False, num_threads=1, **strict)
+    assert result.steps == 0 and not result.adapted and result.training_pairs == {"poses": 0}
+    assert result.confirmed == {"base": 0, "final": 0}

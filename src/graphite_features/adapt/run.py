@@ -428,7 +428,6 @@ class _Run:
         cfg = self.cfg
         everything = list(range(len(self.scans)))
         self.registration("base", self.teacher, everything)
-        other_groups = False
         for r in range(cfg.training_rounds):
             if r > 0:
                 self.registration(f"round{r}", self.model, self.train)
@@ -455,12 +454,14 @@ class _Run:
 
             try:
                 run_steps(self.model, self.teacher, pools, self.optimiser, config=cfg.loop_config, seed=self.seed,
-                          start=self.state["step"], stop=plan["round_ends"][r], other_groups=other_groups,
+                          start=self.state["step"], stop=plan["round_ends"][r],
                           running=self.state["running"], on_step=on_step)
             finally:
                 self._timed("training", t0)
             self.bars.close()
             self.save()
+        if self.state["step"] == 0 and "final" not in self.state["graphs"]:  # nothing trained: the starting model's pass stands
+            self.state["graphs"]["final"], self.state["described"]["final"] = self.state["graphs"]["base"], self.state["described"]["base"]
         self.registration("final", self.model, everything)
 
     def finish(self, output: Path, keep_adapted: bool, command: str | None) -> AdaptResult:
