@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -243,8 +244,12 @@ def test_a_batch_draws_from_every_pool_and_few_groups():
 def test_adapt_writes_a_packaged_model_that_the_sdk_uses_by_path(tmp_path):
     scans = toy_scans(6)
     out = tmp_path / "adapted.pt"
+    t0 = time.perf_counter()
     result = adapt(scans, out, weights="graphite-objects", voxel_size=0.05, steps=3, keep_adapted=True, progress=False, num_threads=1,
                    command="graphite adapt toy", **TINY)
+    wall = time.perf_counter() - t0
+    stages = sum(v for k, v in result.seconds.items() if k != "total")
+    assert stages <= result.seconds["total"] <= wall + 0.1  # the run's time, each stage counted once
     assert result.adapted and result.steps == 3 and result.scans == 6 and result.heldout == 1
     assert not checkpoint_path(out).exists()
     model, meta = load_weights(out)

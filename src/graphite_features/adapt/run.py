@@ -320,7 +320,14 @@ class _Run:
             self.state = {"fingerprint": self.fingerprint, "graphs": {}, "described": {}, "plan": None, "step": 0,
                           "optimiser": None, "running": {}, "seconds": {}, "pairs": {}}
         self.seconds["read"] = self.seconds.get("read", 0.0) + elapsed
+        # time before this session (earlier sessions' stages and this one's reading); the stages
+        # timed from here on are inside ``elapsed()``, so they are not counted twice
+        self.prior = sum(self.seconds.values())
         self.t0 = time.perf_counter()
+
+    def elapsed(self) -> float:
+        """Seconds this run has taken so far, earlier sessions (before a resume) included."""
+        return self.prior + time.perf_counter() - self.t0
 
     @property
     def seconds(self) -> dict:
@@ -416,7 +423,7 @@ class _Run:
         cfg = self.cfg
         rounds = cfg.training_rounds
         per_step = seconds_per_step(self.model, self.teacher, pools, cfg.loop_config, seed=self.seed)
-        spent = sum(self.seconds.values()) + time.perf_counter() - self.t0
+        spent = self.elapsed()
         pass_all = self.seconds.get("pass base", 0.0)
         later = pass_all + (rounds - 1) * (pass_all * len(self.train) / len(self.scans) + self.seconds.get("training data", 0.0))
         fit = math.floor(0.95 * (cfg.minutes * 60.0 - spent - later) / per_step)
@@ -474,7 +481,7 @@ class _Run:
         write_adapted = better or keep_adapted
         confirmed = {name: len(PoseGraph.from_state(g).confirmed) for name, g in self.state["graphs"].items()}
         seconds = {k: round(v, 1) for k, v in self.seconds.items()}
-        seconds["total"] = round(sum(self.seconds.values()) + time.perf_counter() - self.t0, 1)
+        seconds["total"] = round(self.elapsed(), 1)
         record = {"scans": len(self.scans), "heldout": len(self.heldout), "voxel_size": voxel, "steps": self.state["step"],
                   "signals": list(self.cfg.signals), "config": self.cfg.to_dict(), "seed": self.seed, "before": before.to_dict(),
                   "after": after.to_dict(), "improved": better, "adapted": write_adapted, "confirmed": confirmed,
