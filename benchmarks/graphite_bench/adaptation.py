@@ -105,7 +105,7 @@ def pose_precision(graph, truth: Callable[[int, int], np.ndarray | None]) -> dic
 
 
 def run_adaptation(files: Sequence[Path], output: Path, signals: tuple[str, ...], *, minutes: float | None, steps: int | None,
-                   voxel: float, viewpoint, seed: int, reuse: bool, log: Callable[[str], None]) -> dict:
+                   voxel: float, viewpoint, seed: int, reuse: bool, log: Callable[[str], None], pass_cache: bool = True) -> dict:
     """``adapt`` the default model to ``files`` (keeping the adapted network whatever the check says); the record beside the weights."""
     from graphite_features.adapt import adapt
 
@@ -117,7 +117,7 @@ def run_adaptation(files: Sequence[Path], output: Path, signals: tuple[str, ...]
     changes = {k: v for k, v in (("minutes", minutes), ("steps", steps)) if v is not None}
     result = adapt([str(f) for f in files], output, voxel_size=voxel, viewpoint=viewpoint, signals=signals, seed=seed,
                    keep_adapted=True, progress=False, num_threads=1, command=f"graphite bench adapt ({len(files)} scans, {'+'.join(signals)})",
-                   pass_cache=output.parents[1] / "passes", **changes)
+                   pass_cache=output.parents[1] / "passes" if pass_cache else None, **changes)
     record = {"signals": list(signals), "scans": len(files), "minutes": (time.perf_counter() - t0) / 60,
               "cpu_minutes": (time.process_time() - cpu0) / 60, "load": os.getloadavg()[0], "steps": result.steps,
               "improved": result.improved, "before": result.before.to_dict(), "after": result.after.to_dict(),
@@ -218,7 +218,8 @@ def run_own(args, variants: dict, log) -> dict:
             path = out / "models" / scene / f"{name}.pt"
             path.parent.mkdir(parents=True, exist_ok=True)
             records[name] = run_adaptation(fragment_files(data, scene), path, signals, minutes=args.minutes, steps=args.steps, voxel=VOXEL,
-                                           viewpoint=(0.0, 0.0, 0.0), seed=args.seed, reuse=args.reuse, log=log)
+                                           viewpoint=(0.0, 0.0, 0.0), seed=args.seed, reuse=args.reuse, log=log,
+                                           pass_cache=not args.no_pass_cache)
             records[name]["precision"] = {k: pose_precision(_graph(records[name], k), truth) for k in ("base", "final")}
             models[name] = path
         rows[scene] = {"scores": scene_scores(args, scene, models, recall, "own", log), "records": records}
@@ -241,7 +242,8 @@ def run_loso(args, variants: dict, log) -> dict:
             path = out / "models" / f"without_{scene}" / f"{name}.pt"
             path.parent.mkdir(parents=True, exist_ok=True)
             records[name] = run_adaptation(files, path, signals, minutes=args.minutes, steps=args.steps, voxel=VOXEL,
-                                           viewpoint=(0.0, 0.0, 0.0), seed=args.seed, reuse=args.reuse, log=log)
+                                           viewpoint=(0.0, 0.0, 0.0), seed=args.seed, reuse=args.reuse, log=log,
+                                           pass_cache=not args.no_pass_cache)
             models[name] = path
         rows[scene] = {"scores": scene_scores(args, scene, models, recall, "loso", log), "records": records}
     return rows
@@ -261,7 +263,8 @@ def run_dragon(args, variants: dict, log) -> dict:
         path = out / "models" / "dragon" / f"{name}.pt"
         path.parent.mkdir(parents=True, exist_ok=True)
         rows["records"][name] = run_adaptation(files, path, signals, minutes=args.minutes, steps=args.steps, voxel=dragon.VOXEL, viewpoint=None,
-                                               seed=args.seed, reuse=args.reuse, log=log)
+                                               seed=args.seed, reuse=args.reuse, log=log,
+                                           pass_cache=not args.no_pass_cache)
         result = dragon.evaluate(str(path), data, methods=("graphite",), cache=str(args.cache), workers=args.workers, progress=False, log=log)
         rows["scores"][name] = result["summary"]["dragon"]["graphite"]
     return rows
@@ -353,6 +356,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--fpfh-radii", type=float, nargs="+", default=None, help="FPFH radii swept (default: the harness's)")
     p.add_argument("--no-fpfh", action="store_true", help="skip the FPFH rows")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-pass-cache", action="store_true",
+                   help="compute the starting model's registration pass in every adaptation (as graphite adapt does) instead of "
+                        "sharing it between variants on the same scans; the adaptation's minutes then time what a user waits")
     p.add_argument("--reuse", action="store_true", help="reuse adapted models (and their records) already in OUT/models")
     p.add_argument("--out", default="bench_results/adapt")
     p.add_argument("--cache", default=None, help="descriptor cache (default OUT/cache)")
