@@ -11,6 +11,7 @@ from graphite_features.adapt.losses import descriptor_triplet, ratio_triplet
 
 __all__ = ["carried_values", "descriptor_triplet", "masked_mse", "ratio_triplet", "rotate_about", "score_loss", "value_triplet"]
 
+
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean squared error over valid entries. pred, target, mask: same shape."""
     return ((pred - target) ** 2 * mask).sum() / mask.sum().clamp(min=1)
