@@ -155,6 +155,11 @@ def _init_worker(context: tuple, threads: int | None) -> None:
         torch.set_num_threads(threads)
 
 
+def worker_context() -> tuple:
+    """The context :func:`_job_runner` gave this process (what its jobs read)."""
+    return _CONTEXT
+
+
 def _pair_job(job: tuple) -> list[dict]:
     """Match one pair with the named methods; RANSAC for those in ``register``. Reads the worker's context."""
     list_name, p, names, register = job
@@ -170,23 +175,25 @@ def _pair_job(job: tuple) -> list[dict]:
 
 
 @contextlib.contextmanager
-def _job_runner(context: tuple, workers: int):
-    """A ``map(jobs)`` running :func:`_pair_job` in order: here, or in ``workers`` spawned processes.
+def _job_runner(context: tuple, workers: int, job: Callable[[tuple], list[dict]] | None = None):
+    """A ``map(jobs)`` running ``job`` (default :func:`_pair_job`, a module-level function that reads
+    :func:`worker_context`) in order: here, or in ``workers`` spawned processes.
 
     Each runs one torch thread: under load one thread per process does more than two threads in
     one (the brute-force matching ran 2x faster with 1 thread than with 2 on the busy 2-core machine).
     """
+    job = job or _pair_job
     if workers <= 1:
         with limit_threads(1):  # the caller's thread counts come back afterwards
             _init_worker(context, None)
             try:
-                yield lambda jobs: map(_pair_job, jobs)
+                yield lambda jobs: map(job, jobs)
             finally:
                 _init_worker((), None)
     else:
         with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                                  initializer=_init_worker, initargs=(context, 1)) as pool:
-            yield lambda jobs: pool.map(_pair_job, jobs, chunksize=8)
+            yield lambda jobs: pool.map(job, jobs, chunksize=1 if job is not _pair_job else 8)
 
 
 def _run_jobs(run, jobs: list[tuple], what: str, show_progress: bool) -> list[list[dict]]:
@@ -202,14 +209,14 @@ CSV_FIELDS = ("benchmark", "sensor", "group", "pair", "overlap", "method", "inli
               "rre", "rte", "success")
 
 
-def write_outputs(out: Path, stem: str, result: dict, markdown: str, settings: dict) -> None:
-    """``{stem}_pairs.csv`` (one row per pair and method), ``{stem}.json`` and ``{stem}.md`` in ``out``."""
+def write_outputs(out: Path, stem: str, result: dict, markdown: str, settings: dict, fields: Sequence[str] = CSV_FIELDS) -> None:
+    """``{stem}_pairs.csv`` (one row per pair and method, columns ``fields``), ``{stem}.json`` and ``{stem}.md`` in ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     with open(out / f"{stem}_pairs.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
+        w = csv.DictWriter(f, fieldnames=list(fields), extrasaction="ignore")
         w.writeheader()
         for r in result["records"]:
-            w.writerow({k: ("" if r.get(k) is None else (f"{r[k]:.6g}" if isinstance(r.get(k), float) else r.get(k))) for k in CSV_FIELDS})
+            w.writerow({k: ("" if r.get(k) is None else (f"{r[k]:.6g}" if isinstance(r.get(k), float) else r.get(k))) for k in fields})
     payload = {k: v for k, v in result.items() if k != "records"}
     (out / f"{stem}.json").write_text(json.dumps({**payload, "settings": settings}, indent=2, default=_json_default))
     (out / f"{stem}.md").write_text(markdown)

@@ -127,6 +127,14 @@ def load_pairs(scene: Path, list_name: str, fragments: Sequence[int] | None = No
     return pairs
 
 
+def scene_pairs(root: Path, scene: str, list_name: str, fragments: Sequence[int] | None = None,
+                max_pairs: int | None = None) -> list[Pair]:
+    """:func:`load_pairs` of ``root/scene`` with the scene in each pair's name and cloud ids
+    (``"scene:i_j"``, ``"scene/cloud_bin_j"``) and as its ``group``."""
+    return [Pair(f"{scene}:{p.name}", f"{scene}/{p.source}", f"{scene}/{p.target}", p.T_gt, p.overlap, group=scene)
+            for p in load_pairs(root / scene, list_name, fragments, max_pairs)]
+
+
 def model_label(weights) -> str:
     """How a model is named in the tables: its bundled name (None: the default model's) or a file's stem."""
     if weights is None:
@@ -217,8 +225,7 @@ def evaluate(weights=None, data: str | os.PathLike = "../shared/data", out: str 
     for scene in scenes:
         folder = Path(data) / SCANS / scene
         for name in PAIR_LISTS:
-            pairs = [Pair(f"{scene}:{p.name}", f"{scene}/{p.source}", f"{scene}/{p.target}", p.T_gt, p.overlap, group=scene)
-                     for p in load_pairs(folder, name, fragments, max_pairs)]
+            pairs = scene_pairs(Path(data) / SCANS, scene, name, fragments, max_pairs)
             pair_lists[name] += pairs
             if ransac_subset is not None:
                 k = min(ransac_pairs, len(pairs))
@@ -273,12 +280,17 @@ def _scene_mean_key(rows: list[dict], th: Thresholds) -> tuple[float, float]:
     return float(np.mean([s["fmr"] for s in per])), float(np.mean([s["inlier_ratio"] for s in per]))
 
 
-def scene_mean(per_scene: Sequence[dict]) -> dict:
-    """Mean of per-scene figures, with the standard error of the FMR and RR means (binomial per scene)."""
+def scene_mean(per_scene: Sequence[dict], extra: Sequence[str] = ()) -> dict:
+    """Mean of per-scene figures, with the standard error of the FMR and RR means (binomial per scene).
+
+    A figure (the feature-matching ones and ``extra`` keys) is averaged where every scene has it.
+    """
     out = {"pairs": int(sum(s["pairs"] for s in per_scene)), "scenes": len(per_scene)}
-    for key in ("fmr", "fmr_mutual", "inlier_ratio", "inlier_ratio_mutual", "matches_mutual"):
-        out[key] = float(np.mean([s[key] for s in per_scene]))
-    out["fmr_se"] = _binomial_se_of_mean(per_scene, "fmr", "pairs")
+    for key in ("fmr", "fmr_mutual", "inlier_ratio", "inlier_ratio_mutual", "matches_mutual", *extra):
+        if all(s.get(key) is not None for s in per_scene):
+            out[key] = float(np.mean([s[key] for s in per_scene]))
+    if "fmr" in out:
+        out["fmr_se"] = _binomial_se_of_mean(per_scene, "fmr", "pairs")
     if all("rr" in s for s in per_scene):
         out["rr"] = float(np.mean([s["rr"] for s in per_scene]))
         out["rr_pairs"] = int(sum(s["rr_pairs"] for s in per_scene))
