@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from pathlib import Path
 
@@ -10,7 +11,7 @@ from graphite_features.errors import InvalidArgumentError
 
 from .threedmatch import FPFH_RADII
 
-PARTS = ("objects", "scans", "speed", "3dmatch", "dragon")
+PARTS = ("objects", "scans", "speed", "3dmatch", "dragon", "eth")
 #: Harness tools with options of their own: ``graphite bench TOOL ...`` runs ``python -m graphite_bench.MODULE ...``.
 TOOLS = {"recall": "seed_curve", "speed": "speed", "detector": "detector", "heldout": "heldout",
          "fingerprint": "fingerprint", "many": "many", "match-speed": "match_speed"}
@@ -30,13 +31,14 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
                    help="Graphite models: bundled names or weights files (default: the default model); several are compared "
                         "in one run (3dmatch: side by side; the other parts: one section each)")
     p.add_argument("--parts", nargs="+", choices=PARTS, default=list(DEFAULT_PARTS),
-                   help="sections to run (default: objects scans speed; 3dmatch and dragon are the real-scan benchmarks)")
+                   help="sections to run (default: objects scans speed; 3dmatch, dragon and eth are the real-scan benchmarks)")
     p.add_argument("--patch-radius", type=float, default=None,
                    help="3dmatch: Graphite patch radius in metres (default: each model's own, in voxels of 2.5 cm)")
     p.add_argument("--scenes", nargs="+", default=None, metavar="NAME",
                    help="3dmatch: scene folders under DATA/scans (default: every 3dmatch_* folder with both pair lists)")
-    p.add_argument("--sensor", choices=("given", "not-given", "both"), default="both",
-                   help="3dmatch: tell both methods the sensor is at each fragment's origin, not, or both in turn (default both)")
+    p.add_argument("--sensor", choices=("given", "not-given", "both"), default=None,
+                   help="3dmatch: tell both methods the sensor is at each fragment's origin, not, or both in turn (default both); "
+                        "eth: given (default: at each scan's origin) or not-given")
     p.add_argument("--fpfh-radii", type=float, nargs="+", default=None, metavar="R",
                    help="3dmatch: FPFH radii swept, metres (default {})".format(" ".join(f"{r:.2f}" for r in FPFH_RADII)))
     p.add_argument("--radius-scales", nargs="+", default=None, metavar="S[,S...]",
@@ -46,14 +48,21 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
     p.add_argument("--no-ransac", action="store_true", help="3dmatch: feature matching only (FMR, inlier ratio), no registration recall")
     p.add_argument("--ransac-mutual", action="store_true",
                    help="3dmatch: also register from the mutual matches, as register matches (an RR mutual column beside RR)")
-    p.add_argument("--keypoints", type=int, default=5000, help="3dmatch: random keypoints per fragment (default 5000)")
+    p.add_argument("--keypoints", type=int, default=None,
+                   help="3dmatch, eth: random keypoints per fragment or scan (default 5000; eth --quick 1000)")
     p.add_argument("--max-pairs", type=int, default=None, metavar="N",
-                   help="3dmatch: score at most N pairs per list and scene, a seeded random subset (default: all)")
+                   help="3dmatch, eth: score at most N pairs per list and scene, a seeded random subset (default: all)")
+    p.add_argument("--voxel", type=float, default=None, metavar="M",
+                   help="eth: the registration voxel in metres; every distance follows it (default 0.05; --quick 0.15)")
+    p.add_argument("--fpfh-voxels", type=float, nargs="+", default=None, metavar="F",
+                   help="eth: FPFH radii swept, in voxels (default 5 8 12; max_nn 100 at 5, growing with the radius squared)")
+    p.add_argument("--plain-pairs", type=int, default=None, metavar="N",
+                   help="eth: pairs per scene for Open3D's tutorial pipeline, a seeded subset (default 3; 0 skips it)")
     p.add_argument("--ransac-pairs", type=int, default=None, metavar="N",
                    help="3dmatch: registration recall on at most N of them per list and scene, another seeded subset (default: all)")
-    p.add_argument("--cache", default=None, help="3dmatch/dragon: descriptor cache folder (default: OUT/cache)")
-    p.add_argument("--no-cache", action="store_true", help="3dmatch/dragon: compute every descriptor afresh, store nothing")
-    p.add_argument("--workers", type=int, default=2, help="3dmatch/dragon: processes for matching and RANSAC (default 2)")
+    p.add_argument("--cache", default=None, help="3dmatch/dragon/eth: descriptor cache folder (default: OUT/cache)")
+    p.add_argument("--no-cache", action="store_true", help="3dmatch/dragon/eth: compute every descriptor afresh, store nothing")
+    p.add_argument("--workers", type=int, default=2, help="3dmatch/dragon/eth: processes for matching and RANSAC (default 2)")
     p.add_argument("-q", "--quiet", action="store_true")
     return p
 
@@ -70,7 +79,7 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
     args = build_parser(prog).parse_args(argv)
     if not Path(args.data).is_dir():
         raise InvalidArgumentError(f"--data {args.data!r} is not a folder (it should hold meshes/ and scans/)")
-    if args.keypoints < 3 or args.workers < 1:
+    if (args.keypoints is not None and args.keypoints < 3) or args.workers < 1:
         raise InvalidArgumentError(f"--keypoints must be >= 3 and --workers >= 1, got {args.keypoints} and {args.workers}")
     if args.ransac_mutual and args.no_ransac:
         raise InvalidArgumentError("--ransac-mutual registers from the mutual matches; it cannot go with --no-ransac")
@@ -82,16 +91,23 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
     if scales is not None and len(scales) != len(args.weights or [None]):
         raise InvalidArgumentError(f"--radius-scales needs one entry per --weights model, got {len(scales)} for "
                                    f"{len(args.weights or [None])}")
+    if "eth" in args.parts and args.sensor == "both":
+        raise InvalidArgumentError("--parts eth runs one sensor condition: --sensor given or not-given")
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     cache = None if args.no_cache else (args.cache or "default")
+    sensor = "given" if args.viewpoint else args.sensor
     run_suite(args.out, quick=args.quick, data=args.data, weights=args.weights, log=log, parts=tuple(args.parts),
-              scan_options=dict(patch_radius=args.patch_radius, num_keypoints=args.keypoints, max_pairs=args.max_pairs,
+              scan_options=dict(patch_radius=args.patch_radius, num_keypoints=args.keypoints or 5000, max_pairs=args.max_pairs,
                                 ransac_pairs=args.ransac_pairs, scenes=args.scenes,
-                                viewpoint=True if args.viewpoint else {"given": True, "not-given": False, "both": "both"}[args.sensor],
+                                viewpoint={"given": True, "not-given": False, "both": "both", None: "both"}[sensor],
                                 register=not args.no_ransac, ransac_mutual=args.ransac_mutual,
                                 cache=cache, workers=args.workers,
                                 progress=not args.quiet, **({} if args.fpfh_radii is None else {"fpfh_radii": tuple(args.fpfh_radii)}),
-                                **({} if scales is None else {"radius_scales": scales})))
+                                **({} if scales is None else {"radius_scales": scales})),
+              eth_options=dict(voxel=args.voxel, fpfh_radii_voxels=args.fpfh_voxels, num_keypoints=args.keypoints,
+                               max_pairs=args.max_pairs, plain_pairs=args.plain_pairs, scenes=args.scenes, cache=cache,
+                               workers=args.workers, progress=not args.quiet, viewpoint=None if sensor == "not-given" else (0.0, 0.0, 0.0),
+                               command=" ".join([prog, shlex.join(argv)])))
     if not args.quiet:
         print(f"wrote {Path(args.out) / 'benchmarks.md'} and results.json")
     return 0
