@@ -284,48 +284,69 @@ def _describe(pairs: Sequence[Pair], plain: set[str], root: Path, methods: Seque
     return ctx, time.perf_counter() - t0
 
 
+def feature_matching(src_points: np.ndarray, tgt_points: np.ndarray, src_pool: np.ndarray, tgt_pool: np.ndarray,
+                     descriptors: dict[str, tuple[np.ndarray, np.ndarray]], T_gt: np.ndarray, tau1: float) -> dict[str, dict]:
+    """The feature-matching figures of one pair for each method, on the keypoints in its overlap and on all of them.
+
+    Args:
+        src_points, tgt_points: (N, 3) and (M, 3) the prepared scans.
+        src_pool, tgt_pool: (K,) and (L,) sorted keypoint indices into them.
+        descriptors: method -> ((K, D) source, (L, D) target) descriptors, row-aligned with the pools.
+        T_gt: (4, 4) maps the source into the target; tau1: inlier and overlap distance.
+
+    Returns:
+        method -> ``inlier_ratio``, ``inlier_ratio_mutual``, ``matches``, ``matches_mutual`` (the overlap's
+        keypoints), ``inlier_ratio_all_mutual`` (every keypoint, mutual matches), and the method-free
+        ``overlap`` (share of source points in the overlap), ``ceiling`` (:func:`keypoint_ceiling` of the
+        overlap's keypoints), ``keypoints_source`` and ``keypoints_target`` (how many are in it).
+    """
+    s_ov, t_ov = overlap_keypoints(src_points, src_pool, tgt_points, tgt_pool, T_gt, tau1)
+    s_rows, t_rows = np.searchsorted(src_pool, s_ov), np.searchsorted(tgt_pool, t_ov)  # rows of the pools (sorted)
+    s_kp, t_kp = src_points[s_ov], tgt_points[t_ov]
+    base = {"overlap": overlap_share(src_points, tgt_points, T_gt, tau1), "ceiling": keypoint_ceiling(s_kp, t_kp, T_gt, tau1),
+            "keypoints_source": len(s_ov), "keypoints_target": len(t_ov)}
+    out = {}
+    for name, (sd, td) in descriptors.items():
+        r = dict(base, inlier_ratio=0.0, inlier_ratio_mutual=0.0, matches=0, matches_mutual=0)
+        if len(s_ov) and len(t_ov):
+            m = match_pair(s_kp, t_kp, sd[s_rows], td[t_rows], T_gt, tau1)
+            r.update({k: m[k] for k in ("inlier_ratio", "inlier_ratio_mutual", "matches", "matches_mutual")})
+        r["inlier_ratio_all_mutual"] = match_pair(src_points[src_pool], tgt_points[tgt_pool], sd, td, T_gt, tau1)["inlier_ratio_mutual"]
+        out[name] = r
+    return out
+
+
 def _eth_pair_job(job: tuple) -> list[dict]:
     """Feature matching and registration of one pair with the named methods (and the tutorial pipeline)."""
     p, names, with_tutorial = job
     ctx = worker_context()
     th, voxel, seed = ctx["th"], ctx["voxel"], ctx["seed"]
     src, tgt = ctx["prepared"][p.source], ctx["prepared"][p.target]
-    s_ov, t_ov = overlap_keypoints(src.points, ctx["pool"][p.source], tgt.points, ctx["pool"][p.target], p.T_gt, th.tau1)
-    # rows of the overlap keypoints within each scan's pool (the pools are sorted)
-    s_rows, t_rows = np.searchsorted(ctx["pool"][p.source], s_ov), np.searchsorted(ctx["pool"][p.target], t_ov)
-    s_kp, t_kp = src.points[s_ov], tgt.points[t_ov]
-    base = {"benchmark": PAIR_LIST, "group": p.group, "pair": p.name, "overlap": overlap_share(src.points, tgt.points, p.T_gt, th.tau1),
-            "ceiling": keypoint_ceiling(s_kp, t_kp, p.T_gt, th.tau1), "keypoints_source": len(s_ov), "keypoints_target": len(t_ov)}
+    matching = feature_matching(src.points, tgt.points, ctx["pool"][p.source], ctx["pool"][p.target],
+                                {n: (ctx["desc"][n, p.source, "pool"], ctx["desc"][n, p.target, "pool"]) for n in names}, p.T_gt, th.tau1)
+    head = {"benchmark": PAIR_LIST, "group": p.group, "pair": p.name}
     sec = ctx["seconds"]
     rows = []
     for name in names:
         kind = ctx["fpfh"][name]
-        r = dict(base, method=name)
-        if len(s_ov) and len(t_ov):
-            m = match_pair(s_kp, t_kp, ctx["desc"][name, p.source, "pool"][s_rows], ctx["desc"][name, p.target, "pool"][t_rows], p.T_gt, th.tau1)
-            r.update({k: m[k] for k in ("inlier_ratio", "inlier_ratio_mutual", "matches", "matches_mutual")})
-        else:
-            r.update(inlier_ratio=0.0, inlier_ratio_mutual=0.0, matches=0, matches_mutual=0)
-        every = match_pair(src.points[ctx["pool"][p.source]], tgt.points[ctx["pool"][p.target]], ctx["desc"][name, p.source, "pool"],
-                           ctx["desc"][name, p.target, "pool"], p.T_gt, th.tau1)
-        r["inlier_ratio_all_mutual"] = every["inlier_ratio_mutual"]
         t0 = time.perf_counter()
         result = register_described(src, tgt, ctx["desc"][name, p.source, "source"], ctx["seeds"][kind, p.source, "source"],
                                     ctx["desc"][name, p.target, "target"], ctx["seeds"][kind, p.target, "target"], voxel,
                                     config=ctx["configs"][name], seed=seed)
         stages = time.perf_counter() - t0
-        r.update(pose_errors(np.asarray(result.transformation), p.T_gt, th))
-        r["seconds"] = (sec["prepare", p.source] + sec["prepare", p.target] + sec["seeds", kind, p.source, "source"]
-                        + sec["seeds", kind, p.target, "target"] + sec["describe", name, p.source, "source"]
-                        + sec["describe", name, p.target, "target"] + stages)
-        rows.append(r)
+        seconds = (sec["prepare", p.source] + sec["prepare", p.target] + sec["seeds", kind, p.source, "source"]
+                   + sec["seeds", kind, p.target, "target"] + sec["describe", name, p.source, "source"]
+                   + sec["describe", name, p.target, "target"] + stages)
+        rows.append({**head, "method": name, **matching[name], **pose_errors(np.asarray(result.transformation), p.T_gt, th),
+                     "seconds": seconds})
     if with_tutorial:
         t0 = time.perf_counter()
         result = register_tutorial_described(src, tgt, ctx["tutorial"][p.source], ctx["tutorial"][p.target], voxel, seed=seed)
         stages = time.perf_counter() - t0
-        rows.append(dict(base, method=TUTORIAL, **pose_errors(np.asarray(result.transformation), p.T_gt, th),
-                         seconds=sec["prepare", p.source] + sec["prepare", p.target] + sec["describe", TUTORIAL, p.source]
-                         + sec["describe", TUTORIAL, p.target] + stages))
+        shared = {k: v for k, v in next(iter(matching.values())).items() if k in ("overlap", "ceiling", "keypoints_source", "keypoints_target")}
+        rows.append({**head, "method": TUTORIAL, **shared, **pose_errors(np.asarray(result.transformation), p.T_gt, th),
+                     "seconds": sec["prepare", p.source] + sec["prepare", p.target] + sec["describe", TUTORIAL, p.source]
+                     + sec["describe", TUTORIAL, p.target] + stages})
     return rows
 
 
@@ -412,7 +433,9 @@ def markdown(result: dict) -> str:
              f"Keypoint ceiling (the IR of a perfect descriptor from these keypoints): {pct(first['ceiling'])} %; "
              f"pairs' mean overlap (source side, within tau1): {pct(first['overlap'])} %.\n")
     for scene, figures in result["scenes"].items():
-        text += f"\n#### {scene}\n\n" + method_table(figures, best) + "\n"
+        shared = next(iter(figures.values()))
+        text += (f"\n#### {scene}\n\n" + method_table(figures, best) + f"\n\nKeypoint ceiling {pct(shared['ceiling'])} %, "
+                 f"mean overlap {pct(shared['overlap'])} %.\n")
     if result["plain"]:
         text += (f"\n#### Open3D's tutorial pipeline beside the others, on its {len(s['plain_pair_names'])} pairs "
                  f"({', '.join(s['plain_pair_names'])}); mean over the scenes\n\n" + method_table(result["plain"]["mean"], best) + "\n\n"
