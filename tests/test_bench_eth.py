@@ -334,3 +334,24 @@ def test_quick_eth_run_writes_tables_and_reads_its_cache_the_second_time(tmp_pat
     assert bench_main(args) == 0
     assert len(list((tmp_path / "cache").rglob("*.npz"))) == computed
     assert [r["success"] for r in csv.DictReader(open(tmp_path / "eth_pairs.csv"))] == [r["success"] for r in rows]
+
+
+def test_cli_hands_the_eth_part_its_sensor_voxel_and_command(tmp_path, monkeypatch):
+    from graphite_bench import eth
+
+    seen = []
+
+    def fake(**kwargs):
+        seen.append(kwargs)
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr(eth, "evaluate", fake)
+    base = ["--data", str(DATA), "--parts", "eth", "--out", str(tmp_path), "-q"]
+    for extra in ([], ["--sensor", "not-given"], ["--sensor-position", "0", "0", "0.25", "--voxel", "0.1", "--keypoints", "300"]):
+        with pytest.raises(RuntimeError, match="stop"):
+            bench_main(base + extra)
+    assert [s["viewpoint"] for s in seen] == [(0.0, 0.0, 0.0), None, (0.0, 0.0, 0.25)]
+    assert "voxel" not in seen[0] and "num_keypoints" not in seen[0]  # the part's own defaults
+    assert seen[2]["voxel"] == 0.1 and seen[2]["num_keypoints"] == 300
+    assert seen[2]["command"] == "graphite bench " + " ".join(base + ["--sensor-position", "0", "0", "0.25", "--voxel", "0.1",
+                                                                     "--keypoints", "300"])

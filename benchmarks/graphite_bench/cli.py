@@ -45,6 +45,9 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
                    help="3dmatch: patch radii of each --weights model, as comma-separated multiples of its radius, one "
                         "entry per model (e.g. --weights graphite-scans graphite-scans --radius-scales 1 1,0.75); default: one radius each")
     p.add_argument("--viewpoint", action="store_true", help="3dmatch: the same as --sensor given")
+    p.add_argument("--sensor-position", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="eth: where the sensor is in every scan's frame, when given (default 0 0 0; the ETH scans' laser "
+                        "sits about 0.25 m above their origin: 0 0 0.25)")
     p.add_argument("--no-ransac", action="store_true", help="3dmatch: feature matching only (FMR, inlier ratio), no registration recall")
     p.add_argument("--ransac-mutual", action="store_true",
                    help="3dmatch: also register from the mutual matches, as register matches (an RR mutual column beside RR)")
@@ -96,6 +99,7 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     cache = None if args.no_cache else (args.cache or "default")
     sensor = "given" if args.viewpoint else args.sensor
+    eth_sensor = None if sensor == "not-given" else tuple(args.sensor_position or (0.0, 0.0, 0.0))
     run_suite(args.out, quick=args.quick, data=args.data, weights=args.weights, log=log, parts=tuple(args.parts),
               scan_options=dict(patch_radius=args.patch_radius, num_keypoints=args.keypoints or 5000, max_pairs=args.max_pairs,
                                 ransac_pairs=args.ransac_pairs, scenes=args.scenes,
@@ -106,7 +110,7 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
                                 **({} if scales is None else {"radius_scales": scales})),
               eth_options=dict(voxel=args.voxel, fpfh_radii_voxels=args.fpfh_voxels, num_keypoints=args.keypoints,
                                max_pairs=args.max_pairs, plain_pairs=args.plain_pairs, scenes=args.scenes, cache=cache,
-                               workers=args.workers, progress=not args.quiet, viewpoint=None if sensor == "not-given" else (0.0, 0.0, 0.0),
+                               workers=args.workers, progress=not args.quiet, viewpoint=eth_sensor,
                                command=" ".join([prog, shlex.join(argv)])))
     if not args.quiet:
         print(f"wrote {Path(args.out) / 'benchmarks.md'} and results.json")

@@ -438,6 +438,7 @@ def markdown(result: dict) -> str:
                  f"mean overlap {pct(shared['overlap'])} %.\n")
     if result["plain"]:
         text += (f"\n#### Open3D's tutorial pipeline beside the others, on its {len(s['plain_pair_names'])} pairs "
-                 f"({', '.join(s['plain_pair_names'])}); mean over the scenes\n\n" + method_table(result["plain"]["mean"], best) + "\n\n"
-                 "The tutorial's FPFH is fpfh 5 v's (normals 2 v / 30, FPFH 5 v / 100), so its feature matching is that row's.\n")
+                 f"({', '.join(s['plain_pair_names'])}); mean over the scenes\n\n" + method_table(result["plain"]["mean"], best) + "\n")
+        if 5.0 in s["fpfh_radii_voxels"]:
+            text += "\nThe tutorial's FPFH is fpfh 5 v's (normals 2 v / 30, FPFH 5 v / 100), so its feature matching is that row's.\n"
     return text

@@ -226,7 +226,8 @@ def run_suite(out_dir: str | Path, *, quick: bool = False, data: str | Path = ".
     for part in parts:
         if part in ("3dmatch", "eth"):
             text, rec = (run_3dmatch(data, models, quick, log, out_dir, dict(scan_options or {})) if part == "3dmatch"
-                         else run_eth(data, models, quick, log, out_dir, {k: v for k, v in (eth_options or {}).items() if v is not None}))
+                         else run_eth(data, models, quick, log, out_dir,  # None: the part's default, but for the sensor (None: not given)
+                                      {k: v for k, v in (eth_options or {}).items() if v is not None or k == "viewpoint"}))
             sections.append(f"## {part}\n\n{text}\n")
             results[part] = rec
             continue
