@@ -3,12 +3,13 @@
 Data: ``scans/eth_gazebo_summer`` and ``scans/eth_wood_autumn`` (never trained on), 32 Hokuyo laser
 scans each at 5 cm (``cloud_bin_N.npy``) and the pair list ``ETH/gt.log``, whose record ``i j n``
 and 4x4 matrix maps scan j into scan i: scan j is the source, scan i the target (184 and 115
-pairs). Each scan is in its scanner's frame: rays from the origin to the points pass by the other
-points far more freely than rays from positions 0.25-1 m beside or below it; they pass best from
-about 0.25 m above it (x and y within 0.1 m), where the laser's centre sits on its tilting mount.
-The sensor, told to both methods, is (0, 0, 0) by default: Graphite's patch frames and FPFH's
-normals face it (``register``'s ``viewpoint``); the 0.25 m does not flip a normal farther than
-about 1 m away.
+pairs). Each scan is in its scanner's frame, but the laser is not quite at the origin: rays to the
+points pass by the other points most freely from about 0.25 m above the origin (x and y within
+0.1 m), more freely than from 0.75 m beside, above or below that point (``tests/test_bench_eth.py``).
+The sensor told to both methods is (0, 0, 0) by default (``register``'s ``viewpoint``: Graphite's
+patch frames and FPFH's normals face it); against (0, 0, 0.25) that turns 1-2 % of gazebo_summer's
+normals and 11-14 % of wood_autumn's (whose ground lies near the origin's height) the other way.
+``viewpoint=(0, 0, 0.25)`` (``--sensor-position 0 0 0.25``) gives the laser's place instead.
 
 Every distance is a multiple of the voxel v (default 5 cm; ``register``'s own radii follow its
 ``voxel_size``), so the benchmark runs unchanged at 10 cm or at 30 cm (KITTI-like): each scan is
