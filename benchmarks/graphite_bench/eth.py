@@ -65,7 +65,7 @@ import numpy as np
 from tqdm import tqdm
 
 import graphite_features
-from graphite_features.errors import InvalidArgumentError, check_positive
+from graphite_features.errors import InvalidArgumentError, check_positive, check_viewpoint
 from graphite_features.threads import limit_threads
 
 from .descriptors import DescriptorCache
@@ -196,7 +196,7 @@ def evaluate(weights=None, data: str | os.PathLike = "../shared/data", out: str 
     if missing or not scenes:
         raise InvalidArgumentError(f"no ETH scene folder {missing or ''} under {str(Path(data) / SCANS)!r} "
                                    f"(found: {found or 'none'}): pass the shared data folder as data")
-    sensor = None if viewpoint is None else tuple(float(v) for v in viewpoint)
+    sensor = None if viewpoint is None else tuple(float(v) for v in check_viewpoint(viewpoint))
     th = Thresholds(tau1=TAU1_VOXELS * voxel, tau2=TAU2, ransac_distance=1.5 * voxel)
 
     pairs, plain = [], set()
