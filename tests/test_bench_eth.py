@@ -267,9 +267,25 @@ def test_register_is_scale_free_by_construction(features):
     assert rre < 0.05 and rte < 0.002
 
 
+#: Real ETH pairs (scene, records of its gt.log) for the voxel comparisons: both scenes, near and far scans.
+SCALE_PAIRS = (("eth_gazebo_summer", (0, 60, 120)), ("eth_wood_autumn", (10, 70)))
+
+
+def _real_pairs() -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    pairs = []
+    for scene, records in SCALE_PAIRS:
+        listed = scene_pairs(DATA / SCANS, scene, PAIR_LIST)
+        for k in records:
+            p = listed[k]
+            pairs.append((_scan(scene, int(p.source.rsplit("_", 1)[1])), _scan(scene, int(p.target.rsplit("_", 1)[1])), p.T_gt))
+    return pairs
+
+
 def _recall_at(voxel: float, pairs) -> tuple[float, list[float]]:
+    """register's recall at ``voxel`` on scans first downsampled to it (as a user with scans at that spacing has them)."""
     ok, rte = [], []
     for src, tgt, T in pairs:
+        src, tgt = gf.pipeline.prepare_cloud(src, voxel).points, gf.pipeline.prepare_cloud(tgt, voxel).points
         result = gf.register(src, tgt, voxel_size=voxel, viewpoint=(0, 0, 0), seed=0, num_threads=1)
         ok.append(registration_success(result, T))
         rte.append(relative_pose_errors(result.transformation, T)[1])
@@ -277,20 +293,16 @@ def _recall_at(voxel: float, pairs) -> tuple[float, list[float]]:
 
 
 @pytest.mark.slow
-def test_register_gives_comparable_recall_at_5_and_10_cm():
-    """The default register on real ETH pairs at 5 cm and at 10 cm (downsampled from the 5 cm scans):
-    each voxel registers most of the pairs, and the two recalls differ by at most one pair."""
-    pairs = []
-    for scene, records in (("eth_gazebo_summer", (0, 60, 120)), ("eth_wood_autumn", (10, 70))):
-        listed = scene_pairs(DATA / SCANS, scene, PAIR_LIST)
-        for k in records:
-            p = listed[k]
-            pairs.append((_scan(scene, int(p.source.rsplit("_", 1)[1])), _scan(scene, int(p.target.rsplit("_", 1)[1])), p.T_gt))
-    fine, _ = _recall_at(0.05, pairs)
-    coarse_pairs = [(gf.pipeline.prepare_cloud(s, 0.1).points, gf.pipeline.prepare_cloud(t, 0.1).points, T) for s, t, T in pairs]
-    coarse, _ = _recall_at(0.10, coarse_pairs)
-    assert fine >= 0.6 and coarse >= 0.6
-    assert abs(fine - coarse) <= 1 / len(pairs) + 1e-9
+@pytest.mark.parametrize("fine_voxel", [0.05, 0.10])
+def test_register_gives_comparable_recall_at_a_voxel_and_twice_it(fine_voxel):
+    """The default register on real ETH pairs at a voxel and at twice it: the patch radius and every
+    distance follow the voxel, so a user at either spacing gets a working default. Each voxel
+    registers at least 4 of the 5 pairs and the two recalls differ by at most one pair."""
+    pairs = _real_pairs()
+    fine, _ = _recall_at(fine_voxel, pairs)
+    coarse, _ = _recall_at(2 * fine_voxel, pairs)
+    assert fine >= 0.8 and coarse >= 0.8, (fine, coarse)
+    assert abs(fine - coarse) <= 1 / len(pairs) + 1e-9, (fine, coarse)
 
 
 @pytest.mark.slow

@@ -29,7 +29,7 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
     p.add_argument("--out", default="bench_results", help="output folder for benchmarks.md, results.json, speed.png")
     p.add_argument("--weights", nargs="+", default=None, metavar="NAME_OR_FILE",
                    help="Graphite models: bundled names or weights files (default: the default model); several are compared "
-                        "in one run (3dmatch: side by side; the other parts: one section each)")
+                        "in one run (3dmatch, eth: side by side; the other parts: one section each)")
     p.add_argument("--parts", nargs="+", choices=PARTS, default=list(DEFAULT_PARTS),
                    help="sections to run (default: objects scans speed; 3dmatch, dragon and eth are the real-scan benchmarks)")
     p.add_argument("--patch-radius", type=float, default=None,

@@ -4,7 +4,8 @@ The tutorial (Open3D ``docs/jupyter/pipelines/global_registration.ipynb``) at vo
 downsampling, normals within 2 v (30 neighbours), FPFH of every point within 5 v (100 neighbours),
 ``registration_ransac_based_on_feature_matching`` with ``mutual_filter=True``, inlier distance
 1.5 v, edge-length (0.9) and distance (1.5 v) checkers, at most 100000 iterations at confidence
-0.999, then point-to-plane ICP within 0.4 v. Given a sensor position, the normals are flipped to
+0.999, then point-to-plane ICP within 0.4 v (the SDK's ``refine_icp``: at most 50 iterations, where
+the tutorial leaves Open3D's 30). Given a sensor position, the normals are flipped to
 face it (``orient_normals_towards_camera_location``), the same information ``register`` gets.
 
 Downsampling and normals are ``graphite_features.pipeline.prepare_cloud`` at the tutorial's
@@ -21,7 +22,7 @@ import open3d as o3d
 
 from graphite_features.config import RegistrationConfig
 from graphite_features.io.conversion import PointSet, to_legacy_point_cloud
-from graphite_features.pipeline import reproducible_open3d
+from graphite_features.pipeline import refine_icp, reproducible_open3d
 
 from .register_stages import StageMethod, fpfh_config
 
@@ -58,8 +59,7 @@ def register_tutorial_described(source: PointSet, target: PointSet, source_fpfh:
             src, tgt, fs, ft, True, distance, reg.TransformationEstimationPointToPoint(False), 3,
             [reg.CorrespondenceCheckerBasedOnEdgeLength(EDGE_LENGTH), reg.CorrespondenceCheckerBasedOnDistance(distance)],
             reg.RANSACConvergenceCriteria(MAX_ITERATION, CONFIDENCE))
-        return reg.registration_icp(src, tgt, ICP_DISTANCE_VOXELS * voxel, coarse.transformation,
-                                    reg.TransformationEstimationPointToPlane())
+    return refine_icp(src, tgt, coarse.transformation, ICP_DISTANCE_VOXELS * voxel, seed=seed)
 
 
 def register_tutorial(source: np.ndarray, target: np.ndarray, voxel: float, *, viewpoint=None, seed: int = 0) -> reg.RegistrationResult:
