@@ -24,7 +24,7 @@ def scan():
 
 
 def test_list_models_names_the_bundled_files_default_first():
-    assert gf.list_models() == list(MODEL_NAMES) == ["graphite-scans", "graphite-objects"]
+    assert gf.list_models() == list(MODEL_NAMES) == ["graphite-scans", "graphite-objects", "graphite-outdoor"]
     assert DEFAULT_MODEL == "graphite-scans"
     for name in gf.list_models():
         assert model_path(name).is_file()
@@ -44,8 +44,11 @@ def test_every_named_model_loads_and_describes(name, scan):
 
 
 def test_each_file_carries_its_settings_and_the_extractor_follows_them():
-    scans, objects = (gf.GraphiteExtractor(weights=n) for n in MODEL_NAMES)
-    assert scans.settings == settings_from_metadata(load_weights("graphite-scans")[1])
+    scans, objects, outdoor = (gf.GraphiteExtractor(weights=n) for n in MODEL_NAMES)
+    for ext in (scans, objects, outdoor):
+        assert ext.settings == settings_from_metadata(load_weights(ext.model_name)[1])
+    assert outdoor.settings.expects_viewpoint and outdoor.settings.voxel_size == 0.05
+    assert gf.GraphiteExtractor(weights="graphite-outdoor", voxel_size=0.05).patch_radius == pytest.approx(0.80)
     assert scans.settings.expects_viewpoint and not objects.settings.expects_viewpoint
     assert scans.settings.patch_radius_voxels == 16 and objects.settings.patch_radius_voxels == 10
     assert (scans.model.graph_config.frame, scans.model.graph_config.sampling) == ("toldi", "spread")

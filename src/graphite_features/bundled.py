@@ -14,7 +14,7 @@ from pathlib import Path
 from .errors import WeightsError
 
 #: Bundled models, in the order ``graphite models`` lists them; the first is the default.
-MODEL_NAMES = ("graphite-scans", "graphite-objects")
+MODEL_NAMES = ("graphite-scans", "graphite-objects", "graphite-outdoor")
 DEFAULT_MODEL = MODEL_NAMES[0]
 
 
