@@ -293,11 +293,7 @@ def _recall_at(voxel: float, pairs) -> tuple[float, list[float]]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("fine_voxel", [
-    pytest.param(0.05, marks=pytest.mark.xfail(strict=True, reason=(
-        "at 5 cm register registers 3 of these 5 pairs and at 10 cm all 5: its 1500 patches a cloud "
-        "(graphite_num_seeds) lie about twice as many voxels apart on a 5 cm scan as on the same scan at 10 cm"))),
-    0.10])
+@pytest.mark.parametrize("fine_voxel", [0.05, 0.10])
 def test_register_gives_comparable_recall_at_a_voxel_and_twice_it(fine_voxel):
     """The default register on real ETH pairs at a voxel and at twice it: the patch radius and every
     distance follow the voxel, so a user at either spacing gets a working default. Each voxel

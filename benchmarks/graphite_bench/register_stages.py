@@ -25,16 +25,12 @@ from graphite_features.config import RegistrationConfig
 from graphite_features.errors import InvalidArgumentError
 from graphite_features.io.conversion import PointSet
 from graphite_features.pipeline import (
-    RegistrationFailed,
     describe_cloud,
-    filter_consistent,
-    match_correspondences,
     pick_seeds,
     prepare_cloud,
-    refine_icp,
-    solve_ransac,
 )
 from graphite_features.registration import default_extractor
+from graphite_features.registration import register_described as sdk_register_described
 
 from .descriptors import DescriptorCache, GraphiteMethod
 
@@ -112,7 +108,7 @@ def fpfh_config(radius_voxels: float, max_nn: int, base: RegistrationConfig | No
 def register_described(source: PointSet, target: PointSet, source_desc: np.ndarray, source_idx: np.ndarray,
                        target_desc: np.ndarray, target_idx: np.ndarray, voxel: float, *,
                        config: RegistrationConfig | None = None, seed: int = 0) -> reg.RegistrationResult:
-    """The stages of ``register`` after describing: mutual matching, the consistency filter, RANSAC, ICP.
+    """The stages of ``register`` after describing (matching, the estimator, ICP) on cached descriptors.
 
     Args:
         source, target: prepared clouds (:meth:`StageMethod.prepare`).
@@ -121,18 +117,11 @@ def register_described(source: PointSet, target: PointSet, source_desc: np.ndarr
         voxel: the registration voxel; config: ``register``'s config; seed: ``register``'s seed.
 
     Returns:
-        Open3D's ``RegistrationResult`` as ``register`` returns it (the identity, fitness 0, where too
-        few matches leave RANSAC nothing to start from).
+        Open3D's ``RegistrationResult`` as ``register`` returns it
+        (:func:`graphite_features.registration.register_described`).
     """
-    cfg = config or RegistrationConfig()
-    try:
-        corres = match_correspondences(source_desc, source_idx, target_desc, target_idx, mutual=True)
-    except RegistrationFailed:
-        return reg.RegistrationResult()
-    if cfg.consistency_filter:
-        corres = filter_consistent(source, target, corres, cfg.consistency_distance_factor * voxel, seed=seed)
-    result = solve_ransac(source, target, corres, cfg.ransac_distance_factor * voxel, config=cfg, seed=seed)
-    return refine_icp(source, target, result.transformation, cfg.icp_distance_factor * voxel, seed=seed)
+    return sdk_register_described(source, target, (source_desc, source_idx), (target_desc, target_idx), voxel,
+                                  config=config, seed=seed)
 
 
 def check_method_labels(methods) -> None:
