@@ -30,10 +30,11 @@ from graphite_bench.overlap import in_overlap, keypoint_ceiling, moved, overlap_
 from graphite_bench.pair_protocol import Thresholds
 from graphite_bench.plain_pipeline import register_tutorial
 from graphite_bench.realscan import write_outputs
-from graphite_bench.register_stages import StageMethod, register_described
+from graphite_bench.register_stages import StageMethod
 from graphite_bench.threedmatch import SCANS, scene_pairs
 from graphite_features.errors import InvalidArgumentError
 from graphite_features.metrics import registration_success, relative_pose_errors
+from graphite_features.registration import register_described
 
 TH = Thresholds(tau1=0.1, tau2=0.05)
 
@@ -241,7 +242,7 @@ def test_stages_with_cached_descriptions_give_register_s_pose(features, tmp_path
         s, t = m.prepare(src), m.prepare(tgt)
         ss, st = m.seeds(s, seed), m.seeds(t, seed + 1)
         (ds, _), (dt, _) = m.rows(cache, src, len(s.points), ss), m.rows(cache, tgt, len(t.points), st)
-        staged = register_described(s, t, ds, ss, dt, st, voxel, config=cfg, seed=seed)
+        staged = register_described(s, t, (ds, ss), (dt, st), voxel, config=cfg, seed=seed)
         np.testing.assert_array_equal(np.asarray(staged.transformation), np.asarray(direct.transformation))
     assert cache.hits == 2 and cache.misses == 0
 

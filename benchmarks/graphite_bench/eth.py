@@ -66,6 +66,7 @@ from tqdm import tqdm
 
 import graphite_features
 from graphite_features.errors import InvalidArgumentError, check_positive, check_viewpoint
+from graphite_features.registration import register_described
 from graphite_features.threads import limit_threads
 
 from .descriptors import DescriptorCache
@@ -73,7 +74,7 @@ from .overlap import keypoint_ceiling, overlap_keypoints, overlap_share
 from .pair_protocol import Thresholds, match_pair, pose_errors, summarize
 from .plain_pipeline import register_tutorial_described, tutorial_fpfh
 from .realscan import Pair, _job_runner, _run_jobs, draw_keypoints, machine_line, pct, worker_context, write_outputs
-from .register_stages import StageMethod, check_method_labels, fpfh_config, register_described
+from .register_stages import StageMethod, check_method_labels, fpfh_config
 from .threedmatch import SCANS, model_label, scene_mean, scene_pairs
 
 SCENES = ("eth_gazebo_summer", "eth_wood_autumn")
@@ -331,8 +332,8 @@ def _eth_pair_job(job: tuple) -> list[dict]:
     for name in names:
         kind = ctx["fpfh"][name]
         t0 = time.perf_counter()
-        result = register_described(src, tgt, ctx["desc"][name, p.source, "source"], ctx["seeds"][kind, p.source, "source"],
-                                    ctx["desc"][name, p.target, "target"], ctx["seeds"][kind, p.target, "target"], voxel,
+        result = register_described(src, tgt, (ctx["desc"][name, p.source, "source"], ctx["seeds"][kind, p.source, "source"]),
+                                    (ctx["desc"][name, p.target, "target"], ctx["seeds"][kind, p.target, "target"]), voxel,
                                     config=ctx["configs"][name], seed=seed)
         stages = time.perf_counter() - t0
         seconds = (sec["prepare", p.source] + sec["prepare", p.target] + sec["seeds", kind, p.source, "source"]

@@ -30,7 +30,6 @@ from graphite_features.pipeline import (
     prepare_cloud,
 )
 from graphite_features.registration import default_extractor
-from graphite_features.registration import register_described as sdk_register_described
 
 from .descriptors import DescriptorCache, GraphiteMethod
 
@@ -103,25 +102,6 @@ class StageMethod:
 def fpfh_config(radius_voxels: float, max_nn: int, base: RegistrationConfig | None = None) -> RegistrationConfig:
     """``base`` (default ``RegistrationConfig()``) with FPFH's radius in voxels and neighbour cap changed."""
     return dataclasses.replace(base or RegistrationConfig(), fpfh_radius_factor=float(radius_voxels), fpfh_max_nn=int(max_nn))
-
-
-def register_described(source: PointSet, target: PointSet, source_desc: np.ndarray, source_idx: np.ndarray,
-                       target_desc: np.ndarray, target_idx: np.ndarray, voxel: float, *,
-                       config: RegistrationConfig | None = None, seed: int = 0) -> reg.RegistrationResult:
-    """The stages of ``register`` after describing (matching, the estimator, ICP) on cached descriptors.
-
-    Args:
-        source, target: prepared clouds (:meth:`StageMethod.prepare`).
-        source_desc, target_desc: (S, D) and (T, D) descriptors of the points ``source_idx`` (S,) and
-            ``target_idx`` (T,) of the prepared clouds (the seeds of :meth:`StageMethod.seeds`).
-        voxel: the registration voxel; config: ``register``'s config; seed: ``register``'s seed.
-
-    Returns:
-        Open3D's ``RegistrationResult`` as ``register`` returns it
-        (:func:`graphite_features.registration.register_described`).
-    """
-    return sdk_register_described(source, target, (source_desc, source_idx), (target_desc, target_idx), voxel,
-                                  config=config, seed=seed)
 
 
 def check_method_labels(methods) -> None:
