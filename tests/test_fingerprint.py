@@ -16,3 +16,16 @@ def test_compare_finds_any_changed_bit(tmp_path):
     assert compare(tmp_path / "a.npz", tmp_path / "same.npz") == []
     assert compare(tmp_path / "a.npz", tmp_path / "b.npz") == ["desc: max |difference| 5.96e-08"]
     assert "different arrays" in compare(tmp_path / "a.npz", tmp_path / "c.npz")[0]
+
+
+def test_compare_names_a_missing_or_unreadable_record(tmp_path):
+    import pytest
+
+    from graphite_features.errors import InvalidArgumentError
+
+    np.savez(tmp_path / "a.npz", desc=np.zeros(3))
+    (tmp_path / "bad.npz").write_text("not a record")
+    with pytest.raises(InvalidArgumentError, match="no fingerprint record"):
+        compare(tmp_path / "a.npz", tmp_path / "missing.npz")
+    with pytest.raises(InvalidArgumentError, match="not a readable"):
+        compare(tmp_path / "a.npz", tmp_path / "bad.npz")

@@ -3,6 +3,7 @@
     graphite bench adapt --protocol own [--variants all=views,poses,distill views=views ...] [--minutes M]
     graphite bench adapt --protocol loso
     graphite bench adapt --protocol dragon
+    graphite bench adapt --protocol eth [--eth-pairs 30]
 
 Protocols (every adaptation sees only cloud files: no pose, no pair list):
 
@@ -12,8 +13,12 @@ Protocols (every adaptation sees only cloud files: no pose, no pair list):
   then score on it.
 - ``dragon``: adapt on the 15 dragon laser scans (2 mm voxel, no sensor position), then score on
   the dragon pairs.
+- ``eth`` (another sensor, outdoors): for each ETH scene, adapt ``graphite-outdoor`` on that scene's
+  32 laser scans alone (5 cm voxel, the sensor at each scan's origin), then score ``register``'s
+  recall and the overlap's feature matching of :mod:`graphite_bench.eth` on a seeded subset of
+  ``--eth-pairs`` pairs of its list, beside the starting model and FPFH at ``--eth-fpfh-voxels``.
 
-Scores, beside the starting model and FPFH from the same run: feature-match recall (FMR), inlier
+Scores of ``own`` and ``loso``, beside the starting model and FPFH from the same run: feature-match recall (FMR), inlier
 ratio (IR) and registration recall (RR, correspondence RANSAC on ``--ransac-pairs`` pairs) of the
 3DMatch harness (:func:`graphite_bench.threedmatch.evaluate`: 5000 random keypoints, one radius,
 the sensor at each fragment's origin), and ``register``'s own recall (its defaults: 1500 patches,
@@ -45,11 +50,13 @@ from .realscan import machine_line, pct
 from .seed_curve import DATA, spread_pairs
 from .threedmatch import PAIR_LISTS, SCANS, VOXEL, evaluate, find_scenes, read_gt_log
 
-PROTOCOLS = ("own", "loso", "dragon")
+PROTOCOLS = ("own", "loso", "dragon", "eth")
 #: The variants run when ``--variants`` is not given: the SDK's default signals.
 DEFAULT_VARIANTS = ("default",)
-#: The starting model's row label.
+#: The starting model's row label (own, loso, dragon: the default model).
 BASE = "graphite-scans"
+#: The starting model of the ``eth`` protocol.
+ETH_START = "graphite-outdoor"
 
 
 def parse_variants(texts: Sequence[str] | None) -> dict[str, tuple[str, ...]]:
@@ -74,10 +81,10 @@ def fragment_files(data: Path, scene: str) -> list[Path]:
     return files
 
 
-def scene_poses(data: Path, scene: str) -> Callable[[int, int], np.ndarray | None]:
-    """``pose(i, j)``: the ground truth mapping fragment j into fragment i, chained through both pair lists (None when unlinked)."""
+def scene_poses(data: Path, scene: str, lists: Sequence[str] = PAIR_LISTS) -> Callable[[int, int], np.ndarray | None]:
+    """``pose(i, j)``: the ground truth mapping fragment j into fragment i, chained through the pair lists (None when unlinked)."""
     edges: dict[int, list[tuple[int, np.ndarray]]] = {}
-    for name in PAIR_LISTS:
+    for name in lists:
         for i, j, T in read_gt_log(Path(data) / SCANS / scene / name / "gt.log"):
             edges.setdefault(i, []).append((j, T))
             edges.setdefault(j, []).append((i, np.linalg.inv(T)))
@@ -105,8 +112,9 @@ def pose_precision(graph, truth: Callable[[int, int], np.ndarray | None]) -> dic
 
 
 def run_adaptation(files: Sequence[Path], output: Path, signals: tuple[str, ...], *, minutes: float | None, steps: int | None,
-                   voxel: float, viewpoint, seed: int, reuse: bool, log: Callable[[str], None], pass_cache: bool = True) -> dict:
-    """``adapt`` the default model to ``files`` (keeping the adapted network whatever the check says); the record beside the weights."""
+                   voxel: float, viewpoint, seed: int, reuse: bool, log: Callable[[str], None], pass_cache: bool = True,
+                   weights: str | None = None) -> dict:
+    """``adapt`` ``weights`` (None: the default model) to ``files`` (keeping the adapted network whatever the check says); the record beside the weights."""
     from graphite_features.adapt import adapt
 
     record_path = output.with_suffix(".json")
@@ -115,7 +123,7 @@ def run_adaptation(files: Sequence[Path], output: Path, signals: tuple[str, ...]
         return json.loads(record_path.read_text())
     t0, cpu0 = time.perf_counter(), time.process_time()
     changes = {k: v for k, v in (("minutes", minutes), ("steps", steps)) if v is not None}
-    result = adapt([str(f) for f in files], output, voxel_size=voxel, viewpoint=viewpoint, signals=signals, seed=seed,
+    result = adapt([str(f) for f in files], output, weights=weights, voxel_size=voxel, viewpoint=viewpoint, signals=signals, seed=seed,
                    keep_adapted=True, progress=False, num_threads=1, command=f"graphite bench adapt ({len(files)} scans, {'+'.join(signals)})",
                    pass_cache=output.parents[1] / "passes" if pass_cache else None, **changes)
     record = {"signals": list(signals), "scans": len(files), "minutes": (time.perf_counter() - t0) / 60,
@@ -168,8 +176,8 @@ def score_3dmatch(data: Path, scene: str, models: dict[str, Path | None], *, out
                   workers: int, log) -> dict[str, dict]:
     """{label: {list: {fmr, inlier_ratio, rr, pairs}}} of each model on one scene (one radius, the sensor given)."""
     weights = [None if p is None else str(p) for p in models.values()]
-    result = evaluate(weights=weights, data=data, methods=("graphite",), scenes=[scene], viewpoint=True, ransac_pairs=ransac_pairs,
-                      cache=str(cache), workers=workers, progress=False, log=log, out=None)
+    result = evaluate(weights=weights, data=data, methods=("graphite",), scenes=[scene], viewpoint=True, ransac_pairs=ransac_pairs or None,
+                      register=bool(ransac_pairs), cache=str(cache), workers=workers, progress=False, log=log, out=None)
     labels = [f"graphite {BASE if p is None else Path(p).stem}" for p in weights]
     return {name: _scores(result, scene, label) for name, label in zip(models, labels)}
 
@@ -177,8 +185,8 @@ def score_3dmatch(data: Path, scene: str, models: dict[str, Path | None], *, out
 def score_fpfh(data: Path, scenes: Sequence[str], *, cache: Path, ransac_pairs: int | None, workers: int, fpfh_radii, log) -> dict:
     """{scene: {list: figures}} of FPFH at the radius the sweep chooses over ``scenes`` (the harness's rule), and that radius."""
     extra = {} if fpfh_radii is None else {"fpfh_radii": tuple(fpfh_radii)}
-    result = evaluate(data=data, methods=("fpfh",), scenes=list(scenes), viewpoint=True, ransac_pairs=ransac_pairs, cache=str(cache),
-                      workers=workers, progress=False, log=log, out=None, **extra)
+    result = evaluate(data=data, methods=("fpfh",), scenes=list(scenes), viewpoint=True, ransac_pairs=ransac_pairs or None,
+                      register=bool(ransac_pairs), cache=str(cache), workers=workers, progress=False, log=log, out=None, **extra)
     return {"radius": result["fpfh_best_radius"], "scenes": {s: _scores(result, s, "fpfh") for s in scenes}}
 
 
@@ -270,6 +278,67 @@ def run_dragon(args, variants: dict, log) -> dict:
     return rows
 
 
+def run_eth(args, variants: dict, log) -> dict:
+    """Adapt ``graphite-outdoor`` on each ETH scene's own scans, score it there with :func:`graphite_bench.eth.evaluate`."""
+    from . import eth
+
+    data, out = Path(args.data), Path(args.out)
+    rows = {}
+    for scene in args.scenes or eth.find_scenes(data):
+        files = fragment_files(data, scene)
+        log(f"{scene}: adapting {len(variants)} variant(s) of {ETH_START} on its {len(files)} scans")
+        truth = scene_poses(data, scene, (eth.PAIR_LIST,))
+        models, records = [ETH_START], {}
+        for name, signals in variants.items():
+            path = out / "models" / scene / f"{name}.pt"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            records[name] = run_adaptation(files, path, signals, minutes=args.minutes, steps=args.steps, voxel=eth.VOXEL,
+                                           viewpoint=eth.SENSOR, seed=args.seed, reuse=args.reuse, log=log,
+                                           pass_cache=not args.no_pass_cache, weights=ETH_START)
+            records[name]["precision"] = {k: pose_precision(_graph(records[name], k), truth) for k in ("base", "final")}
+            models.append(str(path))
+        result = eth.evaluate(weights=models, data=data, scenes=[scene], max_pairs=args.eth_pairs, plain_pairs=0,
+                              fpfh_radii_voxels=args.eth_fpfh_voxels, cache=args.cache, workers=args.workers,
+                              progress=False, log=log)
+        figures = result["scenes"][scene]
+        labels = [f"graphite {ETH_START}", *(f"graphite {n}" for n in variants)]
+        scores = {ETH_START: figures[labels[0]], **{n: figures[lab] for n, lab in zip(variants, labels[1:])}}
+        scores.update({lab: figures[lab] for lab in figures if lab.startswith("fpfh")})
+        rows[scene] = {"scores": scores, "records": records}
+    return rows
+
+
+def eth_table(rows: dict) -> str:
+    """Markdown: per ETH scene and method, register's recall, the overlap's FMR / IR, seconds a pair, and the adaptation."""
+    lines = ["| scene | method | pairs | RR | RR strict | FMR | IR | s / pair | adapt min (CPU min, steps) | check IR before -> after (verdict) | "
+             "pseudo-poses correct / judged (base -> final) |", "|" + "---|" * 11]
+    for scene, row in rows.items():
+        for name, s in row["scores"].items():
+            rec = row["records"].get(name)
+            extra = "— | — | —" if rec is None else _record_cells(rec)
+            lines.append(f"| {scene.removeprefix('eth_')} | {name} | {s['pairs']} | {pct(s['rr'])} | {pct(s['rr_strict'])} | "
+                         f"{pct(s.get('fmr'))} | {pct(s.get('inlier_ratio'))} | {s['median_s']:.1f} | {extra} |")
+    names = list(next(iter(rows.values()))["scores"])
+    if len(rows) > 1:
+        for name in names:
+            per = [row["scores"][name] for row in rows.values()]
+            minutes = [row["records"][name]["minutes"] for row in rows.values() if name in row["records"]]
+            lines.append(f"| mean | {name} | {sum(p['pairs'] for p in per)} | {pct(np.mean([p['rr'] for p in per]))} | "
+                         f"{pct(np.mean([p['rr_strict'] for p in per]))} | {pct(np.mean([p['fmr'] for p in per]))} | "
+                         f"{pct(np.mean([p['inlier_ratio'] for p in per]))} | {np.mean([p['median_s'] for p in per]):.1f} | "
+                         + (f"{np.mean(minutes):.1f} | — | — |" if minutes else "— | — | — |"))
+    return "\n".join(lines)
+
+
+def _record_cells(rec: dict) -> str:
+    """The adaptation's minutes, check and pseudo-pose precision, as three table cells."""
+    b, a = rec["before"], rec["after"]
+    p = rec.get("precision")
+    prec = "—" if p is None else f"{p['base']['correct']}/{p['base']['judged']} -> {p['final']['correct']}/{p['final']['judged']}"
+    return (f"{rec['minutes']:.1f} ({rec.get('cpu_minutes', 0):.1f} CPU, {rec['steps']} steps) | "
+            f"{100 * b['inlier_ratio']:.1f} -> {100 * a['inlier_ratio']:.1f} ({'kept' if rec['improved'] else 'refused'}) | {prec}")
+
+
 def _graph(record: dict, name: str):
     from graphite_features.adapt.pseudo import PoseGraph
 
@@ -293,15 +362,7 @@ def scene_table(rows: dict, fpfh: dict | None) -> str:
             rec = row["records"].get(name)
             cells = [f"{_cell(s[lst], 'fmr')} | {_cell(s[lst], 'inlier_ratio')} | {_cell(s[lst], 'rr')} | {_cell(s[lst], 'register_rr')}"
                      for lst in PAIR_LISTS]
-            if rec is None:
-                extra = "— | — | —"
-            else:
-                b, a = rec["before"], rec["after"]
-                p = rec.get("precision")
-                prec = "—" if p is None else f"{p['base']['correct']}/{p['base']['judged']} -> {p['final']['correct']}/{p['final']['judged']}"
-                extra = (f"{rec['minutes']:.1f} ({rec.get('cpu_minutes', 0):.1f} CPU, {rec['steps']} steps) | "
-                         f"{100 * b['inlier_ratio']:.1f} -> {100 * a['inlier_ratio']:.1f} "
-                         f"({'kept' if rec['improved'] else 'refused'}) | {prec}")
+            extra = "— | — | —" if rec is None else _record_cells(rec)
             lines.append(f"| {scene.removeprefix('3dmatch_')} | {name} | " + " | ".join(cells) + f" | {extra} |")
     return "\n".join(lines)
 
@@ -351,8 +412,11 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--minutes", type=float, default=None, help="each adaptation's wall-clock budget (default: the SDK's)")
     p.add_argument("--steps", type=int, default=None, help="each adaptation's steps (default: the SDK's; fewer if the budget runs out)")
     p.add_argument("--scenes", nargs="+", default=None, help="3DMatch scene folders (default: every 3dmatch_* scene)")
-    p.add_argument("--ransac-pairs", type=int, default=50, help="harness RANSAC pairs per list and scene (default 50)")
+    p.add_argument("--ransac-pairs", type=int, default=50, help="harness RANSAC pairs per list and scene (0: skip the harness's RANSAC; default 50)")
     p.add_argument("--register-pairs", type=int, default=12, help="register's own recall: pairs per list and scene (0: skip; default 12)")
+    p.add_argument("--eth-pairs", type=int, default=30, help="eth: pairs per scene, a seeded subset of its list (default 30)")
+    p.add_argument("--eth-fpfh-voxels", type=float, nargs="+", default=[12.0],
+                   help="eth: FPFH radii in voxels (default 12, the best of the ETH benchmark's sweep; --no-fpfh does not apply)")
     p.add_argument("--fpfh-radii", type=float, nargs="+", default=None, help="FPFH radii swept (default: the harness's)")
     p.add_argument("--no-fpfh", action="store_true", help="skip the FPFH rows")
     p.add_argument("--seed", type=int, default=0)
@@ -379,6 +443,9 @@ def main(argv: list[str] | None = None, prog: str = "python -m graphite_bench.ad
     if args.protocol == "dragon":
         rows = run_dragon(args, variants, log)
         text = dragon_table(rows)
+    elif args.protocol == "eth":
+        rows = run_eth(args, variants, log)
+        text = eth_table(rows) + "\n"
     else:
         rows = run_own(args, variants, log) if args.protocol == "own" else run_loso(args, variants, log)
         fpfh = None if args.no_fpfh else score_fpfh(Path(args.data), list(rows), cache=Path(args.cache), ransac_pairs=args.ransac_pairs,

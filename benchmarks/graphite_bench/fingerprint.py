@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from graphite_features import GraphiteExtractor, compute_graphite_feature, register
+from graphite_features.errors import InvalidArgumentError
 
 from .protocols import load_3dmatch_pair
 
@@ -56,8 +57,19 @@ def record(out: Path, data: Path, weights=None) -> dict[str, np.ndarray]:
 
 
 def compare(a: Path, b: Path) -> list[str]:
-    """Lines describing every array that differs between two records (empty: bit-identical)."""
-    with np.load(a) as x, np.load(b) as y:
+    """Lines describing every array that differs between two records (empty: bit-identical).
+
+    Raises:
+        InvalidArgumentError: a record that is missing or not an ``.npz`` file.
+    """
+    for path in (a, b):
+        if not Path(path).is_file():
+            raise InvalidArgumentError(f"no fingerprint record at {str(path)!r}: write one with 'graphite bench fingerprint record'")
+    try:
+        x, y = np.load(a), np.load(b)
+    except (OSError, ValueError) as exc:
+        raise InvalidArgumentError(f"a fingerprint record is not a readable .npz file ({exc})") from None
+    with x, y:
         if set(x.files) != set(y.files):
             return [f"different arrays: {sorted(set(x.files) ^ set(y.files))}"]
         return [f"{k}: max |difference| {np.abs(x[k].astype(np.float64) - y[k].astype(np.float64)).max():.3g}"
