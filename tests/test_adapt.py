@@ -245,8 +245,9 @@ def test_adapt_writes_a_packaged_model_that_the_sdk_uses_by_path(tmp_path):
     scans = toy_scans(6)
     out = tmp_path / "adapted.pt"
     t0 = time.perf_counter()
+    # steps below min_steps: the steps asked for (min_steps only bounds the budget's trimming)
     result = adapt(scans, out, weights="graphite-objects", voxel_size=0.05, steps=3, keep_adapted=True, progress=False, num_threads=1,
-                   command="graphite adapt toy", **TINY)
+                   command="graphite adapt toy", **{**TINY, "min_steps": 5})
     wall = time.perf_counter() - t0
     stages = sum(v for k, v in result.seconds.items() if k != "total")
     assert stages <= result.seconds["total"] <= wall + 0.1  # the run's time, each stage counted once

@@ -427,7 +427,7 @@ class _Run:
         pass_all = self.seconds.get("pass base", 0.0)
         later = pass_all + (rounds - 1) * (pass_all * len(self.train) / len(self.scans) + self.seconds.get("training data", 0.0))
         fit = math.floor(0.95 * (cfg.minutes * 60.0 - spent - later) / per_step)
-        total = max(cfg.min_steps, min(cfg.steps, fit))
+        total = min(cfg.steps, max(cfg.min_steps, fit))
         bounds = [round(total * (r + 1) / rounds) for r in range(rounds)]
         return {"total": total, "round_ends": bounds, "seconds_per_step": per_step}
 
