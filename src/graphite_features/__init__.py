@@ -23,7 +23,7 @@ from .features import compute_graphite_feature
 from .io import read_point_cloud
 from .registration import register
 
-__version__ = "0.3.0"
+__version__ = "0.3.1"
 
 __all__ = [
     "ExtractorOptions",
