@@ -48,7 +48,7 @@ from graphite_features.weights import load_weights, state_dict_checksum
 
 from .realscan import machine_line, pct
 from .seed_curve import DATA, spread_pairs
-from .threedmatch import PAIR_LISTS, SCANS, VOXEL, evaluate, find_scenes, read_gt_log
+from .threedmatch import PAIR_LISTS, SCANS, VOXEL, evaluate, find_scenes, model_label, read_gt_log
 
 PROTOCOLS = ("own", "loso", "dragon", "eth")
 #: The variants run when ``--variants`` is not given: the SDK's default signals.
@@ -137,6 +137,21 @@ def run_adaptation(files: Sequence[Path], output: Path, signals: tuple[str, ...]
     return record
 
 
+def adapt_variants(args, variants: dict, files: Sequence[Path], folder: Path, *, voxel: float, viewpoint, log,
+                   weights: str | None = None, truth: Callable[[int, int], np.ndarray | None] | None = None) -> tuple[dict, dict]:
+    """:func:`run_adaptation` of each variant on ``files``, written as ``folder/NAME.pt``: ({name: path}, {name: record}),
+    each record with its pseudo-poses' precision under ``truth`` when given."""
+    paths, records = {}, {}
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, signals in variants.items():
+        paths[name] = folder / f"{name}.pt"
+        records[name] = run_adaptation(files, paths[name], signals, minutes=args.minutes, steps=args.steps, voxel=voxel, viewpoint=viewpoint,
+                                       seed=args.seed, reuse=args.reuse, log=log, pass_cache=not args.no_pass_cache, weights=weights)
+        if truth is not None:
+            records[name]["precision"] = {k: pose_precision(_graph(records[name], k), truth) for k in ("base", "final")}
+    return paths, records
+
+
 class RegisterRecall:
     """``register``'s own recall on spread pairs of a scene's lists, cached in ``folder/register_recall_SCENE.json`` by model checksum."""
 
@@ -220,16 +235,9 @@ def run_own(args, variants: dict, log) -> dict:
     rows = {}
     for scene in scenes:
         log(f"{scene}: adapting {len(variants)} variant(s) on its {len(fragment_files(data, scene))} fragments")
-        truth = scene_poses(data, scene)
-        models, records = {BASE: None}, {}
-        for name, signals in variants.items():
-            path = out / "models" / scene / f"{name}.pt"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            records[name] = run_adaptation(fragment_files(data, scene), path, signals, minutes=args.minutes, steps=args.steps, voxel=VOXEL,
-                                           viewpoint=(0.0, 0.0, 0.0), seed=args.seed, reuse=args.reuse, log=log,
-                                           pass_cache=not args.no_pass_cache)
-            records[name]["precision"] = {k: pose_precision(_graph(records[name], k), truth) for k in ("base", "final")}
-            models[name] = path
+        paths, records = adapt_variants(args, variants, fragment_files(data, scene), out / "models" / scene, voxel=VOXEL,
+                                        viewpoint=(0.0, 0.0, 0.0), log=log, truth=scene_poses(data, scene))
+        models = {BASE: None, **paths}
         rows[scene] = {"scores": scene_scores(args, scene, models, recall, "own", log), "records": records}
     return rows
 
@@ -245,14 +253,9 @@ def run_loso(args, variants: dict, log) -> dict:
         others = [s for s in everything if s != scene]
         files = [f for s in others for f in fragment_files(data, s)]
         log(f"{scene}: adapting on {', '.join(others)} ({len(files)} fragments)")
-        models, records = {BASE: None}, {}
-        for name, signals in variants.items():
-            path = out / "models" / f"without_{scene}" / f"{name}.pt"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            records[name] = run_adaptation(files, path, signals, minutes=args.minutes, steps=args.steps, voxel=VOXEL,
-                                           viewpoint=(0.0, 0.0, 0.0), seed=args.seed, reuse=args.reuse, log=log,
-                                           pass_cache=not args.no_pass_cache)
-            models[name] = path
+        paths, records = adapt_variants(args, variants, files, out / "models" / f"without_{scene}", voxel=VOXEL,
+                                        viewpoint=(0.0, 0.0, 0.0), log=log)
+        models = {BASE: None, **paths}
         rows[scene] = {"scores": scene_scores(args, scene, models, recall, "loso", log), "records": records}
     return rows
 
@@ -267,12 +270,8 @@ def run_dragon(args, variants: dict, log) -> dict:
     base = dragon.evaluate(None, data, methods=("graphite", "fpfh"), cache=str(args.cache), workers=args.workers, progress=False, log=log)
     rows["scores"][BASE] = base["summary"]["dragon"]["graphite"]
     rows["scores"]["fpfh"] = base["summary"]["dragon"]["fpfh"]
-    for name, signals in variants.items():
-        path = out / "models" / "dragon" / f"{name}.pt"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        rows["records"][name] = run_adaptation(files, path, signals, minutes=args.minutes, steps=args.steps, voxel=dragon.VOXEL, viewpoint=None,
-                                               seed=args.seed, reuse=args.reuse, log=log,
-                                           pass_cache=not args.no_pass_cache)
+    paths, rows["records"] = adapt_variants(args, variants, files, out / "models" / "dragon", voxel=dragon.VOXEL, viewpoint=None, log=log)
+    for name, path in paths.items():
         result = dragon.evaluate(str(path), data, methods=("graphite",), cache=str(args.cache), workers=args.workers, progress=False, log=log)
         rows["scores"][name] = result["summary"]["dragon"]["graphite"]
     return rows
@@ -287,22 +286,14 @@ def run_eth(args, variants: dict, log) -> dict:
     for scene in args.scenes or eth.find_scenes(data):
         files = fragment_files(data, scene)
         log(f"{scene}: adapting {len(variants)} variant(s) of {ETH_START} on its {len(files)} scans")
-        truth = scene_poses(data, scene, (eth.PAIR_LIST,))
-        models, records = [ETH_START], {}
-        for name, signals in variants.items():
-            path = out / "models" / scene / f"{name}.pt"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            records[name] = run_adaptation(files, path, signals, minutes=args.minutes, steps=args.steps, voxel=eth.VOXEL,
-                                           viewpoint=eth.SENSOR, seed=args.seed, reuse=args.reuse, log=log,
-                                           pass_cache=not args.no_pass_cache, weights=ETH_START)
-            records[name]["precision"] = {k: pose_precision(_graph(records[name], k), truth) for k in ("base", "final")}
-            models.append(str(path))
-        result = eth.evaluate(weights=models, data=data, scenes=[scene], max_pairs=args.eth_pairs, plain_pairs=0,
+        paths, records = adapt_variants(args, variants, files, out / "models" / scene, voxel=eth.VOXEL, viewpoint=eth.SENSOR, log=log,
+                                        weights=ETH_START, truth=scene_poses(data, scene, (eth.PAIR_LIST,)))
+        models = {ETH_START: ETH_START, **{name: str(p) for name, p in paths.items()}}
+        result = eth.evaluate(weights=list(models.values()), data=data, scenes=[scene], max_pairs=args.eth_pairs, plain_pairs=0,
                               fpfh_radii_voxels=args.eth_fpfh_voxels, cache=args.cache, workers=args.workers,
                               progress=False, log=log)
         figures = result["scenes"][scene]
-        labels = [f"graphite {ETH_START}", *(f"graphite {n}" for n in variants)]
-        scores = {ETH_START: figures[labels[0]], **{n: figures[lab] for n, lab in zip(variants, labels[1:])}}
+        scores = {name: figures[f"graphite {model_label(w)}"] for name, w in models.items()}
         scores.update({lab: figures[lab] for lab in figures if lab.startswith("fpfh")})
         rows[scene] = {"scores": scores, "records": records}
     return rows
