@@ -23,6 +23,7 @@ from . import __version__
 from .bundled import DEFAULT_MODEL, MODEL_NAMES
 from .config import CPU_BATCH_SIZE, ESTIMATORS, GPU_BATCH_SIZE, ExtractorOptions, RegistrationConfig
 from .errors import GraphiteError, GraphiteWarning, InvalidArgumentError, WeightsError
+from .export import FORMATS as EXPORT_FORMATS
 
 #: Exit status of a registration or demo run that did not succeed (fitness 0 / ground-truth check).
 EXIT_NOT_SUCCESSFUL = 3
@@ -383,6 +384,17 @@ def _cmd_models(args) -> int:
     return 0
 
 
+def _cmd_export(args) -> int:
+    from .export import export_model
+
+    path = export_model(args.output, args.weights, fmt=args.fmt, keypoints=args.keypoints)
+    if not args.quiet:
+        outputs = "descriptors, values, scores" if args.keypoints else "descriptors"
+        print(f"wrote {path}: inputs features (B, P, 6) float32 and mask (B, P) bool; outputs {outputs} "
+              "(see the file's metadata_props for the patch settings)")
+    return 0
+
+
 def _cmd_dump_config(args) -> int:
     from .config import ExtractorOptions
 
@@ -525,6 +537,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("names", nargs="*", metavar="NAME", help="bundled model names or weights files (default: every bundled model)")
     p.add_argument("--card", action="store_true", help="print the model card (Markdown) of one NAME instead")
     p.set_defaults(func=_cmd_models)
+
+    p = sub.add_parser("export", help="write a model as an ONNX file that runs without this package (onnxruntime)")
+    p.add_argument("-o", "--output", required=True, help="the file to write (.onnx)")
+    p.add_argument("--weights", default=None, help=WEIGHTS_HELP)
+    p.add_argument("--format", dest="fmt", choices=EXPORT_FORMATS, default="onnx", help="the file's format (default onnx)")
+    p.add_argument("--keypoints", action="store_true", help="also output the keypoint values and scores (default: descriptors only)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no summary")
+    p.set_defaults(func=_cmd_export)
 
     for name, help_text in (("train", "train GraphiteNet and write a weights file (needs ./training installed)"),
                             ("bench", "benchmark Graphite against Open3D FPFH (needs ./benchmarks installed)")):

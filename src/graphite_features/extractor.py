@@ -272,6 +272,35 @@ class GraphiteExtractor:
         """
         return self._compute(pcd, seeds, progress, keypoints=False).descriptors
 
+    def patch_inputs(self, pcd, seeds=None) -> tuple[np.ndarray, np.ndarray]:
+        """The network's inputs for the patches around ``seeds`` of ``pcd``, at the first patch radius.
+
+        What an exported model (:func:`graphite_features.export.export_model`) takes: canonical node
+        features and their validity, one row per seed in seed order (arguments as :meth:`compute`).
+
+        Returns:
+            features (S, P, 6) float32, (x, y, z, a, b, c) of every member in its patch frame (zeros
+            in masked slots), and mask (S, P) bool, with P = ``patch_size``.
+        """
+        with self._threads() as (workers, _):
+            ps = self.prepare(pcd)
+            o = self.options
+            seed_idx = select_seeds(ps.points, seeds, default_count=o.num_seeds, method=o.seed_method, rng_seed=o.seed)
+            centre = ps.points.mean(axis=0)
+            points = ps.points - centre
+            sensor = self.viewpoint_for(ps)
+            search = PointIndex(points)
+            radius = self.radius_for(points, search.tree)
+            radius = radius if radius is None else radius * o.radius_scales[0]
+            patches = gather_patches_at_radii(search, points, seed_idx, [radius], self.patch_size, workers=workers,
+                                              sampling=self.model.graph_config.sampling)[0]
+            feats, _ = canonical_node_features(points, ps.normals, patches, self.model.graph_config.frame,
+                                               None if sensor is None else sensor - centre)
+        features = np.zeros((len(seed_idx), self.patch_size, 6), dtype=np.float32)
+        mask = np.zeros((len(seed_idx), self.patch_size), dtype=bool)
+        features[:, :feats.shape[1]], mask[:, :feats.shape[1]] = feats, patches.mask
+        return features, mask
+
     def _compute(self, pcd, seeds, progress, *, keypoints: bool) -> GraphiteFeatures:
         """:meth:`prepare`, seed selection and :meth:`_describe` under one :meth:`_threads` block."""
         with self._threads() as (workers, pool):
