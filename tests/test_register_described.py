@@ -104,7 +104,8 @@ def test_the_benchmark_s_cached_path_is_register_on_a_real_pair(tmp_path):
                          num_threads=1)
     np.testing.assert_array_equal(np.asarray(cached.transformation), np.asarray(direct.transformation))
     np.testing.assert_array_equal(np.asarray(again.transformation), np.asarray(direct.transformation))
-    assert described.misses == 2 and len(list(tmp_path.rglob("*.npz"))) == 2
+    # each fragment's full description and its first pass (the cascade's), computed once and read back
+    assert described.misses == 2 and len(list(tmp_path.rglob("*.npz"))) == 4
 
 
 @pytest.mark.slow

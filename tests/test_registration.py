@@ -187,11 +187,22 @@ def test_default_seed_counts_graphite_1500_fpfh_5000(monkeypatch):
         raise Stop
 
     monkeypatch.setattr(registration_module, "describe_cloud", spy)
-    few = gf.RegistrationConfig(num_seeds=300, graphite_num_seeds=400)
-    for kwargs in (dict(), dict(features="fpfh"), dict(config=few), dict(features="fpfh", config=few)):
+    full = gf.RegistrationConfig(cascade=False)  # the cascade's first pass describes a part of them first
+    few = gf.RegistrationConfig(num_seeds=300, graphite_num_seeds=400, cascade=False)
+    for kwargs in (dict(config=full), dict(features="fpfh"), dict(config=few), dict(features="fpfh", config=few)):
         with pytest.raises(Stop):
             gf.register(src, ref, voxel_size=0.025, **kwargs)
     assert seen == [1500, 5000, 400, 300]
+    first = []
+
+    def first_pass(self, ps, seeds, **kwargs):
+        first.append((len(seeds), self.options.radius_scales))
+        raise Stop
+
+    monkeypatch.setattr(gf.GraphiteExtractor, "describe", first_pass)
+    with pytest.raises(Stop):
+        gf.register(src, ref, voxel_size=0.025, num_threads=1)
+    assert first == [(500, (1.0,))]
 
 
 def test_device_goes_through_the_extractor(object_pair, random_net):
@@ -208,29 +219,29 @@ def test_device_goes_through_the_extractor(object_pair, random_net):
 def test_viewpoint_reaches_graphite_frames_and_fpfh_normals(monkeypatch, object_pair, object_extractor, random_net):
     import open3d as o3d
 
-    from graphite_features import registration
 
     used, normals = [], []
-    real_describe, real_fpfh = registration.describe_cloud, o3d.pipelines.registration.compute_fpfh_feature
+    real_describe, real_fpfh = gf.GraphiteExtractor.describe, o3d.pipelines.registration.compute_fpfh_feature
 
-    def recording(ps, seeds, **kw):
+    def recording(self, ps, seeds, **kw):
         used.append(kw.get("viewpoint"))
-        return real_describe(ps, seeds, **kw)
+        return real_describe(self, ps, seeds, **kw)
 
     def fpfh(pcd, param, **kw):
         normals.append((np.asarray(pcd.points).copy(), np.asarray(pcd.normals).copy()))
         return real_fpfh(pcd, param, **kw)
 
-    monkeypatch.setattr(registration, "describe_cloud", recording)
+    monkeypatch.setattr(gf.GraphiteExtractor, "describe", recording)
     monkeypatch.setattr(o3d.pipelines.registration, "compute_fpfh_feature", fpfh)
     src, tgt, _ = object_pair
     viewpoint = (0.0, 0.0, 5.0)
     few = gf.RegistrationConfig(graphite_num_seeds=20, num_seeds=50)
-    gf.register(src, tgt, features=default_extractor(0.05, random_net), config=few, icp=False, viewpoint=viewpoint)
-    gf.register(src, tgt, features=object_extractor.replace(num_seeds=20), icp=False, viewpoint=viewpoint)
-    assert len(used) == 4 and all(v is not None and np.allclose(v, viewpoint) for v in used)
+    # the first runs the cascade (the extractor's 1500 seeds), the second cannot (20 seeds)
+    gf.register(src, tgt, features=default_extractor(0.05, random_net), config=few, icp=False, viewpoint=viewpoint, num_threads=1)
+    gf.register(src, tgt, features=object_extractor.replace(num_seeds=20), icp=False, viewpoint=viewpoint, num_threads=1)
+    assert len(used) >= 4 and all(v is not None and np.allclose(v, viewpoint) for v in used)
     used.clear()
-    gf.register(src, tgt, features=object_extractor.replace(num_seeds=20), icp=False, viewpoint=(viewpoint, None))
+    gf.register(src, tgt, features=object_extractor.replace(num_seeds=20), icp=False, viewpoint=(viewpoint, None), num_threads=1)
     assert np.allclose(used[0], viewpoint) and used[1] is None  # one position per cloud
     gf.register(src, tgt, features="fpfh", config=few, icp=False, viewpoint=viewpoint)
     assert len(normals) == 2

@@ -13,6 +13,7 @@ only reads, so a correspondence-stage variant costs only matching and estimation
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
@@ -21,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from graphite_features.cascade import first_pass_positions
 from graphite_features.config import RegistrationConfig
 from graphite_features.extractor import GraphiteExtractor
 from graphite_features.io.conversion import PointSet
@@ -31,7 +33,7 @@ from graphite_features.weights import state_dict_checksum
 
 #: The config fields that change what a fragment's descriptors are (the rest act after describing).
 DESCRIBING_FIELDS = ("normal_radius_factor", "normal_max_nn", "patch_radius_factor", "fpfh_radius_factor", "fpfh_max_nn",
-                     "num_seeds", "graphite_num_seeds", "graphite_radius_scales")
+                     "num_seeds", "graphite_num_seeds", "graphite_radius_scales", "cascade_num_seeds")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +70,7 @@ class Described:
             self.voxel, None if features == "graphite" else features, config=self.config, num_threads=1)
         self.hits = self.misses = 0
         self._prepared: dict[str, PointSet] = {}
+        self._one_radius: Described | None = None  # the first pass's describer, sharing the prepared clouds
         self._key = self._describer_key()
 
     def _describer_key(self) -> dict:
@@ -92,6 +95,20 @@ class Described:
         """The patches ``register`` describes in the fragment with seed ``seed`` (``scale`` times as many): (S,) int64."""
         with limit_threads(1, open3d=True):
             return pick_seeds(self.prepared(path), self.describer, config=self.config, seed=seed, scale=scale)
+
+    def first_pass(self, path: str | Path, seed: int) -> Description | None:
+        """The cascade's first pass in the fragment as ``register`` describes it (the seeds ``register`` picks with
+        ``seed`` at :func:`~graphite_features.cascade.first_pass_positions`, the first radius alone), read from the
+        cache when there; None where ``register`` runs no first pass (FPFH, the cascade off, too few seeds)."""
+        seeds = self.seeds(path, seed)
+        if isinstance(self.describer, str) or not self.config.cascade or len(seeds) <= self.config.cascade_num_seeds:
+            return None
+        if self._one_radius is None:
+            self._one_radius = copy.copy(self)
+            self._one_radius.describer = self.describer.replace(radius_scales=self.describer.options.radius_scales[:1])
+            self._one_radius._key = self._one_radius._describer_key()
+        picked = seeds[first_pass_positions(self.prepared(path).points, seeds, self.config.cascade_num_seeds)]
+        return self._one_radius.describe(path, seed, seeds=picked)
 
     def describe(self, path: str | Path, seed: int, seeds: np.ndarray | None = None) -> Description:
         """The fragment described at ``seeds`` (None: those ``register`` picks with ``seed``), read from the cache when there."""

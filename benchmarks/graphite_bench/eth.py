@@ -259,7 +259,7 @@ def _describe(pairs: Sequence[Pair], plain: set[str], root: Path, methods: Seque
         roles.setdefault(p.target, set()).add("target")
     tutorial_clouds = {c for p in pairs if p.name in plain for c in (p.source, p.target)}
     kinds = {m.fpfh: m for m in methods}  # seeds depend only on the describer's kind (FPFH's count or the extractor's)
-    ctx = {"prepared": {}, "pool": {}, "seeds": {}, "desc": {}, "seconds": {}, "tutorial": {}}
+    ctx = {"prepared": {}, "pool": {}, "seeds": {}, "desc": {}, "first": {}, "seconds": {}, "tutorial": {}}
     bar = tqdm(total=len(roles), desc="ETH: prepare + describe", unit="scan", disable=not progress)
     for cid, used_as in sorted(roles.items()):
         scene, name = cid.split("/", 1)
@@ -277,6 +277,13 @@ def _describe(pairs: Sequence[Pair], plain: set[str], root: Path, methods: Seque
                 ctx["seconds"]["seeds", fp, cid, role] = time.perf_counter() - t
         for m in methods:
             ctx["desc"][m.name, cid, "pool"], _ = m.rows(store, raw, n, ctx["pool"][cid])
+            one = m.first_pass()
+            for role in used_as:
+                picked = None if one is None else one.first_pass_seeds(prepared, ctx["seeds"][m.fpfh, cid, role])
+                if picked is not None:
+                    rows, seconds = one.rows(store, raw, n, picked)
+                    ctx["first"][m.name, cid, role] = (rows, picked)
+                    ctx["seconds"]["first", m.name, cid, role] = seconds
             for role in used_as:
                 ctx["desc"][m.name, cid, role], ctx["seconds"]["describe", m.name, cid, role] = m.rows(store, raw, n, ctx["seeds"][m.fpfh, cid, role])
         if cid in tutorial_clouds:
@@ -331,14 +338,21 @@ def _eth_pair_job(job: tuple) -> list[dict]:
     rows = []
     for name in names:
         kind = ctx["fpfh"][name]
+        first = [ctx["first"].get((name, p.source, "source")), ctx["first"].get((name, p.target, "target"))]
+        ran = set()
         t0 = time.perf_counter()
         result = register_described(src, tgt, (ctx["desc"][name, p.source, "source"], ctx["seeds"][kind, p.source, "source"]),
                                     (ctx["desc"][name, p.target, "target"], ctx["seeds"][kind, p.target, "target"]), voxel,
-                                    config=ctx["configs"][name], seed=seed)
+                                    first_pass=None if None in first else tuple(first), config=ctx["configs"][name], seed=seed,
+                                    progress=lambda stage, done, total, ran=ran: ran.add(stage))
         stages = time.perf_counter() - t0
+        described = 0.0
+        if None not in first:  # register's first pass, and the rest only when the first pass is turned down
+            described = sec["first", name, p.source, "source"] + sec["first", name, p.target, "target"]
+        if None in first or "RANSAC" in ran:
+            described += sec["describe", name, p.source, "source"] + sec["describe", name, p.target, "target"]
         seconds = (sec["prepare", p.source] + sec["prepare", p.target] + sec["seeds", kind, p.source, "source"]
-                   + sec["seeds", kind, p.target, "target"] + sec["describe", name, p.source, "source"]
-                   + sec["describe", name, p.target, "target"] + stages)
+                   + sec["seeds", kind, p.target, "target"] + described + stages)
         rows.append({**head, "method": name, **matching[name], **pose_errors(np.asarray(result.transformation), p.T_gt, th),
                      "seconds": seconds})
     if with_tutorial:

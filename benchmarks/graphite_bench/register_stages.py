@@ -16,11 +16,13 @@ and :meth:`StageMethod.rows` picks rows from it; Graphite's entries are per set 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
 import open3d as o3d
 
+from graphite_features.cascade import first_pass_positions
 from graphite_features.config import RegistrationConfig
 from graphite_features.errors import InvalidArgumentError
 from graphite_features.io.conversion import PointSet
@@ -74,6 +76,21 @@ class StageMethod:
 
     def key(self) -> dict:
         return dict(self._key)
+
+    def first_pass(self) -> StageMethod | None:
+        """This method's describer of the cascade's first pass (the extractor at its first radius alone), or
+        None where ``register`` runs no first pass (FPFH, the cascade off)."""
+        if self.fpfh or not self.config.cascade:
+            return None
+        one = copy.copy(self)
+        one.describer = self.describer.replace(radius_scales=self.describer.options.radius_scales[:1])
+        one._key = dict(self._key, radius_scales=list(one.describer.options.radius_scales))
+        return one
+
+    def first_pass_seeds(self, prepared: PointSet, seeds: np.ndarray) -> np.ndarray | None:
+        """The seeds of the first pass among ``seeds`` (register's), or None when there are no more than it takes."""
+        count = self.config.cascade_num_seeds
+        return None if len(seeds) <= count else np.asarray(seeds)[first_pass_positions(prepared.points, seeds, count)]
 
     def prepare(self, points: np.ndarray) -> PointSet:
         """The cloud as ``register`` describes it: ``prepare_cloud`` at the voxel (points (M, 3), unit normals)."""

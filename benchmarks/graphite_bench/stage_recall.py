@@ -82,8 +82,11 @@ def register_cached(described, source: Path, target: Path, config, *, sensors: b
     (RegistrationResult, seconds of the stages after describing, describing seconds recorded)."""
     from graphite_features.registration import register_described
 
+    quick = [described.first_pass(source, seed), described.first_pass(target, seed + 1)]
+    first_pass = None if None in quick else tuple((q.descriptors, q.indices) for q in quick)
     first_s, first_t = described.describe(source, seed), described.describe(target, seed + 1)
     spent = [first_s.seconds + first_t.seconds, 0.0]  # describing recorded, time inside more()
+    stages = set()
 
     def more():
         t0 = time.perf_counter()
@@ -98,8 +101,11 @@ def register_cached(described, source: Path, target: Path, config, *, sensors: b
 
     t0 = time.perf_counter()
     result = register_described(first_s.cloud, first_t.cloud, (first_s.descriptors, first_s.indices),
-                                (first_t.descriptors, first_t.indices), described.voxel, more=more, seed=seed,
-                                viewpoint=SENSOR if sensors else None, config=config, num_threads=1)
+                                (first_t.descriptors, first_t.indices), described.voxel, first_pass=first_pass, more=more,
+                                seed=seed, viewpoint=SENSOR if sensors else None, config=config, num_threads=1,
+                                progress=lambda stage, done, total: stages.add(stage))
+    if first_pass is not None:  # register describes the rest only when the first pass is turned down
+        spent[0] = sum(q.seconds for q in quick) + (spent[0] if "RANSAC" in stages else 0.0)
     return result, time.perf_counter() - t0 - spent[1], spent[0]
 
 

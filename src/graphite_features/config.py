@@ -193,6 +193,16 @@ class RegistrationConfig:
         dense_pass: with ``"consensus"``: the second stage describes each cloud again at the patches
             a pick of twice as many adds (``graphite_num_seeds`` or ``num_seeds``), and matches all of
             them; about doubles the time of the pairs it runs on.
+        cascade: Graphite only: describe ``cascade_num_seeds`` of the patches at the first radius
+            first, fit the consistency filter's pose to their mutual matches and, when at least
+            ``cascade_support`` matches support it (and, with both sensor positions known, it keeps
+            to the free space the sensors saw), refine it with ICP and stop there
+            (:mod:`graphite_features.cascade`); otherwise describe the rest (every seed at every
+            radius, the first pass's descriptors reused) and run the full stages. False: always
+            the full stages.
+        cascade_num_seeds: patches a cloud of the first pass (farthest points among the seeds).
+        cascade_support: mutual matches within ``consistency_distance_factor`` voxels that the
+            first pass's pose needs to be accepted.
     """
 
     normal_radius_factor: float = 2.0
@@ -215,13 +225,16 @@ class RegistrationConfig:
     match_candidates: int = 1
     weak_support: int = 30
     dense_pass: bool = False
+    cascade: bool = True
+    cascade_num_seeds: int = 500
+    cascade_support: int = 25
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if v is None and f.name in ("patch_radius_factor", "graphite_radius_scales"):
                 continue
-            if f.name in ("consistency_filter", "dense_pass"):
+            if f.name in ("consistency_filter", "dense_pass", "cascade"):
                 if not isinstance(v, bool):
                     raise InvalidArgumentError(f"RegistrationConfig.{f.name} must be True or False, got {v!r}")
                 continue
@@ -239,7 +252,7 @@ class RegistrationConfig:
                     raise InvalidArgumentError(f"RegistrationConfig.graphite_radius_scales must be a tuple, got {v!r}")
                 check_radius_scales(f"RegistrationConfig.{f.name}", v)
                 continue
-            if (isinstance(v, int) and not isinstance(v, bool)) or f.name in ("match_candidates", "weak_support"):
+            if (isinstance(v, int) and not isinstance(v, bool)) or f.name in ("match_candidates", "weak_support", "cascade_num_seeds", "cascade_support"):
                 check_positive_int(f"RegistrationConfig.{f.name}", v)
             else:
                 check_positive(f"RegistrationConfig.{f.name}", v)

@@ -326,12 +326,16 @@ class GraphiteExtractor:
             yield workers, None
 
     def describe(self, ps: PointSet, seed_idx: np.ndarray, *, progress=None, keypoints: bool = True,
-                 viewpoint=None) -> GraphiteFeatures:
+                 viewpoint=None, joined: bool = True) -> GraphiteFeatures:
         """Describe a prepared cloud (from :meth:`prepare`) at the given seed indices (S,).
 
         ``progress(done, total)``, if given, is called after each batch of patches.
         ``keypoints=False`` computes descriptors only (keypoints and scores come back None).
         ``viewpoint`` (3,), if given, is the sensor position for this call (over the extractor's).
+        ``joined=False`` leaves the k unit descriptors of several ``radius_scales`` side by side as
+        they are, each 32-number block of unit length (the default divides the row by sqrt(k), so
+        it has unit length); blocks described in separate calls are joined as one call joins them
+        by concatenating them and dividing by ``np.float32(np.sqrt(k))``.
 
         Raises:
             InvalidArgumentError: ``ps`` is not a prepared cloud (float64 (N, 3) points with unit
@@ -340,10 +344,10 @@ class GraphiteExtractor:
         check_prepared(ps, seed_idx)
         viewpoint = None if viewpoint is None else check_viewpoint(viewpoint)
         with self._threads() as (workers, pool):
-            return self._describe(ps, seed_idx, progress, keypoints, workers, viewpoint, pool=pool)
+            return self._describe(ps, seed_idx, progress, keypoints, workers, viewpoint, pool=pool, joined=joined)
 
     def _describe(self, ps: PointSet, seed_idx: np.ndarray, progress, keypoints: bool, workers: int,
-                  viewpoint: np.ndarray | None = None, pool: Executor | None = None) -> GraphiteFeatures:
+                  viewpoint: np.ndarray | None = None, pool: Executor | None = None, joined: bool = True) -> GraphiteFeatures:
         """Describe ``seed_idx`` of ``ps``; ``workers`` threads for the KD-tree, and each chunk's
         batches run on ``pool`` where given (the same batches, so the same results, as without)."""
         centre = ps.points.mean(axis=0)
@@ -384,7 +388,7 @@ class GraphiteExtractor:
                         done += len(sel)
                         if progress is not None:
                             progress(done, total)
-        if len(radii) > 1:
+        if len(radii) > 1 and joined:
             desc /= np.float32(np.sqrt(len(radii)))  # unit descriptors side by side: unit length again
         if not keypoints:
             return GraphiteFeatures(keypoints=None, descriptors=desc, scores=None, seeds=seed_idx.copy(), keypoint_indices=None)

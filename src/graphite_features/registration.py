@@ -16,6 +16,7 @@ import open3d as o3d
 
 from .assessment import failure_message, is_unregistered
 from .bundled import MODEL_NAMES, is_model_name
+from .cascade import first_pass_positions, join_radii, solve_first_pass
 from .config import RegistrationConfig
 from .errors import GraphiteWarning, InvalidArgumentError, check_positive, check_viewpoint
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
@@ -177,8 +178,11 @@ def _viewpoints(viewpoint) -> tuple[np.ndarray | None, np.ndarray | None]:
     return v, v
 
 
-def _describe_both(clouds, seeds, sensors, common: dict, report, threads: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """:func:`describe_cloud` of the source and of the target: ``[(descriptors, indices)] * 2``.
+_STAGE_NAMES = ("describing source", "describing target")
+
+
+def _for_both(work: Callable[[int], object], features, threads: int) -> list:
+    """``[work(0), work(1)]``: the source's and the target's describing.
 
     Graphite on the CPU with two threads or more describes the two clouds at once, each on one
     thread: much of a cloud's describing time is numpy and scipy code that runs on one core whatever
@@ -187,19 +191,61 @@ def _describe_both(clouds, seeds, sensors, common: dict, report, threads: int) -
     thread, or a call made inside another thread limit, which keeps that limit: see
     :func:`~graphite_features.threads.limit_threads`) one cloud after the other on ``threads`` threads.
     """
-    names = ("describing source", "describing target")
-
-    def describe(i: int):
-        return describe_cloud(clouds[i], seeds[i], **common, viewpoint=sensors[i],
-                              progress=lambda done, total: report(names[i], done, total))
-
-    features = common["features"]
     if threads >= 2 and isinstance(features, GraphiteExtractor) and features.device.type == "cpu":
         with one_thread_workers(2, open3d_threads=1, name="graphite-describe") as pool:
             if pool is not None:
-                return list(pool.map(describe, (0, 1)))
+                return list(pool.map(work, (0, 1)))
     with limit_threads(threads, open3d=True):
-        return [describe(0), describe(1)]
+        return [work(0), work(1)]
+
+
+def _describe_both(clouds, seeds, sensors, common: dict, report, threads: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`describe_cloud` of the source and of the target: ``[(descriptors, indices)] * 2`` (see :func:`_for_both`)."""
+    def describe(i: int):
+        return describe_cloud(clouds[i], seeds[i], **common, viewpoint=sensors[i],
+                              progress=lambda done, total: report(_STAGE_NAMES[i], done, total))
+
+    return _for_both(describe, common["features"], threads)
+
+
+def _cascade_describe(clouds, seeds, sensors, extractor: GraphiteExtractor, voxel: float, cfg: RegistrationConfig, *,
+                      solve_sensors, seed: int, report, threads: int):
+    """The first pass (:mod:`~graphite_features.cascade`), then, unless its pose is accepted, the rest of the patches.
+
+    Returns ``(first, described)``: the :class:`~graphite_features.cascade.FirstPass`, and when it
+    was not accepted ``[(descriptors, indices)] * 2`` of every seed at every radius, as
+    :func:`describe_cloud` describes them (the first pass's descriptors reused), else None.
+    """
+    scales = extractor.options.radius_scales
+    one = extractor.replace(radius_scales=scales[:1])
+    first = [first_pass_positions(c.points, s, cfg.cascade_num_seeds) for c, s in zip(clouds, seeds)]
+
+    def describe_first(i: int) -> np.ndarray:
+        return one.describe(clouds[i], seeds[i][first[i]], keypoints=False, viewpoint=sensors[i],
+                            progress=lambda done, total: report(_STAGE_NAMES[i], done, total)).descriptors
+
+    quick = _for_both(describe_first, extractor, threads)
+    with limit_threads(threads, open3d=True):
+        found = solve_first_pass(clouds[0], clouds[1], (quick[0], seeds[0][first[0]]), (quick[1], seeds[1][first[1]]), voxel, cfg,
+                           sensors=solve_sensors, seed=seed)
+    if found.accepted:
+        return found, None
+
+    def describe_rest(i: int) -> tuple[np.ndarray, np.ndarray]:
+        count = len(seeds[i])
+        rest = np.setdiff1d(np.arange(count), first[i])
+        base = np.empty((count, quick[i].shape[1]), dtype=np.float32)
+        base[first[i]] = quick[i]
+        base[rest] = one.describe(clouds[i], seeds[i][rest], keypoints=False, viewpoint=sensors[i]).descriptors
+        blocks = [base]
+        if len(scales) > 1:
+            others = extractor.replace(radius_scales=scales[1:]).describe(clouds[i], seeds[i], keypoints=False,
+                                                                           viewpoint=sensors[i], joined=False).descriptors
+            blocks += np.split(others, len(scales) - 1, axis=1)
+        report(_STAGE_NAMES[i], count * len(scales), count * len(scales))
+        return join_radii(blocks), np.asarray(seeds[i])
+
+    return found, _for_both(describe_rest, extractor, threads)
 
 
 def register(
@@ -327,7 +373,16 @@ def register(
         seeds_t = pick_seeds(tgt_d, describer, config=cfg, seed=seed + 1)
     common = dict(features=describer, voxel_size=voxel, config=cfg, min_score=min_score, anchor=anchor)
     report = progress or (lambda stage, done, total: None)
-    (desc_s, kp_s), (desc_t, kp_t) = _describe_both((src_d, tgt_d), (seeds_s, seeds_t), sensors, common, report, threads)
+    solve_sensors = _sensors((src_d, tgt_d), sensors)
+    if _cascades(describer, cfg, min_score, anchor, (seeds_s, seeds_t)):
+        found, described = _cascade_describe((src_d, tgt_d), (seeds_s, seeds_t), sensors, describer, voxel, cfg,
+                                             solve_sensors=solve_sensors, seed=seed, report=report, threads=threads)
+        if described is None:
+            with limit_threads(threads, open3d=True):
+                return _refine(src_d, tgt_d, found.transformation, voxel, cfg, seed=seed, icp=icp, report=report)
+    else:
+        described = _describe_both((src_d, tgt_d), (seeds_s, seeds_t), sensors, common, report, threads)
+    (desc_s, kp_s), (desc_t, kp_t) = described
     if min_score is not None and (len(desc_s) < 3 or len(desc_t) < 3):
         return _failed_result(f"registration failed: {len(desc_s)} source and {len(desc_t)} target patches have a score "
                               f"above min_score={min_score} (3 needed in each); lower min_score")
@@ -340,13 +395,33 @@ def register(
 
     with limit_threads(threads, open3d=True):
         return _solve((src_d, tgt_d), ((desc_s, kp_s), (desc_t, kp_t)), voxel, cfg, seed=seed, icp=icp, mutual=mutual_filter,
-                      sensors=_sensors((src_d, tgt_d), sensors), more=more, report=report)
+                      sensors=solve_sensors, more=more, report=report)
 
 
-def register_described(source, target, source_features, target_features, voxel_size: float, *, more=None, icp: bool = True,
-                       seed: int = 0, mutual_filter: bool = True, viewpoint=None, config: RegistrationConfig | None = None,
-                       num_threads: int | None = None, progress: Progress | None = None) -> reg.RegistrationResult:
-    """:func:`register`'s stages after describing: matches, the estimator, ICP.
+def _cascades(describer, cfg: RegistrationConfig, min_score, anchor: str, seeds) -> bool:
+    """Whether ``register`` runs the cascade's first pass: Graphite patches anchored at their seeds,
+    no score filter, and more seeds in each cloud than the first pass describes."""
+    return (cfg.cascade and isinstance(describer, GraphiteExtractor) and min_score is None and anchor == "seeds"
+            and min(len(s) for s in seeds) > cfg.cascade_num_seeds)
+
+
+def _refine(src_d: PointSet, tgt_d: PointSet, pose: np.ndarray, voxel: float, cfg: RegistrationConfig, *, seed: int,
+            icp: bool, report) -> reg.RegistrationResult:
+    """The accepted first-pass pose, refined by ICP (or scored as it is without ICP)."""
+    if not icp:
+        return reg.evaluate_registration(to_legacy_point_cloud(src_d.points), to_legacy_point_cloud(tgt_d.points),
+                                          cfg.ransac_distance_factor * voxel, pose)
+    report("ICP", 0, 1)
+    result = refine_icp(src_d, tgt_d, pose, cfg.icp_distance_factor * voxel, seed=seed)
+    report("ICP", 1, 1)
+    return result
+
+
+def register_described(source, target, source_features, target_features, voxel_size: float, *, first_pass=None, more=None,
+                       icp: bool = True, seed: int = 0, mutual_filter: bool = True, viewpoint=None,
+                       config: RegistrationConfig | None = None, num_threads: int | None = None,
+                       progress: Progress | None = None) -> reg.RegistrationResult:
+    """:func:`register`'s stages after describing: the cascade's first pass, matches, the estimator, ICP.
 
     For clouds already prepared and described with the stages of :mod:`graphite_features.pipeline`
     (``prepare_cloud``, ``pick_seeds``, ``describe_cloud``) as ``register`` prepares and describes
@@ -358,6 +433,12 @@ def register_described(source, target, source_features, target_features, voxel_s
         source_features, target_features: ``(descriptors (S, D), point indices (S,))`` of each cloud,
             as :func:`~graphite_features.pipeline.describe_cloud` returns them.
         voxel_size: the voxel they were prepared with, in their units.
+        first_pass: with ``config.cascade``: ``(source's, target's)`` ``(descriptors (C, D), point
+            indices (C,))`` of the cascade's first pass, as ``register`` describes it (the seeds at
+            :func:`~graphite_features.cascade.first_pass_positions`, the extractor's first radius
+            alone); its pose is tried first and, when accepted, refined and returned without the
+            other stages. None: no first pass (``register`` runs none for FPFH, a score filter,
+            keypoint anchors, or clouds with no more seeds than ``config.cascade_num_seeds``).
         more: with ``config.dense_pass``: a callable returning the second pass's
             ``((descriptors, indices), (descriptors, indices))`` of the source and the target (the
             patches a pick of twice as many adds, as ``register`` describes them); None: no second pass.
@@ -376,21 +457,32 @@ def register_described(source, target, source_features, target_features, voxel_s
     for name, cloud in (("source", source), ("target", target)):
         if not isinstance(cloud, PointSet) or cloud.normals is None:
             raise InvalidArgumentError(f"{name} must be a PointSet from prepare_cloud (points and normals), got {type(cloud).__name__}")
-    described = []
-    for name, cloud, features in (("source", source, source_features), ("target", target, target_features)):
-        try:
-            desc, idx = (np.asarray(a) for a in features)
-        except (TypeError, ValueError):
-            raise InvalidArgumentError(f"{name}_features must be (descriptors, indices), got {type(features).__name__}") from None
-        if desc.ndim != 2 or idx.shape != (len(desc),) or not np.issubdtype(idx.dtype, np.integer) or (
-                len(idx) and (idx.min() < 0 or idx.max() >= len(cloud.points))):
-            raise InvalidArgumentError(f"{name}_features must be descriptors (S, D) and S point indices into the {name}, got "
-                                       f"shapes {desc.shape} and {idx.shape}")
-        described.append((desc, idx))
+    described = [_checked_features(f"{name}_features", cloud, features)
+                 for name, cloud, features in (("source", source, source_features), ("target", target, target_features))]
     report = progress or (lambda stage, done, total: None)
+    sensors = _sensors((source, target), _viewpoints(viewpoint))
     with limit_threads(resolve_num_threads(num_threads), open3d=True):
+        if first_pass is not None and cfg.cascade:
+            quick = [_checked_features(name, cloud, features) for name, cloud, features in
+                     (("first_pass[0]", source, first_pass[0]), ("first_pass[1]", target, first_pass[1]))]
+            found = solve_first_pass(source, target, quick[0], quick[1], voxel, cfg, sensors=sensors, seed=int(seed))
+            if found.accepted:
+                return _refine(source, target, found.transformation, voxel, cfg, seed=int(seed), icp=icp, report=report)
         return _solve((source, target), described, voxel, cfg, seed=int(seed), icp=icp, mutual=bool(mutual_filter),
-                      sensors=_sensors((source, target), _viewpoints(viewpoint)), more=more, report=report)
+                      sensors=sensors, more=more, report=report)
+
+
+def _checked_features(name: str, cloud: PointSet, features) -> tuple[np.ndarray, np.ndarray]:
+    """``features`` as ``(descriptors (S, D), indices (S,))`` into ``cloud``, else InvalidArgumentError naming ``name``."""
+    try:
+        desc, idx = (np.asarray(a) for a in features)
+    except (TypeError, ValueError):
+        raise InvalidArgumentError(f"{name} must be (descriptors, indices), got {type(features).__name__}") from None
+    if desc.ndim != 2 or idx.shape != (len(desc),) or not np.issubdtype(idx.dtype, np.integer) or (
+            len(idx) and (idx.min() < 0 or idx.max() >= len(cloud.points))):
+        raise InvalidArgumentError(f"{name} must be descriptors (S, D) and S point indices into the cloud, got "
+                                   f"shapes {desc.shape} and {idx.shape}")
+    return desc, idx
 
 
 def _sensors(clouds, given) -> tuple[np.ndarray | None, np.ndarray | None]:
