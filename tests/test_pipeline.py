@@ -51,7 +51,7 @@ def _compose(src, tgt, voxel, features, seed=0, viewpoint=None, cfg=None):
         candidates = candidate_correspondences(*described[0], *described[1], k=cfg.match_candidates)
         pose = solve_consensus(s, t, candidates, distance, viewpoints=(viewpoint, viewpoint),
                                priors=np.asarray(pose)[None]).transformation
-    return refine_icp(s, t, pose, cfg.icp_distance_factor * voxel, seed=seed)
+    return refine_icp(s, t, pose, cfg.icp_distance_factor * voxel, seed=seed, max_points=cfg.icp_points)
 
 
 @pytest.mark.parametrize("estimator", ["consensus", "ransac"])
@@ -165,3 +165,20 @@ def test_the_harness_scores_ransac_on_every_keypoint():
     from graphite_bench.pair_protocol import RansacSettings
 
     assert RansacSettings().config().ransac_evaluation_points == "all"
+
+
+def test_icp_on_a_subsample_is_scored_on_the_whole_source(object_pair):
+    src, tgt, T = object_pair
+    s, t = prepare_cloud(src, 0.02), prepare_cloud(tgt, 0.02)
+    start = T.copy()
+    start[:3, 3] += 0.01
+    every = refine_icp(s, t, start, 0.04)
+    few = refine_icp(s, t, start, 0.04, max_points=300)
+    assert len(s.points) > 300
+    assert np.abs(np.asarray(few.transformation) - T).max() < 0.01
+    assert abs(few.fitness - every.fitness) < 0.02
+    assert np.asarray(few.correspondence_set)[:, 0].max() >= 300  # indices into the whole source
+    same = refine_icp(s, t, start, 0.04, max_points=len(s.points) + 1)
+    np.testing.assert_array_equal(np.asarray(same.transformation), np.asarray(every.transformation))
+    with pytest.raises(InvalidArgumentError, match="icp_points"):
+        gf.RegistrationConfig(icp_points=0)

@@ -50,6 +50,8 @@ VARIANTS: dict[str, tuple[dict, bool]] = {
     "consensus-no-free-space": ({"estimator": "consensus"}, False),
     "consensus-k2": ({"estimator": "consensus", "match_candidates": 2}, True),
     "consensus-dense": ({"estimator": "consensus", "dense_pass": True}, True),
+    "no-cascade": ({"estimator": "consensus", "cascade": False}, True),
+    "icp-every-point": ({"estimator": "consensus", "icp_points": "all"}, True),
 }
 VOXEL = 0.025
 SENSOR = (0.0, 0.0, 0.0)
@@ -77,16 +79,18 @@ def fragment(data: Path, scene: str, k: int) -> Path:
     return Path(data) / SCANS / scene / f"cloud_bin_{k}.npy"
 
 
-def register_cached(described, source: Path, target: Path, config, *, sensors: bool = True, seed: int = 0):
+def register_cached(described, source: Path, target: Path, config, *, sensors: bool = True, seed: int = 0,
+                    stages: set | None = None):
     """``register(source, target, voxel_size=described.voxel, viewpoint=...)`` from cached descriptors:
-    (RegistrationResult, seconds of the stages after describing, describing seconds recorded)."""
+    (RegistrationResult, seconds of the stages after describing, describing seconds recorded). ``stages``,
+    if given, receives the names of the stages that ran (no "RANSAC": the cascade's first pass was accepted)."""
     from graphite_features.registration import register_described
 
     quick = [described.first_pass(source, seed), described.first_pass(target, seed + 1)]
     first_pass = None if None in quick else tuple((q.descriptors, q.indices) for q in quick)
     first_s, first_t = described.describe(source, seed), described.describe(target, seed + 1)
     spent = [first_s.seconds + first_t.seconds, 0.0]  # describing recorded, time inside more()
-    stages = set()
+    stages = set() if stages is None else stages
 
     def more():
         t0 = time.perf_counter()
@@ -124,7 +128,7 @@ def run(data: Path, scenes: list[str], lists: list[str], count: int, variants: l
     """One row per (features, variant, list): recall (scene mean), per scene, successes, times, and the
     paired difference from the first variant with the same features."""
     import graphite_features as gf
-    from graphite_features.metrics import registration_success
+    from graphite_features.metrics import registration_success, relative_pose_errors
 
     from .described import Described
 
@@ -135,21 +139,27 @@ def run(data: Path, scenes: list[str], lists: list[str], count: int, variants: l
         configs = {name: variant_config(name) for name in variants}
         for list_name in lists:
             found = {name: ({}, [], []) for name in variants}  # successes per scene, stage seconds, register seconds
+            first = {name: [] for name in variants}  # per pair: the cascade's first pass was accepted
+            errors = {name: [] for name in variants}  # per pair: (RRE deg, RTE m)
             listed = [p for p in pairs if p[1] == list_name]
             for n, (scene, _, i, j, T) in enumerate(listed):
                 src, tgt = fragment(data, scene, j), fragment(data, scene, i)
                 # one pair at a time, every variant, in turn first: the variants' times share the machine's load
                 for name in (variants if n % 2 == 0 else variants[::-1]):
                     config, sensors = configs[name]
+                    ran = set()
                     if end_to_end:
                         t0 = time.perf_counter()
                         result = gf.register(np.load(src).astype(np.float64), np.load(tgt).astype(np.float64), VOXEL,
                                              features=feat, seed=seed, viewpoint=SENSOR if sensors else None,
-                                             config=config, num_threads=1)
+                                             config=config, num_threads=1, progress=lambda stage, done, total, ran=ran: ran.add(stage))
                         stage, total = float("nan"), time.perf_counter() - t0
                     else:
-                        result, stage, describing = register_cached(described, src, tgt, config, sensors=sensors, seed=seed)
+                        result, stage, describing = register_cached(described, src, tgt, config, sensors=sensors, seed=seed,
+                                                                    stages=ran)
                         total = stage + describing
+                    first[name].append("RANSAC" not in ran)
+                    errors[name].append(relative_pose_errors(result.transformation, T))
                     successes, stage_s, register_s = found[name]
                     successes.setdefault(scene, []).append(bool(registration_success(result.transformation, T)))
                     stage_s.append(stage)
@@ -162,8 +172,17 @@ def run(data: Path, scenes: list[str], lists: list[str], count: int, variants: l
                        "stage_median_s": float(np.median(stage_s)), "stage_mean_s": float(np.mean(stage_s)),
                        "register_median_s": float(np.median(register_s)), "register_mean_s": float(np.mean(register_s)),
                        "stage_s": stage_s, "register_s": register_s, "end_to_end": end_to_end, "load": os.getloadavg()[0]}
+                ok = [s for scene_ok in successes.values() for s in scene_ok]
+                right = np.array([e for e, s in zip(errors[name], ok) if s]).reshape(-1, 2)
+                row.update(rre_median_deg=float(np.median(right[:, 0])) if len(right) else float("nan"),
+                           rte_median_m=float(np.median(right[:, 1])) if len(right) else float("nan"))
+                accepted = first[name]
+                row.update(first_pass=int(sum(accepted)), false_accepts=int(sum(a and not s for a, s in zip(accepted, ok))))
                 if name != variants[0]:
                     row["difference"], row["difference_se"] = paired_difference(successes, found[variants[0]][0])
+                    reference = [s for scene_ok in found[variants[0]][0].values() for s in scene_ok]
+                    # a wrong first-pass pose that costs recall: the first variant registered the pair
+                    row["costly_false_accepts"] = int(sum(a and not s and r for a, s, r in zip(accepted, ok, reference)))
                     row["register_ratio_median"] = float(np.median(np.asarray(register_s) / np.asarray(found[variants[0]][2])))
                 rows.append(row)
                 log(format_row(row))
@@ -174,9 +193,12 @@ def format_row(row: dict) -> str:
     scenes = " / ".join(f"{100 * r:.1f}" for r in row["per_scene"].values())
     diff = f"  {100 * row['difference']:+.1f} +- {100 * row['difference_se']:.1f}" if "difference" in row else ""
     ratio = f" (x{row['register_ratio_median']:.2f} a pair)" if "register_ratio_median" in row else ""
+    first = f"  first pass {row['first_pass']}/{row['pairs']}, {row['false_accepts']} wrong" if row.get("first_pass") else ""
+    costly = f" ({row['costly_false_accepts']} the first variant registered)" if first and "costly_false_accepts" in row else ""
     return (f"{row['features']:8s} {row['variant']:25s} {row['list']:9s} {100 * row['recall']:5.1f} % ({scenes}){diff}  "
             f"stage {row['stage_median_s']:.2f}/{row['stage_mean_s']:.2f} s  register {row['register_median_s']:.2f}/"
-            f"{row['register_mean_s']:.2f} s{ratio}  load {row['load']:.1f}")
+            f"{row['register_mean_s']:.2f} s{ratio}{first}{costly}  registered: median RRE {row['rre_median_deg']:.2f} deg, "
+            f"RTE {100 * row['rte_median_m']:.1f} cm  load {row['load']:.1f}")
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:

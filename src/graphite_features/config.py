@@ -170,6 +170,9 @@ class RegistrationConfig:
             (4: 0.1 m at 3DMatch's 2.5 cm, the benchmark's inlier distance).
         ransac_distance_factor: RANSAC's inlier distance in voxels (Open3D's tutorial: 1.5).
         icp_distance_factor: ICP's correspondence distance in voxels.
+        icp_points: ICP iterates on at most this many source points drawn at random (seeded) and
+            scores its pose on the whole source (:func:`~graphite_features.pipeline.refine_icp`);
+            ``"all"`` (:data:`EVERY_POINT`): every point.
         max_iteration, confidence: RANSAC's stopping criteria (Open3D's defaults: 100000, 0.999).
         ransac_evaluation_points: Open3D's RANSAC scores every hypothesis on every source point,
             most of its time on a scan. A count scores hypotheses on the correspondences' source
@@ -217,6 +220,7 @@ class RegistrationConfig:
     consistency_distance_factor: float = 4.0
     ransac_distance_factor: float = 1.5
     icp_distance_factor: float = 1.0
+    icp_points: int | str = 3000
     max_iteration: int = 100_000
     confidence: float = 0.999
     ransac_evaluation_points: int | str = 2000
@@ -242,9 +246,9 @@ class RegistrationConfig:
                 if v not in ESTIMATORS:
                     raise InvalidArgumentError(f"RegistrationConfig.estimator must be one of {ESTIMATORS}, got {v!r}")
                 continue
-            if f.name == "ransac_evaluation_points":
+            if f.name in ("ransac_evaluation_points", "icp_points"):
                 if v != EVERY_POINT and (isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1):
-                    raise InvalidArgumentError(f"RegistrationConfig.ransac_evaluation_points must be an integer >= 1 or "
+                    raise InvalidArgumentError(f"RegistrationConfig.{f.name} must be an integer >= 1 or "
                                                f"{EVERY_POINT!r}, got {v!r}")
                 continue
             if f.name == "graphite_radius_scales":

@@ -1,8 +1,8 @@
 """The stages of :func:`~graphite_features.register`, one public function each.
 
-``register`` is these calls in order; code that needs one stage alone (scoring matches
-without RANSAC, timing each stage, a custom solver) calls them directly and gets the same
-results::
+``register`` is these calls in order (after the cascade's first pass, :mod:`graphite_features.cascade`,
+when that does not settle the pair); code that needs one stage alone (scoring matches without RANSAC,
+timing each stage, a custom solver) calls them directly and gets the same results::
 
     src_d = prepare_cloud(src, voxel)                      # voxel-downsample, unit normals
     seeds = pick_seeds(src_d, extractor)                   # the extractor's num_seeds, farthest points
@@ -15,7 +15,7 @@ results::
         candidates = candidate_correspondences(desc_s, where_s, desc_t, where_t)
         pose = solve_consensus(src_d, tgt_d, candidates, 4 * voxel, viewpoints=(sensor_s, sensor_t),
                                priors=pose[None]).transformation
-    result = refine_icp(src_d, tgt_d, pose, voxel)                    # point-to-plane ICP
+    result = refine_icp(src_d, tgt_d, pose, voxel, max_points=3000)   # point-to-plane ICP
 
 ``RegistrationConfig(estimator="ransac")`` skips the consensus stage; ``dense_pass`` gives it the
 descriptors of a second pick with twice the patches too (see
@@ -452,19 +452,33 @@ def ransac_evaluation_cloud(source: o3d.geometry.PointCloud, correspondences: np
     return cloud, np.ascontiguousarray(remapped, dtype=np.int32)
 
 
-def refine_icp(source, target, transformation, distance: float, *, seed: int = 0) -> reg.RegistrationResult:
+def refine_icp(source, target, transformation, distance: float, *, seed: int = 0,
+               max_points: int | str = EVERY_POINT) -> reg.RegistrationResult:
     """Point-to-plane ICP from ``transformation`` (50 iterations at most), as ``register`` refines.
 
     Args:
         source, target: prepared PointSets or legacy Open3D clouds; the target needs normals.
         transformation: (4, 4) initial pose mapping source into target.
         distance: correspondence distance in the clouds' units.
-        seed: seeds Open3D's RNG (ICP runs single-threaded, so results repeat exactly).
+        seed: seeds Open3D's RNG (ICP runs single-threaded, so results repeat exactly) and the subsample.
+        max_points: ICP iterates on at most this many source points drawn at random (seeded), each
+            iteration's cost being a nearest-neighbour query per source point; the result is then
+            scored on the whole source. ``"all"`` (default): every point, as Open3D does.
 
     Returns:
-        Open3D's ``RegistrationResult``.
+        Open3D's ``RegistrationResult`` (fitness, inlier_rmse and correspondence_set over the whole source).
     """
+    full_source, legacy_target = _legacy(source), _legacy(target)
+    pose = np.asarray(transformation, dtype=np.float64)
+    points = np.asarray(full_source.points)
+    subsample = max_points != EVERY_POINT and len(points) > max_points
+    iterated = full_source
+    if subsample:
+        drawn = np.sort(np.random.default_rng(seed).choice(len(points), size=int(max_points), replace=False))
+        iterated = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[drawn]))
     with reproducible_open3d(seed):
-        return reg.registration_icp(_legacy(source), _legacy(target), distance, np.asarray(transformation, dtype=np.float64),
-                                    reg.TransformationEstimationPointToPlane(),
-                                    reg.ICPConvergenceCriteria(max_iteration=ICP_MAX_ITERATION))
+        result = reg.registration_icp(iterated, legacy_target, distance, pose, reg.TransformationEstimationPointToPlane(),
+                                      reg.ICPConvergenceCriteria(max_iteration=ICP_MAX_ITERATION))
+        if not subsample:
+            return result
+        return reg.evaluate_registration(full_source, legacy_target, distance, result.transformation)

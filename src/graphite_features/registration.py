@@ -412,7 +412,7 @@ def _refine(src_d: PointSet, tgt_d: PointSet, pose: np.ndarray, voxel: float, cf
         return reg.evaluate_registration(to_legacy_point_cloud(src_d.points), to_legacy_point_cloud(tgt_d.points),
                                           cfg.ransac_distance_factor * voxel, pose)
     report("ICP", 0, 1)
-    result = refine_icp(src_d, tgt_d, pose, cfg.icp_distance_factor * voxel, seed=seed)
+    result = refine_icp(src_d, tgt_d, pose, cfg.icp_distance_factor * voxel, seed=seed, max_points=cfg.icp_points)
     report("ICP", 1, 1)
     return result
 
@@ -525,7 +525,7 @@ def _solve(clouds, described, voxel: float, cfg: RegistrationConfig, *, seed: in
         pose = result.transformation
     if icp:
         report("ICP", 0, 1)
-        result = refine_icp(src_d, tgt_d, pose, cfg.icp_distance_factor * voxel, seed=seed)
+        result = refine_icp(src_d, tgt_d, pose, cfg.icp_distance_factor * voxel, seed=seed, max_points=cfg.icp_points)
         report("ICP", 1, 1)
     if is_unregistered(result.transformation, result.fitness, voxel):
         warnings.warn(failure_message(result.fitness, voxel), GraphiteWarning, stacklevel=3)
