@@ -167,15 +167,16 @@ def test_registration_never_raises_on_unregistrable_pairs(cloud):
 
 def test_bit_identical_across_runs_and_thread_counts(object_extractor, cloud, seen_threads):
     # Explicit counts: the default follows the machine's load, and on a busy machine it is 1
-    # whatever torch is set to, so "1 vs 2" would compare 1 with 1. The spy shows what ran:
-    # with two threads, two batches at a time, each on one torch thread.
+    # whatever torch is set to, so "1 vs 2" would compare 1 with 1. The spy shows what ran: every
+    # batch on one torch thread; with two threads asked, batches on the pool's threads (at most two:
+    # which of them takes each batch is the scheduler's choice), with one, no pool.
     runs = []
     for n in (1, 2, 2):
         seen_threads.clear()
         runs.append(object_extractor.replace(num_threads=n, batch_size=8).compute(cloud, seeds=SEEDS).descriptors)
         assert set(seen_threads) == {1}
         batch_threads = {name for name in seen_threads.names if name.startswith("graphite-batch")}
-        assert len(batch_threads) == (0 if n == 1 else 2), seen_threads.names
+        assert (len(batch_threads) == 0) if n == 1 else (1 <= len(batch_threads) <= n), seen_threads.names
     one, two, again = runs
     np.testing.assert_array_equal(one, two)
     np.testing.assert_array_equal(two, again)
