@@ -111,3 +111,14 @@ def test_cli_export(tmp_path, capsys):
     session = _session(out)
     assert [o.name for o in session.get_outputs()] == ["descriptors"]
     assert main(["export", "--weights", "no-such-model", "-o", str(tmp_path / "x.onnx")]) == 1
+
+
+@pytest.mark.slow
+def test_the_runtimes_benchmark_times_the_three_on_the_same_patches():
+    from graphite_bench.runtimes import compare
+
+    lines = []
+    out = compare(seeds=40, repeats=1, log=lines.append)
+    assert set(out) == {"plain", "dense torch", "onnxruntime", "setting"} and len(lines) == 3
+    assert out["plain"]["ratio_to_plain"] == 1.0 and out["plain"]["max_difference"] == 0.0
+    assert out["onnxruntime"]["within_1e5"] > 0.8 and out["setting"]["seeds"] == 40
