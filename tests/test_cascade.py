@@ -122,8 +122,13 @@ def test_a_turned_down_first_pass_gives_the_full_stages_result(object_pair, obje
     src, tgt, _ = object_pair
     features = object_extractor.replace(num_seeds=300, radius_scales=(1.0, 0.75))
     config = gf.RegistrationConfig(cascade_num_seeds=150, cascade_support=10**6)
-    escalated, stages = _stages(src, tgt, features, config)
-    assert "RANSAC" in stages
+    calls = []
+    escalated = gf.register(src, tgt, 0.05, features=features, config=config, num_threads=1, progress=lambda *a: calls.append(a))
+    stages = {stage for stage, _, _ in calls}
+    assert "RANSAC" in stages and "first pass" in stages
+    for name in ("describing source", "describing target"):  # the first pass's patches, then every seed at both radii
+        counts = [(done, total) for stage, done, total in calls if stage == name]
+        assert counts[-1][0] == counts[-1][1] == 2 * counts[-1][1] // 2 and counts[-1][1] > counts[0][1]
     full, _ = _stages(src, tgt, features, dataclasses.replace(config, cascade=False))
     np.testing.assert_array_equal(np.asarray(escalated.transformation), np.asarray(full.transformation))
     assert escalated.fitness == full.fitness
@@ -158,7 +163,7 @@ def test_the_real_pair_registers_in_the_first_pass():
     folder = data_path("scans", "3dmatch_pair")
     src, ref, gt = (np.load(folder / f) for f in ("src.npy", "ref.npy", "gt.npy"))
     result, stages = _stages_real(src, ref)
-    assert "RANSAC" not in stages
+    assert "RANSAC" not in stages and {"first pass", "ICP"} <= stages
     rre, rte = relative_pose_errors(result.transformation, gt)
     assert rre < 5.0 and rte < 0.1
 

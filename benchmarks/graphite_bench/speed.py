@@ -144,18 +144,24 @@ def _pair(data: Path):
 
 def register_stages(src, ref, voxel: float, features, num_threads: int, viewpoint=SENSOR) -> dict:
     """Seconds per stage of ``register(src, ref, voxel, features=features, viewpoint=viewpoint)``,
-    its stages (:mod:`graphite_features.pipeline`) called one by one in ``register``'s order and
-    thread blocks (the two clouds described as ``register`` describes them: at once on two
-    threads or more with Graphite on the CPU).
+    its stages (:mod:`graphite_features.pipeline`, :mod:`graphite_features.cascade`) called one by one in
+    ``register``'s order and thread blocks (the two clouds described as ``register`` describes them: at once
+    on two threads or more with Graphite on the CPU). With Graphite the cascade's first pass is timed
+    (``"first pass: describe"``, ``"first pass: pose"``); when it is accepted, ICP follows
+    (``"first_pass_accepted"`` is then 1), else the rest is described and the full stages are timed.
 
     ``features``: "fpfh" or a GraphiteExtractor (e.g. ``default_extractor(voxel)``).
     """
+    import numpy as np
+
     from graphite_features import pipeline
+    from graphite_features.cascade import first_pass_positions, join_radii, solve_first_pass
     from graphite_features.config import RegistrationConfig
-    from graphite_features.registration import _describe_both
+    from graphite_features.registration import _describe_both, _for_both
     from graphite_features.threads import limit_threads
 
     cfg, times = RegistrationConfig(), {}
+    sensors = (None, None) if viewpoint is None else (np.asarray(viewpoint, dtype=np.float64),) * 2
 
     def timed(name, fn):
         t0 = time.perf_counter()
@@ -169,15 +175,57 @@ def register_stages(src, ref, voxel: float, features, num_threads: int, viewpoin
         describer = features if features == "fpfh" else features.replace(num_threads=num_threads)
         seeds = [timed("seeds", lambda d=d, k=k: pipeline.pick_seeds(d, describer, config=cfg, seed=k))
                  for d, k in ((src_d, 0), (tgt_d, 1))]
-    common = dict(features=describer, voxel_size=voxel, config=cfg, min_score=None, anchor="seeds")
-    desc = timed("describe", lambda: _describe_both((src_d, tgt_d), seeds, (viewpoint, viewpoint), common,
-                                                    lambda stage, done, total: None, num_threads))
+    clouds = (src_d, tgt_d)
+    icp_distance = cfg.icp_distance_factor * voxel
+    if describer != "fpfh" and cfg.cascade and min(len(s) for s in seeds) > cfg.cascade_num_seeds:
+        scales = describer.options.radius_scales
+        one = describer.replace(radius_scales=scales[:1])
+        first = [first_pass_positions(c.points, s, cfg.cascade_num_seeds) for c, s in zip(clouds, seeds)]
+        quick = timed("first pass: describe", lambda: _for_both(
+            lambda i: one.describe(clouds[i], seeds[i][first[i]], keypoints=False, viewpoint=sensors[i]).descriptors,
+            describer, num_threads))
+        with limit_threads(num_threads, open3d=True):
+            found = timed("first pass: pose", lambda: solve_first_pass(
+                src_d, tgt_d, (quick[0], seeds[0][first[0]]), (quick[1], seeds[1][first[1]]), voxel, cfg, sensors=sensors))
+        times["first_pass_accepted"] = float(found.accepted)
+        if found.accepted:
+            with limit_threads(num_threads, open3d=True):
+                timed("ICP", lambda: pipeline.refine_icp(src_d, tgt_d, found.transformation, icp_distance, max_points=cfg.icp_points))
+            times["total"] = sum(v for k, v in times.items() if k != "first_pass_accepted")
+            return times
+
+        def rest(i):
+            count = len(seeds[i])
+            others = np.setdiff1d(np.arange(count), first[i])
+            base = np.empty((count, quick[i].shape[1]), dtype=np.float32)
+            base[first[i]] = quick[i]
+            base[others] = one.describe(clouds[i], seeds[i][others], keypoints=False, viewpoint=sensors[i]).descriptors
+            blocks = [base]
+            if len(scales) > 1:
+                wider = describer.replace(radius_scales=scales[1:]).describe(clouds[i], seeds[i], keypoints=False,
+                                                                              viewpoint=sensors[i], joined=False).descriptors
+                blocks += np.split(wider, len(scales) - 1, axis=1)
+            return join_radii(blocks), seeds[i]
+
+        desc = timed("describe", lambda: _for_both(rest, describer, num_threads))
+    else:
+        common = dict(features=describer, voxel_size=voxel, config=cfg, min_score=None, anchor="seeds")
+        desc = timed("describe", lambda: _describe_both(clouds, seeds, sensors, common, lambda stage, done, total: None,
+                                                        num_threads))
     with limit_threads(num_threads, open3d=True):
-        corres = timed("match", lambda: pipeline.match_correspondences(*desc[0], *desc[1]))
+        matches = timed("match", lambda: pipeline.match_correspondences(*desc[0], *desc[1]))
+        corres = timed("consistency filter", lambda: pipeline.filter_consistent(src_d, tgt_d, matches,
+                                                                                cfg.consistency_distance_factor * voxel))
         result = timed("RANSAC", lambda: pipeline.solve_ransac(src_d, tgt_d, corres, cfg.ransac_distance_factor * voxel,
                                                                config=cfg))
-        timed("ICP", lambda: pipeline.refine_icp(src_d, tgt_d, result.transformation, cfg.icp_distance_factor * voxel))
-    times["total"] = sum(times.values())
+        pose = result.transformation
+        distance = cfg.consistency_distance_factor * voxel
+        if pipeline.match_support(src_d, tgt_d, matches, pose, distance) < cfg.weak_support:
+            pose = timed("consensus", lambda: pipeline.solve_consensus(
+                src_d, tgt_d, pipeline.candidate_correspondences(*desc[0], *desc[1], k=cfg.match_candidates), distance,
+                viewpoints=sensors, priors=np.asarray(pose)[None]).transformation)
+        timed("ICP", lambda: pipeline.refine_icp(src_d, tgt_d, pose, icp_distance, max_points=cfg.icp_points))
+    times["total"] = sum(v for k, v in times.items() if k != "first_pass_accepted")
     return times
 
 
@@ -352,7 +400,11 @@ def ratios_markdown(r: dict) -> str:
              f"quiet {busy['quiet_s']:.2f} s | {busy['every_core_ratio']:.2f}x | — |", "",
              "| stage (s) | Graphite | FPFH |", "| --- | --- | --- |"]
     g, f = r["stages"]["graphite"], r["stages"]["fpfh"]
-    lines += [f"| {k} | {g[k]:.3f} | {f.get(k, 0.0):.3f} |" for k in g]
+    stages = [k for k in g if k != "first_pass_accepted"] + [k for k in f if k not in g]
+    lines += [f"| {k} | {g.get(k, 0.0):.3f} | {f.get(k, 0.0):.3f} |" for k in stages if k != "total"]
+    lines.append(f"| total | {g['total']:.3f} | {f['total']:.3f} |")
+    if "first_pass_accepted" in g:
+        lines += ["", f"The cascade's first pass {'settled' if g['first_pass_accepted'] else 'did not settle'} the pair."]
     return "\n".join(lines)
 
 

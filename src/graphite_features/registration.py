@@ -225,24 +225,32 @@ def _cascade_describe(clouds, seeds, sensors, extractor: GraphiteExtractor, voxe
                             progress=lambda done, total: report(_STAGE_NAMES[i], done, total)).descriptors
 
     quick = _for_both(describe_first, extractor, threads)
+    report("first pass", 0, 1)
     with limit_threads(threads, open3d=True):
         found = solve_first_pass(clouds[0], clouds[1], (quick[0], seeds[0][first[0]]), (quick[1], seeds[1][first[1]]), voxel, cfg,
                            sensors=solve_sensors, seed=seed)
+    report("first pass", 1, 1)
     if found.accepted:
         return found, None
 
     def describe_rest(i: int) -> tuple[np.ndarray, np.ndarray]:
         count = len(seeds[i])
         rest = np.setdiff1d(np.arange(count), first[i])
+        total = count * len(scales)
+
+        def progress(before: int):  # this call's patches, counted after the first pass's and the calls before it
+            return lambda done, _: report(_STAGE_NAMES[i], before + done, total)
+
         base = np.empty((count, quick[i].shape[1]), dtype=np.float32)
         base[first[i]] = quick[i]
-        base[rest] = one.describe(clouds[i], seeds[i][rest], keypoints=False, viewpoint=sensors[i]).descriptors
+        base[rest] = one.describe(clouds[i], seeds[i][rest], keypoints=False, viewpoint=sensors[i],
+                                  progress=progress(len(first[i]))).descriptors
         blocks = [base]
         if len(scales) > 1:
             others = extractor.replace(radius_scales=scales[1:]).describe(clouds[i], seeds[i], keypoints=False,
-                                                                           viewpoint=sensors[i], joined=False).descriptors
+                                                                           viewpoint=sensors[i], joined=False,
+                                                                           progress=progress(count)).descriptors
             blocks += np.split(others, len(scales) - 1, axis=1)
-        report(_STAGE_NAMES[i], count * len(scales), count * len(scales))
         return join_radii(blocks), np.asarray(seeds[i])
 
     return found, _for_both(describe_rest, extractor, threads)
@@ -330,8 +338,9 @@ def register(
             describes the source and the target at once, one thread each (the result is then
             the one-thread result).
         progress: optional ``progress(stage, done, total)``, called as each stage advances:
-            "describing source" and "describing target" (patches), "RANSAC", "consensus" (on the
-            pairs it runs on) and "ICP" (0/1, 1/1).
+            "describing source" and "describing target" (patches), "first pass" (the cascade's pose
+            and its check, 0/1 and 1/1), "RANSAC", "consensus" (on the pairs they run on) and
+            "ICP" (0/1, 1/1).
             The two describing stages may report from two threads at once.
 
     Returns:
