@@ -7,9 +7,11 @@ FPFH features, so the two compare on equal terms.
 
 from __future__ import annotations
 
+import functools
 import os
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import open3d as o3d
@@ -150,7 +152,22 @@ def _describer(features, voxel: float, threads: int, cfg: RegistrationConfig) ->
         return features if features.options.num_threads == threads else features.replace(num_threads=threads)
     if features == "fpfh":
         return "fpfh"
-    return default_extractor(voxel, None if features == "graphite" else features, config=cfg, num_threads=threads)
+    weights = None if features == "graphite" else features
+    path = None if weights is None or (is_model_name(weights) and not Path(weights).is_file()) else Path(weights)
+    version = (str(path.resolve()), path.stat().st_mtime_ns, path.stat().st_size) if path is not None and path.is_file() else None
+    return _register_extractor(voxel, weights, version, cfg.patch_radius_factor, cfg.graphite_num_seeds,
+                               cfg.graphite_radius_scales, threads)
+
+
+@functools.lru_cache(maxsize=8)
+def _register_extractor(voxel: float, weights, version, patch_radius_factor, num_seeds: int, radius_scales,
+                        threads: int) -> GraphiteExtractor:
+    """:func:`default_extractor` for ``register``'s own use, built once per model (and version of its file),
+    voxel, describing factors and thread count: building one costs tens of milliseconds, and
+    ``register`` only reads it."""
+    cfg = RegistrationConfig(patch_radius_factor=patch_radius_factor, graphite_num_seeds=num_seeds,
+                             graphite_radius_scales=radius_scales)
+    return default_extractor(voxel, weights, config=cfg, num_threads=threads)
 
 
 def check_features(features) -> None:

@@ -225,17 +225,15 @@ def load_weights(path: str | os.PathLike | None = None) -> tuple[GraphiteNet, di
     stat = path.stat()
     if stat.st_size == 0:
         raise WeightsError(f"{where} is empty (0 bytes)")
-    model_config, graph, state, metadata = _read_checked(str(path.resolve()), stat.st_mtime_ns, stat.st_size, where)
-    model = GraphiteNet(model_config, graph)
-    model.load_state_dict(state, strict=True)
-    model.eval()
-    return model, copy.deepcopy(metadata)
+    model, metadata = _read_checked(str(path.resolve()), stat.st_mtime_ns, stat.st_size, where)
+    return copy.deepcopy(model), copy.deepcopy(metadata)
 
 
 @functools.lru_cache(maxsize=8)
-def _read_checked(path: str, mtime_ns: int, size: int, where: str) -> tuple[ModelConfig, GraphConfig, dict, dict]:
-    """A weights file read and checked once per version of the file on disk (path, modification time and
-    size): every ``register`` call builds its extractor, and reading and checksumming is most of that."""
+def _read_checked(path: str, mtime_ns: int, size: int, where: str) -> tuple[GraphiteNet, dict]:
+    """A weights file read, checked and built once per version of the file on disk (path, modification time
+    and size); callers get copies. Every ``register`` call builds an extractor, and reading, checksumming
+    and building the network (torch's module constructors) was most of that."""
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception:  # torch raises many types for corrupt or truncated archives
@@ -254,8 +252,8 @@ def _read_checked(path: str, mtime_ns: int, size: int, where: str) -> tuple[Mode
         metadata = dict(payload.get("metadata") or {})
         graph = (GraphConfig(edge_factor=float(metadata.get("edge_factor", GraphConfig.edge_factor))) if version == 1
                  else GraphConfig.from_dict(payload["graph_config"]))
-        model_config = ModelConfig.from_dict(payload["model_config"])
-        GraphiteNet(model_config, graph).load_state_dict(state, strict=True)
+        model = GraphiteNet(ModelConfig.from_dict(payload["model_config"]), graph)
+        model.load_state_dict(state, strict=True)
     except (GraphiteError, KeyError, TypeError, RuntimeError) as exc:
         raise WeightsError(f"{where} holds an architecture this version cannot build: {exc}") from exc
-    return model_config, graph, state, metadata
+    return model.eval(), metadata
