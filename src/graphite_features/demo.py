@@ -79,14 +79,17 @@ def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, feature
             metres = _spoken_list([f"{extractor.patch_radius * s:g}" for s in scales])
             print(f"Graphite model: {extractor!r}\n  patches of {voxels} voxels = {metres} m; loaded and warmed up in "
                   f"{load_seconds:.2f} s (once per process, not in the times below)")
-        print("both methods run register's stages: downsample, describe, match, consistency filter, RANSAC, ICP")
+        print("both methods run register's stages: downsample, describe, match, consistency filter, RANSAC, ICP; Graphite "
+              "first describes 500 patches at one radius and goes straight to ICP when their pose is well supported")
     bar = tqdm(kinds, desc="registering", unit="run", disable=True if quiet else None, file=sys.stderr, leave=False)
     for i, kind in enumerate(bar):
         bar.set_postfix_str(kind)
+        stages = set()
         t0 = time.perf_counter()
         result = register(src, tgt, voxel_size=SAMPLE_VOXEL, features=extractor if kind == "graphite" else kind,
-                          seed=0, viewpoint=(0.0, 0.0, 0.0))
+                          seed=0, viewpoint=(0.0, 0.0, 0.0), progress=lambda stage, done, total, stages=stages: stages.add(stage))
         seconds = time.perf_counter() - t0
+        settled = "  (settled by the first pass)" if "first pass" in stages and "RANSAC" not in stages else ""
         T = np.asarray(result.transformation)
         rre, rte = relative_pose_errors(T, gt)
         success = registration_success(T, gt)
@@ -101,7 +104,7 @@ def run_demo(out_dir: str | Path = "graphite_demo", quiet: bool = False, feature
             written.append(name)
         if not quiet:
             bar.write(f"{kind:9s} rotation error {rre:6.2f} deg  translation error {rte:.3f} m  "
-                      f"fitness {result.fitness:.3f}  time {seconds:.2f} s  {'success' if success else 'FAILED'}",
+                      f"fitness {result.fitness:.3f}  time {seconds:.2f} s  {'success' if success else 'FAILED'}{settled}",
                       file=sys.stdout)
     if not quiet:
         print(f"wrote {', '.join(written)} in {out_dir}")
