@@ -64,6 +64,8 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
                    help="eth: pairs per scene for Open3D's tutorial pipeline, a seeded subset (default 3; 0 skips it)")
     p.add_argument("--ransac-pairs", type=int, default=None, metavar="N",
                    help="3dmatch: registration recall on at most N of them per list and scene, another seeded subset (default: all)")
+    p.add_argument("--without-cascade", action="store_true",
+                   help="eth: also run each Graphite model with register's cascade off (RegistrationConfig(cascade=False)), beside it")
     p.add_argument("--cache", default=None, help="3dmatch/dragon/eth: descriptor cache folder (default: OUT/cache)")
     p.add_argument("--no-cache", action="store_true", help="3dmatch/dragon/eth: compute every descriptor afresh, store nothing")
     p.add_argument("--workers", type=int, default=2, help="3dmatch/dragon/eth: processes for matching and RANSAC (default 2)")
@@ -112,7 +114,7 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
               eth_options=dict(voxel=args.voxel, fpfh_radii_voxels=args.fpfh_voxels, num_keypoints=args.keypoints,
                                max_pairs=args.max_pairs, plain_pairs=args.plain_pairs, scenes=args.scenes, cache=cache,
                                workers=args.workers, progress=not args.quiet, viewpoint=eth_sensor,
-                               command=" ".join([prog, shlex.join(argv)])))
+                               without_cascade=args.without_cascade, command=" ".join([prog, shlex.join(argv)])))
     if not args.quiet:
         print(f"wrote {Path(args.out) / 'benchmarks.md'} and results.json")
     return 0

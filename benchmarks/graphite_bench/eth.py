@@ -65,6 +65,7 @@ import numpy as np
 from tqdm import tqdm
 
 import graphite_features
+from graphite_features.config import RegistrationConfig
 from graphite_features.errors import InvalidArgumentError, check_positive, check_viewpoint
 from graphite_features.registration import register_described
 from graphite_features.threads import limit_threads
@@ -130,11 +131,17 @@ def subset(pairs: Sequence[Pair], count: int | None, seed: int) -> list[Pair]:
     return [pairs[k] for k in chosen]
 
 
-def graphite_methods(weights, voxel: float, viewpoint) -> list[StageMethod]:
-    """One :class:`StageMethod` per model (None: the default model), labelled "graphite" when alone."""
+def graphite_methods(weights, voxel: float, viewpoint, without_cascade: bool = False) -> list[StageMethod]:
+    """One :class:`StageMethod` per model (None: the default model), labelled "graphite" when alone; with
+    ``without_cascade`` each model also with the cascade off (``RegistrationConfig(cascade=False)``), labelled
+    "... no cascade", on the same descriptors."""
     models = list(weights) if isinstance(weights, (list, tuple)) else [weights]
     labels = ["graphite"] if len(models) == 1 else [f"graphite {model_label(w)}" for w in models]
-    return [StageMethod("graphite" if w is None else w, voxel, None, viewpoint, label) for w, label in zip(models, labels)]
+    methods = [StageMethod("graphite" if w is None else w, voxel, None, viewpoint, label) for w, label in zip(models, labels)]
+    if without_cascade:
+        methods += [StageMethod("graphite" if w is None else w, voxel, RegistrationConfig(cascade=False), viewpoint,
+                                f"{label} no cascade") for w, label in zip(models, labels)]
+    return methods
 
 
 def fpfh_methods(radii_voxels: Sequence[float], voxel: float, viewpoint) -> list[StageMethod]:
@@ -146,7 +153,8 @@ def evaluate(weights=None, data: str | os.PathLike = "../shared/data", out: str 
              voxel: float | None = None, scenes: Sequence[str] | None = None, fpfh_radii_voxels: Sequence[float] | None = None,
              num_keypoints: int | None = None, max_pairs: int | None = None, plain_pairs: int | None = None,
              viewpoint: Sequence[float] | None = SENSOR, cache: str | os.PathLike | None = "default", workers: int = 1,
-             progress: bool = True, log: Callable[[str], None] = print, seed: int = SEED, command: str | None = None) -> dict:
+             progress: bool = True, log: Callable[[str], None] = print, seed: int = SEED, command: str | None = None,
+             without_cascade: bool = False) -> dict:
     """Registration recall and feature matching of Graphite, the FPFH sweep and Open3D's tutorial on the ETH scenes.
 
     Args:
@@ -167,6 +175,7 @@ def evaluate(weights=None, data: str | os.PathLike = "../shared/data", out: str 
         progress: tqdm bars on stderr; log: where progress lines go.
         seed: ``register``'s seed.
         command: the command line that ran it, for the tables.
+        without_cascade: also run each Graphite model with ``register``'s cascade off, beside it.
 
     Returns:
         dict with ``scenes`` (scene -> method -> figures), ``mean`` (method -> figures averaged over the
@@ -206,7 +215,7 @@ def evaluate(weights=None, data: str | os.PathLike = "../shared/data", out: str 
         chosen = listed[:pairs_per_scene] if quick else subset(listed, pairs_per_scene, PAIR_SEED)
         pairs += chosen
         plain.update(p.name for p in subset(chosen, plain_pairs, PAIR_SEED + 1) if plain_pairs)
-    graphite = graphite_methods(weights, voxel, sensor)
+    graphite = graphite_methods(weights, voxel, sensor, without_cascade)
     fpfh = fpfh_methods(radii, voxel, sensor)
     tutorial = tutorial_fpfh(voxel, sensor, TUTORIAL)
     methods = graphite + fpfh
