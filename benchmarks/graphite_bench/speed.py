@@ -195,17 +195,16 @@ def register_stages(src, ref, voxel: float, features, num_threads: int, viewpoin
             return times
 
         def rest(i):
-            count = len(seeds[i])
+            count, k, dim = len(seeds[i]), len(scales), quick[i].shape[1]
             others = np.setdiff1d(np.arange(count), first[i])
-            base = np.empty((count, quick[i].shape[1]), dtype=np.float32)
-            base[first[i]] = quick[i]
-            base[others] = one.describe(clouds[i], seeds[i][others], keypoints=False, viewpoint=sensors[i]).descriptors
-            blocks = [base]
-            if len(scales) > 1:
-                wider = describer.replace(radius_scales=scales[1:]).describe(clouds[i], seeds[i], keypoints=False,
-                                                                              viewpoint=sensors[i], joined=False).descriptors
-                blocks += np.split(wider, len(scales) - 1, axis=1)
-            return join_radii(blocks), seeds[i]
+            blocks = np.empty((count, k * dim), dtype=np.float32)
+            blocks[first[i], :dim] = quick[i]
+            blocks[others] = describer.describe(clouds[i], seeds[i][others], keypoints=False, viewpoint=sensors[i],
+                                                joined=False).descriptors
+            if k > 1:
+                blocks[first[i], dim:] = describer.replace(radius_scales=scales[1:]).describe(
+                    clouds[i], seeds[i][first[i]], keypoints=False, viewpoint=sensors[i], joined=False).descriptors
+            return join_radii(np.split(blocks, k, axis=1)), seeds[i]
 
         desc = timed("describe", lambda: _for_both(rest, describer, num_threads))
     else:

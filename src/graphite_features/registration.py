@@ -251,24 +251,19 @@ def _cascade_describe(clouds, seeds, sensors, extractor: GraphiteExtractor, voxe
         return found, None
 
     def describe_rest(i: int) -> tuple[np.ndarray, np.ndarray]:
-        count = len(seeds[i])
+        # one neighbour search per call: the other seeds at every radius, the first pass's at the other radii
+        count, k, dim = len(seeds[i]), len(scales), quick[i].shape[1]
         rest = np.setdiff1d(np.arange(count), first[i])
-        total = count * len(scales)
-
-        def progress(before: int):  # this call's patches, counted after the first pass's and the calls before it
-            return lambda done, _: report(_STAGE_NAMES[i], before + done, total)
-
-        base = np.empty((count, quick[i].shape[1]), dtype=np.float32)
-        base[first[i]] = quick[i]
-        base[rest] = one.describe(clouds[i], seeds[i][rest], keypoints=False, viewpoint=sensors[i],
-                                  progress=progress(len(first[i]))).descriptors
-        blocks = [base]
-        if len(scales) > 1:
-            others = extractor.replace(radius_scales=scales[1:]).describe(clouds[i], seeds[i], keypoints=False,
-                                                                           viewpoint=sensors[i], joined=False,
-                                                                           progress=progress(count)).descriptors
-            blocks += np.split(others, len(scales) - 1, axis=1)
-        return join_radii(blocks), np.asarray(seeds[i])
+        total = count * k
+        blocks = np.empty((count, k * dim), dtype=np.float32)
+        blocks[first[i], :dim] = quick[i]
+        blocks[rest] = extractor.describe(clouds[i], seeds[i][rest], keypoints=False, viewpoint=sensors[i], joined=False,
+                                          progress=lambda done, _: report(_STAGE_NAMES[i], len(first[i]) + done, total)).descriptors
+        if k > 1:
+            blocks[first[i], dim:] = extractor.replace(radius_scales=scales[1:]).describe(
+                clouds[i], seeds[i][first[i]], keypoints=False, viewpoint=sensors[i], joined=False,
+                progress=lambda done, _: report(_STAGE_NAMES[i], len(first[i]) + k * len(rest) + done, total)).descriptors
+        return join_radii(np.split(blocks, k, axis=1)), np.asarray(seeds[i])
 
     return found, _for_both(describe_rest, extractor, threads)
 
