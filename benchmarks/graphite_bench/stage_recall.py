@@ -51,7 +51,7 @@ VARIANTS: dict[str, tuple[dict, bool]] = {
     "consensus-k2": ({"estimator": "consensus", "match_candidates": 2}, True),
     "consensus-dense": ({"estimator": "consensus", "dense_pass": True}, True),
     "no-cascade": ({"estimator": "consensus", "cascade": False}, True),
-    "icp-every-point": ({"estimator": "consensus", "icp_points": "all"}, True),
+    "icp-3000": ({"estimator": "consensus", "icp_points": 3000}, True),
 }
 VOXEL = 0.025
 SENSOR = (0.0, 0.0, 0.0)

@@ -170,9 +170,11 @@ class RegistrationConfig:
             (4: 0.1 m at 3DMatch's 2.5 cm, the benchmark's inlier distance).
         ransac_distance_factor: RANSAC's inlier distance in voxels (Open3D's tutorial: 1.5).
         icp_distance_factor: ICP's correspondence distance in voxels.
-        icp_points: ICP iterates on at most this many source points drawn at random (seeded) and
-            scores its pose on the whole source (:func:`~graphite_features.pipeline.refine_icp`);
-            ``"all"`` (:data:`EVERY_POINT`): every point.
+        icp_points: ``"all"`` (:data:`EVERY_POINT`): ICP iterates on every source point. A count: on at
+            most that many drawn at random (seeded), its pose scored on the whole source
+            (:func:`~graphite_features.pipeline.refine_icp`): 3000 takes about a third of the time on
+            a 2.5 cm scan, and on the 3DMatch validation pairs left one pair a list further than
+            the success thresholds (0.36 and 0.42 m against 0.28 and 0.19 m).
         max_iteration, confidence: RANSAC's stopping criteria (Open3D's defaults: 100000, 0.999).
         ransac_evaluation_points: Open3D's RANSAC scores every hypothesis on every source point,
             most of its time on a scan. A count scores hypotheses on the correspondences' source
@@ -220,7 +222,7 @@ class RegistrationConfig:
     consistency_distance_factor: float = 4.0
     ransac_distance_factor: float = 1.5
     icp_distance_factor: float = 1.0
-    icp_points: int | str = 3000
+    icp_points: int | str = EVERY_POINT
     max_iteration: int = 100_000
     confidence: float = 0.999
     ransac_evaluation_points: int | str = 2000

@@ -15,7 +15,7 @@ timing each stage, a custom solver) calls them directly and gets the same result
         candidates = candidate_correspondences(desc_s, where_s, desc_t, where_t)
         pose = solve_consensus(src_d, tgt_d, candidates, 4 * voxel, viewpoints=(sensor_s, sensor_t),
                                priors=pose[None]).transformation
-    result = refine_icp(src_d, tgt_d, pose, voxel, max_points=3000)   # point-to-plane ICP
+    result = refine_icp(src_d, tgt_d, pose, voxel)                    # point-to-plane ICP
 
 ``RegistrationConfig(estimator="ransac")`` skips the consensus stage; ``dense_pass`` gives it the
 descriptors of a second pick with twice the patches too (see
