@@ -19,7 +19,7 @@ if [ ! -x .venv/bin/python ]; then
 fi
 # shellcheck disable=SC1091
 . .venv/bin/activate
-if ! python -c "import graphite_features, graphite_bench, graphite_train, torch_geometric, pytest, ruff, laspy, lazrs, pye57" >/dev/null 2>&1; then
+if ! python -c "import graphite_features, graphite_bench, graphite_train, kiss_matcher, torch_geometric, pytest, ruff, laspy, lazrs, pye57" >/dev/null 2>&1; then
   # The SDK with its test extras, plus the repository's benchmark harness and trainer.
   if ! python -m pip install -q --disable-pip-version-check -c .ci/constraints.txt \
       -e ".[test,viz]" -e ./benchmarks -e ./training > .venv/install.log 2>&1; then

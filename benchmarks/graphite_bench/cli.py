@@ -14,7 +14,8 @@ from .threedmatch import FPFH_RADII
 PARTS = ("objects", "scans", "speed", "3dmatch", "dragon", "eth")
 #: Harness tools with options of their own: ``graphite bench TOOL ...`` runs ``python -m graphite_bench.MODULE ...``.
 TOOLS = {"recall": "seed_curve", "stages": "stage_recall", "speed": "speed", "detector": "detector", "heldout": "heldout",
-         "fingerprint": "fingerprint", "many": "many", "match-speed": "match_speed", "adapt": "adaptation"}
+         "fingerprint": "fingerprint", "many": "many", "match-speed": "match_speed", "adapt": "adaptation",
+         "peers": "peers"}
 #: Parts run when --parts is not given.
 DEFAULT_PARTS = ("objects", "scans", "speed")
 
