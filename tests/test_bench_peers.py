@@ -88,6 +88,7 @@ def test_summary_averages_scenes_takes_medians_over_pairs_and_ratios_against_the
     tutorial = entry["methods"]["open3d tutorial"]
     assert tutorial["pairs"] == 3 and tutorial["rr"] == pytest.approx(2 / 3)  # s2 has no tutorial pair: s1 alone
     assert tutorial["ratio"] == pytest.approx(5.0 / 1.6)  # against the reference on the same three pairs
+    assert tutorial["ratio_kiss"] == pytest.approx(5.0 / 1.1) and ref["ratio_kiss"] == pytest.approx(1.55 / 1.05)
 
 
 def test_best_voxel_ties_go_to_kiss_alone_then_to_the_faster():
@@ -108,11 +109,11 @@ def test_markdown_shows_each_list_s_recall_time_and_ratio_and_marks_the_best_vox
                            "command": "graphite bench peers --pairs 3", "load": {"before": 0.5, "after": 1.5}}}
     text = peers.markdown(result)
     assert "Command: `graphite bench peers --pairs 3`" in text and "1.0.2" in text and "0.50 at the start" in text
-    assert "| KISS-Matcher + ICP, best voxel | 83.3 | 1.55 | 1.00 |" in text
-    assert "| `register`, Graphite | 100.0 | 3.00 | 1.94 |" in text
-    assert "| kiss-matcher 0.025 + icp (best voxel) | 4 | 83.3 | 66.7 | 100.0 | 1.55 | 1.60 | 1.40 | 1.00 |" in text
+    assert "| KISS-Matcher + ICP, best voxel | 83.3 | 1.55 | 1.00 | 1.48 |" in text
+    assert "| `register`, Graphite | 100.0 | 3.00 | 1.94 | 2.86 |" in text
+    assert "| kiss-matcher 0.025 + icp (best voxel) | 4 | 83.3 | 66.7 | 100.0 | 1.55 | 1.60 | 1.40 | 1.00 | 1.48 |" in text
     assert "| kiss-matcher 0.05 + icp | 4 |" in text
-    assert "| open3d tutorial | 3 | 66.7 | 66.7 | — | 5.00 | 5.00 | — | 3.12 |" in text
+    assert "| open3d tutorial | 3 | 66.7 | 66.7 | — | 5.00 | 5.00 | — | 3.12 | 4.55 |" in text
 
 
 def test_the_peers_tool_is_reached_through_graphite_bench_and_refuses_bad_counts(capsys):
@@ -134,7 +135,7 @@ def test_kiss_matcher_s_solution_maps_the_source_into_the_target():
 
 
 @pytest.mark.slow
-def test_one_pair_run_writes_every_method_s_row(tmp_path):
+def test_one_pair_run_writes_every_method_s_row_and_its_tables_redraw_from_the_files(tmp_path, capsys):
     pytest.importorskip("kiss_matcher")
     data_path("scans", "3dmatch_redkitchen")
     peers.evaluate(DATA, tmp_path, lists=["3DMatch"], scenes=["3dmatch_redkitchen"], pairs=1, kiss_voxels=[0.05], warm_up=False,
@@ -147,3 +148,7 @@ def test_one_pair_run_writes_every_method_s_row(tmp_path):
     assert saved["settings"]["command"] == "graphite bench peers --pairs 1" and saved["settings"]["pair_counts"] == {"3DMatch": 1}
     assert "| `register`, Graphite |" in (tmp_path / "peers.md").read_text()
     assert len((tmp_path / "peers_pairs.csv").read_text().splitlines()) == 1 + 5
+    assert peers.read_outputs(tmp_path)["summary"]["lists"]["3DMatch"]["methods"]["register fpfh"]["median_s"] == pytest.approx(
+        methods["register fpfh"]["median_s"], rel=1e-5)
+    assert peers.main(["--tables-from", str(tmp_path)]) == 0
+    assert "| `register`, Graphite |" in capsys.readouterr().out

@@ -38,11 +38,12 @@ and ``register(num_threads=N)``.
 
 Reported per list: each method's registration recall per scene and as the mean over the scenes,
 its median seconds a pair per scene and over all the list's pairs, and that median over the
-reference's median on the same pairs. Validation data only.
+reference's median on the same pairs (and over KISS-Matcher alone's at the best voxel). Validation data only.
 
     python -m graphite_bench.peers [--pairs 10] [--lists 3DMatch 3DLoMatch ETH] [--scenes NAME ...]
         [--kiss-voxels 0.025 0.0375 0.05] [--kiss-eth-voxels 0.1 0.2 0.3] [--eth-tutorial-pairs 2] [--threads N]
         [--out bench_results]
+    python -m graphite_bench.peers --tables-from bench_results    # the tables of a run, drawn afresh from its files
 """
 
 from __future__ import annotations
@@ -307,7 +308,7 @@ def summarize(records: Sequence[dict], settings: dict[str, Setting]) -> dict:
         ``lists``: list -> {``group``, ``reference`` (the best voxel's ICP label), ``methods``: label ->
         {``scenes``: scene -> {``rr``, ``median_s``, ``pairs``}, ``rr`` (mean over the scenes), ``median_s``
         (over all the list's pairs), ``pairs``, ``ratio`` (``median_s`` over the reference's median on the
-        same pairs)}}; ``best_kiss_voxel``: group -> voxel.
+        same pairs), ``ratio_kiss`` (the same over KISS-Matcher alone's at that voxel)}}; ``best_kiss_voxel``: group -> voxel.
     """
     lists: dict[str, dict] = {}
     for r in records:
@@ -333,14 +334,16 @@ def summarize(records: Sequence[dict], settings: dict[str, Setting]) -> dict:
         voxels = [v for v in setting.kiss_voxels if per_list and all(kiss_label(v, True) in e["methods"] for e in per_list)]
         if not voxels:
             continue
-        best[group] = max(voxels, key=lambda v: (_mean_over_lists(per_list, kiss_label(v, True), "rr"),
-                                                 _mean_over_lists(per_list, kiss_label(v), "rr"),
+        # recalls rounded: equal shares of pairs must tie whatever order the floats were summed in
+        best[group] = max(voxels, key=lambda v: (round(_mean_over_lists(per_list, kiss_label(v, True), "rr"), 9),
+                                                 round(_mean_over_lists(per_list, kiss_label(v), "rr"), 9),
                                                  -_mean_over_lists(per_list, kiss_label(v, True), "median_s")))
         for entry in per_list:
             entry["reference"] = kiss_label(best[group], True)
-            ref = entry["methods"][entry["reference"]]["_s"]
+            ref, alone = entry["methods"][entry["reference"]]["_s"], entry["methods"][kiss_label(best[group])]["_s"]
             for m in entry["methods"].values():
                 m["ratio"] = m["median_s"] / float(np.median([ref[k] for k in m["_s"]]))
+                m["ratio_kiss"] = m["median_s"] / float(np.median([alone[k] for k in m["_s"]]))
     for entry in lists.values():
         for m in entry["methods"].values():
             del m["_s"]
@@ -367,20 +370,24 @@ def summary_rows(summary: dict, settings: dict[str, Setting]) -> list[tuple[str,
             ("`register`, Graphite", lambda g: register_label(settings[g].graphite))]
 
 
+def _ratios(m: dict) -> list[str]:
+    return [f"{m[k]:.2f}" if k in m else "—" for k in ("ratio", "ratio_kiss")]
+
+
 def markdown(result: dict) -> str:
     """The summary table (each list's recall, median seconds and ratio), then one table per list with every method."""
     summary, s = result["summary"], result["settings"]
     settings = {g: Setting(**v) for g, v in s["settings"].items()}
     lists = list(summary["lists"])
     best = summary["best_kiss_voxel"]
-    head = "| method | " + " | ".join(f"{name} RR % | {name} median s | {name} x KISS+ICP" for name in lists) + " |"
-    lines = [head, "|---|" + "---|---|---|" * len(lists)]
+    head = "| method | " + " | ".join(f"{name} RR % | {name} median s | {name} x KISS+ICP | {name} x KISS" for name in lists) + " |"
+    lines = [head, "|---|" + "---|---|---|---|" * len(lists)]
     for name, label_of in summary_rows(summary, settings):
         cells = []
         for list_name in lists:
             entry = summary["lists"][list_name]
             m = entry["methods"].get(label_of(entry["group"]))
-            cells += ["—"] * 3 if m is None else [_pct(m["rr"]), f"{m['median_s']:.2f}", f"{m['ratio']:.2f}" if "ratio" in m else "—"]
+            cells += ["—"] * 4 if m is None else [_pct(m["rr"]), f"{m['median_s']:.2f}", *_ratios(m)]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     voxels = "; ".join(f"{g}: {v:g} m" for g, v in best.items())
     threads = "each library's default" if s["threads"] is None else f"pinned to {s['threads']} cores"
@@ -388,8 +395,8 @@ def markdown(result: dict) -> str:
     text = (f"Seeded validation pairs, {s['pairs']} a list and scene ({', '.join(f'{n}: {k}' for n, k in s['pair_counts'].items())} pairs); "
             f"every method on every pair in one process, the order rotated from pair to pair; Open3D's tutorial on ETH on "
             f"{s['eth_tutorial_pairs']} pairs a scene. RR: RRE < 15 deg and RTE < 0.3 m, mean over the scenes; seconds: "
-            f"median a pair over the list's pairs; x KISS+ICP: that median over KISS-Matcher + ICP's (best voxel) on the "
-            f"same pairs. KISS-Matcher's best voxel: {voxels or '—'} (swept: "
+            f"median a pair over the list's pairs; x KISS+ICP and x KISS: that median over KISS-Matcher + ICP's and KISS-Matcher "
+            f"alone's (best voxel) on the same pairs. KISS-Matcher's best voxel: {voxels or '—'} (swept: "
             + "; ".join(f"{g}: {', '.join(f'{v:g}' for v in st.kiss_voxels)}" for g, st in settings.items()) + "). "
             f"Threads: {threads}.\n\nCommand: `{s['command']}`; wall time {result['wall_s']:.0f} s; kiss-matcher "
             f"{s['kiss_matcher']}, graphite_features {s['graphite_features']}; {result['machine']}; load average "
@@ -399,15 +406,14 @@ def markdown(result: dict) -> str:
         entry = summary["lists"][list_name]
         scenes = list(next(iter(entry["methods"].values()))["scenes"])
         head = ("| method | pairs | RR % | " + " | ".join(f"{_short(sc)} RR %" for sc in scenes) + " | median s | "
-                + " | ".join(f"{_short(sc)} s" for sc in scenes) + " | x KISS+ICP |")
-        rows = [head, "|---|---|---|" + "---|" * len(scenes) + "---|" + "---|" * len(scenes) + "---|"]
+                + " | ".join(f"{_short(sc)} s" for sc in scenes) + " | x KISS+ICP | x KISS |")
+        rows = [head, "|---|---|---|" + "---|" * len(scenes) + "---|" + "---|" * len(scenes) + "---|---|"]
         for label, m in entry["methods"].items():
             mark = " (best voxel)" if label in (entry.get("reference"), entry.get("reference", "").removesuffix(" + icp")) else ""
             per = [m["scenes"].get(sc) for sc in scenes]
-            ratio = f"{m['ratio']:.2f}" if "ratio" in m else "—"
             rows.append(f"| {label}{mark} | {m['pairs']} | {_pct(m['rr'])} | " + " | ".join("—" if p is None else _pct(p["rr"]) for p in per)
                         + f" | {m['median_s']:.2f} | " + " | ".join("—" if p is None else f"{p['median_s']:.2f}" for p in per)
-                        + f" | {ratio} |")
+                        + " | " + " | ".join(_ratios(m)) + " |")
         text += f"\n#### {list_name}\n\n" + "\n".join(rows) + "\n"
     return text
 
@@ -459,6 +465,21 @@ def evaluate(data: str | os.PathLike = DATA, out: str | os.PathLike | None = Non
     return result
 
 
+def read_outputs(out: str | os.PathLike) -> dict:
+    """A run's result from the files :func:`evaluate` wrote into ``out`` (``peers.json`` and ``peers_pairs.csv``),
+    its summary computed afresh from the records (so tables of this version are drawn from an earlier run)."""
+    import csv
+    import json
+
+    out = Path(out)
+    saved = json.loads((out / "peers.json").read_text())
+    with open(out / "peers_pairs.csv", newline="") as f:
+        records = [dict(r, place=int(r["place"]), rre=float(r["rre"]), rte=float(r["rte"]), success=r["success"] == "True",
+                        seconds=float(r["seconds"])) for r in csv.DictReader(f)]
+    settings = {g: Setting(**{**v, "kiss_voxels": tuple(v["kiss_voxels"])}) for g, v in saved["settings"]["settings"].items()}
+    return {**saved, "summary": summarize(records, settings), "records": records}
+
+
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     from graphite_features.errors import InvalidArgumentError
 
@@ -478,8 +499,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None, metavar="N",
                     help="pin the process to N cores, every library on N threads (default: each library's own default)")
     ap.add_argument("--out", default="bench_results", help="folder for peers.md, peers.json, peers_pairs.csv (default bench_results)")
+    ap.add_argument("--tables-from", default=None, metavar="DIR",
+                    help="run nothing: print the tables of the run whose peers.json and peers_pairs.csv are in DIR")
     ap.add_argument("-q", "--quiet", action="store_true", help="no line a pair")
     args = ap.parse_args(argv)
+    if args.tables_from:
+        print(markdown(read_outputs(args.tables_from)))
+        return 0
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
     try:
         result = evaluate(args.data, args.out, lists=args.lists, scenes=args.scenes, pairs=args.pairs, kiss_voxels=args.kiss_voxels,
