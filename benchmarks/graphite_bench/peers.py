@@ -393,8 +393,9 @@ def markdown(result: dict) -> str:
     threads = "each library's default" if s["threads"] is None else f"pinned to {s['threads']} cores"
     load = s["load"]
     text = (f"Seeded validation pairs, {s['pairs']} a list and scene ({', '.join(f'{n}: {k}' for n, k in s['pair_counts'].items())} pairs); "
-            f"every method on every pair in one process, the order rotated from pair to pair; Open3D's tutorial on ETH on "
-            f"{s['eth_tutorial_pairs']} pairs a scene. RR: RRE < 15 deg and RTE < 0.3 m, mean over the scenes; seconds: "
+            f"every method on every pair in one process, the order rotated from pair to pair"
+            + (f"; Open3D's tutorial on ETH on {s['eth_tutorial_pairs']} pairs a scene" if ETH_LIST in lists else "")
+            + ". RR: RRE < 15 deg and RTE < 0.3 m, mean over the scenes; seconds: "
             f"median a pair over the list's pairs; x KISS+ICP and x KISS: that median over KISS-Matcher + ICP's and KISS-Matcher "
             f"alone's (best voxel) on the same pairs. KISS-Matcher's best voxel: {voxels or '—'} (swept: "
             + "; ".join(f"{g}: {', '.join(f'{v:g}' for v in st.kiss_voxels)}" for g, st in settings.items()) + "). "
