@@ -29,7 +29,7 @@ from graphite_features.bundled import model_path
 from graphite_features.errors import InvalidArgumentError, InvalidPointCloudError, WeightsError
 from graphite_features.io.conversion import PointSet, estimate_normals
 from graphite_features.network import GraphConfig
-from graphite_features.weights import load_weights, parse_card
+from graphite_features.weights import _read_checked, load_weights, parse_card
 
 #: Small counts so a whole adaptation takes seconds: few patches, few seeds, a few steps.
 TINY = dict(view_patches=16, pose_patches=16, min_steps=1, poses=PoseConfig(seeds_per_scan=96, candidates_per_scan=3, min_inliers=4),
@@ -372,6 +372,7 @@ def test_adapting_benchmark_fragments_reads_only_the_given_clouds_and_the_weight
             opened.append(str(Path(args[0] if not isinstance(args[0], bytes) else args[0].decode()).resolve()))
 
     sys.addaudithook(hook)
+    _read_checked.cache_clear()  # weights read earlier in this process are not read again
     recording[0] = True
     try:
         adapt(files, out, voxel_size=0.025, viewpoint=(0, 0, 0), steps=1, keep_adapted=True, progress=False, num_threads=1, **TINY)

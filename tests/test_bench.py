@@ -29,7 +29,10 @@ def test_quick_bench_writes_tables(tmp_path):
     assert ratios["drop_in"]["points"] > 19_000  # every point of the 2.5 cm fragment
     assert ratios["register"]["radius_scales"] == [1.0, 0.75, 0.5] and set(ratios["register_other_radii"]) == {"1"}
     assert "| `register`, radii x 1 (the default: x 1 0.75 0.5) |" in text  # register's default beside one radius
-    assert set(ratios["stages"]["graphite"]) >= {"describe", "RANSAC", "ICP", "total"}
+    graphite_stages = set(ratios["stages"]["graphite"])  # the cascade's first pass settles the bundled pair
+    assert graphite_stages >= {"first pass: describe", "first pass: pose", "ICP", "total"}
+    assert ratios["stages"]["graphite"]["first_pass_accepted"] == 1.0 and "RANSAC" not in graphite_stages
+    assert set(ratios["stages"]["fpfh"]) >= {"describe", "RANSAC", "ICP", "total"}
     assert "Speed ratios against Open3D" in text
     fpfh_scan = next(r for r in scans if r["method"] == "fpfh")
     assert fpfh_scan["registration"]["success_rate"] == 1.0  # the real pair registers with FPFH
