@@ -266,6 +266,7 @@ def test_adapt_writes_a_packaged_model_that_the_sdk_uses_by_path(tmp_path):
     assert np.array_equal(scans[0].viewpoint, np.zeros(3))  # the caller's clouds are untouched
 
 
+@pytest.mark.slow
 def test_a_run_stopped_by_ctrl_c_resumes_to_the_uninterrupted_weights(tmp_path, monkeypatch):
     scans = toy_scans(5, seed=1)
     options = dict(weights="graphite-objects", voxel_size=0.05, steps=6, signals=("views",), keep_adapted=True, progress=False,

@@ -231,7 +231,7 @@ def _cropped_pair(scene: str = "eth_wood_autumn", record: int = 3, radius: float
     return src[np.linalg.norm(src, axis=1) < radius], tgt[np.linalg.norm(tgt, axis=1) < radius], p.T_gt
 
 
-@pytest.mark.parametrize("features", ["graphite", "fpfh"])
+@pytest.mark.parametrize("features", ["graphite", pytest.param("fpfh", marks=pytest.mark.slow)])
 def test_stages_with_cached_descriptions_give_register_s_pose(features, tmp_path):
     src, tgt, _ = _cropped_pair(radius=4.0)
     cfg = gf.RegistrationConfig(graphite_num_seeds=100, num_seeds=300)
@@ -247,7 +247,7 @@ def test_stages_with_cached_descriptions_give_register_s_pose(features, tmp_path
     assert cache.hits == 2 and cache.misses == 0
 
 
-@pytest.mark.parametrize("features", ["graphite", "fpfh"])
+@pytest.mark.parametrize("features", ["graphite", pytest.param("fpfh", marks=pytest.mark.slow)])
 def test_register_is_scale_free_by_construction(features):
     """The same scans in units twice as large, at twice the voxel: the same prepared points (doubled), the
     same seeds and descriptors, and the same pose with its translation doubled. Every radius, distance and

@@ -341,6 +341,7 @@ def test_quick_3dmatch_cli_run(tmp_path):
     assert len(list((tmp_path / "cache").rglob("*.npz"))) == 4 * 3
 
 
+@pytest.mark.slow
 def test_a_model_beside_itself_with_two_radii(tmp_path, capsys):
     """`--radius-scales`: one entry per model, so one network runs with one radius and with two in one run."""
     data_path("scans", "3dmatch_redkitchen")

@@ -165,6 +165,7 @@ def test_describe_with_progress_equals_one_compute_and_reports_every_batch(rando
 
 # --- register and demo ------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_register_fpfh_recovers_the_ground_truth(capsys, tmp_path, pair):
     src, ref, gt = pair
     T_file, png = tmp_path / "T.txt", tmp_path / "reg.png"

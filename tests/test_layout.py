@@ -81,6 +81,7 @@ def test_no_file_under_training_mentions_the_harness():
     assert offenders == []
 
 
+@pytest.mark.slow
 def test_training_imports_neither_the_harness_nor_is_imported_by_the_sdk():
     code = ("import sys, graphite_train, graphite_train.meshes, graphite_train.scenes.dataset, graphite_train.stage2\n"
             "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] == 'graphite_bench')))")

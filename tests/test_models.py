@@ -190,6 +190,7 @@ def test_register_and_drop_in_take_a_model_by_name(scan, monkeypatch):
         gf.compute_graphite_feature(scan[:3000], None, indices=[0.5, 1.5], weights="graphite-objects")
 
 
+@pytest.mark.slow
 def test_register_takes_one_viewpoint_per_cloud(monkeypatch):
     src, tgt, _ = load_sample_pair()
     seen = []

@@ -348,6 +348,7 @@ def test_docs_swap_fpfh_for_the_models_own_radius():
         assert not re.search(r"compute_graphite_feature\(.*radius=voxel_size \* \d+", text), page.name
 
 
+@pytest.mark.slow
 def test_two_threads_describe_both_clouds_at_once_with_the_one_thread_result(pair, random_net):
     """With two threads register describes source and target side by side, one thread each, so its
     result is bit for bit the one-thread result; the progress calls come from the two workers."""
@@ -366,6 +367,7 @@ def test_two_threads_describe_both_clouds_at_once_with_the_one_thread_result(pai
     assert {name for stage, name in seen if stage == "RANSAC"} == {threading.current_thread().name}
 
 
+@pytest.mark.slow
 def test_arrays_and_open3d_clouds_do_not_import_trimesh():
     """Only a trimesh object or a mesh file needs trimesh; importing it costs a process's first call about 0.5 s."""
     code = (

@@ -252,6 +252,7 @@ def _peak_growth(setup: str, operation: str) -> tuple[float, object]:
 _needs_peak_reset = pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="peak RSS reset is Linux's /proc")
 
 
+@pytest.mark.slow
 @_needs_peak_reset
 def test_peak_measure_sees_a_transient_allocation():
     """The measure the 2M-point test relies on: 1 GiB allocated and freed inside the operation

@@ -381,6 +381,7 @@ def test_depth_bias_scales_depth_before_the_noise():
     assert np.array_equal(model.apply(depth, np.ones_like(depth), np.random.default_rng(0)), depth)
 
 
+@pytest.mark.slow
 def test_biased_fragments_are_seeded_and_leave_unbiased_ones_unchanged(clean_room):
     room, _ = clean_room
     plain = DepthNoise(random_drop=0.0)
