@@ -355,11 +355,12 @@ def _eth_pair_job(job: tuple) -> list[dict]:
                                     first_pass=None if None in first else tuple(first), config=ctx["configs"][name], seed=seed,
                                     progress=lambda stage, done, total, ran=ran: ran.add(stage))
         stages = time.perf_counter() - t0
-        described = 0.0
-        if None not in first:  # register's first pass, and the rest only when the first pass is turned down
+        # register describes the first pass, and only when that is turned down the rest, reusing the first pass's
+        # descriptors: about the time of describing everything at once, which the full entries record
+        if None not in first and "RANSAC" not in ran:
             described = sec["first", name, p.source, "source"] + sec["first", name, p.target, "target"]
-        if None in first or "RANSAC" in ran:
-            described += sec["describe", name, p.source, "source"] + sec["describe", name, p.target, "target"]
+        else:
+            described = sec["describe", name, p.source, "source"] + sec["describe", name, p.target, "target"]
         seconds = (sec["prepare", p.source] + sec["prepare", p.target] + sec["seeds", kind, p.source, "source"]
                    + sec["seeds", kind, p.target, "target"] + described + stages)
         rows.append({**head, "method": name, **matching[name], **pose_errors(np.asarray(result.transformation), p.T_gt, th),

@@ -108,8 +108,9 @@ def register_cached(described, source: Path, target: Path, config, *, sensors: b
                                 (first_t.descriptors, first_t.indices), described.voxel, first_pass=first_pass, more=more,
                                 seed=seed, viewpoint=SENSOR if sensors else None, config=config, num_threads=1,
                                 progress=lambda stage, done, total: stages.add(stage))
-    if first_pass is not None:  # register describes the rest only when the first pass is turned down
-        spent[0] = sum(q.seconds for q in quick) + (spent[0] if "RANSAC" in stages else 0.0)
+    if first_pass is not None and "RANSAC" not in stages:  # settled by the first pass: only its patches were described
+        spent[0] = sum(q.seconds for q in quick)
+    # else register described the first pass, then the rest reusing it: about describing everything at once
     return result, time.perf_counter() - t0 - spent[1], spent[0]
 
 
