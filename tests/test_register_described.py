@@ -139,3 +139,16 @@ def test_the_default_estimator_runs_the_consensus_stage_for_both_describers(kind
         assert ("consensus" in stages) == expected
         rre, rte = relative_pose_errors(result.transformation, T)
         assert rre < 5.0 and rte < 0.05
+
+
+def test_the_stage_benchmark_takes_a_model_name_or_weights_file_and_refuses_anything_else(tmp_path, capsys):
+    """``--features`` names graphite, fpfh, a bundled model or a weights file; the cache keys each model apart."""
+    from graphite_bench.described import Described
+    from graphite_bench.stage_recall import main
+
+    with pytest.raises(SystemExit) as stopped:
+        main(["--features", "graphite", "no-such-model", "--cache", str(tmp_path)])
+    assert stopped.value.code == 2 and "no-such-model" in capsys.readouterr().err
+    default, objects = Described("graphite"), Described("graphite-objects")
+    assert objects.describer.model_name == "graphite-objects" and default.describer.model_name == "graphite-scans"
+    assert objects._key["weights_sha256"] != default._key["weights_sha256"]

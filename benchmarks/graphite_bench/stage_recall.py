@@ -11,7 +11,8 @@ estimation, and gives ``register``'s result exactly. A second pass (``dense_pass
 extra patches through the same cache.
 
 Each variant is a :class:`~graphite_features.RegistrationConfig` (``--variants``, names from
-:data:`VARIANTS`), run with Graphite (the default model) and with FPFH (``--features``). Success:
+:data:`VARIANTS`), run with Graphite (the default model) and with FPFH, or with any bundled model or
+weights file (``--features``: describing follows that model's own settings, as ``register(features=...)``). Success:
 RRE < 15 deg and RTE < 0.3 m. Recall is the mean over the scenes; each variant's difference from the
 first variant is given with its standard error, paired over pairs (the scene-mean of per-pair
 differences; its variance the scene-weighted sum of each scene's variance over its pair count).
@@ -24,7 +25,7 @@ over pairs of its ``register`` time over the first's.
 Validation data only.
 
     python -m graphite_bench.stage_recall [--pairs 50] [--lists 3DMatch 3DLoMatch] [--variants ransac consensus ...]
-        [--features graphite fpfh] [--cache runs/stage_cache] [--end-to-end] [--json F]
+        [--features graphite fpfh MODEL_OR_FILE ...] [--cache runs/stage_cache] [--end-to-end] [--json F]
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from graphite_features import list_models
 
 from .seed_curve import add_pair_options, scenes_of, spread_pairs
 
@@ -209,13 +212,17 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     ap.set_defaults(pairs=50)
     ap.add_argument("--variants", nargs="+", default=["ransac", "consensus"], choices=list(VARIANTS),
                     help="estimator variants, the first the reference of the differences (default: ransac consensus)")
-    ap.add_argument("--features", nargs="+", default=["graphite", "fpfh"], choices=["graphite", "fpfh"])
+    ap.add_argument("--features", nargs="+", default=["graphite", "fpfh"], metavar="FEATURES",
+                    help="graphite (the default model), fpfh, a bundled model's name or a weights file (default: graphite fpfh)")
     ap.add_argument("--cache", default="runs/stage_cache", help="descriptor cache folder (default runs/stage_cache)")
     ap.add_argument("--no-cache", action="store_true", help="describe afresh, store nothing")
     ap.add_argument("--end-to-end", action="store_true", help="run register itself on every pair (wall-clock times, no cache)")
     ap.add_argument("--seed", type=int, default=0, help="register's seed (default 0)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    for feat in args.features:
+        if feat not in ("graphite", "fpfh") and feat not in list_models() and not Path(feat).is_file():
+            ap.error(f"--features {feat!r} is neither graphite, fpfh, a bundled model ({', '.join(list_models())}) nor a weights file")
     scenes = scenes_of(args)
     print(f"scenes {', '.join(scenes)}; lists {', '.join(args.lists)}; {args.pairs} pairs each; load {os.getloadavg()[0]:.1f}")
     rows = run(Path(args.data), scenes, args.lists, args.pairs, args.variants, args.features,
