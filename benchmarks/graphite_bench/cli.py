@@ -11,7 +11,7 @@ from graphite_features.errors import InvalidArgumentError
 
 from .threedmatch import FPFH_RADII
 
-PARTS = ("objects", "scans", "speed", "3dmatch", "dragon", "eth")
+PARTS = ("objects", "scans", "speed", "3dmatch", "dragon", "eth", "reconstruct")
 #: Harness tools with options of their own: ``graphite bench TOOL ...`` runs ``python -m graphite_bench.MODULE ...``.
 TOOLS = {"recall": "seed_curve", "stages": "stage_recall", "speed": "speed", "detector": "detector", "heldout": "heldout",
          "fingerprint": "fingerprint", "many": "many", "match-speed": "match_speed", "adapt": "adaptation"}
@@ -31,11 +31,15 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
                    help="Graphite models: bundled names or weights files (default: the default model); several are compared "
                         "in one run (3dmatch, eth: side by side; the other parts: one section each)")
     p.add_argument("--parts", nargs="+", choices=PARTS, default=list(DEFAULT_PARTS),
-                   help="sections to run (default: objects scans speed; 3dmatch, dragon and eth are the real-scan benchmarks)")
+                   help="sections to run (default: objects scans speed; 3dmatch, dragon and eth are the real-scan benchmarks; "
+                        "reconstruct puts every scan of each validation scene in one frame)")
     p.add_argument("--patch-radius", type=float, default=None,
                    help="3dmatch: Graphite patch radius in metres (default: each model's own, in voxels of 2.5 cm)")
     p.add_argument("--scenes", nargs="+", default=None, metavar="NAME",
-                   help="3dmatch: scene folders under DATA/scans (default: every 3dmatch_* folder with both pair lists)")
+                   help="3dmatch, eth, reconstruct: scene folders under DATA/scans (default: every 3dmatch_* folder with both pair "
+                        "lists; eth: every eth_* folder; reconstruct: both)")
+    p.add_argument("--methods", nargs="+", default=None, metavar="M",
+                   help="reconstruct: any of graphite fpfh open3d (default all three)")
     p.add_argument("--sensor", choices=("given", "not-given", "both"), default=None,
                    help="3dmatch: tell both methods the sensor is at each fragment's origin, not, or both in turn (default both); "
                         "eth: given (default: at each scan's origin) or not-given")
@@ -65,7 +69,7 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
                    help="3dmatch: registration recall on at most N of them per list and scene, another seeded subset (default: all)")
     p.add_argument("--cache", default=None, help="3dmatch/dragon/eth: descriptor cache folder (default: OUT/cache)")
     p.add_argument("--no-cache", action="store_true", help="3dmatch/dragon/eth: compute every descriptor afresh, store nothing")
-    p.add_argument("--workers", type=int, default=2, help="3dmatch/dragon/eth: processes for matching and RANSAC (default 2)")
+    p.add_argument("--workers", type=int, default=2, help="3dmatch/dragon/eth/reconstruct: worker processes (default 2)")
     p.add_argument("-q", "--quiet", action="store_true")
     return p
 
@@ -108,6 +112,9 @@ def main(argv: list[str] | None = None, prog: str = "graphite bench") -> int:
                                 cache=cache, workers=args.workers,
                                 progress=not args.quiet, **({} if args.fpfh_radii is None else {"fpfh_radii": tuple(args.fpfh_radii)}),
                                 **({} if scales is None else {"radius_scales": scales})),
+              reconstruct_options=dict(scenes=args.scenes, workers=args.workers, progress=not args.quiet,
+                                       command=" ".join([prog, shlex.join(argv)]),
+                                       **({} if args.methods is None else {"methods": tuple(args.methods)})),
               eth_options=dict(voxel=args.voxel, fpfh_radii_voxels=args.fpfh_voxels, num_keypoints=args.keypoints,
                                max_pairs=args.max_pairs, plain_pairs=args.plain_pairs, scenes=args.scenes, cache=cache,
                                workers=args.workers, progress=not args.quiet, viewpoint=eth_sensor,

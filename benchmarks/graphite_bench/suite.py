@@ -200,18 +200,27 @@ def run_eth(data: Path, weights: list, quick: bool, log, out_dir: Path, options:
     return eth.markdown(r), {k: r[k] for k in ("mean", "scenes", "plain", "fpfh_best", "seconds", "wall_s")}
 
 
+def run_reconstruct(data: Path, weights: list, quick: bool, log, out_dir: Path, options: dict) -> tuple[str, dict]:
+    """Every scan of each validation scene in one frame, beside Open3D's multiway recipe (:func:`graphite_bench.reconstruction.evaluate`)."""
+    from . import reconstruction
+
+    r = reconstruction.evaluate(data=data, out=out_dir, quick=quick, log=log, weights=weights[0], **options)
+    return reconstruction.markdown(r), {k: r[k] for k in ("scenes", "mean", "wall_s")}
+
+
 def _json_value(v):
     return v.item() if isinstance(v, np.generic) else float(v)
 
 
 def run_suite(out_dir: str | Path, *, quick: bool = False, data: str | Path = "../shared/data",
               weights=None, log=print, parts=("objects", "scans", "speed"), scan_options: dict | None = None,
-              eth_options: dict | None = None) -> dict:
+              eth_options: dict | None = None, reconstruct_options: dict | None = None) -> dict:
     """Run the suite; write ``benchmarks.md`` (tables) and ``results.json`` into ``out_dir``.
 
     ``scan_options`` go to the real-scan parts (3dmatch: patch_radius, num_keypoints, cache, workers,
     progress; dragon: cache, workers, progress), ``eth_options`` to the ETH part (:func:`graphite_bench.eth.evaluate`'s
-    keywords); those parts also write their per-pair CSV, JSON and Markdown files into ``out_dir``.
+    keywords), ``reconstruct_options`` to the reconstruction part (:func:`graphite_bench.reconstruction.evaluate`'s);
+    those parts also write their per-pair CSV, JSON and Markdown files into ``out_dir``.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -224,6 +233,12 @@ def run_suite(out_dir: str | Path, *, quick: bool = False, data: str | Path = ".
     runners = {"objects": run_objects, "scans": run_scans}
     real_scan = {"3dmatch": run_3dmatch, "dragon": run_dragon}
     for part in parts:
+        if part == "reconstruct":
+            text, rec = run_reconstruct(data, models, quick, log, out_dir, {k: v for k, v in (reconstruct_options or {}).items()
+                                                                            if v is not None})
+            sections.append(f"## {part}\n\n{text}\n")
+            results[part] = rec
+            continue
         if part in ("3dmatch", "eth"):
             text, rec = (run_3dmatch(data, models, quick, log, out_dir, dict(scan_options or {})) if part == "3dmatch"
                          else run_eth(data, models, quick, log, out_dir,  # None: the part's default, but for the sensor (None: not given)

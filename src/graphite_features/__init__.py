@@ -6,6 +6,7 @@ The jobs, each one call::
     keypoints, descriptors, scores = extractor.compute(cloud)
     feature = compute_graphite_feature(cloud, None)          # in place of compute_fpfh_feature
     result = register(source, target, voxel_size=0.025)      # an Open3D RegistrationResult
+    scene = reconstruct(scan_paths, 0.025, out_dir="out")    # many scans in one frame: poses, components
     verdict = assess_registration(source, target, result, max_distance=0.025)
 
 The stages of ``register`` are in :mod:`graphite_features.pipeline`, the network and its
@@ -21,6 +22,7 @@ from .errors import GraphiteError, GraphiteWarning
 from .extractor import GraphiteExtractor, GraphiteFeatures
 from .features import compute_graphite_feature
 from .io import read_point_cloud
+from .multiway import Reconstruction, ReconstructionConfig, reconstruct
 from .registration import register
 
 __version__ = "0.3.1"
@@ -31,6 +33,8 @@ __all__ = [
     "GraphiteExtractor",
     "GraphiteFeatures",
     "GraphiteWarning",
+    "Reconstruction",
+    "ReconstructionConfig",
     "RegistrationAssessment",
     "RegistrationConfig",
     "__version__",
@@ -39,6 +43,7 @@ __all__ = [
     "describe_many",
     "list_models",
     "read_point_cloud",
+    "reconstruct",
     "register",
     "register_many",
 ]

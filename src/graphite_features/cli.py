@@ -1,9 +1,10 @@
-"""The ``graphite`` command line: describe, register, adapt, demo, models, dump-config; train and bench when installed.
+"""The ``graphite`` command line: describe, register, reconstruct, adapt, demo, models, dump-config; train and bench when installed.
 
 Exit status: 0 success; 1 an error (bad input, missing file, unreadable weights, ...), reported
 as one line on stderr; 2 a usage error (unknown option, bad value), also one line; 3 the
-registration (``register``) or a demo run did not succeed, or ``adapt`` wrote the starting model
-because adaptation did not improve its check; 130 interrupted.
+registration (``register``) or a demo run did not succeed, ``reconstruct`` left the scans in more
+than one component (or left some out), or ``adapt`` wrote the starting model because adaptation
+did not improve its check; 130 interrupted.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from . import __version__
 from .bundled import DEFAULT_MODEL, MODEL_NAMES
 from .config import CPU_BATCH_SIZE, ESTIMATORS, GPU_BATCH_SIZE, ExtractorOptions, RegistrationConfig
 from .errors import GraphiteError, GraphiteWarning, InvalidArgumentError, WeightsError
+from .multiway.config import ReconstructionConfig
 
 #: Exit status of a registration or demo run that did not succeed (fitness 0 / ground-truth check).
 EXIT_NOT_SUCCESSFUL = 3
@@ -275,6 +277,66 @@ def _cmd_register(args) -> int:
     return 0
 
 
+#: The options of ``graphite reconstruct`` that ``--resume`` reads back from ``OUT_DIR/run.json``.
+RECONSTRUCT_OPTIONS = ("voxel_size", "viewpoint", "features", "weights", "top_k", "neighbours", "no_refine", "seed")
+
+
+def _resume_reconstruct(args) -> None:
+    """Fill the scans and options of ``args`` from ``OUT_DIR/run.json``; refuse ones given that differ."""
+    run_file = Path(args.output) / "run.json"
+    if not run_file.is_file():
+        raise InvalidArgumentError(f"--resume: {str(run_file)!r} does not exist; there is no run to resume in {args.output!r}")
+    recorded = json.loads(run_file.read_text())
+    if args.scans and [str(s) for s in args.scans] != recorded["scans"]:
+        raise InvalidArgumentError(f"--resume: the scans given differ from the {len(recorded['scans'])} scans of the run in "
+                                   f"{args.output!r}; give none, or the same in the same order")
+    for name in RECONSTRUCT_OPTIONS:
+        given, before = getattr(args, name), recorded["options"].get(name)
+        if given is not None and given is not False and given != before:
+            raise InvalidArgumentError(f"--resume: --{name.replace('_', '-')} {given} differs from the run's {before}; leave it out")
+        setattr(args, name, before)
+    args.scans = recorded["scans"]
+
+
+def _cmd_reconstruct(args) -> int:
+    from .multiway import ReconstructionConfig, reconstruct
+
+    if args.resume:
+        _resume_reconstruct(args)
+    if len(args.scans) < 2:
+        raise InvalidArgumentError(f"give at least two scans, got {len(args.scans)}")
+    if args.weights is not None and args.features == "fpfh":
+        raise InvalidArgumentError("--weights applies to --features graphite only")
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise InvalidArgumentError(f"output {str(out)!r} is a file; give a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    options = {name: getattr(args, name) for name in RECONSTRUCT_OPTIONS}
+    (out / "run.json").write_text(json.dumps({"scans": [str(s) for s in args.scans], "options": options}, indent=1))
+    changes = {k: v for k, v in (("top_k", args.top_k), ("sequence_neighbours", args.neighbours)) if v is not None}
+    if args.no_refine:
+        changes["refine"] = False
+    features = "fpfh" if args.features == "fpfh" else (args.weights or "graphite")
+    try:
+        result = reconstruct(args.scans, args.voxel_size, viewpoint=args.viewpoint, features=features, out_dir=out,
+                             config=ReconstructionConfig(**changes), workers=args.workers, client=args.scheduler,
+                             seed=0 if args.seed is None else args.seed, write_map=args.map, progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(f"graphite reconstruct: stopped; what was computed is kept in {out}: 'graphite reconstruct -o {out} --resume' "
+              "continues", file=sys.stderr)
+        raise
+    if not args.quiet:
+        print(result.summary())
+        print(f"wrote {out / 'poses.json'} and report.json" + (", map.ply, map.png" if args.map else ""))
+    if not result.connected:
+        sizes = [sum(c == k for c in result.components) for k in range(result.component_count)]
+        left = f"; {len(result.errors)} scan(s) left out" if result.errors else ""
+        print(f"graphite reconstruct: the scans form {len(sizes)} component(s) of {', '.join(map(str, sizes))} scans{left} "
+              f"(see {out / 'report.json'})", file=sys.stderr)
+        return EXIT_NOT_SUCCESSFUL
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -403,7 +465,7 @@ WEIGHTS_HELP = (f"a bundled model's name ({', '.join(MODEL_NAMES)}; default {DEF
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``graphite`` (exposed for tests and docs)."""
     parser = _Parser(prog="graphite", description="Graphite keypoints, descriptors and registration.",
-                     epilog="Exit status: 0 ok, 1 error, 2 usage error, 3 registration / demo / adaptation not successful.")
+                     epilog="Exit status: 0 ok, 1 error, 2 usage error, 3 registration / reconstruction / demo / adaptation not successful.")
     parser.add_argument("--version", action="version", version=f"graphite_features {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -485,6 +547,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true",
                    help="no progress bar, no summary: only the transformation, and nothing with -o")
     p.set_defaults(func=_cmd_register)
+
+    p = sub.add_parser("reconstruct", help="put many scans in one frame: poses.json (and a map) in OUT_DIR")
+    p.add_argument("scans", nargs="*", metavar="SCAN",
+                   help="two or more scans (.ply, .pcd, .npy, .las, .e57, ...), in capture order when they have one")
+    p.add_argument("-o", "--output", required=True, metavar="OUT_DIR",
+                   help="output folder: poses.json, report.json, run.json and the cache of descriptors and pairs (a rerun reads them)")
+    p.add_argument("--voxel-size", type=float, default=None, help="voxel in the scans' units (default: estimated; 3DMatch: 0.025)")
+    p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="sensor position in every scan's coordinates (0 0 0 for scans in their sensor's frame; default: each "
+                        "file's own, a PCD's VIEWPOINT)")
+    p.add_argument("--features", choices=("graphite", "fpfh"), default=None, help="what describes the scans (default graphite)")
+    p.add_argument("--weights", default=None, help=WEIGHTS_HELP + " (graphite-outdoor for outdoor laser scans)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes, one thread each (default: one per CPU core)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="run on this Dask scheduler (tcp://host:8786; needs graphite-features[dask]; the workers must read "
+                        "the scans and OUT_DIR at the same paths)")
+    p.add_argument("--top-k", type=int, default=None,
+                   help="pair each scan with its K most similar scans by global signature (default: "
+                        f"{ReconstructionConfig.top_k})")
+    p.add_argument("--neighbours", type=int, default=None, metavar="W",
+                   help="also pair each scan with the next W scans in input order (default: "
+                        f"{ReconstructionConfig.sequence_neighbours}; 0 for scans in no particular order)")
+    p.add_argument("--no-refine", action="store_true", default=None, help="skip the multiway ICP refinement after the solve")
+    p.add_argument("--map", action="store_true", help="also write map.ply (the largest component fused) and map.png (its top view)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run recorded in OUT_DIR (after Ctrl-C): its scans and options; SCAN may be left out")
+    p.add_argument("--seed", type=int, default=None, help="seeds patches, RANSAC and the signatures' codebook (default 0)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars, no summary")
+    p.set_defaults(func=_cmd_reconstruct)
 
     p = sub.add_parser("demo", help="register the bundled real scan pair and compare with ground truth")
     p.add_argument("--out", default="graphite_demo",
