@@ -45,8 +45,8 @@ class ReconstructionConfig:
             only when its runner-up (the best other pose: RANSAC on the matches it leaves out, as
             a symmetric room or a repeated shelf offers) has at most this share of its support.
         bridge_support: two groups of scans joined only through one scan's registrations on either
-            side must be joined by at least this many matches in all, or they are kept apart
-            (:func:`~graphite_features.multiway.verify.weak_joint`).
+            side, none of them a clear winner (as ``lone_ambiguity`` says), must be joined by at least
+            this many matches in all, or they are kept apart (:func:`~graphite_features.multiway.verify.weak_joint`).
         information_voxels: correspondence distance of the edges' information matrices and of the
             pose graph's line process.
         edge_prune_threshold, preference_loop_closure: Open3D ``GlobalOptimizationOption``'s.

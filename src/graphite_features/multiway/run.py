@@ -227,8 +227,7 @@ def _verify(pairs: dict[tuple[int, int], PairResult], shapes: dict[int, Shape], 
     """Set every pair's verdict from its pose's own checks, the cycle filter and the joints; the edges that pass.
 
     After the cycle filter, a pose that closes no triangle stays only as a clear winner (its
-    runner-up at most ``lone_ambiguity`` of its support); then groups of scans hung on one scan's
-    registrations are cut loose (:func:`~graphite_features.multiway.verify.weak_joint`).
+    runner-up at most ``lone_ambiguity`` of its support).
     """
     local: dict[tuple[int, int], dict] = {}
     for key, p in pairs.items():
@@ -252,30 +251,37 @@ def _verify(pairs: dict[tuple[int, int], PairResult], shapes: dict[int, Shape], 
             p.verdict = f"closes no triangle, and another pose has {r['runner_up']} of its {r['support']} matches"
         else:
             kept[key] = r["support"]
-    nodes = sorted({n for key in pairs for n in key})
-    while True:
-        comp = components(nodes, list(kept))
-        cut = None
-        for c in set(comp.values()):
-            members = [n for n in nodes if comp[n] == c]
-            split = weak_joint(members, {k: w for k, w in kept.items() if comp[k[0]] == c}, cfg.bridge_support)
-            if split is not None:
-                cut = split
-                break
-        if cut is None:
-            break
-        left, right = cut
-        for key in [k for k in kept if (k[0] in left) != (k[1] in left) and (k[0] in left | right)]:
-            pairs[key].verdict = (f"weak joint: the only link between groups of {len(left)} and {len(right)} scans, from one "
-                                  f"scan's side, with {sum(kept[k] for k in kept if (k[0] in left) != (k[1] in left))} "
-                                  f"matches in all (< {cfg.bridge_support})")
-            del kept[key]
     edges = []
     for key, w in kept.items():
         p = pairs[key]
         p.verdict = "kept"
         edges.append(GraphEdge(key[0], key[1], np.asarray(p.record["transformation"]), np.asarray(p.record["information"]), w))
     return edges
+
+
+def _cut_weak_joints(nodes: list[int], edges: list[GraphEdge], pairs: dict[tuple[int, int], PairResult],
+                     cfg: ReconstructionConfig) -> list[GraphEdge]:
+    """The edges left once every group of scans hung on one scan's registrations is cut loose
+    (:func:`~graphite_features.multiway.verify.weak_joint`); the cut pairs' verdicts say why."""
+    kept = {(e.source, e.target): e for e in edges}
+    clear = {k for k in kept if pairs[k].record["runner_up"] <= cfg.lone_ambiguity * pairs[k].record["support"]}
+    while True:
+        comp = components(nodes, list(kept))
+        split = None
+        for c in sorted(set(comp.values())):
+            members = [n for n in nodes if comp[n] == c]
+            split = weak_joint(members, {k: e.support for k, e in kept.items() if comp[k[0]] == c}, cfg.bridge_support, clear)
+            if split is not None:
+                break
+        if split is None:
+            return list(kept.values())
+        left, right = split
+        cut = [k for k in kept if (k[0] in left and k[1] in right) or (k[0] in right and k[1] in left)]
+        total = sum(kept[k].support for k in cut)
+        for k in cut:
+            pairs[k].verdict = (f"weak joint: one of {len(cut)} pair(s) joining groups of {len(left)} and {len(right)} scans, all "
+                                f"through one scan on a side, none a clear winner, {total} matches in all (< {cfg.bridge_support})")
+            del kept[k]
 
 
 # --------------------------------------------------------------------------- the call
@@ -488,12 +494,18 @@ def _reconstruct(clouds, voxel_size, sensors, features, root: Path, cfg: Reconst
         t = time.perf_counter()
         edges = _verify(pairs, shapes, voxel, cfg)
         with _bar(len(scans), "solving", progress) as bar:
-            sol = solve(scans, edges, shapes, voxel, residual_voxels=cfg.residual_voxels, information_voxels=cfg.information_voxels,
-                        edge_prune_threshold=cfg.edge_prune_threshold, preference_loop_closure=cfg.preference_loop_closure,
-                        progress=lambda k: bar.update(min(k, bar.total - bar.n)))
-        for e in edges:
-            if (e.source, e.target) in sol.dropped:
-                pairs[e.source, e.target].verdict = "pose graph: " + sol.dropped[e.source, e.target]
+            while True:  # the solve may drop edges, which may leave a weak joint: cut it and solve again
+                edges = _cut_weak_joints(scans, edges, pairs, cfg)
+                bar.reset()
+                sol = solve(scans, edges, shapes, voxel, residual_voxels=cfg.residual_voxels, information_voxels=cfg.information_voxels,
+                            edge_prune_threshold=cfg.edge_prune_threshold, preference_loop_closure=cfg.preference_loop_closure,
+                            progress=lambda k: bar.update(min(k, bar.total - bar.n)))
+                for e in edges:
+                    if (e.source, e.target) in sol.dropped:
+                        pairs[e.source, e.target].verdict = "pose graph: " + sol.dropped[e.source, e.target]
+                if len(sol.edges) == len(edges):
+                    break
+                edges = sol.edges
         seconds["solving"] += time.perf_counter() - t
         return sol
 

@@ -126,34 +126,52 @@ def cycle_filter(poses: Mapping[Edge, np.ndarray], shapes: Mapping[int, Shape], 
     return CycleVerdict(kept, removed, len(tris), int((~closed).sum()))
 
 
-def weak_joint(nodes, edges: Mapping[Edge, int], bridge_support: int) -> tuple[set[int], set[int]] | None:
-    """The weakest way a connected graph holds together, if it is too weak: two groups to keep apart, else None.
+def weak_joint(nodes, edges: Mapping[Edge, int], bridge_support: int, clear=frozenset()) -> tuple[set[int], set[int]] | None:
+    """The weakest way a connected graph of scans holds two groups together, if it is too weak: the groups, else None.
 
-    The global minimum cut by support (Stoer-Wagner) splits the scans into two groups. When both
-    groups hold two scans or more, the cut's edges must come from at least two scans on each side
-    (independent registrations) or carry ``bridge_support`` matches in all: a group hung on one
-    scan's registrations is where a symmetric room or a repeated shelf puts a confident wrong pose,
-    all the group's other poses following it.
+    The minimum cut by support (Stoer-Wagner) between two groups of two scans or more (a single
+    scan hanging by its edges is not a group: it is merged into its best-supported neighbour and the
+    cut sought again). When that cut carries fewer than ``bridge_support`` matches in all, its edges
+    must come from at least two scans on each side (independent registrations) or one of them must
+    be a clear winner (in ``clear``: its runner-up pose far behind), or the groups are returned to be
+    kept apart: a group hung on one scan's ambiguous registrations is where a symmetric room or a
+    repeated shelf puts a confident wrong pose, all the group's other poses following it.
 
     Args:
         nodes: the scans of one connected component. edges: (a, b) -> support, within them.
+        bridge_support: the matches a cut needs in all to pass without the other conditions.
+        clear: the edges whose pose is a clear winner.
     """
     import networkx as nx
 
-    nodes = list(nodes)
-    if len(nodes) < 4:
-        return None
-    g = nx.Graph()
-    g.add_nodes_from(nodes)
+    groups = {n: {n} for n in nodes}  # super-node -> the scans merged into it
+    weights: dict[tuple[int, int], float] = defaultdict(float)
     for (a, b), w in edges.items():
-        g.add_edge(a, b, weight=g[a][b]["weight"] + w if g.has_edge(a, b) else w)
-    weight, (left, right) = nx.stoer_wagner(g)
-    left, right = set(left), set(right)
-    if min(len(left), len(right)) < 2 or weight >= bridge_support:
-        return None
-    cut = [(a, b) for a, b in edges if (a in left) != (b in left)]
-    ends_left = {a if a in left else b for a, b in cut}
-    ends_right = {b if b in right else a for a, b in cut}
-    if len(ends_left) >= 2 and len(ends_right) >= 2:
-        return None
-    return left, right
+        weights[min(a, b), max(a, b)] += w
+    while len(groups) >= 4:
+        g = nx.Graph()
+        g.add_nodes_from(groups)
+        g.add_weighted_edges_from((a, b, w) for (a, b), w in weights.items())
+        weight, (left, right) = nx.stoer_wagner(g)
+        left_scans = set().union(*(groups[n] for n in left))
+        right_scans = set().union(*(groups[n] for n in right))
+        if weight >= bridge_support:
+            return None
+        lone = next((side[0] for side, scans in ((left, left_scans), (right, right_scans)) if len(scans) < 2), None)
+        if lone is None:
+            cut = [(a, b) for a, b in edges if (a in left_scans) != (b in left_scans)]
+            ends_left = {a if a in left_scans else b for a, b in cut}
+            ends_right = {b if b in right_scans else a for a, b in cut}
+            independent = len(ends_left) >= 2 and len(ends_right) >= 2
+            return None if independent or any(e in clear for e in cut) else (left_scans, right_scans)
+        # merge the lone scan into its best-supported neighbour
+        into = max((b if a == lone else a for a, b in weights if lone in (a, b)),
+                   key=lambda o: weights[min(lone, o), max(lone, o)])
+        groups[into] |= groups.pop(lone)
+        merged: dict[tuple[int, int], float] = defaultdict(float)
+        for (a, b), w in weights.items():
+            a, b = (into if a == lone else a), (into if b == lone else b)
+            if a != b:
+                merged[min(a, b), max(a, b)] += w
+        weights = merged
+    return None
