@@ -278,7 +278,7 @@ def _cmd_register(args) -> int:
 
 
 #: The options of ``graphite reconstruct`` that ``--resume`` reads back from ``OUT_DIR/run.json``.
-RECONSTRUCT_OPTIONS = ("voxel_size", "viewpoint", "features", "weights", "top_k", "neighbours", "no_refine", "seed")
+RECONSTRUCT_OPTIONS = ("voxel_size", "viewpoint", "features", "weights", "top_k", "neighbours", "refine", "seed")
 
 
 def _resume_reconstruct(args) -> None:
@@ -314,8 +314,8 @@ def _cmd_reconstruct(args) -> int:
     options = {name: getattr(args, name) for name in RECONSTRUCT_OPTIONS}
     (out / "run.json").write_text(json.dumps({"scans": [str(s) for s in args.scans], "options": options}, indent=1))
     changes = {k: v for k, v in (("top_k", args.top_k), ("sequence_neighbours", args.neighbours)) if v is not None}
-    if args.no_refine:
-        changes["refine"] = False
+    if args.refine:
+        changes["refine"] = True
     features = "fpfh" if args.features == "fpfh" else (args.weights or "graphite")
     try:
         result = reconstruct(args.scans, args.voxel_size, viewpoint=args.viewpoint, features=features, out_dir=out,
@@ -569,7 +569,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--neighbours", type=int, default=None, metavar="W",
                    help="also pair each scan with the next W scans in input order (default: "
                         f"{ReconstructionConfig.sequence_neighbours}; 0 for scans in no particular order)")
-    p.add_argument("--no-refine", action="store_true", default=None, help="skip the multiway ICP refinement after the solve")
+    p.add_argument("--refine", action="store_true", default=None,
+                   help="refine the solved poses by multiway ICP (each kept pair again by ICP from them, then solved again)")
     p.add_argument("--map", action="store_true", help="also write map.ply (the largest component fused) and map.png (its top view)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run recorded in OUT_DIR (after Ctrl-C): its scans and options; SCAN may be left out")

@@ -51,8 +51,9 @@ class ReconstructionConfig:
             pose graph's line process.
         edge_prune_threshold, preference_loop_closure: Open3D ``GlobalOptimizationOption``'s.
         refine: after the solve, refine every kept edge by point-to-plane ICP from the solved poses
-            and solve again, keeping the result only where it lowers the edges' residuals
-            (multiway ICP).
+            (multiway ICP), keep the refined pose where ICP fits at least as well as the edge's own,
+            and solve again. Off by default: the edges are ICP-refined already, and on synthetic
+            scenes it changed the solved poses by under 0.01 degrees at 10-30 s a scene.
     """
 
     top_k: int = 8
@@ -72,7 +73,7 @@ class ReconstructionConfig:
     information_voxels: float = 1.5
     edge_prune_threshold: float = 0.25
     preference_loop_closure: float = 1.0
-    refine: bool = True
+    refine: bool = False
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
