@@ -131,6 +131,16 @@ def _load_tutorial(path: str) -> tuple[o3d.geometry.PointCloud, reg.Feature, Poi
     return ps, fpfh
 
 
+def _tutorial_scan(source: str, target: str, voxel: float) -> None:
+    """The tutorial's preparation and FPFH of every point of one scan, written to ``target`` (.npz), on a worker."""
+    o3d.utility.set_max_threads(1)
+    method = tutorial_fpfh(voxel, SENSOR)
+    raw = np.load(source).astype(np.float64)
+    ps = method.prepare(raw)
+    fpfh = method.describe(raw, np.arange(len(ps.points)))
+    np.savez(target, points=ps.points.astype(np.float32), normals=ps.normals.astype(np.float32), fpfh=fpfh.astype(np.float32))
+
+
 def _tutorial_pair(source: str, target: str, voxel: float, pairwise: str, seed: int) -> tuple[list, list]:
     """One pair of the recipe on a worker: (4x4 pose as a list, 6x6 information as a list)."""
     o3d.utility.set_max_threads(1)
@@ -160,20 +170,12 @@ def open3d_multiway(files: Sequence[Path], candidates: Sequence[tuple[int, int]]
     """
     t0 = time.perf_counter()
     folder.mkdir(parents=True, exist_ok=True)
-    method = tutorial_fpfh(voxel, SENSOR)
-    cached = []
-    for k, f in enumerate(files):
-        raw = np.load(f).astype(np.float64)
-        ps = method.prepare(raw)
-        fpfh = method.describe(raw, np.arange(len(ps.points)))
-        path = folder / f"{k}.npz"
-        np.savez(path, points=ps.points.astype(np.float32), normals=ps.normals.astype(np.float32), fpfh=fpfh.astype(np.float32))
-        cached.append(str(path))
-    t_fpfh = time.perf_counter() - t0
+    cached = [str(folder / f"{k}.npz") for k in range(len(files))]
     pairs = sorted(set(candidates) | {(k, k + 1) for k in range(len(files) - 1)})  # the recipe's odometry edges are always there
-    t1 = time.perf_counter()
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        list(pool.map(_tutorial_scan, map(str, files), cached, [voxel] * len(files)))
+        t_fpfh = time.perf_counter() - t0
+        t1 = time.perf_counter()
         results = list(pool.map(_tutorial_pair, [cached[i] for i, _ in pairs], [cached[j] for _, j in pairs],
                                 [voxel] * len(pairs), [pairwise] * len(pairs), [seed] * len(pairs), chunksize=4))
     t_pairs = time.perf_counter() - t1
