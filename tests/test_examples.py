@@ -8,6 +8,7 @@ registration checks use ``--features fpfh``; the Graphite paths run with a rando
 from __future__ import annotations
 
 import ast
+import json
 import re
 import runpy
 import subprocess
@@ -22,7 +23,7 @@ from graphite_features.metrics import relative_pose_errors
 from graphite_features.weights import save_weights
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-SCRIPTS = ("fpfh_to_graphite.py", "register_files.py", "describe_folder.py", "visualize_keypoints.py")
+SCRIPTS = ("fpfh_to_graphite.py", "register_files.py", "describe_folder.py", "visualize_keypoints.py", "reconstruct_folder.py")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
@@ -172,3 +173,28 @@ def test_visualize_keypoints_writes_both_pictures(tmp_path, fragment, weights_fi
 def test_visualize_keypoints_bad_picture_suffix_fails_first(monkeypatch, capsys, tmp_path, fragment):
     code = run_in_process(monkeypatch, "visualize_keypoints.py", fragment, "-o", tmp_path / "kp.txt")
     assert isinstance(code, str) and "picture path" in code and "\n" not in code
+
+
+@pytest.mark.slow
+def test_reconstruct_folder_joins_overlapping_scans(tmp_path, pair):
+    """Three overlapping slabs of a real fragment, each moved: one component, poses.json written."""
+    points = np.load(pair[1])
+    x = points[:, 0]
+    lo, hi = np.percentile(x, [2, 98])
+    step = (hi - lo) / 4
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    for k in range(3):
+        part = points[(x >= lo + k * step) & (x < lo + (k + 2) * step)]
+        np.save(folder / f"scan_{k}.npy", part + [0.1 * k, 0.0, 0.0])
+    out = tmp_path / "out"
+    proc = run_script("reconstruct_folder.py", folder, "-o", out, "--features", "fpfh", "--voxel-size", 0.05, "--workers", 1, "-q")
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads((out / "poses.json").read_text())
+    assert [s["component"] for s in doc["scans"]] == [0, 0, 0]
+    np.testing.assert_allclose(np.array(doc["scans"][1]["pose"])[:3, 3], [-0.1, 0.0, 0.0], atol=0.05)  # scan 1 was moved by +0.1
+
+
+def test_reconstruct_folder_needs_two_scans(monkeypatch, capsys, tmp_path):
+    assert run_in_process(monkeypatch, "reconstruct_folder.py", tmp_path, "-o", tmp_path / "out") == 2
+    assert "at least two scan files" in capsys.readouterr().err
