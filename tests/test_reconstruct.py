@@ -282,3 +282,18 @@ def test_real_fragments_with_graphite_and_the_map(tmp_path):
     listed = pair_lists(data_path(), "3dmatch_hotel_umd1", 6)["3DMatch"]
     assert score(result.poses, result.components, listed)["right"] == 1.0
     assert (tmp_path / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (tmp_path / "map.ply").stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_a_dask_cluster_and_a_process_pool_give_the_serial_result(files, solved, tmp_path):
+    """The same scans on two worker processes and on a two-worker Dask cluster: the poses of the in-process run."""
+    distributed = pytest.importorskip("dask.distributed")
+    serial, _ = solved
+    pooled = gf.reconstruct([str(f) for f in files], out_dir=tmp_path / "pool", **{**FAST, "workers": 2})
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        on_dask = gf.reconstruct([str(f) for f in files], out_dir=tmp_path / "dask", client=cluster.scheduler_address,
+                                 **{k: v for k, v in FAST.items() if k != "workers"})
+    for result in (pooled, on_dask):
+        assert result.connected and result.registered == len(serial.pairs)
+        for a, b in zip(result.poses, serial.poses):
+            np.testing.assert_allclose(a, b, atol=1e-6)
