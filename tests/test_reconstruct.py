@@ -120,6 +120,9 @@ def test_a_changed_setting_describes_afresh(solved, files, monkeypatch):
 def test_clouds_in_memory_and_no_folder(scene):
     result = gf.reconstruct(scene[0][:3], **FAST)
     assert result.scans == [None, None, None] and result.out_dir is None and result.connected
+    with pytest.warns(GraphiteWarning, match=r"clouds\[1\].*NaN.*left out"):
+        result = gf.reconstruct([scene[0][0], np.full((50, 3), np.nan), scene[0][1]], **FAST)
+    assert result.poses[1] is None and result.components[0] == result.components[2] == 0
 
 
 def test_a_failing_scan_is_named_and_left_out(files, tmp_path):

@@ -35,7 +35,7 @@ import numpy as np
 
 from ..batch import _dask_client
 from ..config import RegistrationConfig
-from ..errors import GraphiteWarning, InvalidArgumentError, check_positive, check_positive_int, check_viewpoint
+from ..errors import GraphiteError, GraphiteWarning, InvalidArgumentError, check_positive, check_positive_int, check_viewpoint
 from ..extractor import GraphiteExtractor
 from ..io.conversion import as_point_set
 from ..registration import UNIT_MISMATCH_FACTOR, check_features, default_extractor
@@ -381,7 +381,7 @@ def _reconstruct(clouds, voxel_size, sensors, features, root: Path, cfg: Reconst
         paths.append(None)
         try:
             ps = as_point_set(c, name=f"clouds[{k}]", min_points=1)
-        except InvalidArgumentError as exc:
+        except GraphiteError as exc:
             errors[k] = str(exc)
             files.append(None)
             continue
