@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from conftest import data_path, homogeneous, rz
 
 from graphite_bench.reconstruction import component_figures, pair_lists, scene_files, score
@@ -35,3 +36,11 @@ def test_the_scenes_and_their_official_lists_are_read():
     assert (len(lists["3DMatch"]), len(lists["3DLoMatch"])) == (506, 525)
     assert len(pair_lists(data_path(), "eth_gazebo_summer", 32)["ETH"]) == 184
     assert all(j > i for i, j, _ in lists["3DMatch"])
+
+
+def test_the_open3d_recipe_without_graphite_s_pairs_is_refused(tmp_path):
+    from graphite_bench.reconstruction import evaluate
+    from graphite_features.errors import InvalidArgumentError
+
+    with pytest.raises(InvalidArgumentError, match="include graphite"):
+        evaluate(data_path(), tmp_path, scenes=["3dmatch_redkitchen"], methods=["fpfh", "open3d"])

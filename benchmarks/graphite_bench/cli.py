@@ -40,7 +40,7 @@ def build_parser(prog: str = "graphite bench") -> argparse.ArgumentParser:
                    help="3dmatch, eth, reconstruct: scene folders under DATA/scans (default: every 3dmatch_* folder with both pair "
                         "lists; eth: every eth_* folder; reconstruct: both)")
     p.add_argument("--methods", nargs="+", default=None, metavar="M",
-                   help="reconstruct: any of graphite fpfh open3d (default all three)")
+                   help="reconstruct: any of graphite fpfh open3d (default all three; open3d registers the pairs graphite tried, so it needs graphite)")
     p.add_argument("--sensor", choices=("given", "not-given", "both"), default=None,
                    help="3dmatch: tell both methods the sensor is at each fragment's origin, not, or both in turn (default both); "
                         "eth: given (default: at each scan's origin) or not-given")

@@ -227,6 +227,9 @@ def evaluate(data: str | os.PathLike = "../shared/data", out: str | os.PathLike 
     unknown = set(methods) - set(METHODS)
     if unknown or not methods:
         raise InvalidArgumentError(f"methods must be a non-empty subset of {METHODS}, got {list(methods)}")
+    if "open3d" in methods and "graphite" not in methods:
+        raise InvalidArgumentError("the open3d method registers the pairs graphite reconstruct tried: include graphite in methods")
+    methods = [m for m in METHODS if m in methods]  # graphite first: its pairs are the recipe's
     root = Path(data) / SCANS
     found = [s for s in INDOOR + OUTDOOR if (root / s).is_dir()]
     scenes = list(scenes or (["3dmatch_redkitchen"] if quick else found))
