@@ -294,16 +294,15 @@ def _recall_at(voxel: float, pairs) -> tuple[float, list[float]]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("fine_voxel", [0.05, 0.10])
-def test_register_gives_comparable_recall_at_a_voxel_and_twice_it(fine_voxel):
-    """The default register on real ETH pairs at a voxel and at twice it: the patch radius and every
+def test_register_gives_comparable_recall_at_a_voxel_and_twice_it():
+    """The default register on real ETH pairs at 5, 10 and 20 cm: the patch radius and every
     distance follow the voxel, so a user at either spacing gets a working default. Each voxel
-    registers at least 4 of the 5 pairs and the two recalls differ by at most one pair."""
+    registers at least 4 of the 5 pairs and a voxel's recall and twice its differ by at most one pair."""
     pairs = _real_pairs()
-    fine, _ = _recall_at(fine_voxel, pairs)
-    coarse, _ = _recall_at(2 * fine_voxel, pairs)
-    assert fine >= 0.8 and coarse >= 0.8, (fine, coarse)
-    assert abs(fine - coarse) <= 1 / len(pairs) + 1e-9, (fine, coarse)
+    recall = {voxel: _recall_at(voxel, pairs)[0] for voxel in (0.05, 0.10, 0.20)}
+    assert min(recall.values()) >= 0.8, recall
+    for fine in (0.05, 0.10):
+        assert abs(recall[fine] - recall[2 * fine]) <= 1 / len(pairs) + 1e-9, recall
 
 
 @pytest.mark.slow
