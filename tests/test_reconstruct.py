@@ -108,6 +108,26 @@ def test_a_rerun_reads_the_descriptors_and_pairs_from_the_folder(solved, files, 
     assert again.described == 0 and again.registered == 0 and again.connected
 
 
+def test_ctrl_c_keeps_what_was_computed_and_a_rerun_continues(files, tmp_path, monkeypatch):
+    real = tasks.register_pair
+    done = []
+
+    def interrupted(*args):
+        if len(done) == 2:
+            raise KeyboardInterrupt
+        done.append(args)
+        return real(*args)
+
+    monkeypatch.setattr(tasks, "register_pair", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        gf.reconstruct([str(f) for f in files], out_dir=tmp_path, **FAST)
+    calls = []
+    monkeypatch.setattr(tasks, "register_pair", lambda *a: calls.append(a) or real(*a))
+    again = gf.reconstruct([str(f) for f in files], out_dir=tmp_path, **FAST)
+    assert again.described == 0 and again.connected  # every scan was described before the interrupt
+    assert again.registered == len(calls) > 0 and not {a[1:] for a in calls} & {a[1:] for a in done}
+
+
 def test_a_changed_setting_describes_afresh(solved, files, monkeypatch):
     _, out = solved
     calls = []
@@ -250,6 +270,7 @@ def test_solve_keeps_the_first_scan_fixed_and_drops_a_disagreeing_edge():
 
 # --------------------------------------------------------------------------- the command
 
+@pytest.mark.slow
 def test_the_command_writes_poses_and_says_whether_the_scans_joined(files, tmp_path, capsys):
     out = tmp_path / "out"
     args = ["reconstruct", *map(str, files), "-o", str(out), "--voxel-size", str(VOXEL), "--features", "fpfh", "--workers", "1", "-q"]
