@@ -127,7 +127,7 @@ def run_speed(data: Path, extractor: GraphiteExtractor, quick: bool, log, out_di
         rows.append([voxel, len(pts), len(seeds), rec["graphite_per_s"], rec["fpfh_per_s"], rec["ratio"], rec["peak_rss_mib"]])
         log(f"speed {len(pts):7d} points {len(seeds):6d} seeds: graphite {rec['graphite_per_s']:.0f}/s fpfh {rec['fpfh_per_s']:.0f}/s")
     header = ["voxel m", "points", "seeds", "Graphite desc/s", "FPFH desc/s", "Graphite / FPFH rate", "peak RSS MiB"]
-    text = (f"`cloud_bin_0.ply` voxelised; Graphite patches of 225 points within 6 voxels, FPFH radius 5 voxels, "
+    text = (f"`cloud_bin_0.ply` voxelised; Graphite patches of {extractor.patch_size} points within 6 voxels, FPFH radius 5 voxels, "
             f"max_nn 100, both at the same seeds; torch threads {torch.get_num_threads()}.\n\n" + _table(header, rows))
     try:
         import matplotlib
