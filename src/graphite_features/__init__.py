@@ -25,7 +25,7 @@ from .io import read_point_cloud
 from .multiway import Reconstruction, ReconstructionConfig, reconstruct
 from .registration import register
 
-__version__ = "0.3.1"
+__version__ = "0.4.0"
 
 __all__ = [
     "ExtractorOptions",
