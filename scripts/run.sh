@@ -19,7 +19,7 @@ if [ ! -x .venv/bin/python ]; then
 fi
 # shellcheck disable=SC1091
 . .venv/bin/activate
-if ! python -c "import graphite_features, graphite_bench, graphite_train, kiss_matcher, torch_geometric, pytest, ruff, laspy, lazrs, pye57, onnx, onnxruntime" >/dev/null 2>&1; then
+if ! python -c "import graphite_features, graphite_bench, graphite_train, kiss_matcher, torch_geometric, pytest, xdist, ruff, laspy, lazrs, pye57, onnx, onnxruntime" >/dev/null 2>&1; then
   # The SDK with its test extras, plus the repository's benchmark harness and trainer.
   if ! python -m pip install -q --disable-pip-version-check -c .ci/constraints.txt \
       -e ".[test,viz]" -e ./benchmarks -e ./training > .venv/install.log 2>&1; then
@@ -31,7 +31,7 @@ fi
 python -c "import graphite_features" # fail here, clearly, if the install did not work
 
 case "$job" in
-  test)  python -m pytest -q tests "$@" ;;
+  test)  python -m pytest -q -n 2 tests "$@" ;;
   lint)  ruff check . ;;
   demo)  graphite demo "$@" ;;
   bench) graphite bench --data ../shared/data "$@" ;;
