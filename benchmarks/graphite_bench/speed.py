@@ -155,7 +155,7 @@ def register_stages(src, ref, voxel: float, features, num_threads: int, viewpoin
     import numpy as np
 
     from graphite_features import pipeline
-    from graphite_features.cascade import first_pass_positions, join_radii, solve_first_pass
+    from graphite_features.cascade import describe_rest_of, first_pass_positions, solve_first_pass
     from graphite_features.config import RegistrationConfig
     from graphite_features.registration import _describe_both, _for_both
     from graphite_features.threads import limit_threads
@@ -178,8 +178,7 @@ def register_stages(src, ref, voxel: float, features, num_threads: int, viewpoin
     clouds = (src_d, tgt_d)
     icp_distance = cfg.icp_distance_factor * voxel
     if describer != "fpfh" and cfg.cascade and min(len(s) for s in seeds) > cfg.cascade_num_seeds:
-        scales = describer.options.radius_scales
-        one = describer.replace(radius_scales=scales[:1])
+        one = describer.replace(radius_scales=describer.options.radius_scales[:1])
         first = [first_pass_positions(c.points, s, cfg.cascade_num_seeds) for c, s in zip(clouds, seeds)]
         quick = timed("first pass: describe", lambda: _for_both(
             lambda i: one.describe(clouds[i], seeds[i][first[i]], keypoints=False, viewpoint=sensors[i]).descriptors,
@@ -195,16 +194,7 @@ def register_stages(src, ref, voxel: float, features, num_threads: int, viewpoin
             return times
 
         def rest(i):
-            count, k, dim = len(seeds[i]), len(scales), quick[i].shape[1]
-            others = np.setdiff1d(np.arange(count), first[i])
-            blocks = np.empty((count, k * dim), dtype=np.float32)
-            blocks[first[i], :dim] = quick[i]
-            blocks[others] = describer.describe(clouds[i], seeds[i][others], keypoints=False, viewpoint=sensors[i],
-                                                joined=False).descriptors
-            if k > 1:
-                blocks[first[i], dim:] = describer.replace(radius_scales=scales[1:]).describe(
-                    clouds[i], seeds[i][first[i]], keypoints=False, viewpoint=sensors[i], joined=False).descriptors
-            return join_radii(np.split(blocks, k, axis=1)), seeds[i]
+            return describe_rest_of(describer, clouds[i], seeds[i], first[i], quick[i], viewpoint=sensors[i]), seeds[i]
 
         desc = timed("describe", lambda: _for_both(rest, describer, num_threads))
     else:

@@ -64,6 +64,41 @@ def join_radii(blocks: list[np.ndarray]) -> np.ndarray:
     return joined
 
 
+def describe_rest_of(extractor, cloud: PointSet, seeds: np.ndarray, first: np.ndarray, first_descriptors: np.ndarray, *,
+                     viewpoint=None, progress=None) -> np.ndarray:
+    """Every seed at every radius of ``extractor``, reusing the first pass's descriptors: what describing
+    all ``seeds`` at once gives, bit for bit.
+
+    One neighbour search per call: the seeds outside the first pass at every radius, then the first
+    pass's seeds at the other radii.
+
+    Args:
+        extractor: the GraphiteExtractor ``register`` describes with (k = its ``radius_scales``).
+        cloud: the prepared cloud; seeds: (S,) int indices into it.
+        first: (C,) positions into ``seeds`` of the first pass (:func:`first_pass_positions`).
+        first_descriptors: (C, D) float32 their descriptors at the first radius.
+        viewpoint: the sensor (3,) or None, as the first pass described them.
+        progress: optional ``progress(done, total)`` in patches of one radius (total S k).
+
+    Returns:
+        (S, k D) float32 unit rows, in seed order.
+    """
+    scales = extractor.options.radius_scales
+    count, k, dim = len(seeds), len(scales), first_descriptors.shape[1]
+    rest = np.setdiff1d(np.arange(count), first)
+    total = count * k
+    report = progress or (lambda done, total: None)
+    blocks = np.empty((count, k * dim), dtype=np.float32)
+    blocks[first, :dim] = first_descriptors
+    blocks[rest] = extractor.describe(cloud, seeds[rest], keypoints=False, viewpoint=viewpoint, joined=False,
+                                      progress=lambda done, _: report(len(first) + done, total)).descriptors
+    if k > 1:
+        blocks[first, dim:] = extractor.replace(radius_scales=scales[1:]).describe(
+            cloud, seeds[first], keypoints=False, viewpoint=viewpoint, joined=False,
+            progress=lambda done, _: report(len(first) + k * len(rest) + done, total)).descriptors
+    return join_radii(np.split(blocks, k, axis=1))
+
+
 def solve_first_pass(source: PointSet, target: PointSet, source_features, target_features, voxel: float,
                config: RegistrationConfig, *, sensors=(None, None), seed: int = 0) -> FirstPass:
     """Fit and judge the first pass's pose.

@@ -18,7 +18,7 @@ import open3d as o3d
 
 from .assessment import failure_message, is_unregistered
 from .bundled import MODEL_NAMES, is_model_name
-from .cascade import first_pass_positions, join_radii, solve_first_pass
+from .cascade import describe_rest_of, first_pass_positions, solve_first_pass
 from .config import RegistrationConfig
 from .errors import GraphiteWarning, InvalidArgumentError, check_positive, check_viewpoint
 from .extractor import MIN_CLOUD_POINTS, GraphiteExtractor
@@ -40,6 +40,7 @@ from .pipeline import (
     solve_ransac,
 )
 from .threads import limit_threads, one_thread_workers, resolve_num_threads
+from .weights import file_version
 
 reg = o3d.pipelines.registration
 
@@ -154,7 +155,7 @@ def _describer(features, voxel: float, threads: int, cfg: RegistrationConfig) ->
         return "fpfh"
     weights = None if features == "graphite" else features
     path = None if weights is None or (is_model_name(weights) and not Path(weights).is_file()) else Path(weights)
-    version = (str(path.resolve()), path.stat().st_mtime_ns, path.stat().st_size) if path is not None and path.is_file() else None
+    version = file_version(path) if path is not None and path.is_file() else None
     return _register_extractor(voxel, weights, version, cfg.patch_radius_factor, cfg.graphite_num_seeds,
                                cfg.graphite_radius_scales, threads)
 
@@ -233,8 +234,7 @@ def _cascade_describe(clouds, seeds, sensors, extractor: GraphiteExtractor, voxe
     was not accepted ``[(descriptors, indices)] * 2`` of every seed at every radius, as
     :func:`describe_cloud` describes them (the first pass's descriptors reused), else None.
     """
-    scales = extractor.options.radius_scales
-    one = extractor.replace(radius_scales=scales[:1])
+    one = extractor.replace(radius_scales=extractor.options.radius_scales[:1])
     first = [first_pass_positions(c.points, s, cfg.cascade_num_seeds) for c, s in zip(clouds, seeds)]
 
     def describe_first(i: int) -> np.ndarray:
@@ -251,19 +251,8 @@ def _cascade_describe(clouds, seeds, sensors, extractor: GraphiteExtractor, voxe
         return found, None
 
     def describe_rest(i: int) -> tuple[np.ndarray, np.ndarray]:
-        # one neighbour search per call: the other seeds at every radius, the first pass's at the other radii
-        count, k, dim = len(seeds[i]), len(scales), quick[i].shape[1]
-        rest = np.setdiff1d(np.arange(count), first[i])
-        total = count * k
-        blocks = np.empty((count, k * dim), dtype=np.float32)
-        blocks[first[i], :dim] = quick[i]
-        blocks[rest] = extractor.describe(clouds[i], seeds[i][rest], keypoints=False, viewpoint=sensors[i], joined=False,
-                                          progress=lambda done, _: report(_STAGE_NAMES[i], len(first[i]) + done, total)).descriptors
-        if k > 1:
-            blocks[first[i], dim:] = extractor.replace(radius_scales=scales[1:]).describe(
-                clouds[i], seeds[i][first[i]], keypoints=False, viewpoint=sensors[i], joined=False,
-                progress=lambda done, _: report(_STAGE_NAMES[i], len(first[i]) + k * len(rest) + done, total)).descriptors
-        return join_radii(np.split(blocks, k, axis=1)), np.asarray(seeds[i])
+        return describe_rest_of(extractor, clouds[i], seeds[i], first[i], quick[i], viewpoint=sensors[i],
+                                progress=lambda done, total: report(_STAGE_NAMES[i], done, total)), np.asarray(seeds[i])
 
     return found, _for_both(describe_rest, extractor, threads)
 
@@ -429,13 +418,22 @@ def _cascades(describer, cfg: RegistrationConfig, min_score, anchor: str, seeds)
 def _refine(src_d: PointSet, tgt_d: PointSet, pose: np.ndarray, voxel: float, cfg: RegistrationConfig, *, seed: int,
             icp: bool, report) -> reg.RegistrationResult:
     """The accepted first-pass pose, refined by ICP (or scored as it is without ICP)."""
-    if not icp:
-        return reg.evaluate_registration(to_legacy_point_cloud(src_d.points), to_legacy_point_cloud(tgt_d.points),
-                                          cfg.ransac_distance_factor * voxel, pose)
+    return _icp(src_d, tgt_d, pose, voxel, cfg, seed=seed, report=report) if icp else _scored(src_d, tgt_d, pose, voxel, cfg)
+
+
+def _icp(src_d: PointSet, tgt_d: PointSet, pose: np.ndarray, voxel: float, cfg: RegistrationConfig, *, seed: int,
+         report) -> reg.RegistrationResult:
+    """``register``'s ICP from ``pose``, reported as the "ICP" stage."""
     report("ICP", 0, 1)
     result = refine_icp(src_d, tgt_d, pose, cfg.icp_distance_factor * voxel, seed=seed, max_points=cfg.icp_points)
     report("ICP", 1, 1)
     return result
+
+
+def _scored(src_d: PointSet, tgt_d: PointSet, pose: np.ndarray, voxel: float, cfg: RegistrationConfig) -> reg.RegistrationResult:
+    """``pose`` scored as it is, at RANSAC's inlier distance (what a pose without ICP is returned as)."""
+    return reg.evaluate_registration(to_legacy_point_cloud(src_d.points), to_legacy_point_cloud(tgt_d.points),
+                                     cfg.ransac_distance_factor * voxel, pose)
 
 
 def register_described(source, target, source_features, target_features, voxel_size: float, *, first_pass=None, more=None,
@@ -539,15 +537,12 @@ def _solve(clouds, described, voxel: float, cfg: RegistrationConfig, *, seed: in
                                 priors=np.asarray(result.transformation)[None])
         report("consensus", 1, 1)
         if not icp:  # ICP starts from the pose alone; without it the pose is scored here
-            result = reg.evaluate_registration(to_legacy_point_cloud(src_d.points), to_legacy_point_cloud(tgt_d.points),
-                                               cfg.ransac_distance_factor * voxel, found.transformation)
+            result = _scored(src_d, tgt_d, found.transformation, voxel, cfg)
         pose = found.transformation
     else:
         pose = result.transformation
     if icp:
-        report("ICP", 0, 1)
-        result = refine_icp(src_d, tgt_d, pose, cfg.icp_distance_factor * voxel, seed=seed, max_points=cfg.icp_points)
-        report("ICP", 1, 1)
+        result = _icp(src_d, tgt_d, pose, voxel, cfg, seed=seed, report=report)
     if is_unregistered(result.transformation, result.fitness, voxel):
         warnings.warn(failure_message(result.fitness, voxel), GraphiteWarning, stacklevel=3)
     return result

@@ -222,11 +222,18 @@ def load_weights(path: str | os.PathLike | None = None) -> tuple[GraphiteNet, di
     where = f"weights file {str(path)!r}"
     if not path.is_file():
         raise WeightsError(f"{where} does not exist")
-    stat = path.stat()
-    if stat.st_size == 0:
+    version = file_version(path)
+    if version[2] == 0:
         raise WeightsError(f"{where} is empty (0 bytes)")
-    model, metadata = _read_checked(str(path.resolve()), stat.st_mtime_ns, stat.st_size, where)
+    model, metadata = _read_checked(*version, where)
     return copy.deepcopy(model), copy.deepcopy(metadata)
+
+
+def file_version(path: str | os.PathLike) -> tuple[str, int, int]:
+    """What tells one version of a file on disk from another: (resolved path, modification time in ns, size in bytes)."""
+    path = Path(path)
+    stat = path.stat()
+    return str(path.resolve()), stat.st_mtime_ns, stat.st_size
 
 
 @functools.lru_cache(maxsize=8)
