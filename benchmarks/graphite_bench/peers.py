@@ -60,7 +60,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .realscan import Pair
+from .realscan import Pair, pct
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 INDOOR_LISTS = ("3DMatch", "3DLoMatch")
@@ -352,10 +352,6 @@ def summarize(records: Sequence[dict], settings: dict[str, Setting]) -> dict:
     return {"lists": lists, "best_kiss_voxel": best}
 
 
-def _pct(v: float) -> str:
-    return f"{100 * v:.1f}"
-
-
 def _short(scene: str) -> str:
     return scene.removeprefix("3dmatch_").removeprefix("eth_")
 
@@ -387,7 +383,7 @@ def markdown(result: dict) -> str:
         for list_name in lists:
             entry = summary["lists"][list_name]
             m = entry["methods"].get(label_of(entry["group"]))
-            cells += ["—"] * 4 if m is None else [_pct(m["rr"]), f"{m['median_s']:.2f}", *_ratios(m)]
+            cells += ["—"] * 4 if m is None else [pct(m["rr"]), f"{m['median_s']:.2f}", *_ratios(m)]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     voxels = "; ".join(f"{g}: {v:g} m" for g, v in best.items())
     threads = "each library's default" if s["threads"] is None else f"pinned to {s['threads']} cores"
@@ -412,7 +408,7 @@ def markdown(result: dict) -> str:
         for label, m in entry["methods"].items():
             mark = " (best voxel)" if label in (entry.get("reference"), entry.get("reference", "").removesuffix(" + icp")) else ""
             per = [m["scenes"].get(sc) for sc in scenes]
-            rows.append(f"| {label}{mark} | {m['pairs']} | {_pct(m['rr'])} | " + " | ".join("—" if p is None else _pct(p["rr"]) for p in per)
+            rows.append(f"| {label}{mark} | {m['pairs']} | {pct(m['rr'])} | " + " | ".join("—" if p is None else pct(p["rr"]) for p in per)
                         + f" | {m['median_s']:.2f} | " + " | ".join("—" if p is None else f"{p['median_s']:.2f}" for p in per)
                         + " | " + " | ".join(_ratios(m)) + " |")
         text += f"\n#### {list_name}\n\n" + "\n".join(rows) + "\n"
