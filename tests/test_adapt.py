@@ -298,8 +298,10 @@ def test_a_run_stopped_by_ctrl_c_resumes_to_the_uninterrupted_weights(tmp_path, 
 
 def test_without_improvement_the_starting_weights_are_written(tmp_path, monkeypatch):
     monkeypatch.setattr(run_module, "improved", lambda before, after: False)
+    # a step slower than the whole budget: the plan trims the two steps asked for to min_steps,
+    # whatever the machine's real speed
+    monkeypatch.setattr(run_module, "seconds_per_step", lambda *a, **k: 1000.0)
     out = tmp_path / "a.pt"
-    # no steps given: the budget (a few seconds, so the bounds decide) gives them
     result = adapt(toy_scans(5, seed=2), out, weights="graphite-objects", voxel_size=0.05, minutes=0.01, steps=2,
                    signals=("views",), progress=False, num_threads=1, **TINY)
     assert not result.adapted and not result.improved and result.steps == 1
