@@ -182,6 +182,28 @@ def test_bit_identical_across_runs_and_thread_counts(object_extractor, cloud, se
     np.testing.assert_array_equal(two, again)
 
 
+def test_many_seeds_are_gathered_in_parts_on_two_threads_with_one_thread_s_patches(object_extractor, cloud, monkeypatch):
+    import graphite_features.extractor as extractor_module
+
+    real = extractor_module.gather_patches_at_radii
+    parts = []
+
+    def spy(search, points, seeds, *args, **kwargs):
+        parts.append((threading.current_thread().name, len(seeds)))
+        return real(search, points, seeds, *args, **kwargs)
+
+    monkeypatch.setattr(extractor_module, "gather_patches_at_radii", spy)
+    ext = object_extractor.replace(radius_scales=(1.0, 0.75), batch_size=64)
+    one = ext.replace(num_threads=1).compute(cloud, seeds="all")
+    assert [n for _, n in parts] == [len(cloud)]
+    parts.clear()
+    two = ext.replace(num_threads=2).compute(cloud, seeds="all")
+    assert sorted(n for _, n in parts) == [len(cloud) // 2] * 2
+    assert all(name.startswith("graphite-batch") for name, _ in parts)
+    for a, b in zip((one.descriptors, one.scores, one.keypoints), (two.descriptors, two.scores, two.keypoints)):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_register_same_transformation_across_runs_and_thread_counts(cloud, object_extractor, seen_threads):
     from conftest import rigid
 

@@ -31,6 +31,9 @@ MIN_CLOUD_POINTS = 16
 MAX_RADIUS_TO_EXTENT = 10.0
 #: Seeds whose neighbourhoods are gathered per KD-tree query (bounds memory on huge clouds).
 _GATHER_CHUNK = 8192
+#: With a batch pool, a chunk of at least this many seeds per worker is gathered in parts side by
+#: side: much of the gathering (the tie-stable sort, the cuts) is numpy on one core.
+_PARALLEL_GATHER_MIN = 512
 #: Warn when most patches are cut at ``patch_size`` points inside this share of the patch radius.
 _CROWDED_REACH = 0.5
 #: Models whose missing-sensor warning was given in this process (it is given once per model).
@@ -367,8 +370,7 @@ class GraphiteExtractor:
             for start in range(0, s, _GATHER_CHUNK):
                 chunk = seed_idx[start:start + _GATHER_CHUNK]
                 with record_function("graphite.gather"):
-                    chunk_patches = gather_patches_at_radii(search, points, chunk, radii, self.patch_size, workers=workers,
-                                                            sampling=self.model.graph_config.sampling)
+                    chunk_patches = self._gather(search, points, chunk, radii, workers, pool)
                 for r_i, (r, patches) in enumerate(zip(radii, chunk_patches)):
                     if start == 0 and r_i == 0:
                         self._check_density(tree, points, patches, r)
@@ -396,6 +398,22 @@ class GraphiteExtractor:
             keypoints=ps.points[kp_idx].copy(), descriptors=desc, scores=scores,
             seeds=seed_idx.copy(), keypoint_indices=kp_idx,
         )
+
+    def _gather(self, search: PointIndex, points: np.ndarray, seeds: np.ndarray, radii: list, workers: int,
+                pool: Executor | None) -> list[Patches]:
+        """:func:`~graphite_features.patches.gather_patches_at_radii` of ``seeds`` (S,), on ``pool``'s
+        ``workers`` threads in equal parts where S is large enough (each patch depends on its seed
+        alone, so the parts give the same patches as one call)."""
+        sampling = self.model.graph_config.sampling
+        if pool is None or len(seeds) < 2 * _PARALLEL_GATHER_MIN:
+            return gather_patches_at_radii(search, points, seeds, radii, self.patch_size, workers=workers, sampling=sampling)
+        parts = np.array_split(seeds, min(workers, len(seeds) // _PARALLEL_GATHER_MIN))
+
+        def gather(part):
+            return gather_patches_at_radii(search, points, part, radii, self.patch_size, workers=1, sampling=sampling)
+
+        answers = list(pool.map(gather, parts))
+        return [Patches.concat([answer[r] for answer in answers]) for r in range(len(radii))]
 
     def _check_density(self, tree: cKDTree, points: np.ndarray, patches: Patches, radius: float | None) -> None:
         """Warn when the patch radius does not suit the cloud's density (first chunk of patches)."""

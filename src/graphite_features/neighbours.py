@@ -7,6 +7,8 @@ Patches are balls of up to 900 members; Open3D's hybrid search answers them 2.5x
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import open3d.core as o3c
 from scipy.spatial import cKDTree
@@ -14,6 +16,8 @@ from scipy.spatial import cKDTree
 
 class PointIndex:
     """Search structures over one (N, 3) float64 cloud, each built on first use.
+
+    Several Python threads may query one index at once: each structure is built once, under a lock.
 
     Args:
         points: (N, 3) float64 cloud (kept by reference: do not modify it while the index is used).
@@ -24,13 +28,27 @@ class PointIndex:
         self.points = points
         self._tree = tree
         self._ball = None
+        self._building = threading.Lock()
 
     @property
     def tree(self) -> cKDTree:
         """scipy KD-tree on the points (nearest-neighbour queries, point spacing)."""
         if self._tree is None:
-            self._tree = cKDTree(self.points)
+            with self._building:
+                if self._tree is None:
+                    self._tree = cKDTree(self.points)
         return self._tree
+
+    def _ball_index(self) -> o3c.nns.NearestNeighborSearch:
+        """Open3D's hybrid-search index on the points; on the CPU it does not depend on the radius,
+        so one serves every query."""
+        if self._ball is None:
+            with self._building:
+                if self._ball is None:
+                    index = o3c.nns.NearestNeighborSearch(o3c.Tensor(self.points))
+                    index.hybrid_index()
+                    self._ball = index
+        return self._ball
 
     def ball(self, queries: np.ndarray, radius: float, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The at most ``k`` nearest points within ``radius`` of each query, nearest first.
@@ -45,11 +63,14 @@ class PointIndex:
         """
         n = len(self.points)
         k = min(int(k), n)
-        if self._ball is None:  # on the CPU the index does not depend on the radius: one serves every query
-            self._ball = o3c.nns.NearestNeighborSearch(o3c.Tensor(self.points))
-            self._ball.hybrid_index()
-        index, dist2, counts = self._ball.hybrid_search(o3c.Tensor(np.ascontiguousarray(queries)), float(radius), k)
-        index, dist2, counts = index.numpy().astype(np.int64, copy=False), dist2.numpy(), counts.numpy()
-        used = np.arange(k)[None, :] < counts.astype(np.int64)[:, None]
-        dist = np.where(used, np.sqrt(np.maximum(dist2, 0.0)), np.inf)
-        return dist, np.where(used, index, n)
+        index, dist2, counts = self._ball_index().hybrid_search(o3c.Tensor(np.ascontiguousarray(queries)), float(radius), k)
+        index, dist, counts = index.numpy(), dist2.numpy(), counts.numpy()
+        # The answer's arrays are this call's own: they are turned into the result in place, in as
+        # few passes as the (Q, k) blocks allow (a ball query of 900 points a seed is large).
+        unused = np.arange(k)[None, :] >= counts.astype(np.int64)[:, None]
+        np.maximum(dist, 0.0, out=dist)
+        np.sqrt(dist, out=dist)
+        np.copyto(dist, np.inf, where=unused)
+        index = index.astype(np.int64)
+        np.copyto(index, n, where=unused)
+        return dist, index

@@ -133,6 +133,11 @@ class Patches:
     mask: np.ndarray
     radius: np.ndarray
 
+    @staticmethod
+    def concat(parts: list[Patches]) -> Patches:
+        """The patches of ``parts`` one after the other (all cut to the same width P)."""
+        return Patches(*(np.concatenate([getattr(p, name) for p in parts]) for name in ("seeds", "index", "mask", "radius")))
+
     def take(self, rows: np.ndarray | None = None) -> Patches:
         """Patches ``rows`` (default all), cut to the widest of them: members are sorted by
         distance, so masked slots come last and trimming drops only padding."""
@@ -150,23 +155,37 @@ SPREAD_POOL_MIN = 900
 _SPREAD_TIE_MARGIN = 32
 
 
-def _tie_stable_order(dist: np.ndarray, index: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of a ball query (S, k) re-sorted by distance quantised to 2^-30 radii, ties by point index.
+#: The quantised distance of a missed slot: above every distance within the radius (2^30 steps).
+_MISSED = 2 ** 31 - 1
+
+
+def _tie_stable_keys(dist: np.ndarray, index: np.ndarray, radius: float) -> np.ndarray:
+    """Rows of a ball query (S, k) as sort keys, sorted: distance quantised to 2^-30 radii, ties by point index.
 
     Scans quantised on a grid hold many equidistant neighbours, and a search orders them by the
     last bits of their distances, which a change of units or a translation moves; the spread
     members are picked by rank, so they would change with the units. The quantised order does not.
 
     Returns:
-        index (S, k) int64 re-sorted, and found (S, k) bool, False in the unused slots (sorted last).
+        (S, k) int64 keys, each row ascending: the quantised distance (:data:`_MISSED` for an
+        unused slot, sorted last) in the high 32 bits, the point index in the low 32
+        (:func:`_decode_keys` splits them).
     """
-    finite = np.isfinite(dist)
-    # distances reach at most the radius (2^30 steps); misses sort last; key < 2^63, so the shift cannot overflow
-    q = np.where(finite, np.rint(np.where(finite, dist, 0.0) * (2.0 ** 30 / radius)), 2.0 ** 31 - 1).astype(np.int64)
-    # The rows come nearly sorted (nearest first), which the stable sort (timsort) exploits; the key
-    # holds the point index in its low 32 bits, so sorting the keys alone gives the order.
-    keys = np.sort((q << 32) | index, axis=1, kind="stable")
-    return keys & 0xFFFFFFFF, (keys >> 32) < 2 ** 31 - 1
+    # Distances reach at most the radius (2^30 steps) and misses (inf) clip to _MISSED; the key is < 2^63.
+    q = np.multiply(dist, 2.0 ** 30 / radius)
+    np.rint(q, out=q)
+    np.minimum(q, _MISSED, out=q)
+    keys = q.astype(np.int64)
+    keys <<= 32
+    keys |= index
+    # The rows come nearly sorted (nearest first), which the stable sort (timsort) exploits.
+    keys.sort(axis=1, kind="stable")
+    return keys
+
+
+def _decode_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Point indices (int64) and found flags (bool, False for unused slots) of :func:`_tie_stable_keys` keys."""
+    return keys & 0xFFFFFFFF, (keys >> 32) < _MISSED
 
 
 def gather_patches(tree: cKDTree | PointIndex, points: np.ndarray, seeds: np.ndarray, radius: float | None, num_points: int,
@@ -250,11 +269,11 @@ def _cut_patches(dist: np.ndarray, index: np.ndarray, seeds: np.ndarray, radius:
     index = np.asarray(index, dtype=np.int64).reshape(len(seeds), -1)  # shared between radii: read, never written
     mask = np.isfinite(dist)
     if pool is not None and pool > num_points:
-        index, mask = (a[:, :pool] for a in _tie_stable_order(dist, index, radius))
-        count = mask.sum(axis=1)
+        keys = _tie_stable_keys(dist, index, radius)
+        count = np.minimum(mask.sum(axis=1), pool)  # found points sort first: the pool holds this many
         ranks = np.floor(np.arange(num_points)[None, :] * ((count - 1) / (num_points - 1))[:, None] + 0.5).astype(np.int64)
         ranks = np.where((count > num_points)[:, None], ranks, np.arange(num_points)[None, :])
-        index, mask = np.take_along_axis(index, ranks, axis=1), np.take_along_axis(mask, ranks, axis=1)
+        index, mask = _decode_keys(np.take_along_axis(keys, ranks, axis=1))
     index = np.where(mask, index, seeds[:, None])
     # The seed must be the patch's centre node; duplicated coordinates could put another index first.
     index[:, 0] = seeds
