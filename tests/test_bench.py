@@ -56,3 +56,13 @@ def test_ratio_table_names_each_other_set_of_radii():
     rows = _other_radii_rows(r)
     assert rows[0].startswith("| `register`, radii x 1 (the default: x 1 0.75) | 2.50 s |") and "0.80 / 2.00" in rows[0]
     assert rows[1].startswith("| `register`, radii x 1 0.75 0.5 (the default: x 1 0.75) | 4.00 s |") and "0.50 / 1.25" in rows[1]
+
+
+def test_interleaved_timings_take_turns_and_give_best_and_median():
+    from graphite_bench.speed import _best_interleaved
+
+    calls = []
+    fns = [lambda: calls.append("a"), lambda: calls.append("b")]
+    (best_a, median_a), (best_b, median_b) = _best_interleaved(fns, repeats=3)
+    assert calls == ["a", "b"] * 4  # a warm-up round, then three turns each
+    assert 0 <= best_a <= median_a and 0 <= best_b <= median_b

@@ -230,6 +230,21 @@ def _best(fn, repeats: int, warm_up: bool = True) -> tuple[float, float]:
     return min(times), sorted(times)[len(times) // 2]
 
 
+def _best_interleaved(fns, repeats: int, warm_up: bool = True) -> list[tuple[float, float]]:
+    """:func:`_best` of each of ``fns``, their calls taking turns (a, b, c, a, b, c, ...) so that a
+    change of the machine's speed during the run falls on all of them alike."""
+    if warm_up:
+        for fn in fns:
+            fn()
+    times = [[] for _ in fns]
+    for _ in range(repeats):
+        for fn, seen in zip(fns, times):
+            t0 = time.perf_counter()
+            fn()
+            seen.append(time.perf_counter() - t0)
+    return [(min(t), sorted(t)[len(t) // 2]) for t in times]
+
+
 def _competitor() -> subprocess.Popen:
     """A process that keeps one core busy (pure-Python spin) until killed."""
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
@@ -320,9 +335,10 @@ def speed_ratios(data: Path = DATA, repeats: int = 3, extractor=None, log=print,
     pcd = o3d.io.read_point_cloud(str(data / "scans" / "3dmatch_fragments" / "cloud_bin_0.ply")).voxel_down_sample(0.025)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
     hybrid = o3d.geometry.KDTreeSearchParamHybrid
-    g2 = _best(lambda: gf.compute_graphite_feature(pcd, None, extractor=one_radius, viewpoint=SENSOR), repeats, warm_up)
-    f2 = _best(lambda: reg.compute_fpfh_feature(pcd, hybrid(radius=0.125, max_nn=100)), repeats, warm_up)
-    f3 = _best(lambda: reg.compute_fpfh_feature(pcd, hybrid(radius=BEST_FPFH_RADIUS, max_nn=BEST_FPFH_MAX_NN)), repeats, warm_up)
+    g2, f2, f3 = _best_interleaved([
+        lambda: gf.compute_graphite_feature(pcd, None, extractor=one_radius, viewpoint=SENSOR),
+        lambda: reg.compute_fpfh_feature(pcd, hybrid(radius=0.125, max_nn=100)),
+        lambda: reg.compute_fpfh_feature(pcd, hybrid(radius=BEST_FPFH_RADIUS, max_nn=BEST_FPFH_MAX_NN))], repeats, warm_up)
     n = len(pcd.points)
     out["drop_in"] = {"points": n, "graphite_s": g2[0], "fpfh_s": f2[0], "graphite_per_s": n / g2[0],
                       "fpfh_per_s": n / f2[0], "ratio": f2[0] / g2[0], "fpfh_best_radius_per_s": n / f3[0],
