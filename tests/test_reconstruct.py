@@ -152,7 +152,7 @@ def test_a_failing_scan_is_named_and_left_out(files, tmp_path):
     with pytest.warns(GraphiteWarning, match=r"broken\.ply.*left out"):
         result = gf.reconstruct(scans, out_dir=tmp_path / "out", **FAST)
     assert result.poses[1] is None and result.components[1] is None and 1 in result.errors
-    assert not result.connected and result.component_count == 1
+    assert not result.connected and result.component_count == 1 and result.component_sizes == [3]
     doc = json.loads((tmp_path / "out" / "poses.json").read_text())
     assert doc["scans"][1] == {"path": str(broken), "pose": None, "component": None}
 
@@ -175,7 +175,7 @@ def test_scans_that_share_nothing_are_each_their_own_component():
     blobs = [rng.normal(size=(600, 3)) * [2.0, 2.0, 0.05] + k * 50 for k in range(3)]  # flat noise: nothing to match
     with pytest.warns(GraphiteWarning, match="no pair of the 3 scans could be verified"):
         result = gf.reconstruct(blobs, **FAST)
-    assert result.components == [0, 1, 2] and not result.connected
+    assert result.components == [0, 1, 2] and not result.connected and result.component_sizes == [1, 1, 1]
     assert all(np.allclose(P, np.eye(4)) for P in result.poses)
 
 

@@ -46,11 +46,15 @@ import open3d as o3d
 import graphite_features
 from graphite_features.errors import GraphiteWarning, InvalidArgumentError
 from graphite_features.io.conversion import PointSet, to_legacy_point_cloud
+from graphite_features.metrics import SUCCESS_RRE_DEG as RRE_DEG
+from graphite_features.metrics import SUCCESS_RTE as RTE
 from graphite_features.metrics import relative_pose_errors
+from graphite_features.multiway.graph import global_optimization
 from graphite_features.pipeline import refine_icp, reproducible_open3d
 
+from .eth import STRICT_RRE_DEG, STRICT_RTE
 from .plain_pipeline import ICP_DISTANCE_VOXELS, register_tutorial_described, tutorial_fpfh
-from .realscan import machine_line, pct
+from .realscan import _json_default, machine_line, pct
 from .threedmatch import SCANS, read_gt_log
 
 reg = o3d.pipelines.registration
@@ -63,8 +67,6 @@ OUTDOOR_LISTS = ("ETH",)
 VOXEL = {"indoor": 0.025, "outdoor": 0.05}
 FEATURES = {"indoor": "graphite", "outdoor": "graphite-outdoor"}
 SENSOR = (0.0, 0.0, 0.0)
-RRE_DEG, RTE = 15.0, 0.3
-STRICT_RRE_DEG, STRICT_RTE = 5.0, 0.1
 #: The tutorial's Fast Global Registration distance, in voxels.
 FGR_DISTANCE_VOXELS = 0.5
 #: Information matrices and the pose graph's correspondence distance, in voxels (the tutorial's 1.5 v).
@@ -119,7 +121,8 @@ def component_figures(components: Sequence[int | None]) -> dict:
 _loaded: OrderedDict[str, tuple] = OrderedDict()
 
 
-def _load_tutorial(path: str) -> tuple[o3d.geometry.PointCloud, reg.Feature, PointSet, np.ndarray]:
+def _load_tutorial(path: str) -> tuple[PointSet, np.ndarray]:
+    """A scan's prepared cloud and (N, 33) FPFH written by :func:`_tutorial_scan`, the last few kept loaded."""
     if path not in _loaded:
         with np.load(path) as z:
             ps = PointSet(z["points"].astype(np.float64), z["normals"].astype(np.float64))
@@ -127,8 +130,7 @@ def _load_tutorial(path: str) -> tuple[o3d.geometry.PointCloud, reg.Feature, Poi
         _loaded[path] = (ps, fpfh)
         while len(_loaded) > 8:
             _loaded.popitem(last=False)
-    ps, fpfh = _loaded[path]
-    return ps, fpfh
+    return _loaded[path]
 
 
 def _tutorial_scan(source: str, target: str, voxel: float) -> None:
@@ -191,12 +193,7 @@ def open3d_multiway(files: Sequence[Path], candidates: Sequence[tuple[int, int]]
         graph.edges.append(reg.PoseGraphEdge(i, j, np.asarray(T), np.asarray(info), uncertain=j != i + 1))
     option = reg.GlobalOptimizationOption(max_correspondence_distance=INFORMATION_VOXELS * voxel, edge_prune_threshold=0.25,
                                           preference_loop_closure=1.0, reference_node=0)
-    level = o3d.utility.get_verbosity_level()
-    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-    try:
-        reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(), reg.GlobalOptimizationConvergenceCriteria(), option)
-    finally:
-        o3d.utility.set_verbosity_level(level)
+    global_optimization(graph, option)
     poses = np.stack([np.asarray(n.pose) for n in graph.nodes])
     poses = np.linalg.inv(poses[0]) @ poses
     return {"poses": poses, "components": [0] * len(files), "pairs": len(pairs),
@@ -292,17 +289,9 @@ def evaluate(data: str | os.PathLike = "../shared/data", out: str | os.PathLike 
               "settings": {"data": str(root), "scenes": scenes, "methods": list(methods), "workers": workers, "quick": quick,
                            "open3d_pairwise": pairwise, "command": command, "graphite_features": graphite_features.__version__}}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "reconstruct.json").write_text(json.dumps(result, indent=1, default=_json))
+    (out / "reconstruct.json").write_text(json.dumps(result, indent=1, default=_json_default))
     (out / "reconstruct.md").write_text(markdown(result))
     return result
-
-
-def _json(v):
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    raise TypeError(type(v).__name__)
 
 
 LABELS = {"graphite": "graphite reconstruct", "fpfh": "reconstruct, FPFH", "open3d": "Open3D multiway, FPFH"}

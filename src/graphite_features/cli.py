@@ -300,7 +300,7 @@ def _resume_reconstruct(args) -> None:
 
 
 def _cmd_reconstruct(args) -> int:
-    from .multiway import ReconstructionConfig, reconstruct
+    from .multiway import reconstruct
 
     if args.resume:
         _resume_reconstruct(args)
@@ -330,7 +330,7 @@ def _cmd_reconstruct(args) -> int:
         print(result.summary())
         print(f"wrote {out / 'poses.json'} and report.json" + (", map.ply, map.png" if args.map else ""))
     if not result.connected:
-        sizes = [sum(c == k for c in result.components) for k in range(result.component_count)]
+        sizes = result.component_sizes
         left = f"; {len(result.errors)} scan(s) left out" if result.errors else ""
         print(f"graphite reconstruct: the scans form {len(sizes)} component(s) of {', '.join(map(str, sizes))} scans{left} "
               f"(see {out / 'report.json'})", file=sys.stderr)

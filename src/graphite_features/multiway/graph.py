@@ -18,7 +18,7 @@ import open3d as o3d
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 
-from .verify import Edge, Shape, rms_motion
+from .verify import Edge, Shape, relative, rms_motion
 
 reg = o3d.pipelines.registration
 
@@ -71,9 +71,19 @@ def spanning_poses(nodes: Sequence[int], edges: Sequence[GraphEdge]) -> dict[int
     for k in order[1:]:
         p = parent[k]
         # pose_k maps k into the root's frame: pose_p @ (k -> p)
-        to_parent = by_pair[k, p] if (k, p) in by_pair else np.linalg.inv(by_pair[p, k])
-        poses[int(k)] = poses[int(p)] @ to_parent
+        poses[int(k)] = poses[int(p)] @ relative(by_pair, k, p)
     return {nodes[k]: P for k, P in poses.items()}
+
+
+def global_optimization(graph: reg.PoseGraph, option: reg.GlobalOptimizationOption) -> None:
+    """Open3D's ``global_optimization`` of ``graph`` in place (Levenberg-Marquardt, default convergence
+    criteria), its per-iteration log silenced (Open3D's verbosity restored afterwards)."""
+    level = o3d.utility.get_verbosity_level()
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    try:
+        reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(), reg.GlobalOptimizationConvergenceCriteria(), option)
+    finally:
+        o3d.utility.set_verbosity_level(level)
 
 
 def optimise(nodes: Sequence[int], edges: Sequence[GraphEdge], voxel: float, *, information_voxels: float,
@@ -93,13 +103,8 @@ def optimise(nodes: Sequence[int], edges: Sequence[GraphEdge], voxel: float, *, 
         graph.edges.append(reg.PoseGraphEdge(at[e.source], at[e.target], e.transformation, e.information, uncertain=True))
     option = reg.GlobalOptimizationOption(max_correspondence_distance=information_voxels * voxel, edge_prune_threshold=edge_prune_threshold,
                                           preference_loop_closure=preference_loop_closure, reference_node=0)
-    level = o3d.utility.get_verbosity_level()
-    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-    try:
-        if edges:
-            reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(), reg.GlobalOptimizationConvergenceCriteria(), option)
-    finally:
-        o3d.utility.set_verbosity_level(level)
+    if edges:
+        global_optimization(graph, option)
     poses = {n: np.asarray(graph.nodes[at[n]].pose).copy() for n in nodes}
     root = np.linalg.inv(poses[nodes[0]])  # Open3D keeps the reference node; this makes it exact
     poses = {n: root @ P for n, P in poses.items()}

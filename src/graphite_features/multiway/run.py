@@ -117,6 +117,11 @@ class Reconstruction:
         return len({c for c in self.components if c is not None})
 
     @property
+    def component_sizes(self) -> list[int]:
+        """Scans in each component, largest first (component 0)."""
+        return [sum(c == k for c in self.components) for k in range(self.component_count)]
+
+    @property
     def connected(self) -> bool:
         """Every scan was read, described and placed in one component."""
         return not self.errors and self.component_count == 1
@@ -136,7 +141,7 @@ class Reconstruction:
 
     def summary(self) -> str:
         """A few lines: scans placed, components, pairs tried and kept, time."""
-        sizes = [sum(c == k for c in self.components) for k in range(self.component_count)]
+        sizes = self.component_sizes
         kept = sum(p.verdict == "kept" for p in self.pairs)
         reasons = {r: sum(r in p.reasons for p in self.pairs) for r in ("sequence", "similar", "joining")}
         why = ", ".join(f"{n} {r}" for r, n in reasons.items() if n)
@@ -497,9 +502,7 @@ def _reconstruct(clouds, voxel_size, sensors, features, root: Path, cfg: Reconst
             while True:  # the solve may drop edges, which may leave a weak joint: cut it and solve again
                 edges = _cut_weak_joints(scans, edges, pairs, cfg)
                 bar.reset()
-                sol = solve(scans, edges, shapes, voxel, residual_voxels=cfg.residual_voxels, information_voxels=cfg.information_voxels,
-                            edge_prune_threshold=cfg.edge_prune_threshold, preference_loop_closure=cfg.preference_loop_closure,
-                            progress=lambda k: bar.update(min(k, bar.total - bar.n)))
+                sol = _solve(scans, edges, shapes, voxel, cfg, progress=lambda k: bar.update(min(k, bar.total - bar.n)))
                 for e in edges:
                     if (e.source, e.target) in sol.dropped:
                         pairs[e.source, e.target].verdict = "pose graph: " + sol.dropped[e.source, e.target]
@@ -583,6 +586,13 @@ def _signatures(scans: list[int], scan_files: dict[int, str], cfg: Reconstructio
     return shapes, similarity
 
 
+def _solve(nodes: list[int], edges: list[GraphEdge], shapes: dict[int, Shape], voxel: float, cfg: ReconstructionConfig,
+           progress=None) -> Solution:
+    """:func:`~graphite_features.multiway.graph.solve` with the pose-graph settings of ``cfg``."""
+    return solve(nodes, edges, shapes, voxel, residual_voxels=cfg.residual_voxels, information_voxels=cfg.information_voxels,
+                 edge_prune_threshold=cfg.edge_prune_threshold, preference_loop_closure=cfg.preference_loop_closure, progress=progress)
+
+
 def _refine(solution: Solution, pairs, scan_files, shapes, voxel: float, cfg: ReconstructionConfig, psettings, pool: Workers,
             progress: bool) -> Solution:
     """Multiway ICP: each kept edge refined by ICP from the solved poses; kept where ICP fits at least as well; solved again."""
@@ -607,8 +617,7 @@ def _refine(solution: Solution, pairs, scan_files, shapes, voxel: float, cfg: Re
         else:
             better.append(e)
     nodes = sorted(solution.poses)
-    new = solve(nodes, better, shapes, voxel, residual_voxels=cfg.residual_voxels, information_voxels=cfg.information_voxels,
-                edge_prune_threshold=cfg.edge_prune_threshold, preference_loop_closure=cfg.preference_loop_closure)
+    new = _solve(nodes, better, shapes, voxel, cfg)
     if len(set(new.component.values())) > len(set(solution.component.values())):
         return solution  # refining split a component: keep the unrefined solution
     return new

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..extractor import GraphiteExtractor
-from ..weights import state_dict_checksum
+from ..weights import file_version, state_dict_checksum
 from .tasks import RECORD_VERSION, DescribeSettings, PairSettings, write_npz
 
 CACHE = "cache"
@@ -61,9 +61,8 @@ def describe_key(settings: DescribeSettings, viewpoint) -> dict:
 
 def file_identity(path: str | os.PathLike) -> dict:
     """A file's resolved path, size and modification time (a changed file gets a new key)."""
-    p = Path(path)
-    st = p.stat()
-    return {"path": str(p.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    resolved, mtime_ns, size = file_version(path)
+    return {"path": resolved, "size": size, "mtime_ns": mtime_ns}
 
 
 def scan_key(identity: dict, settings_key: dict) -> str:

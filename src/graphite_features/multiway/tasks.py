@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from ..batch import _one_line
 from ..config import RegistrationConfig
 from ..consensus import FreeSpace
 from ..errors import GraphiteWarning
@@ -221,15 +222,26 @@ def register_pair(settings: PairSettings, source_file: str, target_file: str) ->
             if support < settings.min_support:  # screened out: the pair is not verified, so its other measures are not needed
                 return {"transformation": T.tolist(), "matches": int(len(matches)), "support": int(support), "mode": settings.mode,
                         "full": False}
-            T = _icp(a, b, T, settings)
+            T = np.asarray(_icp(a, b, T, settings).transformation)
             full = support >= cfg.weak_support  # what register_described returns then: RANSAC's pose refined by ICP
     record = {**measure_pose(a, b, T.copy(), matches, settings), "matches": int(len(matches)), "mode": settings.mode, "full": bool(full)}
     record["runner_up"] = runner_up(a, b, matches, np.asarray(record["transformation"]), settings)[1]
     return record
 
 
-def _icp(a: DescribedScan, b: DescribedScan, T: np.ndarray, settings: PairSettings) -> np.ndarray:
-    return np.asarray(refine_icp(a.cloud, b.cloud, T, settings.config.icp_distance_factor * settings.voxel, seed=settings.seed).transformation)
+def _icp(a: DescribedScan, b: DescribedScan, T: np.ndarray, settings: PairSettings) -> reg.RegistrationResult:
+    """``register``'s point-to-plane ICP of scan a onto scan b from T (4, 4)."""
+    return refine_icp(a.cloud, b.cloud, np.asarray(T, dtype=np.float64), settings.config.icp_distance_factor * settings.voxel,
+                      seed=settings.seed)
+
+
+def _legacy(scan: DescribedScan) -> o3d.geometry.PointCloud:
+    return to_legacy_point_cloud(scan.cloud.points, scan.cloud.normals)
+
+
+def _information(src: o3d.geometry.PointCloud, tgt: o3d.geometry.PointCloud, T: np.ndarray, settings: PairSettings) -> np.ndarray:
+    """Open3D's (6, 6) information matrix of the pose T (source into target) at ``information_voxels``."""
+    return np.asarray(reg.get_information_matrix_from_point_clouds(src, tgt, settings.information_voxels * settings.voxel, T))
 
 
 def measure_pose(a: DescribedScan, b: DescribedScan, T: np.ndarray, matches: np.ndarray, settings: PairSettings) -> dict:
@@ -242,17 +254,17 @@ def measure_pose(a: DescribedScan, b: DescribedScan, T: np.ndarray, matches: np.
     """
     v = settings.voxel
     distance = settings.support_voxels * v
-    src, tgt = to_legacy_point_cloud(a.cloud.points, a.cloud.normals), to_legacy_point_cloud(b.cloud.points, b.cloud.normals)
+    src, tgt = _legacy(a), _legacy(b)
     icp_distance = settings.config.icp_distance_factor * v
     there = reg.evaluate_registration(src, tgt, icp_distance, T)
     back = reg.evaluate_registration(tgt, src, icp_distance, np.linalg.inv(T))
     free = None
     if a.sensor is not None and b.sensor is not None:
         free = FreeSpace(a.cloud.points, a.sensor, b.cloud.points, b.sensor, cell=distance / 2, margin=distance).violation(T)
-    info = reg.get_information_matrix_from_point_clouds(src, tgt, settings.information_voxels * v, T)
+    info = _information(src, tgt, T, settings)
     return {"transformation": T.tolist(), "support": int(match_support(a.cloud, b.cloud, matches, T, distance)) if len(matches) else 0,
             "fitness": float(there.fitness), "fitness_target": float(back.fitness), "free_space": None if free is None else float(free),
-            "information": np.asarray(info).tolist()}
+            "information": info.tolist()}
 
 
 def runner_up(a: DescribedScan, b: DescribedScan, matches: np.ndarray, T: np.ndarray, settings: PairSettings) -> tuple[np.ndarray, int]:
@@ -286,12 +298,9 @@ def refine_pair(settings: PairSettings, source_file: str, target_file: str, star
     Returns ``transformation`` (4x4), ``fitness`` and ``information`` (6x6) as :func:`register_pair`'s.
     """
     a, b = _cached(source_file), _cached(target_file)
-    v = settings.voxel
-    result = refine_icp(a.cloud, b.cloud, np.asarray(start, dtype=np.float64), settings.config.icp_distance_factor * v, seed=settings.seed)
+    result = _icp(a, b, start, settings)
     T = np.asarray(result.transformation).copy()
-    src, tgt = to_legacy_point_cloud(a.cloud.points, a.cloud.normals), to_legacy_point_cloud(b.cloud.points, b.cloud.normals)
-    info = reg.get_information_matrix_from_point_clouds(src, tgt, settings.information_voxels * v, T)
-    return {"transformation": T.tolist(), "fitness": float(result.fitness), "information": np.asarray(info).tolist()}
+    return {"transformation": T.tolist(), "fitness": float(result.fitness), "information": _information(_legacy(a), _legacy(b), T, settings).tolist()}
 
 
 def run_task(fn, *args) -> tuple[object, str | None, float, list[str]]:
@@ -305,7 +314,7 @@ def run_task(fn, *args) -> tuple[object, str | None, float, list[str]]:
         try:
             value, error = fn(*args), None
         except Exception as exc:
-            value, error = None, " ".join(str(exc).split()) or type(exc).__name__
+            value, error = None, _one_line(exc)
     notes = list(dict.fromkeys(str(w.message) for w in caught if issubclass(w.category, GraphiteWarning)))
     return value, error, time.perf_counter() - t0, notes
 

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 
-from ..batch import IN_FLIGHT_PER_WORKER, _run_dask
+from ..batch import IN_FLIGHT_PER_WORKER, _one_line, _run_dask
 from ..errors import GraphiteError
 from ..threads import limit_threads
 from . import tasks
@@ -86,7 +86,7 @@ class Workers:
             if tries[k] < 2:
                 todo.append(k)
             else:
-                done(k, (None, f"{WORKER_DIED}: {' '.join(str(exc).split()) or type(exc).__name__}", 0.0, []))
+                done(k, (None, f"{WORKER_DIED}: {_one_line(exc)}", 0.0, []))
 
         while todo or pending:
             while todo and len(pending) < limit:
@@ -104,7 +104,7 @@ class Workers:
                     died(k, exc)
                     continue
                 except Exception as exc:  # the task could not be sent or its result not read back
-                    value = (None, f"{WORKER_DIED}: {' '.join(str(exc).split()) or type(exc).__name__}", 0.0, [])
+                    value = (None, f"{WORKER_DIED}: {_one_line(exc)}", 0.0, [])
                 ran += 1
                 done(k, value)
             if broken is not None:
